@@ -1,0 +1,63 @@
+"""Shared fixtures: the real models, and their read results cached per session.
+
+Reading is the slow part of most tests (OCCT's NURBS conversion), so every
+test that needs a model's patches asks `read_model(name)` and gets the same
+`ReadResult` for the whole session.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+SHARED_MODELS = Path(os.environ.get("NMCOMPILE_SHARED_MODELS", ROOT.parent / "shared" / "models"))
+SAMPLE_MODELS = ROOT / "sample_models"
+
+# The three deliberately odd/broken files of shared/models/MANIFEST.md.
+ODD_MODELS = {
+    "broken_header_dme_ansys.stp",
+    "odd_tessellated_nist_ftc_08.stp",
+    "odd_wireframe_only_analysissitus.igs",
+}
+MODEL_EXT = {".stp", ".step", ".igs", ".iges", ".brep"}
+
+
+def _models(folder: Path):
+    if not folder.is_dir():
+        return []
+    return sorted(p.name for p in folder.iterdir() if p.suffix.lower() in MODEL_EXT)
+
+
+ALL_SHARED = _models(SHARED_MODELS)
+GOOD_SHARED = [m for m in ALL_SHARED if m not in ODD_MODELS]
+SAMPLES = _models(SAMPLE_MODELS)
+
+
+def model_path(name: str) -> Path:
+    for folder in (SHARED_MODELS, SAMPLE_MODELS):
+        if (folder / name).exists():
+            return folder / name
+    raise FileNotFoundError(name)
+
+
+_cache: dict = {}
+
+
+@pytest.fixture(scope="session")
+def read_model():
+    """read_model(name) -> nmcompile.read.ReadResult, cached for the session."""
+    from nmcompile.read import read
+
+    def get(name: str):
+        if name not in _cache:
+            _cache[name] = read(model_path(name))
+        return _cache[name]
+
+    return get
+
+
+def pytest_report_header(config):
+    return f"shared models: {SHARED_MODELS} ({len(ALL_SHARED)} files); sample models: {len(SAMPLES)}"
