@@ -95,8 +95,23 @@ def info(file, as_json):
             click.echo(f"{k}: {json.dumps(v) if isinstance(v, (list, dict)) else v}")
 
 
+def _hoist_global_flags(argv: list[str]) -> list[str]:
+    """Accept -q/-v anywhere (`nmcompile stage read X -o Y -q`), as farms write them."""
+    flags = {"-q", "--quiet", "-v", "-vv", "-vvv", "--verbose"}
+    head, rest = [], []
+    for i, a in enumerate(argv):
+        if a == "--":
+            rest.extend(argv[i:])
+            break
+        (head if a in flags else rest).append(a)
+    return head + rest
+
+
 def main(argv=None):
     """Entry point: map every failure to its exit code and one line."""
+    from nmcompile.artifact import ArtifactError
+
+    argv = _hoist_global_flags(list(sys.argv[1:] if argv is None else argv))
     try:
         cli.main(args=argv, prog_name="nmcompile", standalone_mode=False)
     except click.exceptions.Exit as exc:
@@ -113,6 +128,9 @@ def main(argv=None):
     except NmError as exc:
         click.echo(f"nmcompile: error: {exc}", err=True)
         sys.exit(exc.exit_code)
+    except ArtifactError as exc:  # an input artifact is invalid or damaged
+        click.echo(f"nmcompile: error: {exc}", err=True)
+        sys.exit(EX_DATAERR)
     except Exception as exc:  # a bug: say so, in one line unless -v
         if log.isEnabledFor(logging.DEBUG):
             logging.getLogger("nmcompile").exception("internal error")

@@ -404,19 +404,28 @@ class _Use:
     pw: np.ndarray
     uv_start: np.ndarray = None
     uv_end: np.ndarray = None
+    v_start: int = -1
+    v_end: int = -1
 
 
 def _chain(uses: list[_Use]) -> list[_Use]:
-    """Order uses head to tail by their UV end points (greedy nearest)."""
+    """Order uses head to tail: by shared vertex first, then nearest in UV.
+
+    The vertex decides (UV end points of broken sliver faces can point the
+    wrong way); UV breaks ties between uses starting at the same vertex
+    (seams, poles) and bridges files whose loops do not share vertices.
+    """
     if len(uses) <= 2:
         return uses
     rest = list(range(1, len(uses)))
     order = [0]
     while rest:
-        end = uses[order[-1]].uv_end
-        d = [float(np.linalg.norm(uses[k].uv_start - end)) for k in rest]
-        k = rest.pop(int(np.argmin(d)))
-        order.append(k)
+        cur = uses[order[-1]]
+        d = [float(np.linalg.norm(uses[k].uv_start - cur.uv_end)) + (0.0 if uses[k].v_start == cur.v_end else 1e300)
+             for k in rest]
+        if min(d) >= 1e300:
+            d = [float(np.linalg.norm(uses[k].uv_start - cur.uv_end)) for k in rest]
+        order.append(rest.pop(int(np.argmin(d))))
     return [uses[k] for k in order]
 
 
@@ -527,6 +536,8 @@ def _convert_face(face, topo: _Topology):
             pa, pb = c2d.Value(first), c2d.Value(last)
             a, b = np.array([pa.X(), pa.Y()]), np.array([pb.X(), pb.Y()])
             use.uv_start, use.uv_end = (b, a) if rev else (a, b)
+            v0, v1 = topo.edges[eid]["vertices"]
+            use.v_start, use.v_end = (v1, v0) if rev else (v0, v1)
             uses.append(use)
             eexp.Next()
         if uses:
@@ -653,6 +664,7 @@ def read(path, options: ReadOptions = ReadOptions()) -> ReadResult:
         material(None)
 
     groups = _assemble(patches, topo, leaves, materials, material_names, skipped)
+    _honest_tolerances(groups)
     attrs = dict(source_file=path.name, source_format=fmt, source_unit=unit, length_unit="mm", bbox_mm=bbox)
     return ReadResult(groups=groups, attrs=attrs, skipped=skipped, occt_log=occt_text)
 
@@ -772,6 +784,74 @@ def _assemble(patches, topo, leaves, materials, material_names, skipped):
     return g
 
 
+def _honest_tolerances(groups: dict, samples: int = 513, margin: float = 1.25) -> None:
+    """Raise edge and vertex tolerances to the deviations the geometry has.
+
+    Files declare tolerances their own pcurves do not keep (measured: up to
+    316x on repatch_hpdc, 3,500x on nist_ctc_02, also per OCCT's own
+    projection). Downstream stages sew and bound errors with these
+    tolerances, so each edge's tolerance becomes at least `margin` times the
+    largest same-parameter distance |S(pcurve(t)) - C(t)| over `samples`
+    parameters of every use, spaced densest at the ends where the deviations
+    spike (same-parameter distance bounds the distance to the curve as a
+    set), and each vertex's at least the distance to the
+    curve and pcurve ends that meet there. The file's values are kept as
+    `declared_tolerance`.
+    """
+    from .model import ReadModel
+    from .nurbs import curve_points, surface_points
+
+    m = ReadModel(groups)
+    e, v = groups["edges"], groups["vertices"]
+    edge_dev = np.zeros(m.n_edges)
+    vert_dev = np.zeros(len(v["position"]))
+    vpos, evert = v["position"], e["vertices"]
+    x = 0.5 - 0.5 * np.cos(np.linspace(0.0, np.pi, samples))
+    per_span = np.linspace(0.0, 1.0, 17)[1:-1]
+    curves = {}
+    for i in range(m.n_patches):
+        s = m.surface(i)
+        uses = [k for loop in m.loops_of(i) for k in m.uses_of(loop)]
+        if not uses:
+            continue
+        ts, uvs = [], []
+        for k in uses:
+            ed = int(m.use_edge[k])
+            if ed not in curves:
+                curves[ed] = None if m.edge_degenerate[ed] else m.edge_curve(ed)
+            a, b = m.use_range[k]
+            pc = m.pcurve(k)
+            # Dense knot vectors make the deviation oscillate span by span:
+            # sample every span of both curves, not only a uniform set.
+            knots = pc.knots if curves[ed] is None else np.concatenate([pc.knots, curves[ed].knots])
+            kn = np.unique(np.clip(knots, min(a, b), max(a, b)))
+            inner = (kn[:-1, None] + np.diff(kn)[:, None] * per_span).ravel()
+            t = np.concatenate([a + (b - a) * x, inner])
+            ts.append(t)
+            uvs.append(curve_points(pc, t))
+        uv = np.concatenate(uvs)
+        p_all = surface_points(s, uv[:, 0], uv[:, 1])
+        off = np.cumsum([0] + [len(t) for t in ts])
+        for j, k in enumerate(uses):
+            ed = int(m.use_edge[k])
+            c = curves[ed]
+            p = p_all[off[j]:off[j + 1]]
+            q = np.broadcast_to(vpos[evert[ed, 0]], p.shape) if c is None else curve_points(c, ts[j])
+            edge_dev[ed] = max(edge_dev[ed], float(np.linalg.norm(p - q, axis=1).max()))
+            v0, v1 = evert[ed]
+            # the first `samples` entries run from range[0] to range[1]
+            for vi, a_, b_ in ((v0, p[0], q[0]), (v1, p[samples - 1], q[samples - 1])):
+                vert_dev[vi] = max(vert_dev[vi], float(np.linalg.norm(a_ - vpos[vi])), float(np.linalg.norm(b_ - vpos[vi])))
+    e["declared_tolerance"] = e["tolerance"].copy()
+    v["declared_tolerance"] = v["tolerance"].copy()
+    e["tolerance"] = np.maximum(e["tolerance"], margin * edge_dev)
+    v["tolerance"] = np.maximum(v["tolerance"], margin * vert_dev)
+    raised = int(np.sum(e["tolerance"] > e["declared_tolerance"]))
+    if raised:
+        log.info("%d of %d edges: tolerance raised to the measured pcurve deviation (max %.3g mm)",
+                 raised, m.n_edges, float(e["tolerance"].max()))
+
+
 def summary(groups: dict, attrs: dict) -> dict:
     """Counts for ``nmcompile info`` of a read artifact."""
     verts = groups["vertices"]["position"]
@@ -787,6 +867,8 @@ def summary(groups: dict, attrs: dict) -> dict:
         seam_edges=int(groups["edges"]["seam"].sum()),
         degenerate_edges=int(groups["edges"]["degenerate"].sum()),
         skipped_faces=int(len(groups["skipped"]["face_id"])),
+        edges_tolerance_raised=int(np.sum(groups["edges"]["tolerance"] > groups["edges"]["declared_tolerance"])),
+        max_edge_tolerance_mm=float(groups["edges"]["tolerance"].max()) if len(groups["edges"]["tolerance"]) else 0.0,
         bbox_mm=attrs.get("bbox_mm"),
         source_unit=attrs.get("source_unit"),
     )

@@ -1,0 +1,44 @@
+# nmcompile — `make demo` and `make test` work on a fresh machine: both set up
+# .venv/ (and the Debian packages OCP and headless EGL need) when needed.
+
+PYTHON ?= python3
+VENV   := .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed
+OUT    := out
+# Debian packages: OCP links libGL/libX11 bits; headless EGL for the previewer.
+DEB_PACKAGES := libgl1 libegl1 libegl-mesa0 libgl1-mesa-dri libglib2.0-0 libxrender1 libxext6 libsm6
+
+.PHONY: setup test test-all demo samples bench clean
+
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml
+	@bash tools/ensure_debs.sh $(DEB_PACKAGES)
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e '.[test]'
+	@touch $(STAMP)
+
+test: $(STAMP)
+	$(PY) -m pytest -q -m "not slow"
+
+test-all: $(STAMP)
+	$(PY) -m pytest -q
+
+demo: $(STAMP)
+	@mkdir -p $(OUT)
+	$(VENV)/bin/nmcompile stage read sample_models/wheel_rim.step -o $(OUT)/wheel_rim.read.h5
+	$(VENV)/bin/nmcompile info $(OUT)/wheel_rim.read.h5
+	$(VENV)/bin/nmcompile check $(OUT)/wheel_rim.read.h5
+
+# Regenerate the bundled sample models (byte-stable) and check them on read-back.
+samples: $(STAMP)
+	$(PY) sample_models/make_all.py
+
+bench: $(STAMP)
+	$(PY) bench/bench_read.py
+	$(PY) bench/bench_nurbs.py
+
+clean:
+	rm -rf $(OUT) .pytest_cache

@@ -1,0 +1,619 @@
+"""Vectorized rational B-spline (NURBS) evaluation.
+
+This is the single numpy evaluator for curves and surfaces used by every stage
+and by the previewer.  No OCP import here: the read stage converts OCCT
+geometry into :class:`Curve` / :class:`Surface`.
+
+Conventions
+-----------
+* Homogeneous control points ``Pw`` store ``(w*x, w*y, w*z, w)`` (2D curves:
+  ``(w*u, w*v, w)``).  Non-rational geometry has ``w == 1``.
+* Knot vectors are full (multiplicities repeated), clamped or unclamped
+  (periodic geometry made non-periodic gives unclamped knots).  With ``n``
+  poles and degree ``p`` the valid domain is ``[knots[p], knots[n]]``;
+  parameters are clipped into it.
+* Spans are right-continuous: a parameter equal to an interior knot is
+  evaluated on the span to its right (as Piegl & Tiller A2.1 and OCCT do), the
+  domain end on the last non-empty span.
+* Degree 0 and 1 work (derivatives above the degree are exactly zero).
+
+Accuracy: derivatives are evaluated relative to a local pole (the surface
+caches its span-local, translated control nets on first use; treat ``Pw`` as
+immutable), so they do not cancel at the scale of the absolute coordinates.
+This matters on small patches far from the origin with dense knots, where
+it is more accurate than OCCT (checked against exact rational arithmetic in
+the tests).
+
+Algorithms: Piegl & Tiller, *The NURBS Book*, A2.1 (spans), A2.3 (basis
+functions and derivatives), A3.2/A3.6 (derivatives of the homogeneous
+curve/surface) and A4.2/A4.4 (quotient rule for rational derivatives), all
+vectorized over the parameters.  Python loops run only over degree and
+derivative order.
+
+Derivative arrays: ``curve_derivs`` returns ``CK[k]`` = d^k C/dt^k with shape
+``(nder+1, N, dim)``.  ``surface_derivs`` returns ``SKL[k, l]`` =
+d^{k+l} S / du^k dv^l with shape ``(nder+1, nder+1, N, 3)``; unlike A4.4 the
+full square is filled (``k + l`` may exceed ``nder``; e.g. ``nder=1`` gives
+``Suv`` in ``SKL[1, 1]``), all entries are exact.
+
+Normals and singular points
+---------------------------
+The normal is ``Su x Sv`` normalized, negated when ``Surface.reversed``.
+Where it is (relatively) zero -- a collapsed row/column of poles (sphere
+pole, cone apex, degenerate patch edge) or parallel first derivatives -- the
+normal is taken from the limit approached from inside the domain, using the
+first-order Taylor expansion of the cross product:
+
+    N(u, v + h) = Su x Sv + h (Suv x Sv + Su x Svv) + O(h^2)
+    N(u + h, v) = Su x Sv + h (Suu x Sv + Su x Suv) + O(h^2)
+
+A point is singular when ``|Su x Sv| * du * dv <= SINGULAR_TOL * D *
+max(|Su| du, |Sv| dv)`` (``du``, ``dv`` the domain lengths, ``D`` the diagonal
+of the control-point box), i.e. the normalized distance to the degeneracy is
+below ``SINGULAR_TOL`` (1e-8, about sqrt(machine eps), which balances the
+cancellation error of the cross product against the truncation of the limit).
+At a singular point, if ``Su`` is the vanishing derivative (relative to
+``Sv``) the limit direction is ``sign(h) (Suv x Sv + Su x Svv)`` with ``h``
+stepping in ``v`` towards the domain centre; if ``Sv`` vanishes,
+``sign(h) (Suu x Sv + Su x Suv)`` with ``h`` stepping in ``u``.  This is the
+exact limit normal (e.g. the radial direction at a sphere pole).  If that is
+still degenerate (higher-order degeneracy), the combined step in ``u`` and
+``v`` towards the centre is tried, then the plain normal at points moved
+towards the domain centre by 1e-6, 1e-4, 1e-2 and 0.25 of the domain;
+finally (a fully collapsed patch) ``+z``.  The result is never NaN.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+from math import comb
+
+import numpy as np
+
+__all__ = [
+    "Curve",
+    "Surface",
+    "SINGULAR_TOL",
+    "find_spans",
+    "basis_derivs",
+    "curve_derivs",
+    "curve_points",
+    "surface_derivs",
+    "surface_derivs_grid",
+    "surface_points",
+    "surface_points_grid",
+    "surface_normals",
+    "surface_normals_grid",
+]
+
+SINGULAR_TOL = 1e-8
+
+
+# --------------------------------------------------------------------------
+# data classes
+# --------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Curve:
+    """B-spline/NURBS curve; ``dim = Pw.shape[1] - 1`` (2 or 3)."""
+
+    degree: int
+    knots: np.ndarray  # (n + degree + 1,) float64
+    Pw: np.ndarray  # (n, dim + 1) homogeneous
+
+    def __post_init__(self):
+        knots = np.ascontiguousarray(self.knots, dtype=np.float64)
+        Pw = np.ascontiguousarray(self.Pw, dtype=np.float64)
+        object.__setattr__(self, "knots", knots)
+        object.__setattr__(self, "Pw", Pw)
+        p = int(self.degree)
+        object.__setattr__(self, "degree", p)
+        if p < 0:
+            raise ValueError("degree must be >= 0")
+        if Pw.ndim != 2 or Pw.shape[1] < 2:
+            raise ValueError(f"Pw must be (n, dim+1), got {Pw.shape}")
+        n = Pw.shape[0]
+        if knots.shape != (n + p + 1,):
+            raise ValueError(f"need {n + p + 1} knots for {n} poles of degree {p}, got {knots.shape}")
+        if n < p + 1:
+            raise ValueError("need at least degree+1 poles")
+        if np.any(np.diff(knots) < 0):
+            raise ValueError("knots must be non-decreasing")
+        if not knots[n] > knots[p]:
+            raise ValueError("empty parameter domain")
+
+    @property
+    def dim(self) -> int:
+        return self.Pw.shape[1] - 1
+
+    @property
+    def n_poles(self) -> int:
+        return self.Pw.shape[0]
+
+    @property
+    def rational(self) -> bool:
+        return not np.all(self.Pw[:, -1] == 1.0)
+
+    @property
+    def domain(self) -> tuple[float, float]:
+        return float(self.knots[self.degree]), float(self.knots[self.n_poles])
+
+
+@dataclass(frozen=True)
+class Surface:
+    """Tensor-product B-spline/NURBS surface, ``Pw[i_u, j_v] = (wx, wy, wz, w)``."""
+
+    degree_u: int
+    degree_v: int
+    knots_u: np.ndarray
+    knots_v: np.ndarray
+    Pw: np.ndarray  # (nu, nv, 4)
+    reversed: bool = False  # face orientation: flips the normal
+
+    def __post_init__(self):
+        ku = np.ascontiguousarray(self.knots_u, dtype=np.float64)
+        kv = np.ascontiguousarray(self.knots_v, dtype=np.float64)
+        Pw = np.ascontiguousarray(self.Pw, dtype=np.float64)
+        object.__setattr__(self, "knots_u", ku)
+        object.__setattr__(self, "knots_v", kv)
+        object.__setattr__(self, "Pw", Pw)
+        pu, pv = int(self.degree_u), int(self.degree_v)
+        object.__setattr__(self, "degree_u", pu)
+        object.__setattr__(self, "degree_v", pv)
+        object.__setattr__(self, "reversed", bool(self.reversed))
+        if pu < 0 or pv < 0:
+            raise ValueError("degrees must be >= 0")
+        if Pw.ndim != 3 or Pw.shape[2] != 4:
+            raise ValueError(f"Pw must be (nu, nv, 4), got {Pw.shape}")
+        nu, nv = Pw.shape[:2]
+        if ku.shape != (nu + pu + 1,) or kv.shape != (nv + pv + 1,):
+            raise ValueError("knot vector lengths do not match poles and degrees")
+        if nu < pu + 1 or nv < pv + 1:
+            raise ValueError("need at least degree+1 poles in each direction")
+        if np.any(np.diff(ku) < 0) or np.any(np.diff(kv) < 0):
+            raise ValueError("knots must be non-decreasing")
+        if not (ku[nu] > ku[pu] and kv[nv] > kv[pv]):
+            raise ValueError("empty parameter domain")
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.Pw.shape[0], self.Pw.shape[1]
+
+    @property
+    def rational(self) -> bool:
+        return not np.all(self.Pw[..., 3] == 1.0)
+
+    @property
+    def domain(self) -> tuple[float, float, float, float]:
+        nu, nv = self.shape
+        return (
+            float(self.knots_u[self.degree_u]),
+            float(self.knots_u[nu]),
+            float(self.knots_v[self.degree_v]),
+            float(self.knots_v[nv]),
+        )
+
+    @cached_property
+    def _local_nets(self):
+        """Per span pair (a0, b0) = (span_u - p_u, span_v - p_v): the local
+        net Pw[a0:a0+pu+1, b0:b0+pv+1] translated by its first pole (in
+        homogeneous form), and that pole.  Shapes ((nu-pu)*(nv-pv),
+        (pu+1)*(pv+1), 4) and ((nu-pu)*(nv-pv), 3).  Translating before the
+        basis sums keeps derivatives from cancelling at the scale of the
+        absolute coordinates; caching it takes the work off every call."""
+        pu, pv = self.degree_u, self.degree_v
+        nu, nv = self.shape
+        a0 = np.arange(nu - pu)
+        b0 = np.arange(nv - pv)
+        ia = (a0[:, None, None, None] + np.arange(pu + 1)[None, None, :, None])
+        ib = (b0[None, :, None, None] + np.arange(pv + 1)[None, None, None, :])
+        L = self.Pw[ia, ib]  # (na, nb, pu+1, pv+1, 4)
+        L = L.reshape((nu - pu) * (nv - pv), (pu + 1) * (pv + 1), 4)
+        ref4 = L[:, 0, :] / L[:, 0, 3:]
+        ref4[:, 3] = 0.0
+        L = L - L[..., 3:] * ref4[:, None, :]
+        return np.ascontiguousarray(L), np.ascontiguousarray(ref4[:, :3])
+
+    @cached_property
+    def _is_rational(self) -> bool:
+        return self.rational
+
+    def scale(self) -> float:
+        """Diagonal of the bounding box of the (Euclidean) control points."""
+        return self._scale
+
+    @cached_property
+    def _scale(self) -> float:
+        w = self.Pw[..., 3:]
+        P = (self.Pw[..., :3] / w).reshape(-1, 3)
+        d = float(np.linalg.norm(P.max(axis=0) - P.min(axis=0)))
+        return d if d > 0 else 1.0
+
+
+# --------------------------------------------------------------------------
+# basis functions
+# --------------------------------------------------------------------------
+
+
+def find_spans(knots, degree, n_poles, t) -> np.ndarray:
+    """Vectorized A2.1: span index ``i`` with ``knots[i] <= t < knots[i+1]``.
+
+    ``t`` is clipped into ``[knots[p], knots[n]]``; ``t == knots[n]`` maps to
+    the last non-empty span.  Returns int64 array shaped like ``t``.
+    """
+    knots = np.asarray(knots, dtype=np.float64)
+    p, n = int(degree), int(n_poles)
+    t = np.asarray(t, dtype=np.float64)
+    t0, t1 = knots[p], knots[n]
+    inner = knots[p : n + 1]
+    # right-continuous span within the domain breakpoints
+    s = np.searchsorted(inner, np.clip(t, t0, t1), side="right") - 1
+    # at/after the end: last span of non-zero length
+    last = int(np.searchsorted(inner, t1, side="left")) - 1
+    s = np.minimum(s, last)
+    s = np.maximum(s, 0)
+    return (s + p).astype(np.int64)
+
+
+def basis_derivs(knots, degree, n_poles, t, nder):
+    """Vectorized A2.3.
+
+    Returns ``(spans (N,), ders (N, nder+1, degree+1))`` where
+    ``ders[:, k, j]`` is the k-th derivative of basis function
+    ``N_{span-degree+j, degree}`` at ``t``.  ``t`` is clipped into the domain.
+    """
+    knots = np.asarray(knots, dtype=np.float64)
+    p, n, nder = int(degree), int(n_poles), int(nder)
+    t = np.clip(np.asarray(t, dtype=np.float64).ravel(), knots[p], knots[n])
+    N = t.shape[0]
+    span = find_spans(knots, p, n, t)
+    ders = np.zeros((N, nder + 1, p + 1))
+    if p == 0:
+        ders[:, 0, 0] = 1.0
+        return span, ders
+
+    # left[j] = t - knots[span+1-j], right[j] = knots[span+j] - t, j = 1..p
+    left = np.empty((p + 1, N))
+    right = np.empty((p + 1, N))
+    # ndu[j, r]: basis functions (upper triangle incl. diagonal, j >= r as
+    # "row = function index") and knot differences (lower triangle)
+    ndu = np.empty((p + 1, p + 1, N))
+    ndu[0, 0] = 1.0
+    for j in range(1, p + 1):
+        left[j] = t - knots[span + 1 - j]
+        right[j] = knots[span + j] - t
+        saved = np.zeros(N)
+        for r in range(j):
+            ndu[j, r] = right[r + 1] + left[j - r]  # lower triangle
+            temp = ndu[r, j - 1] / ndu[j, r]
+            ndu[r, j] = saved + right[r + 1] * temp  # upper triangle
+            saved = left[j - r] * temp
+        ndu[j, j] = saved
+
+    for j in range(p + 1):
+        ders[:, 0, j] = ndu[j, p]
+    if nder == 0:
+        return span, ders
+
+    kmax = min(nder, p)
+    a = np.zeros((2, p + 1, N))
+    for r in range(p + 1):
+        s1, s2 = 0, 1
+        a[0, 0] = 1.0
+        for k in range(1, kmax + 1):
+            d = np.zeros(N)
+            rk = r - k
+            pk = p - k
+            if r >= k:
+                a[s2, 0] = a[s1, 0] / ndu[pk + 1, rk]
+                d = a[s2, 0] * ndu[rk, pk]
+            j1 = 1 if rk >= -1 else -rk
+            j2 = k - 1 if (r - 1) <= pk else p - r
+            for j in range(j1, j2 + 1):
+                a[s2, j] = (a[s1, j] - a[s1, j - 1]) / ndu[pk + 1, rk + j]
+                d = d + a[s2, j] * ndu[rk + j, pk]
+            if r <= pk:
+                a[s2, k] = -a[s1, k - 1] / ndu[pk + 1, r]
+                d = d + a[s2, k] * ndu[r, pk]
+            ders[:, k, r] = d
+            s1, s2 = s2, s1
+    fac = float(p)
+    for k in range(1, kmax + 1):
+        ders[:, k, :] *= fac
+        fac *= p - k
+    return span, ders
+
+
+# --------------------------------------------------------------------------
+# rational quotient rules
+# --------------------------------------------------------------------------
+
+
+def _rational_curve(Aw: np.ndarray) -> np.ndarray:
+    """A4.2 on homogeneous derivatives ``Aw (K, N, dim+1)`` -> ``(K, N, dim)``."""
+    K = Aw.shape[0]
+    A = Aw[..., :-1]
+    w = Aw[..., -1:]
+    inv_w0 = 1.0 / w[0]
+    CK = np.empty_like(A)
+    for k in range(K):
+        v = A[k].copy()
+        for i in range(1, k + 1):
+            v -= comb(k, i) * w[i] * CK[k - i]
+        CK[k] = v * inv_w0
+    return CK
+
+
+def _rational_surface(Aw: np.ndarray, rational: bool) -> np.ndarray:
+    """A4.4 (full square) on ``Aw (K, K, ..., 4)`` -> ``(K, K, ..., 3)``."""
+    if not rational:
+        # w == 1 everywhere: its derivatives vanish, nothing to divide
+        return np.ascontiguousarray(Aw[..., :3])
+    K = Aw.shape[0]
+    A = Aw[..., :3]
+    w = Aw[..., 3:]
+    inv_w0 = 1.0 / w[0, 0]
+    SKL = np.empty_like(A)
+    for k in range(K):
+        for l in range(K):
+            v = A[k, l].copy()
+            for j in range(1, l + 1):
+                v -= comb(l, j) * w[0, j] * SKL[k, l - j]
+            for i in range(1, k + 1):
+                v -= comb(k, i) * w[i, 0] * SKL[k - i, l]
+                for j in range(1, l + 1):
+                    v -= (comb(k, i) * comb(l, j)) * w[i, j] * SKL[k - i, l - j]
+            SKL[k, l] = v * inv_w0
+    return SKL
+
+
+# --------------------------------------------------------------------------
+# curves
+# --------------------------------------------------------------------------
+
+
+def curve_derivs(c: Curve, t, nder: int = 0) -> np.ndarray:
+    """Derivatives ``CK[k] = d^k C / dt^k``, shape ``(nder+1, N, dim)``."""
+    t = np.asarray(t, dtype=np.float64).ravel()
+    p = c.degree
+    span, ders = basis_derivs(c.knots, p, c.n_poles, t, nder)
+    idx = span[:, None] - p + np.arange(p + 1)[None, :]  # (N, p+1)
+    Pw = c.Pw[idx]  # (N, p+1, dim+1)
+    # translate by the first local pole (exact algebra, see _local_frame)
+    ref = Pw[:, 0, :-1] / Pw[:, 0, -1:]
+    Pw[..., :-1] -= Pw[..., -1:] * ref[:, None, :]
+    Aw = np.einsum("nkj,njd->knd", ders, Pw)
+    CK = _rational_curve(Aw)
+    CK[0] += ref
+    return CK
+
+
+def curve_points(c: Curve, t) -> np.ndarray:
+    """Points ``(N, dim)``."""
+    return curve_derivs(c, t, 0)[0]
+
+
+# --------------------------------------------------------------------------
+# surfaces: scattered parameters
+# --------------------------------------------------------------------------
+
+
+def _surface_derivs_chunk(s: Surface, u, v, nder):
+    pu, pv = s.degree_u, s.degree_v
+    nu, nv = s.shape
+    su, bu = basis_derivs(s.knots_u, pu, nu, u, nder)  # (N,), (N, K, pu+1)
+    sv, bv = basis_derivs(s.knots_v, pv, nv, v, nder)
+    # local control nets (N, pu+1, pv+1, 4), translated by their first pole
+    L, refs = s._local_nets
+    pair = (su - pu) * (nv - pv) + (sv - pv)
+    P = np.take(L, pair, axis=0).reshape(-1, pu + 1, pv + 1, 4)
+    ref = np.take(refs, pair, axis=0)
+    # contract v first: (N, pu+1, K, 4), then u: (N, K, K*4) -> (K, K, N, 4)
+    # (batched matmul: much faster than einsum here)
+    N = u.shape[0]
+    K = nder + 1
+    T = np.matmul(bv[:, None, :, :], P).reshape(N, pu + 1, K * 4)
+    Aw = np.matmul(bu, T).reshape(N, K, K, 4).transpose(1, 2, 0, 3)
+    SKL = _rational_surface(Aw, s._is_rational)
+    SKL[0, 0] += ref
+    return SKL
+
+
+def surface_derivs(s: Surface, u, v, nder: int = 0, chunk: int = 8192) -> np.ndarray:
+    """``SKL[k, l] = d^{k+l} S / du^k dv^l`` at scattered ``(u[i], v[i])``.
+
+    Shape ``(nder+1, nder+1, N, 3)``; parameters are processed in chunks of
+    ``chunk`` points (keeps the gathered local nets in cache).
+    """
+    u = np.asarray(u, dtype=np.float64).ravel()
+    v = np.asarray(v, dtype=np.float64).ravel()
+    if u.shape != v.shape:
+        u, v = np.broadcast_arrays(u, v)
+    N = u.shape[0]
+    K = nder + 1
+    chunk = max(1, int(chunk))
+    if N <= chunk:
+        return _surface_derivs_chunk(s, u, v, nder)
+    out = np.empty((K, K, N, 3))
+    for a in range(0, N, chunk):
+        b = min(N, a + chunk)
+        out[:, :, a:b] = _surface_derivs_chunk(s, u[a:b], v[a:b], nder)
+    return out
+
+
+def surface_points(s: Surface, u, v, chunk: int = 8192) -> np.ndarray:
+    """Points ``(N, 3)`` at scattered parameters."""
+    return surface_derivs(s, u, v, 0, chunk)[0, 0]
+
+
+# --------------------------------------------------------------------------
+# surfaces: tensor-product grid
+# --------------------------------------------------------------------------
+
+
+def surface_derivs_grid(s: Surface, u, v, nder: int = 0) -> np.ndarray:
+    """Derivatives on the grid ``u (Nu,) x v (Nv,)``.
+
+    Shape ``(nder+1, nder+1, Nu, Nv, 3)``.  The basis is computed once per
+    axis; the homogeneous net is contracted along u (``(K, Nu, nv, 4)``) and
+    then along v, looping only over the degree.
+    """
+    u = np.asarray(u, dtype=np.float64).ravel()
+    v = np.asarray(v, dtype=np.float64).ravel()
+    pu, pv = s.degree_u, s.degree_v
+    nu, nv = s.shape
+    K = nder + 1
+    su, bu = basis_derivs(s.knots_u, pu, nu, u, nder)  # (Nu, K, pu+1)
+    sv, bv = basis_derivs(s.knots_v, pv, nv, v, nder)  # (Nv, K, pv+1)
+    Nu, Nv = u.shape[0], v.shape[0]
+    # Everything is evaluated relative to the local corner pole
+    # ref(iu, jv) = P[su-pu, sv-pv] (exact algebra; keeps the sums from
+    # cancelling at the scale of the absolute coordinates):
+    #   w_ab (P_ab - P_a0b0) = w_ab (P_ab - P_a0b) + w_ab (P_a0b - P_a0b0)
+    # the first part is local to the u-span (stage 1), the second only needs
+    # the w-part of stage 1 (stage 2).
+    Pe = s.Pw[..., :3] / s.Pw[..., 3:]
+    a0 = su - pu
+    b0 = sv - pv
+    R1 = Pe[a0]  # (Nu, nv, 3): row a0 of each u point
+    # stage 1: along u -> T (K, Nu, nv, 4)
+    T = np.zeros((K, Nu, nv, 4))
+    for a in range(pu + 1):
+        rows = s.Pw[a0 + a].copy()  # (Nu, nv, 4)
+        rows[..., :3] -= rows[..., 3:] * R1
+        for k in range(K):
+            T[k] += bu[:, k, a][:, None, None] * rows
+    # stage 2: along v -> Aw (K, K, Nu, Nv, 4)
+    Aw = np.zeros((K, K, Nu, Nv, 4))
+    base = R1[:, b0, :]  # (Nu, Nv, 3) = ref
+    for b in range(pv + 1):
+        cols = T[:, :, b0 + b, :]  # (K, Nu, Nv, 4), a copy
+        if b:
+            cols[..., :3] += cols[..., 3:] * (R1[:, b0 + b, :] - base)[None]
+        for l in range(K):
+            Aw[:, l] += bv[:, l, b][None, None, :, None] * cols
+    SKL = _rational_surface(Aw, s.rational)
+    SKL[0, 0] += base
+    return SKL
+
+
+def surface_points_grid(s: Surface, u, v) -> np.ndarray:
+    """Points ``(Nu, Nv, 3)`` on a parameter grid."""
+    return surface_derivs_grid(s, u, v, 0)[0, 0]
+
+
+# --------------------------------------------------------------------------
+# normals
+# --------------------------------------------------------------------------
+
+
+def _safe_unit(n: np.ndarray):
+    nn = np.sqrt(np.einsum("ij,ij->i", n, n))
+    ok = nn > 0
+    out = np.zeros_like(n)
+    out[ok] = n[ok] / nn[ok][:, None]
+    return out, nn
+
+
+def _singular_mask(s: Surface, Su, Sv, N):
+    """Points where the normal is (relatively) undefined, see module doc."""
+    u0, u1, v0, v1 = s.domain
+    du, dv = u1 - u0, v1 - v0
+    D = s.scale()
+    a2 = np.einsum("ij,ij->i", Su, Su) * (du * du)
+    b2 = np.einsum("ij,ij->i", Sv, Sv) * (dv * dv)
+    nn2 = np.einsum("ij,ij->i", N, N) * (du * dv) ** 2
+    ref2 = (D * SINGULAR_TOL) ** 2 * np.maximum(a2, b2)
+    return ~(nn2 > ref2) | ~np.isfinite(nn2)
+
+
+def _limit_normals(s: Surface, u, v) -> np.ndarray:
+    """Un-oriented unit normals at singular points, from the limit (see doc)."""
+    u0, u1, v0, v1 = s.domain
+    du, dv = u1 - u0, v1 - v0
+    D = s.scale()
+    M = u.shape[0]
+    SKL = surface_derivs(s, u, v, 2)
+    Su, Sv = SKL[1, 0], SKL[0, 1]
+    Suu, Suv, Svv = SKL[2, 0], SKL[1, 1], SKL[0, 2]
+    # step direction towards the domain centre (+1 at the exact centre)
+    hu = np.where(u <= 0.5 * (u0 + u1), 1.0, -1.0)
+    hv = np.where(v <= 0.5 * (v0 + v1), 1.0, -1.0)
+    dN_du = np.cross(Suu, Sv) + np.cross(Su, Suv)  # d(Su x Sv)/du
+    dN_dv = np.cross(Suv, Sv) + np.cross(Su, Svv)  # d(Su x Sv)/dv
+    a = np.linalg.norm(Su, axis=-1) * du
+    b = np.linalg.norm(Sv, axis=-1) * dv
+    # Su vanishes -> step in v; Sv vanishes -> step in u
+    cand1 = np.where((a <= b)[:, None], hv[:, None] * dN_dv, hu[:, None] * dN_du)
+    # combined step (normalized parameter units)
+    cand2 = hu[:, None] * dN_du * du + hv[:, None] * dN_dv * dv
+    out = np.zeros((M, 3))
+    done = np.zeros(M, dtype=bool)
+    # in normalized parameters (s = u/du, t = v/dv) these derivatives are
+    # of size ~D^2 unless degenerate
+    step1 = np.where(a <= b, dv, du)
+    for cand, scl in ((cand1, step1), (cand2, 1.0)):
+        nrm = np.linalg.norm(cand, axis=-1)
+        ok = ~done & np.isfinite(nrm) & (nrm * (du * dv) * scl > SINGULAR_TOL * D * D)
+        out[ok] = cand[ok] / nrm[ok][:, None]
+        done |= ok
+    # fall back: plain normal at points moved towards the centre
+    for f in (1e-6, 1e-4, 1e-2, 0.25):
+        if done.all():
+            break
+        idx = np.nonzero(~done)[0]
+        uu = u[idx] + hu[idx] * f * du
+        vv = v[idx] + hv[idx] * f * dv
+        S1 = surface_derivs(s, uu, vv, 1)
+        Nn = np.cross(S1[1, 0], S1[0, 1])
+        sing = _singular_mask(s, S1[1, 0], S1[0, 1], Nn)
+        nrm = np.linalg.norm(Nn, axis=-1)
+        good = ~sing & (nrm > 0)
+        out[idx[good]] = Nn[good] / nrm[good][:, None]
+        done[idx[good]] = True
+    out[~done] = (0.0, 0.0, 1.0)
+    return out
+
+
+def _normals_from_derivs(s: Surface, u, v, Su, Sv) -> np.ndarray:
+    """Unit oriented normals ``(N, 3)`` from first derivatives (flat arrays)."""
+    N = np.cross(Su, Sv)
+    sing = _singular_mask(s, Su, Sv, N)
+    n, _ = _safe_unit(N)
+    if sing.any():
+        idx = np.nonzero(sing)[0]
+        n[idx] = _limit_normals(s, u[idx], v[idx])
+    if s.reversed:
+        n = -n
+    return n
+
+
+def surface_normals(s: Surface, u, v, chunk: int = 8192) -> np.ndarray:
+    """Unit normals ``(N, 3)`` at scattered parameters (``Su x Sv``, flipped
+    when ``s.reversed``; limit normal at singular points)."""
+    u = np.asarray(u, dtype=np.float64).ravel()
+    v = np.asarray(v, dtype=np.float64).ravel()
+    if u.shape != v.shape:
+        u, v = np.broadcast_arrays(u, v)
+    u0, u1, v0, v1 = s.domain
+    u = np.clip(u, u0, u1)
+    v = np.clip(v, v0, v1)
+    SKL = surface_derivs(s, u, v, 1, chunk)
+    return _normals_from_derivs(s, u, v, SKL[1, 0], SKL[0, 1])
+
+
+def surface_normals_grid(s: Surface, u, v) -> np.ndarray:
+    """Unit normals ``(Nu, Nv, 3)`` on the grid ``u x v``."""
+    u = np.asarray(u, dtype=np.float64).ravel()
+    v = np.asarray(v, dtype=np.float64).ravel()
+    u0, u1, v0, v1 = s.domain
+    u = np.clip(u, u0, u1)
+    v = np.clip(v, v0, v1)
+    SKL = surface_derivs_grid(s, u, v, 1)
+    Nu, Nv = u.shape[0], v.shape[0]
+    uu = np.repeat(u, Nv)
+    vv = np.tile(v, Nu)
+    n = _normals_from_derivs(s, uu, vv, SKL[1, 0].reshape(-1, 3), SKL[0, 1].reshape(-1, 3))
+    return n.reshape(Nu, Nv, 3)
