@@ -20,7 +20,7 @@ import sys
 import click
 
 from nmcompile import __version__
-from nmcompile.errors import EX_DATAERR, EX_SOFTWARE, NmError
+from nmcompile.errors import EX_DATAERR, EX_IOERR, EX_SOFTWARE, NmError
 
 from .common import emit_json, setup_logging
 
@@ -131,6 +131,9 @@ def main(argv=None):
     except ArtifactError as exc:  # an input artifact is invalid or damaged
         click.echo(f"nmcompile: error: {exc}", err=True)
         sys.exit(EX_DATAERR)
+    except OSError as exc:  # disk full, permissions, vanished folder
+        click.echo(f"nmcompile: error: {exc.filename or ''}: {exc.strerror or exc}", err=True)
+        sys.exit(EX_IOERR)
     except Exception as exc:  # a bug: say so, in one line unless -v
         if log.isEnabledFor(logging.DEBUG):
             logging.getLogger("nmcompile").exception("internal error")

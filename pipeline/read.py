@@ -154,7 +154,31 @@ class _Leaf:
     shape: object  # located TopoDS_Shape
     transform: np.ndarray  # 3x4
     color: tuple | None
-    face_colors: dict  # part-local face hash key -> rgba
+    face_colors: object  # _FaceColors of the part's faces
+
+
+class _FaceColors:
+    """Face -> rgba by the face's TShape (placements stripped on both sides)."""
+
+    def __init__(self):
+        from OCP.TopTools import TopTools_IndexedMapOfShape
+
+        self.map = TopTools_IndexedMapOfShape()
+        self.rgba: list = []
+
+    def add(self, face, rgba):
+        from OCP.TopLoc import TopLoc_Location
+
+        face = face.Located(TopLoc_Location())
+        if self.map.FindIndex(face) == 0:
+            self.map.Add(face)
+            self.rgba.append(rgba)
+
+    def get(self, face, default):
+        from OCP.TopLoc import TopLoc_Location
+
+        k = self.map.FindIndex(face.Located(TopLoc_Location()))
+        return self.rgba[k - 1] if k else default
 
 
 def _label_name(label):
@@ -180,11 +204,6 @@ def _label_color(color_tool, label):
     return None
 
 
-def _shape_key(shape):
-    # TShape identity + location: what TopTools maps use for IsSame.
-    return (shape.TShape().__hash__(), shape.Location().HashCode() if hasattr(shape.Location(), "HashCode") else hash(shape.Location()))
-
-
 def _trsf_matrix(loc) -> np.ndarray:
     t = loc.Transformation()
     return np.array([[t.Value(i, j) for j in range(1, 5)] for i in range(1, 4)], dtype=np.float64)
@@ -202,7 +221,7 @@ def _xcaf_leaves(doc):
     def face_colors(label):
         subs = TDF_LabelSequence()
         XCAFDoc_ShapeTool.GetSubShapes_s(label, subs)
-        out = {}
+        out = _FaceColors()
         for i in range(1, subs.Length() + 1):
             sl = subs.Value(i)
             c = _label_color(color_tool, sl)
@@ -214,7 +233,7 @@ def _xcaf_leaves(doc):
 
             exp = TopExp_Explorer(sub, TopAbs_FACE)
             while exp.More():
-                out[_shape_key(exp.Current().Located(TopLoc_Location()))] = c
+                out.add(exp.Current(), c)
                 exp.Next()
         return out
 
@@ -268,7 +287,7 @@ def _load(path: Path, fmt: str):
         if not ok or shape.IsNull():
             raise BadInputError(f"{path}: not a readable OCCT .brep file {_occt_reason(out['text'])}".strip())
         ident = np.hstack([np.eye(3), np.zeros((3, 1))])
-        return [_Leaf(path.stem, shape, ident, None, {})], "mm (assumed: .brep has no unit)", out["text"]
+        return [_Leaf(path.stem, shape, ident, None, _FaceColors())], "mm (assumed: .brep has no unit)", out["text"]
 
     doc = TDocStd_Document(TCollection_ExtendedString("MDTV-XCAF"))
     # Coordinates come out in millimetres whatever the file declares.
@@ -643,8 +662,7 @@ def read(path, options: ReadOptions = ReadOptions()) -> ReadResult:
                 except Exception as exc:  # any OCCT failure is reported per face
                     skipped.append((face_id, inst, f"conversion failed: {' '.join(str(exc).split()) or type(exc).__name__}"))
                     continue
-                local = face.Located(TopLoc_Location())
-                rgba = leaf.face_colors.get(_shape_key(local), leaf.color)
+                rgba = leaf.face_colors.get(face, leaf.color)
                 patches.append(dict(face_id=face_id, instance=inst, surface=surface, loops=loops, domain=domain,
                                     tolerance=tol, reversed=face.Orientation() == TopAbs_REVERSED,
                                     material=material(rgba), surface_type=stype))

@@ -156,27 +156,39 @@ def _distance_to_curve(c: nurbs.Curve, rng, pts, n_ref=2000):
 
 @pytest.mark.parametrize("name", GOOD_SHARED + SAMPLES)
 def test_pcurves_on_surface_stay_within_edge_tolerance(name, read_model):
-    """S(pcurve(t)) lies within the edge's tolerance of the edge's 3D curve."""
+    """S(pcurve(t)) lies within the edge's tolerance of the edge's 3D curve.
+
+    1,000 samples per use. |S(pcurve(t)) - C(t)| bounds the distance to the
+    curve from above, so only the samples it does not clear are projected
+    onto the curve (dense sampling + Newton).
+    """
     r = read_model(name)
     m = ReadModel(r.groups)
     etol = r.groups["edges"]["tolerance"]
     vtol = r.groups["vertices"]["tolerance"]
     vpos = r.groups["vertices"]["position"]
     evert = r.groups["edges"]["vertices"]
-    ratios = []
+    n = 1000
+    ratios, projected = [], 0
     for i in range(m.n_patches):
         s = m.surface(i)
-        for loop in m.loops_of(i):
-            for k in m.uses_of(loop):
-                e = m.use_edge[k]
-                uv = nurbs.curve_points(m.pcurve(k), np.linspace(*m.use_range[k], 1000))
-                p = nurbs.surface_points(s, uv[:, 0], uv[:, 1])
-                if m.edge_degenerate[e]:  # a pole: the pcurve maps onto the vertex
-                    d = np.linalg.norm(p - vpos[evert[e, 0]], axis=1)
-                    ratios.append(d.max() / (max(etol[e], vtol[evert[e, 0]]) + 1e-9))
-                else:
-                    d = _distance_to_curve(m.edge_curve(e), m.edge_range[e], p)
-                    ratios.append(d.max() / (etol[e] + 1e-9))
+        uses = [k for loop in m.loops_of(i) for k in m.uses_of(loop)]
+        t = np.stack([np.linspace(*m.use_range[k], n) for k in uses])
+        uv = np.concatenate([nurbs.curve_points(m.pcurve(k), tk) for k, tk in zip(uses, t)])
+        p_all = nurbs.surface_points(s, uv[:, 0], uv[:, 1]).reshape(len(uses), n, 3)
+        for j, k in enumerate(uses):
+            e, p = m.use_edge[k], p_all[j]
+            if m.edge_degenerate[e]:  # a pole: the pcurve maps onto the vertex
+                d = np.linalg.norm(p - vpos[evert[e, 0]], axis=1)
+                ratios.append(d.max() / (max(etol[e], vtol[evert[e, 0]]) + 1e-9))
+                continue
+            c = m.edge_curve(e)
+            d = np.linalg.norm(p - nurbs.curve_points(c, t[j]), axis=1)
+            far = d > etol[e]
+            if far.any():
+                projected += 1
+                d[far] = _distance_to_curve(c, m.edge_range[e], p[far])
+            ratios.append(d.max() / (etol[e] + 1e-9))
     ratios = np.array(ratios)
     assert ratios.max() <= 1.0, f"{name}: {np.sum(ratios > 1)} uses off their edge, worst {ratios.max():.3g} x tolerance"
     # the tolerance was raised only as far as the geometry needs
@@ -397,3 +409,41 @@ def test_brep_input(tmp_path, read_model):
     ref = read_model("repatch_hpdc_analysissitus.stp")
     assert len(r.groups["patches"]["face_id"]) == len(ref.groups["patches"]["face_id"])
     np.testing.assert_allclose(r.groups["patches"]["poles"], ref.groups["patches"]["poles"], rtol=1e-12, atol=1e-9)
+
+
+def test_part_and_face_colours(tmp_path):
+    """A part colour and a face colour from XCAF become two materials."""
+    from OCP.BRepPrimAPI import BRepPrimAPI_MakeBox
+    from OCP.Quantity import Quantity_Color, Quantity_TOC_RGB
+    from OCP.STEPCAFControl import STEPCAFControl_Writer
+    from OCP.STEPControl import STEPControl_AsIs
+    from OCP.TCollection import TCollection_ExtendedString
+    from OCP.TDF import TDF_Label
+    from OCP.TDocStd import TDocStd_Document
+    from OCP.TopAbs import TopAbs_FACE
+    from OCP.TopExp import TopExp_Explorer
+    from OCP.XCAFDoc import XCAFDoc_ColorSurf, XCAFDoc_DocumentTool
+
+    from nmcompile.read import read
+
+    box = BRepPrimAPI_MakeBox(10, 20, 30).Shape()
+    doc = TDocStd_Document(TCollection_ExtendedString("MDTV-XCAF"))
+    shapes = XCAFDoc_DocumentTool.ShapeTool_s(doc.Main())
+    colors = XCAFDoc_DocumentTool.ColorTool_s(doc.Main())
+    part = shapes.NewShape()
+    shapes.SetShape(part, box)
+    colors.SetColor(part, Quantity_Color(0, 0, 1, Quantity_TOC_RGB), XCAFDoc_ColorSurf)
+    exp = TopExp_Explorer(box, TopAbs_FACE)
+    exp.Next()
+    sub = TDF_Label()
+    assert shapes.AddSubShape(part, exp.Current(), sub)
+    colors.SetColor(sub, Quantity_Color(1, 0, 0, Quantity_TOC_RGB), XCAFDoc_ColorSurf)
+    w = STEPCAFControl_Writer()
+    w.Transfer(doc, STEPControl_AsIs)
+    w.Write(str(tmp_path / "box.step"))
+    r = read(tmp_path / "box.step")
+    rgba = r.groups["materials"]["rgba"]
+    mat = r.groups["patches"]["material"]
+    assert len(rgba) == 2 and sorted(np.bincount(mat).tolist()) == [1, 5]
+    red = int(np.argmax(rgba[:, 0]))
+    assert np.allclose(rgba[red], [1, 0, 0, 1]) and np.count_nonzero(mat == red) == 1
