@@ -30,7 +30,18 @@ log = logging.getLogger("nmcompile")
 STAGES = ["read", "polyline", "sew", "seamgraph", "stretch", "texfit", "atlas", "pack"]
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+class _DefaultCompile(click.Group):
+    """`nmcompile MODEL -o OUT` means `nmcompile compile MODEL -o OUT`."""
+
+    def parse_args(self, ctx, args):
+        rest = [a for a in args if a not in ("-q", "--quiet") and not a.startswith("-v") and a != "--verbose"]
+        if rest and not rest[0].startswith("-") and rest[0] not in self.commands:
+            i = args.index(rest[0])
+            args = args[:i] + ["compile"] + args[i:]
+        return super().parse_args(ctx, args)
+
+
+@click.group(cls=_DefaultCompile, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="nmcompile")
 @click.option("-q", "--quiet", is_flag=True, help="Only errors.")
 @click.option("-v", "--verbose", count=True, help="More log output (-vv: OCCT messages too).")
@@ -55,6 +66,90 @@ for _name in STAGES:
             raise
         continue
     stage.add_command(_mod.command, _name)
+
+
+def _set_option(options: dict, stage: str, field: str, value):
+    import dataclasses
+
+    from .build import stage_module
+
+    cls = stage_module(stage).OPTIONS
+    names = {f.name: f for f in dataclasses.fields(cls)}
+    if field not in names:
+        raise click.UsageError(f"--set {stage}.{field}: {stage} has no option {field} (it has {', '.join(names)})")
+    cur = options.get(stage) or cls()
+    default = getattr(cur, field)
+    try:
+        if isinstance(default, bool):
+            value = str(value).lower() in ("1", "true", "yes", "on")
+        elif isinstance(default, int):
+            value = int(value)
+        elif isinstance(default, float):
+            value = float(value)
+    except ValueError:
+        raise click.UsageError(f"--set {stage}.{field}={value}: not a {type(default).__name__}") from None
+    options[stage] = dataclasses.replace(cur, **{field: value})
+
+
+@cli.command("compile")
+@click.argument("model", type=click.Path(dir_okay=False))
+@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False), help="Output .nmpack.")
+@click.option("--work-dir", type=click.Path(file_okay=False), default=None,
+              help="Stage artifacts (default: OUTPUT's folder/.nmcompile/MODEL-STEM).")
+@click.option("--force", is_flag=True, help="Rebuild every stage, ignoring cached artifacts.")
+@click.option("-j", "--jobs", type=click.IntRange(1, 512), default=1, show_default=True, help="Local worker processes.")
+@click.option("--scheduler", default=None, help="dask.distributed scheduler address (tcp://host:8786).")
+@click.option("-M", "--depfile", type=click.Path(dir_okay=False), default=None, help="Write a gcc-style depfile.")
+@click.option("--strict", is_flag=True, help="read: a face that cannot become a patch is an error.")
+@click.option("--chord-tol", default=None, help="polyline: mm, or a multiple of the bbox diagonal ('1e-4x').")
+@click.option("--sew-tol", default=None, help="sew: mm, or a multiple of the bbox diagonal.")
+@click.option("--resolution", type=float, default=None, help="stretch: degrees of normal change per texel.")
+@click.option("--set", "sets", multiple=True, metavar="STAGE.OPTION=VALUE", help="Any stage option.")
+@click.option("--json", "as_json", is_flag=True, help="Print the final report as JSON.")
+@click.pass_context
+def compile_cmd(ctx, model, output, work_dir, force, jobs, scheduler, depfile, strict, chord_tol, sew_tol,
+                resolution, sets, as_json):
+    """Compile MODEL (STEP/IGES/BREP) into OUTPUT.nmpack, reusing cached stages."""
+    from pathlib import Path
+
+    from .build import PIPELINE, RunContext, build, write_depfile
+    from .common import check_output, require_input
+    from .progress import Progress
+
+    src = require_input(model)
+    out = check_output(output)
+    options: dict = {}
+    for flag, stage, field, value in (("--strict", "read", "strict", strict or None),
+                                      ("--chord-tol", "polyline", "chord_tol", chord_tol),
+                                      ("--sew-tol", "sew", "sew_tol", sew_tol),
+                                      ("--resolution", "stretch", "resolution", resolution)):
+        if value is not None:
+            _set_option(options, stage, field, value)
+    for item in sets:
+        if "=" not in item or "." not in item.split("=", 1)[0]:
+            raise click.UsageError(f"--set {item}: expected STAGE.OPTION=VALUE")
+        lhs, value = item.split("=", 1)
+        stage_name, field = lhs.split(".", 1)
+        if stage_name not in PIPELINE:
+            raise click.UsageError(f"--set {item}: unknown stage {stage_name} (stages: {', '.join(PIPELINE)})")
+        _set_option(options, stage_name, field, value)
+    quiet = logging.getLogger("nmcompile").level >= logging.ERROR
+    progress = Progress(PIPELINE, quiet=quiet)
+    runctx = RunContext(jobs=jobs, scheduler=scheduler, progress=progress)
+    if scheduler:
+        from distributed import Client
+
+        try:
+            client = Client(scheduler, timeout=30)
+        except OSError as exc:
+            raise click.UsageError(f"--scheduler {scheduler}: cannot connect ({exc})") from None
+    result = build(src, out, options, work_dir=Path(work_dir) if work_dir else None, force=force, ctx=runctx)
+    if scheduler:
+        client.close()
+    if depfile:
+        write_depfile(Path(depfile), out, result.dependencies)
+    if as_json:
+        emit_json(result.report())
 
 
 @cli.command()

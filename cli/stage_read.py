@@ -13,6 +13,16 @@ from .common import check_output, options_params, require_input
 
 log = logging.getLogger("nmcompile")
 
+SCHEMA = "nmcompile.read"
+INPUTS = ["model"]
+OPTIONS = ReadOptions
+
+
+def run(inputs: dict, opts: ReadOptions, ctx=None):
+    """The read stage on inputs["model"] (a path): (groups, attrs)."""
+    result = read(inputs["model"], opts)
+    return result.groups, result.attrs
+
 
 @click.command()
 @click.argument("model", type=click.Path(dir_okay=False))
@@ -24,8 +34,7 @@ def command(model, output, strict, fmt):
     src = require_input(model)
     out = check_output(output)
     opts = ReadOptions(strict=strict, format=fmt)
-    result = read(src, opts)
-    write_artifact(out, "nmcompile.read", result.groups, params=options_params(opts),
-                   inputs={src.name: sha256_file(src)}, attrs=result.attrs)
-    n = len(result.groups["patches"]["face_id"])
-    log.info("read %s: %d patches, %d skipped faces -> %s", src.name, n, len(result.skipped), out)
+    groups, attrs = run({"model": src}, opts)
+    write_artifact(out, SCHEMA, groups, params=options_params(opts), inputs={src.name: sha256_file(src)}, attrs=attrs)
+    n = len(groups["patches"]["face_id"])
+    log.info("read %s: %d patches, %d skipped faces -> %s", src.name, n, len(groups["skipped"]["face_id"]), out)

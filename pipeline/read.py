@@ -866,7 +866,7 @@ def _honest_tolerances(groups: dict, samples: int = 513, margin: float = 1.25) -
     v["tolerance"] = np.maximum(v["tolerance"], margin * vert_dev)
     raised = int(np.sum(e["tolerance"] > e["declared_tolerance"]))
     if raised:
-        log.info("%d of %d edges: tolerance raised to the measured pcurve deviation (max %.3g mm)",
+        log.debug("%d of %d edges: tolerance raised to the measured pcurve deviation (max %.3g mm)",
                  raised, m.n_edges, float(e["tolerance"].max()))
 
 
