@@ -39,6 +39,7 @@ samples: $(STAMP)
 bench: $(STAMP)
 	$(PY) bench/bench_read.py
 	$(PY) bench/bench_nurbs.py
+	$(PY) bench/bench_normalmaps.py
 
 clean:
 	rm -rf $(OUT) .pytest_cache

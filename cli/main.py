@@ -171,6 +171,9 @@ def check(file, as_json):
     sys.exit(0 if report["valid"] else EX_DATAERR)
 
 
+cli.add_command(importlib.import_module("nmcompile.cli.report").command, "report")
+
+
 @cli.command()
 @click.argument("file", type=click.Path(dir_okay=False))
 @click.option("--json", "as_json", is_flag=True, help="Print as JSON.")

@@ -1,0 +1,402 @@
+"""Stage 7, atlas: bake every patch's normal texture and pack them into one atlas.
+
+Per patch (texture ``W x H`` texels from the stretch stage, texture surface
+t(u, v) from texfit):
+
+1. every texel centre (x, y) is inverted: the piecewise bilinear grid map is
+   inverted exactly (cell search + bilinear Newton) for a start, then Newton
+   on t refines (u, v) until ``|t(u, v) - (x, y)|`` is below ``newton_tol``
+   texel; (u, v) may leave the trimmed domain into the rest of the surface
+   (texels outside the trimmed region still get the surface normal);
+2. the texel gets the exact unit normal there, oriented as the face;
+3. patches are packed (shelves, tallest first) into an atlas ``width``
+   (1024) texels wide and as tall as needed, each with a ``gutter`` of
+   replicated border texels: any bilinear lookup at texel coordinates in
+   [-gutter, W-1+gutter) x [-gutter, H-1+gutter) reads only the patch's own
+   texels and equals the clamp-to-edge lookup, so filtering never mixes two
+   patches (the artefact the paper leaves open);
+4. the index map for software shading: every atlas texel's normal as a
+   uint16 index into the 8,192-entry table of :mod:`nmcompile.sae`;
+5. the SAE of the grid and of the NURBS parametrization, continuous and
+   quantized, and of the uniform parametrization with the same texel
+   budget (the baseline), over dense samples of each patch.
+
+Atlas texture coordinates: for patch p with ``rect = (x0, y0, W, H)`` (the
+texture proper, gutter outside it) and texture coordinate (s, t) in [0, 1]
+from the texture surface, the texel-centre coordinate is
+``X = x0 + s * (W - 1)``, ``Y = y0 + t * (H - 1)``; a GPU samples at
+``((X + 0.5) / atlas_width, (Y + 0.5) / atlas_height)``.
+
+Example::
+
+    from nmcompile.atlas import atlas, AtlasOptions
+    res = atlas(geometry, grid, size, tex_poles, AtlasOptions())
+    res.normals        # (atlas_height, 1024, 3) float16
+    res.rects          # (P, 4) int32 x0, y0, W, H
+    res.sae            # dict of model-level SAE values, degrees
+
+Contributor notes:
+
+* Packing: skyline (tallest first, lowest then leftmost position) against
+  shelves (rows), same order; utilization measured: race car 0.332 vs 0.274
+  at 11.25 deg, 0.586 vs 0.398 at 5.625; repatch 0.140 vs 0.126.  The bound
+  with 1-texel gutters is only 0.50 .. 0.74 (tiny textures: a 2x2 patch
+  takes 4x4), and the atlas is at least as tall as the tallest patch, which
+  caps small models (patches are not rotated: that would need a flag per
+  patch in the pack format).  Ties are broken by index: deterministic.
+* The bake start is the exact inverse of t's own piecewise bilinear image
+  on a 33 x 33 parameter grid, then damped Newton on t (a step is halved
+  until the residual drops).  Measured: starting from the stretch grid's
+  inverse instead left texels up to 3 texels off where the fit is blended
+  towards uniform (t then differs from the grid), and undamped Newton threw
+  a corner texel that t cannot quite reach across the whole domain (19
+  texels off).  Texels just outside t's image (the fit follows the border to
+  ~1e-3 texel) end at the closest point found; ``bake_residual`` records it.
+* The SAE samples are cell midpoints of ``n x n`` cells over the trimmed
+  domain rectangle, ``n = max(sae_samples, 4 * max(W, H))`` (at least four
+  samples per texel), weighted by the surface area ``|Su x Sv| du dv``.
+  Samples are not clipped by the trimming loops: the texture covers the
+  whole rectangle, and the read artifact's loops are not carried here.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import OptionsError
+from .nurbs import surface_derivs, surface_derivs_grid, surface_normals
+from .sae import angle_deg, bilinear, normal_table, quantize, rms
+from .stretch import patch_surface
+from .texfit import grid_lookup, texture_surface
+
+__all__ = ["AtlasOptions", "AtlasResult", "atlas", "pack", "invert_grid", "bake_patch"]
+
+
+@dataclass(frozen=True)
+class AtlasOptions:
+    """Options of the atlas stage.
+
+    width: atlas width in texels (default 1024).
+    gutter: replicated border texels around every patch (default 1; >= 1,
+        which is what bilinear filtering needs).
+    newton_iters: Newton steps on t per texel (default 12).
+    newton_tol: stop when |t(u, v) - texel centre| is below this, texels
+        (default 1e-6).
+    sae_samples: least SAE samples per direction and patch (default 32).
+    sae_max_samples: cap per direction (default 256).
+    packing: "skyline" (default) or "shelf".
+    """
+
+    width: int = 1024
+    gutter: int = 1
+    newton_iters: int = 12
+    newton_tol: float = 1e-6
+    sae_samples: int = 32
+    sae_max_samples: int = 256
+    packing: str = "skyline"
+
+    def validate(self) -> None:
+        if not (isinstance(self.width, int) and 8 <= self.width <= 65536):
+            raise OptionsError("atlas: width must be an integer in [8, 65536] texels")
+        if not (isinstance(self.gutter, int) and 1 <= self.gutter <= 16):
+            raise OptionsError("atlas: gutter must be an integer in [1, 16] texels")
+        if not (isinstance(self.newton_iters, int) and self.newton_iters >= 0):
+            raise OptionsError("atlas: newton_iters must be an integer >= 0")
+        if not (math.isfinite(self.newton_tol) and self.newton_tol > 0):
+            raise OptionsError("atlas: newton_tol must be > 0 texels")
+        if not (isinstance(self.sae_samples, int) and self.sae_samples >= 2):
+            raise OptionsError("atlas: sae_samples must be an integer >= 2")
+        if not (isinstance(self.sae_max_samples, int) and self.sae_max_samples >= self.sae_samples):
+            raise OptionsError("atlas: sae_max_samples must be an integer >= sae_samples")
+        if self.packing not in ("skyline", "shelf"):
+            raise OptionsError("atlas: packing must be skyline or shelf")
+
+
+@dataclass
+class AtlasResult:
+    normals: np.ndarray        # (AH, AW, 3) float16 object-space unit normals
+    index_map: np.ndarray      # (AH, AW) uint16 into table
+    table: np.ndarray          # (8192, 3) float32
+    rects: np.ndarray          # (P, 4) int32 x0, y0, W, H (texture proper)
+    owner: np.ndarray          # (AH, AW) int32 patch of each texel incl. gutter, -1 empty
+    bake_residual: np.ndarray  # (P,) max |t(u,v) - texel centre| over the texels, texels
+    patch_sae: dict = field(default_factory=dict)   # name -> (P,) degrees
+    patch_area: np.ndarray = None                    # (P,) SAE weight of each patch
+    sae: dict = field(default_factory=dict)          # name -> model-level degrees
+    utilization: float = 0.0
+
+
+# --------------------------------------------------------------------------
+# packing
+
+
+def pack(size: np.ndarray, width: int, gutter: int, method: str = "skyline"):
+    """Pack textures ``size`` (P, 2) with gutters into a ``width``-wide atlas.
+
+    "skyline" (default): tallest first, each at the lowest position of the
+    skyline (leftmost on ties); "shelf": rows of decreasing height.
+    Returns (rects (P, 4) int32 of the textures proper, atlas height)."""
+    P = len(size)
+    w = size[:, 0].astype(np.int64) + 2 * gutter
+    h = size[:, 1].astype(np.int64) + 2 * gutter
+    if P and w.max() > width:
+        raise OptionsError(f"atlas: a patch texture ({int(w.max())} texels with gutters) is wider "
+                           f"than the atlas ({width})")
+    order = np.lexsort((np.arange(P), -w, -h))
+    rects = np.zeros((P, 4), dtype=np.int32)
+    if method == "shelf":
+        x = y = shelf = 0
+        for i in order:  # sequential by nature (a running cursor), P steps
+            if x + w[i] > width:
+                y += shelf
+                x = shelf = 0
+            rects[i] = (x + gutter, y + gutter, size[i, 0], size[i, 1])
+            x += w[i]
+            shelf = max(shelf, h[i])
+        return rects, int(y + shelf)
+    sky = np.zeros(width, dtype=np.int64)
+    for i in order:  # sequential by nature: each placement changes the skyline
+        base = np.lib.stride_tricks.sliding_window_view(sky, int(w[i])).max(axis=1)
+        x = int(np.argmin(base))                     # lowest, leftmost
+        y = int(base[x])
+        sky[x:x + w[i]] = y + h[i]
+        rects[i] = (x + gutter, y + gutter, size[i, 0], size[i, 1])
+    return rects, int(sky.max()) if P else 0
+
+
+# --------------------------------------------------------------------------
+# inversion
+
+
+def invert_grid(grid: np.ndarray, domain, px: np.ndarray, py: np.ndarray):
+    """Parameters (u, v) whose piecewise bilinear grid image is (px, py).
+
+    grid (n+1, n+1, 2) must be fold-free (stretch guarantees it).  Points
+    not inside any cell (outside the rectangle) take the nearest vertex."""
+    n = grid.shape[0] - 1
+    u0, u1, v0, v1 = (float(x) for x in domain)
+    pts = np.stack([np.ravel(px), np.ravel(py)], axis=-1).astype(np.float64)
+    M = len(pts)
+    c00, c10 = grid[:-1, :-1].reshape(-1, 2), grid[1:, :-1].reshape(-1, 2)
+    c11, c01 = grid[1:, 1:].reshape(-1, 2), grid[:-1, 1:].reshape(-1, 2)
+    lo = np.minimum(np.minimum(c00, c10), np.minimum(c11, c01)) - 1e-9
+    hi = np.maximum(np.maximum(c00, c10), np.maximum(c11, c01)) + 1e-9
+    inside = ((pts[:, None, :] >= lo[None]) & (pts[:, None, :] <= hi[None])).all(axis=-1)
+    pi, ci = np.nonzero(inside)                     # candidate (point, cell) pairs
+    q = pts[pi]
+    A, B, C, D = c00[ci], c10[ci], c11[ci], c01[ci]
+    a = np.full(len(pi), 0.5)
+    b = np.full(len(pi), 0.5)
+    for _ in range(20):
+        f = (1 - a)[:, None] * (1 - b)[:, None] * A + a[:, None] * (1 - b)[:, None] * B \
+            + a[:, None] * b[:, None] * C + (1 - a)[:, None] * b[:, None] * D - q
+        fa = (1 - b)[:, None] * (B - A) + b[:, None] * (C - D)
+        fb = (1 - a)[:, None] * (D - A) + a[:, None] * (C - B)
+        det = fa[:, 0] * fb[:, 1] - fa[:, 1] * fb[:, 0]
+        det = np.where(np.abs(det) > 1e-300, det, 1e-300)
+        da = (f[:, 0] * fb[:, 1] - f[:, 1] * fb[:, 0]) / det
+        db = (fa[:, 0] * f[:, 1] - fa[:, 1] * f[:, 0]) / det
+        a = np.clip(a - da, -0.5, 1.5)
+        b = np.clip(b - db, -0.5, 1.5)
+    f = (1 - a)[:, None] * (1 - b)[:, None] * A + a[:, None] * (1 - b)[:, None] * B \
+        + a[:, None] * b[:, None] * C + (1 - a)[:, None] * b[:, None] * D - q
+    eps = 1e-7
+    ok = (a >= -eps) & (a <= 1 + eps) & (b >= -eps) & (b <= 1 + eps) & (np.abs(f).max(axis=-1) < 1e-7)
+    # first accepted cell per point (lowest cell index: deterministic)
+    found = np.full(M, -1, dtype=np.int64)
+    sel = np.nonzero(ok)[0]
+    order = np.lexsort((ci[sel], pi[sel]))
+    sel = sel[order]
+    first = np.unique(pi[sel], return_index=True)[1]
+    chosen = sel[first]
+    found[pi[chosen]] = chosen
+    ga = np.empty(M)
+    gb = np.empty(M)
+    hit = found >= 0
+    k = found[hit]
+    cell = ci[k]
+    ga[hit] = cell // n + np.clip(a[k], 0, 1)
+    gb[hit] = cell % n + np.clip(b[k], 0, 1)
+    if (~hit).any():  # nearest vertex
+        V = grid.reshape(-1, 2)
+        d = ((pts[~hit][:, None, :] - V[None]) ** 2).sum(-1)
+        nv = np.argmin(d, axis=1)
+        ga[~hit] = nv // (n + 1)
+        gb[~hit] = nv % (n + 1)
+    u = u0 + ga / n * (u1 - u0)
+    v = v0 + gb / n * (v1 - v0)
+    return u, v
+
+
+def _newton_t(st, scale, u, v, tx, ty, iters, tol, kdom):
+    """Damped Newton on the texture surface: (u, v) with t(u, v) = (tx, ty)
+    texels.  A step is halved (up to 6 times) until the residual drops, so a
+    texel that t cannot reach (just outside its image) stays at the closest
+    point found instead of being thrown across the domain."""
+    ku0, ku1, kv0, kv1 = kdom
+
+    def resid(uu, vv):
+        P0 = surface_derivs(st, uu, vv, 0)[0, 0]
+        return np.stack([tx - P0[:, 0] * scale[0], ty - P0[:, 1] * scale[1]], axis=-1)
+
+    r = resid(u, v)
+    rn = np.hypot(r[:, 0], r[:, 1])
+    for _ in range(iters):
+        if rn.max(initial=0.0) < tol:
+            break
+        D = surface_derivs(st, u, v, 1)
+        ju = D[1, 0][:, :2] * scale
+        jv = D[0, 1][:, :2] * scale
+        det = ju[:, 0] * jv[:, 1] - ju[:, 1] * jv[:, 0]
+        good = np.abs(det) > 1e-300
+        det = np.where(good, det, 1.0)
+        du = np.where(good, (r[:, 0] * jv[:, 1] - r[:, 1] * jv[:, 0]) / det, 0.0)
+        dv = np.where(good, (ju[:, 0] * r[:, 1] - ju[:, 1] * r[:, 0]) / det, 0.0)
+        todo = rn >= tol
+        lam = 1.0
+        for _h in range(7):
+            if not todo.any():
+                break
+            un = np.clip(u + lam * du, ku0, ku1)
+            vn = np.clip(v + lam * dv, kv0, kv1)
+            rr = resid(un, vn)
+            rrn = np.hypot(rr[:, 0], rr[:, 1])
+            acc = todo & (rrn < rn)
+            u, v, r, rn = (np.where(acc, un, u), np.where(acc, vn, v),
+                           np.where(acc[:, None], rr, r), np.where(acc, rrn, rn))
+            todo &= ~acc
+            lam *= 0.5
+    return u, v, rn
+
+
+def bake_patch(s, domain, grid, size, tex, options: AtlasOptions):
+    """Bake one patch: returns (normals_nurbs (H, W, 3), normals_grid (H, W, 3),
+    u, v (H, W) of the NURBS inversion, residual (H, W) texels).  Row = y."""
+    W, H = int(size[0]), int(size[1])
+    Y, X = np.mgrid[0:H, 0:W].astype(np.float64)
+    gu, gv = invert_grid(grid, domain, X.ravel(), Y.ravel())
+    n_grid = surface_normals(s, gu, gv)
+    st = texture_surface(s, tex)
+    scale = np.array([max(W - 1, 1), max(H - 1, 1)], dtype=np.float64)
+    # start: invert t's own piecewise bilinear image on a 33 x 33 grid (t may
+    # differ from the stretch grid by a few texels where the fit is blended)
+    u0, u1, v0, v1 = (float(x) for x in domain)
+    m = 2 * (grid.shape[0] - 1)
+    tg = surface_derivs_grid(st, np.linspace(u0, u1, m + 1), np.linspace(v0, v1, m + 1), 0)[0, 0]
+    su, sv = invert_grid(tg[..., :2] * scale, domain, X.ravel(), Y.ravel())
+    u, v, res = _newton_t(st, scale, su, sv, X.ravel(), Y.ravel(),
+                          options.newton_iters, options.newton_tol, s.domain)
+    n_nurbs = surface_normals(s, u, v)
+    return (n_nurbs.reshape(H, W, 3), n_grid.reshape(H, W, 3), u.reshape(H, W), v.reshape(H, W),
+            res.reshape(H, W))
+
+
+# --------------------------------------------------------------------------
+# main
+
+
+def _sae_samples(s, domain, W, H, options):
+    u0, u1, v0, v1 = (float(x) for x in domain)
+    n = int(min(options.sae_max_samples, max(options.sae_samples, 4 * max(W, H))))
+    us = u0 + (np.arange(n) + 0.5) / n * (u1 - u0)
+    vs = v0 + (np.arange(n) + 0.5) / n * (v1 - v0)
+    D = surface_derivs_grid(s, us, vs, 1)
+    area = np.linalg.norm(np.cross(D[1, 0], D[0, 1]), axis=-1) * ((u1 - u0) / n) * ((v1 - v0) / n)
+    U, V = np.meshgrid(us, vs, indexing="ij")
+    return U.ravel(), V.ravel(), area.ravel()
+
+
+def atlas(geometry: dict, grid: np.ndarray, size: np.ndarray, tex_poles: np.ndarray,
+          options: AtlasOptions = AtlasOptions()) -> AtlasResult:
+    """Bake and pack the normal atlas of every patch (see module doc).
+
+    geometry: read-style ``patches`` arrays; grid (P, 17, 17, 2) and size
+    (P, 2) from stretch; tex_poles (NP, 2) normalized (s, t) from texfit.
+    """
+    options.validate()
+    P = len(geometry["degree_u"])
+    g = options.gutter
+    rects, AH = pack(size, options.width, g, options.packing)
+    AH = max(AH, 1)
+    AW = options.width
+    normals = np.zeros((AH, AW, 3), dtype=np.float16)
+    owner = np.full((AH, AW), -1, dtype=np.int32)
+    exact = np.zeros((AH, AW, 3))          # float64 NURBS-baked normals (for the index map)
+    grid_tex = np.zeros((AH, AW, 3), dtype=np.float16)
+    unif_tex = np.zeros((AH, AW, 3), dtype=np.float16)
+    off = geometry["poles_offsets"]
+    residual = np.zeros(P)
+    names = ("grid", "grid_quantized", "nurbs", "nurbs_quantized", "uniform", "uniform_quantized")
+    samples = []
+    for i in range(P):  # inherent: each patch has its own surface and texture
+        s = patch_surface(geometry, i)
+        d = geometry["domain"][i]
+        W, H = int(size[i, 0]), int(size[i, 1])
+        tex = tex_poles[off[i]:off[i + 1]].astype(np.float64).reshape(s.shape[0], s.shape[1], 2)
+        nn, ng, _, _, res = bake_patch(s, d, grid[i], size[i], tex, options)
+        residual[i] = res.max()
+        u0, u1, v0, v1 = (float(x) for x in d)
+        ut = u0 + np.arange(W) / max(W - 1, 1) * (u1 - u0)
+        vt = v0 + np.arange(H) / max(H - 1, 1) * (v1 - v0)
+        Vt, Ut = np.meshgrid(vt, ut, indexing="ij")            # rows = y (v)
+        nu_ = surface_normals(s, Ut.ravel(), Vt.ravel()).reshape(H, W, 3)
+        x0, y0 = int(rects[i, 0]), int(rects[i, 1])
+        ys, xs = slice(y0 - g, y0 + H + g), slice(x0 - g, x0 + W + g)
+        pad = ((g, g), (g, g), (0, 0))
+        exact[ys, xs] = np.pad(nn, pad, mode="edge")
+        grid_tex[ys, xs] = np.pad(ng, pad, mode="edge")
+        unif_tex[ys, xs] = np.pad(nu_, pad, mode="edge")
+        owner[ys, xs] = i
+        samples.append((s, d, tex, W, H, x0, y0))
+    normals[:] = exact.astype(np.float16)
+    index_map = quantize(exact)
+    table = normal_table()
+    empty = owner < 0
+    index_map[empty] = 0
+    q_tex = table[index_map]
+    gq_tex = table[quantize(grid_tex.astype(np.float64))]
+    uq_tex = table[quantize(unif_tex.astype(np.float64))]
+    textures = {"grid": grid_tex, "grid_quantized": gq_tex, "nurbs": normals, "nurbs_quantized": q_tex,
+                "uniform": unif_tex, "uniform_quantized": uq_tex}
+    patch_sae = {k: np.zeros(P) for k in names}
+    area = np.zeros(P)
+    sums = {k: 0.0 for k in names}
+    for i, (s, d, tex, W, H, x0, y0) in enumerate(samples):
+        U, V, w = _sae_samples(s, d, W, H, options)
+        n_exact = surface_normals(s, U, V)
+        scale = np.array([max(W - 1, 1), max(H - 1, 1)], dtype=np.float64)
+        st = texture_surface(s, tex)
+        tc_n = surface_derivs(st, U, V, 0)[0, 0][:, :2] * scale
+        tc_g = grid_lookup(grid[i], d, U, V)
+        u0, u1, v0, v1 = (float(x) for x in d)
+        tc_u = np.stack([(U - u0) / (u1 - u0) * scale[0], (V - v0) / (v1 - v0) * scale[1]], axis=-1)
+        coords = {"grid": tc_g, "nurbs": tc_n, "uniform": tc_u}
+        area[i] = w.sum()
+        for k in names:
+            tc = coords[k.split("_")[0]]
+            # clamp into the gutter (t may overshoot the rectangle slightly)
+            x = x0 + np.clip(tc[:, 0], -g, W - 1 + g - 1e-9)
+            y = y0 + np.clip(tc[:, 1], -g, H - 1 + g - 1e-9)
+            ang = angle_deg(n_exact, bilinear(textures[k], x, y))
+            patch_sae[k][i] = rms(ang, w)
+            sums[k] += float(np.sum(w * ang ** 2))
+    tot = float(area.sum())
+    sae = {k: (math.sqrt(sums[k] / tot) if tot > 0 else 0.0) for k in names}
+    texels = float((size[:, 0].astype(np.int64) * size[:, 1]).sum())
+    return AtlasResult(normals=normals, index_map=index_map, table=table, rects=rects, owner=owner,
+                       bake_residual=residual, patch_sae=patch_sae, patch_area=area, sae=sae,
+                       utilization=texels / float(AH * AW))
+
+
+def summary(groups: dict, attrs: dict) -> dict:
+    """Counts for ``nmcompile info`` of an atlas artifact."""
+    a = groups["atlas"]
+    return dict(
+        patches=int(len(groups["patches_atlas"]["rect"])),
+        atlas_size=[int(a["normals"].shape[1]), int(a["normals"].shape[0])],
+        utilization=attrs.get("utilization"),
+        sae_deg=attrs.get("sae_deg"),
+    )

@@ -1,0 +1,468 @@
+"""Stage 5, stretch: a signal-stretch parametrization of every patch's normal map.
+
+Per patch, on a regular grid of 17x17 parameter-space vertices spanning the
+trimmed ``domain`` (16x16 cells), this stage computes (DESIGN.md, "Signal
+stretch, restated"):
+
+* ``S(a, b)``, the arclength of the unit normal along the straight segment
+  a -> b (sum of the angles between normals at ``substeps`` steps), for every
+  grid edge: the 16x17 u-edges, the 17x16 v-edges and the two diagonals of
+  every cell;
+* ``S_umax`` / ``S_vmax`` (largest total S along a grid row / column) and the
+  texture size ``max(2, ceil(S/r) + 1)`` texels at ``resolution`` r;
+* the 1D signal-stretch start ``P_ij = (Pu_ij, Pv_ij)``;
+* the minimization of ``E(P) = sum over edges (|P_i - P_j| - S_ij / r)^2``
+  with the border fixed on the rectangle, sweeping until no vertex moves more
+  than ``tolerance`` (0.1) texel, never folding a cell.
+
+Texture coordinates are in *texel-centre units*: the patch texture has
+``W x H`` texels whose centres sit at x = 0..W-1, y = 0..H-1, and the border
+of the parametrization is the rectangle [0, W-1] x [0, H-1].  So bilinear
+filtering anywhere inside the parametrization only reads this patch's texels
+(W-1 intervals of the ``ceil(S/r) + 1`` texels cover the signal at r).
+
+Example::
+
+    from nmcompile.read import read
+    from nmcompile.stretch import stretch, StretchOptions
+    res = stretch(read("part.step").groups["patches"], StretchOptions(resolution=11.25))
+    res.grid          # (P, 17, 17, 2) float64, texel-centre coordinates
+    res.size          # (P, 2) int32 texture width (u) and height (v)
+    res.sweeps        # (P,) sweeps from the signal-stretch start
+
+Contributor notes (what was measured, ``bench/bench_normalmaps.py``):
+
+* Grid edges.  The energy sums over the axis edges *and both diagonals of
+  every cell* (the 8-neighbour 1-ring; the diagonals' targets are the normal
+  arclength along the diagonal segments, the same definition).  Axis edges
+  alone leave shearing a cell free of cost.  Measured on the race car nose
+  (11.25 deg): with diagonals 2.17 / 2.43 sweeps, SAE grid 1.04, NURBS 0.92
+  deg; axis edges only 2.10 / 2.19 sweeps, SAE grid 1.10, NURBS 0.87 deg --
+  a wash on these small textures; the diagonals were kept for the better
+  grid SAE and because they pin the shear mode (``diagonals=False`` exists).
+* Update rule.  The local energy of a vertex x against its 1-ring,
+  ``sum_k (|x - X_k| - L_k)^2``, is majorized at the current position z by the
+  isotropic quadratic ``sum_k |x - X_k - L_k e_k|^2`` (e_k the unit vector
+  from X_k to z; SMACOF).  Its minimizer ``x* = mean_k(X_k + L_k e_k)`` is one
+  closed-form step, and because the majorizer is isotropic every point
+  ``z + w (x* - z)`` with ``0 < w < 2`` lowers the energy: over-relaxation is
+  free of risk.  Vertices of the same colour of the 4-colouring (i mod 2,
+  j mod 2) share no edge and no cell, so one colour is updated at once for
+  all patches (vectorized), the total energy drops by the sum of the local
+  drops, and a fold check on a cell blames exactly one vertex.
+  Measured alternatives (``bench/bench_normalmaps.py``, mean sweeps to the
+  0.1-texel criterion over the non-flat patches, stretch start / uniform
+  start, 11.25 deg): Gauss-Seidel w = 1.0: race car 2.17 / 2.43, propeller
+  4.62 / 9.52, car body sample 1.01 / 1.25; w = 1.6: 2.48 / 2.88, 4.19 / 8.86,
+  1.04 / 1.39; w = 1.8: 2.66 / 3.00, 4.71 / 10.95, 1.07 / 1.48; Jacobi
+  (all vertices at once, w = 1): about as many sweeps but 458 / 505 / 960
+  folded cells (no fold guard is possible when all four corners of a cell
+  move) and no guaranteed descent.  Over-relaxation lowers the energy a
+  little more per sweep but does not stop sooner, and with w = 1.6 one patch
+  stopped while the next sweep still moved a vertex 0.24 texel; the default
+  is therefore w = 1.0, the plain local minimization of the paper.  A global
+  quasi-Newton solve (L-BFGS on the whole energy) was not adopted: its
+  iterations are not "sweeps" and it needs a barrier to keep cells positive.
+  Honest caveat: our textures are small (median a few texels at 11.25 deg),
+  so moves fall under 0.1 texel after 1 to 5 sweeps, far fewer than the
+  paper's 39.4 / 56.6; from the uniform start the criterion stops while the
+  energy is still 1.3 to 3.8 times that of the stretch start's result (race
+  car 12,914 vs 4,006 texel^2), which is the measured case for the 1D start.
+* No fold-overs: a cell is positive when all four corner cross products are
+  above ``MIN_CROSS`` texel^2 (a strictly convex, counter-clockwise quad; the
+  bilinear map of such a quad is injective).  A step that would break a cell
+  is halved up to 6 times, then dropped.  The 1D start itself can fold (rows
+  stretched differently); it is blended with the uniform grid
+  (``(1-l) start + l uniform``, smallest l of 0, 0.05, 0.1, 0.25, 0.5, 1 that
+  is fold-free; the uniform grid always is).  Rows or columns of zero
+  total S are uniform; nowhere is a zero S divided by.
+* Flat patches (both S_umax and S_vmax below ``flat_deg``) get 2x2 texels and
+  the uniform parametrization, 0 sweeps.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import OptionsError
+from .nurbs import Surface, surface_normals, surface_normals_grid
+
+__all__ = ["StretchOptions", "StretchResult", "stretch", "edge_signal", "start_parametrization",
+           "minimize", "energy", "cell_min_cross", "patch_surface", "N_CELLS", "MIN_CROSS"]
+
+N_CELLS = 16          # grid cells per direction (17 x 17 vertices)
+MIN_CROSS = 1e-6      # smallest corner cross product (texel^2) of a positive cell
+_BLENDS = (0.0, 0.05, 0.1, 0.25, 0.5, 1.0)
+# neighbour offsets of the 8-neighbour 1-ring (axis edges first)
+_OFFSETS = ((1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (-1, -1), (1, -1), (-1, 1))
+
+
+@dataclass(frozen=True)
+class StretchOptions:
+    """Options of the stretch stage.
+
+    resolution: degrees of normal change per texel (default 11.25; the paper
+        also uses 5.625).
+    substeps: normal samples per grid edge for the arclength S (default 8;
+        measured against 64 on the real models: S_umax within 0.9 % at 8,
+        0.3 % at 16, for half the time of 16).
+    tolerance: convergence, in texels: stop when no vertex moved more (0.1).
+    max_sweeps: hard cap on sweeps (reached = not converged, recorded).
+    relax: over-relaxation w of the local step, 0 < w < 2 (default 1.0,
+        the plain local minimization as in the paper; see the notes).
+    method: "gauss-seidel" (multicolour, default) or "jacobi" (measured only).
+    diagonals: include the cell diagonals in the energy (default True).
+    flat_deg: a patch whose S_umax and S_vmax are both below this (degrees)
+        is flat: 2x2 texels, uniform parametrization.
+    max_texels: cap on the texture width/height (the atlas is 1024 wide).
+    uniform_start: also minimize from the uniform grid to count its sweeps
+        (for the report; the result does not depend on it).
+    """
+
+    resolution: float = 11.25
+    substeps: int = 8
+    tolerance: float = 0.1
+    max_sweeps: int = 2000
+    relax: float = 1.0
+    method: str = "gauss-seidel"
+    diagonals: bool = True
+    flat_deg: float = 0.01
+    max_texels: int = 512
+    uniform_start: bool = True
+
+    def validate(self) -> None:
+        if not (math.isfinite(self.resolution) and self.resolution > 0):
+            raise OptionsError("stretch: resolution must be > 0 degrees")
+        if not (isinstance(self.substeps, int) and self.substeps >= 1):
+            raise OptionsError("stretch: substeps must be an integer >= 1")
+        if not (math.isfinite(self.tolerance) and self.tolerance > 0):
+            raise OptionsError("stretch: tolerance must be > 0 texels")
+        if not (isinstance(self.max_sweeps, int) and self.max_sweeps >= 1):
+            raise OptionsError("stretch: max_sweeps must be an integer >= 1")
+        if not (0 < self.relax < 2):
+            raise OptionsError("stretch: relax must be in (0, 2)")
+        if self.method not in ("gauss-seidel", "jacobi"):
+            raise OptionsError("stretch: method must be gauss-seidel or jacobi")
+        if not (self.flat_deg >= 0):
+            raise OptionsError("stretch: flat_deg must be >= 0 degrees")
+        if not (isinstance(self.max_texels, int) and 2 <= self.max_texels <= 1000):
+            raise OptionsError("stretch: max_texels must be an integer in [2, 1000]")
+
+
+@dataclass
+class StretchResult:
+    """Arrays of the stretch stage (P patches)."""
+
+    grid: np.ndarray            # (P, 17, 17, 2) float64 texel-centre coords
+    size: np.ndarray            # (P, 2) int32 (width along u, height along v)
+    s_max: np.ndarray           # (P, 2) float64 S_umax, S_vmax in degrees
+    flat: np.ndarray            # (P,) uint8
+    sweeps: np.ndarray          # (P,) int32 from the signal-stretch start
+    sweeps_uniform: np.ndarray  # (P,) int32 from a uniform start (-1: not run)
+    converged: np.ndarray       # (P,) uint8
+    energy_start: np.ndarray    # (P,) float64
+    energy_end: np.ndarray      # (P,) float64
+    start_blend: np.ndarray     # (P,) float64 uniform blend of the start
+    edge_signal: dict = field(default_factory=dict)  # "u","v","d1","d2" in degrees
+
+
+# --------------------------------------------------------------------------
+# geometry
+
+
+def patch_surface(patches: dict, i: int) -> Surface:
+    """Patch ``i`` of a read-style ``patches`` group as a ``nurbs.Surface``."""
+    p = patches
+    nu, nv = int(p["n_poles_u"][i]), int(p["n_poles_v"][i])
+    pw = p["poles"][p["poles_offsets"][i]:p["poles_offsets"][i + 1]].reshape(nu, nv, 4)
+    return Surface(int(p["degree_u"][i]), int(p["degree_v"][i]),
+                   p["knots_u"][p["knots_u_offsets"][i]:p["knots_u_offsets"][i + 1]],
+                   p["knots_v"][p["knots_v_offsets"][i]:p["knots_v_offsets"][i + 1]],
+                   pw, reversed=bool(p["reversed"][i]))
+
+
+def _angles(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Angle (degrees) between unit vectors, stable for small and large angles."""
+    return np.degrees(2.0 * np.arctan2(np.linalg.norm(a - b, axis=-1), np.linalg.norm(a + b, axis=-1)))
+
+
+def edge_signal(s: Surface, domain, substeps: int = 8, n: int = N_CELLS) -> dict:
+    """Normal arclength S (degrees) along every grid edge of one patch.
+
+    Returns ``{"u": (n, n+1), "v": (n+1, n), "d1": (n, n), "d2": (n, n)}``:
+    ``u[i, j]`` is S from vertex (i, j) to (i+1, j), ``v[i, j]`` from (i, j) to
+    (i, j+1), ``d1[i, j]`` from (i, j) to (i+1, j+1) and ``d2[i, j]`` from
+    (i, j+1) to (i+1, j).
+    """
+    u0, u1, v0, v1 = (float(x) for x in domain)
+    m = int(substeps)
+    ug = np.linspace(u0, u1, n + 1)
+    vg = np.linspace(v0, v1, n + 1)
+    uf = np.linspace(u0, u1, n * m + 1)
+    vf = np.linspace(v0, v1, n * m + 1)
+    nu_ = surface_normals_grid(s, uf, vg)                       # (nm+1, n+1, 3)
+    Su = _angles(nu_[1:], nu_[:-1]).reshape(n, m, n + 1).sum(axis=1)
+    nv_ = surface_normals_grid(s, ug, vf)                       # (n+1, nm+1, 3)
+    Sv = _angles(nv_[:, 1:], nv_[:, :-1]).reshape(n + 1, n, m).sum(axis=2)
+    # diagonals: parameters (n, n, m+1)
+    t = np.linspace(0.0, 1.0, m + 1)
+    du, dv = (u1 - u0) / n, (v1 - v0) / n
+    I, J = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+    uu = (u0 + (I[..., None] + t) * du)
+    vd1 = (v0 + (J[..., None] + t) * dv)
+    vd2 = (v0 + (J[..., None] + 1 - t) * dv)
+    nd = surface_normals(s, np.concatenate([uu.ravel(), uu.ravel()]),
+                         np.concatenate([vd1.ravel(), vd2.ravel()])).reshape(2, n, n, m + 1, 3)
+    Sd = _angles(nd[..., 1:, :], nd[..., :-1, :]).sum(axis=-1)
+    return {"u": Su, "v": Sv, "d1": Sd[0], "d2": Sd[1]}
+
+
+# --------------------------------------------------------------------------
+# energy, orientation
+
+
+def _edge_vectors(X: np.ndarray, diagonals: bool):
+    """Edge vectors of the grid, in the layout of ``edge_signal``."""
+    out = [X[:, 1:, :] - X[:, :-1, :], X[:, :, 1:] - X[:, :, :-1]]
+    if diagonals:
+        out.append(X[:, 1:, 1:] - X[:, :-1, :-1])
+        out.append(X[:, 1:, :-1] - X[:, :-1, 1:])
+    return out
+
+
+def energy(X: np.ndarray, L: dict, diagonals: bool = True) -> np.ndarray:
+    """E(P) per patch: X (P, 17, 17, 2), L target lengths in texels."""
+    keys = ("u", "v", "d1", "d2") if diagonals else ("u", "v")
+    E = np.zeros(X.shape[0])
+    for vec, k in zip(_edge_vectors(X, diagonals), keys):
+        E += ((np.linalg.norm(vec, axis=-1) - L[k]) ** 2).sum(axis=(1, 2))
+    return E
+
+
+def cell_min_cross(X: np.ndarray) -> np.ndarray:
+    """Smallest corner cross product of every cell (P, 16, 16); > 0 means the
+    cell is a strictly convex counter-clockwise quad."""
+    c = [X[:, :-1, :-1], X[:, 1:, :-1], X[:, 1:, 1:], X[:, :-1, 1:]]  # CCW
+    out = None
+    for k in range(4):
+        a = c[(k + 1) % 4] - c[k]
+        b = c[(k - 1) % 4] - c[k]
+        cr = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+        out = cr if out is None else np.minimum(out, cr)
+    return out
+
+
+def _neighbour_targets(L: dict, diagonals: bool) -> np.ndarray:
+    """Target length to each 1-ring neighbour, (P, 17, 17, 8); NaN = none."""
+    P = L["u"].shape[0]
+    n1 = L["u"].shape[1] + 1
+    T = np.full((P, n1, n1, 8), np.nan)
+    T[:, :-1, :, 0] = L["u"]
+    T[:, 1:, :, 1] = L["u"]
+    T[:, :, :-1, 2] = L["v"]
+    T[:, :, 1:, 3] = L["v"]
+    if diagonals:
+        T[:, :-1, :-1, 4] = L["d1"]
+        T[:, 1:, 1:, 5] = L["d1"]
+        T[:, :-1, 1:, 6] = L["d2"]
+        T[:, 1:, :-1, 7] = L["d2"]
+    return T
+
+
+def _local_targets(X, T, si, sj, n_nb):
+    """Majorization minimizer mean_k(X_k + L_k e_k) for the vertices [si, sj]."""
+    x = X[:, si, sj]
+    acc = np.zeros_like(x)
+    n = X.shape[1] - 1
+    for k in range(n_nb):
+        di, dj = _OFFSETS[k]
+        ni = slice(si.start + di, si.stop + di, si.step)
+        nj = slice(sj.start + dj, sj.stop + dj, sj.step)
+        Xk = X[:, ni, nj]
+        d = x - Xk
+        r = np.linalg.norm(d, axis=-1, keepdims=True)
+        e = np.divide(d, r, out=np.zeros_like(d), where=r > 1e-12)
+        acc += Xk + T[:, si, sj, k][..., None] * e
+    del n
+    return acc / n_nb
+
+
+def minimize(X0: np.ndarray, L: dict, *, tolerance: float = 0.1, max_sweeps: int = 2000,
+             relax: float = 1.0, method: str = "gauss-seidel", diagonals: bool = True,
+             active: np.ndarray | None = None, record_energy: bool = False):
+    """Minimize E from X0 (P, 17, 17, 2) with the border fixed.
+
+    Returns ``(X, sweeps (P,), converged (P,), history)``; ``history`` is a
+    list of per-patch energies after each sweep when ``record_energy``.
+    A patch stops (is frozen) after the first sweep in which no vertex moved
+    more than ``tolerance``; that sweep is counted.
+    """
+    X = np.array(X0, dtype=np.float64, copy=True)
+    P, n1 = X.shape[0], X.shape[1]
+    n = n1 - 1
+    T = _neighbour_targets(L, diagonals)
+    n_nb = 8 if diagonals else 4
+    act = np.ones(P, dtype=bool) if active is None else np.asarray(active, dtype=bool).copy()
+    sweeps = np.zeros(P, dtype=np.int32)
+    converged = ~act
+    history = [energy(X, L, diagonals)] if record_energy else []
+    colours = [(a, b) for a in (0, 1) for b in (0, 1)]
+    for _ in range(int(max_sweeps)):
+        if not act.any():
+            break
+        idx = np.nonzero(act)[0]
+        Xa = X[idx]
+        Ta = T[idx]
+        move = np.zeros(len(idx))
+        if method == "jacobi":
+            inner = slice(1, n)
+            tgt = _local_targets(Xa, Ta, inner, inner, n_nb)
+            step = relax * (tgt - Xa[:, inner, inner])
+            Xn = Xa.copy()
+            Xn[:, inner, inner] += step
+            move = np.linalg.norm(step, axis=-1).max(axis=(1, 2))
+            Xa = Xn
+        else:
+            for a, b in colours:
+                si, sj = slice(1 + a, n, 2), slice(1 + b, n, 2)
+                x = Xa[:, si, sj]
+                step = relax * (_local_targets(Xa, Ta, si, sj, n_nb) - x)
+                scale = np.ones(x.shape[:-1])
+                for _h in range(7):
+                    trial = Xa.copy()
+                    trial[:, si, sj] = x + scale[..., None] * step
+                    cc = cell_min_cross(trial)                   # (Pa, n, n)
+                    # incident cells of vertex (i, j): (i-1|i, j-1|j)
+                    bad = np.zeros(x.shape[:-1], dtype=bool)
+                    for ci in (-1, 0):
+                        for cj in (-1, 0):
+                            csi = slice(si.start + ci, si.stop + ci, 2)
+                            csj = slice(sj.start + cj, sj.stop + cj, 2)
+                            bad |= ~(cc[:, csi, csj] > MIN_CROSS)
+                    if not bad.any():
+                        break
+                    scale = np.where(bad, 0.0 if _h == 5 else scale * 0.5, scale)
+                Xa[:, si, sj] = x + scale[..., None] * step
+                move = np.maximum(move, (np.linalg.norm(step, axis=-1) * scale).max(axis=(1, 2)))
+        X[idx] = Xa
+        sweeps[idx] += 1
+        done = move < tolerance
+        converged[idx[done]] = True
+        act[idx[done]] = False
+        if record_energy:
+            history.append(energy(X, L, diagonals))
+    return X, sweeps, converged, history
+
+
+# --------------------------------------------------------------------------
+# start
+
+
+def uniform_grid(size: np.ndarray, n: int = N_CELLS) -> np.ndarray:
+    """Uniform parametrization (P, n+1, n+1, 2) of textures ``size`` (P, 2)."""
+    t = np.linspace(0.0, 1.0, n + 1)
+    W = (size[:, 0] - 1).astype(np.float64)[:, None, None]
+    H = (size[:, 1] - 1).astype(np.float64)[:, None, None]
+    X = np.empty((len(size), n + 1, n + 1, 2))
+    X[..., 0] = t[None, :, None] * W
+    X[..., 1] = t[None, None, :] * H
+    return X
+
+
+def start_parametrization(Su: np.ndarray, Sv: np.ndarray, size: np.ndarray, tiny: float):
+    """1D signal-stretch start, blended with uniform until fold-free.
+
+    Su (P, n, n+1), Sv (P, n+1, n) in degrees.  Returns (X, blend (P,)).
+    """
+    P, n = Su.shape[0], Su.shape[1]
+    U = uniform_grid(size, n)
+    cu = np.concatenate([np.zeros((P, 1, n + 1)), np.cumsum(Su, axis=1)], axis=1)  # (P, n+1, n+1)
+    cv = np.concatenate([np.zeros((P, n + 1, 1)), np.cumsum(Sv, axis=2)], axis=2)
+    tu, tv = cu[:, -1:, :], cv[:, :, -1:]
+    ru = np.divide(cu, tu, out=np.zeros_like(cu), where=tu > tiny)
+    rv = np.divide(cv, tv, out=np.zeros_like(cv), where=tv > tiny)
+    lin = np.linspace(0.0, 1.0, n + 1)
+    ru = np.where(tu > tiny, ru, lin[None, :, None])
+    rv = np.where(tv > tiny, rv, lin[None, None, :])
+    S = np.empty_like(U)
+    S[..., 0] = ru * (size[:, 0] - 1)[:, None, None]
+    S[..., 1] = rv * (size[:, 1] - 1)[:, None, None]
+    X = U.copy()
+    blend = np.ones(P)
+    todo = np.ones(P, dtype=bool)
+    for lam in _BLENDS:
+        cand = (1 - lam) * S + lam * U
+        ok = todo & (cell_min_cross(cand) > MIN_CROSS).all(axis=(1, 2))
+        X[ok] = cand[ok]
+        blend[ok] = lam
+        todo &= ~ok
+    return X, blend
+
+
+# --------------------------------------------------------------------------
+# main
+
+
+def stretch(patches: dict, options: StretchOptions = StretchOptions()) -> StretchResult:
+    """Signal-stretch parametrizations of every patch of a read-style
+    ``patches`` group (needs degree_u/v, n_poles_u/v, knots_u/v(+_offsets),
+    poles(+_offsets), reversed, domain)."""
+    options.validate()
+    n = N_CELLS
+    P = len(patches["degree_u"])
+    r = float(options.resolution)
+    sig = {"u": np.zeros((P, n, n + 1)), "v": np.zeros((P, n + 1, n)),
+           "d1": np.zeros((P, n, n)), "d2": np.zeros((P, n, n))}
+    for i in range(P):  # inherent: every patch has its own basis
+        e = edge_signal(patch_surface(patches, i), patches["domain"][i], options.substeps, n)
+        for k in sig:
+            sig[k][i] = e[k]
+    for k in sig:  # round-off of the arclength sums must not flip sizes
+        sig[k] = np.where(np.isfinite(sig[k]), np.maximum(sig[k], 0.0), 0.0)
+    s_umax = sig["u"].sum(axis=1).max(axis=1) if P else np.zeros(0)
+    s_vmax = sig["v"].sum(axis=2).max(axis=1) if P else np.zeros(0)
+    flat = (s_umax < options.flat_deg) & (s_vmax < options.flat_deg)
+    # 1e-9 guards ceil against arclengths landing a hair above a multiple of r
+    w = np.ceil(s_umax / r - 1e-9).astype(np.int64) + 1
+    h = np.ceil(s_vmax / r - 1e-9).astype(np.int64) + 1
+    size = np.stack([np.clip(w, 2, options.max_texels), np.clip(h, 2, options.max_texels)], axis=1)
+    size[flat] = 2
+    size = size.astype(np.int32)
+    L = {k: v / r for k, v in sig.items()}
+    tiny = max(options.flat_deg, 1e-9)
+    X0, blend = start_parametrization(sig["u"], sig["v"], size, tiny)
+    U0 = uniform_grid(size, n)
+    X0[flat] = U0[flat]
+    blend[flat] = 1.0
+    kw = dict(tolerance=options.tolerance, max_sweeps=options.max_sweeps, relax=options.relax,
+              method=options.method, diagonals=options.diagonals)
+    X, sweeps, conv, _ = minimize(X0, L, active=~flat, **kw)
+    if options.uniform_start:
+        _, sweeps_u, _, _ = minimize(U0, L, active=~flat, **kw)
+    else:
+        sweeps_u = np.full(P, -1, dtype=np.int32)
+    return StretchResult(
+        grid=X, size=size, s_max=np.stack([s_umax, s_vmax], axis=1).reshape(P, 2),
+        flat=flat.astype(np.uint8), sweeps=sweeps, sweeps_uniform=sweeps_u.astype(np.int32),
+        converged=conv.astype(np.uint8), energy_start=energy(X0, L, options.diagonals),
+        energy_end=energy(X, L, options.diagonals), start_blend=blend, edge_signal=sig)
+
+
+def summary(groups: dict, attrs: dict) -> dict:
+    """Counts for ``nmcompile info`` of a stretch artifact."""
+    s = groups["stretch"]
+    size = s["size"]
+    nf = s["flat"] == 0
+    return dict(
+        patches=int(len(size)),
+        flat_patches=int((~nf).sum()),
+        texels=int((size[:, 0].astype(np.int64) * size[:, 1]).sum()),
+        largest_texture=[int(size[:, 0].max()), int(size[:, 1].max())] if len(size) else [0, 0],
+        mean_sweeps=float(s["sweeps"][nf].mean()) if nf.any() else 0.0,
+        mean_sweeps_uniform=float(s["sweeps_uniform"][nf].mean()) if nf.any() else 0.0,
+        not_converged=int((s["converged"] == 0).sum()),
+        resolution_deg=attrs.get("resolution_deg"),
+    )
