@@ -47,6 +47,7 @@ class RunContext:
     jobs: int = 1
     scheduler: str | None = None
     progress: object = None  # cli.progress.Progress
+    metadata: dict = field(default_factory=dict)  # for pack: source sha256, options, stage stats
 
     def parallel(self):
         """A joblib.Parallel for per-patch work (None: run in process)."""
@@ -100,7 +101,7 @@ class BuildResult:
 
 
 def default_work_dir(output: Path, model: Path) -> Path:
-    return output.parent / ".nmcompile" / model.stem
+    return output.parent / ".nmcompile" / output.stem
 
 
 def build(model: Path, output: Path, options: dict, *, work_dir: Path | None = None, force: bool = False,
@@ -115,7 +116,10 @@ def build(model: Path, output: Path, options: dict, *, work_dir: Path | None = N
         work_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise OutputError(f"{work_dir}: cannot create the work folder ({exc.strerror})") from None
-    stages = [s for s in PIPELINE if _available(s)]
+    stages: list[str] = []
+    for s in PIPELINE:
+        if _available(s) and all(i == "model" or i in stages for i in stage_module(s).INPUTS):
+            stages.append(s)
     if stop_after:
         stages = stages[: stages.index(stop_after) + 1]
     model_key = sha256_file(model)
@@ -140,6 +144,12 @@ def build(model: Path, output: Path, options: dict, *, work_dir: Path | None = N
             else:
                 inputs = {i: read_artifact(paths[i], schema=stage_module(i).SCHEMA) for i in mod.INPUTS}
                 hashes = {paths[i].name: sha256_file(paths[i]) for i in mod.INPUTS}
+            if name == "pack":
+                ctx.metadata = {"source_sha256": model_key,
+                                "options": {r.name: dataclasses.asdict(options.get(r.name) or stage_module(r.name).OPTIONS())
+                                            for r in records},
+                                # statistics, never timings: the .nmpack must not depend on the run
+                                "stages": {r.name: _stage_stats(paths[r.name]) for r in records}}
             groups, attrs = mod.run(inputs, opts, ctx)
             write_artifact(path, mod.SCHEMA, groups, params=dataclasses.asdict(opts), inputs=hashes, attrs=attrs)
         dt = time.perf_counter() - t0
@@ -148,7 +158,22 @@ def build(model: Path, output: Path, options: dict, *, work_dir: Path | None = N
         keys[name], paths[name] = key, path
         records.append(StageRecord(name, key, path, reused, dt))
     _publish(paths[stages[-1]], output)
-    return BuildResult(output=output, stages=records, dependencies=[model])
+    result = BuildResult(output=output, stages=records, dependencies=[model])
+    # Timings live beside the artifacts, not in them (byte-identical outputs).
+    report = dict(result.report(), output_sha256=sha256_file(output))
+    (work_dir / "build-report.json").write_text(json.dumps(report, indent=1, sort_keys=True))
+    return result
+
+
+def _stage_stats(path: Path) -> dict:
+    """The statistics a stage recorded in its artifact (attrs `stats`), if any."""
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        raw = f.attrs.get("stats")
+    if raw is None:
+        return {}
+    return json.loads(raw.decode() if isinstance(raw, bytes) else raw)
 
 
 def _available(stage: str) -> bool:

@@ -95,7 +95,7 @@ def _set_option(options: dict, stage: str, field: str, value):
 @click.argument("model", type=click.Path(dir_okay=False))
 @click.option("-o", "--output", required=True, type=click.Path(dir_okay=False), help="Output .nmpack.")
 @click.option("--work-dir", type=click.Path(file_okay=False), default=None,
-              help="Stage artifacts (default: OUTPUT's folder/.nmcompile/MODEL-STEM).")
+              help="Stage artifacts (default: OUTPUT's folder/.nmcompile/OUTPUT-STEM).")
 @click.option("--force", is_flag=True, help="Rebuild every stage, ignoring cached artifacts.")
 @click.option("-j", "--jobs", type=click.IntRange(1, 512), default=1, show_default=True, help="Local worker processes.")
 @click.option("--scheduler", default=None, help="dask.distributed scheduler address (tcp://host:8786).")

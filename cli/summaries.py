@@ -4,6 +4,41 @@ from __future__ import annotations
 
 
 def summarize(art) -> dict:
+    import os
+
+    out = {"bytes": os.path.getsize(art.path)}
+    out.update(_stage_summary(art))
+    if art.schema == "nmcompile.pack":
+        out["stage_seconds"] = _build_times(art.path)
+    return out
+
+
+def _build_times(path) -> dict | None:
+    """Per-stage times of the compile that made this file, from its work folder.
+
+    Times are kept out of the .nmpack (it must be byte-identical run to run);
+    the driver writes them to build-report.json, tagged with the output's
+    sha256, so a stale report is never shown.
+    """
+    import json
+    from pathlib import Path
+
+    from nmcompile.artifact import sha256_file
+
+    p = Path(path)
+    report = p.parent / ".nmcompile" / p.stem / "build-report.json"
+    if not report.is_file():
+        return None
+    try:
+        data = json.loads(report.read_text())
+    except (OSError, ValueError):
+        return None
+    if data.get("output_sha256") != sha256_file(p):
+        return None
+    return {k: v["seconds"] for k, v in data.get("stages", {}).items()}
+
+
+def _stage_summary(art) -> dict:
     name = art.schema.split(".", 1)[-1]
     try:
         mod = __import__(f"nmcompile.{name}", fromlist=["summary"])

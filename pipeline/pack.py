@@ -1,0 +1,142 @@
+"""Stage 8, pack: everything the previewer needs, in one self-contained file.
+
+Inputs: the seamgraph artifact (the multiresolution trims) and the atlas
+artifact (patches with 5D control points, the baked normal atlas, the index
+map and the 8192-normal table). Output groups (``schemas/nmcompile.pack-1.0.json``):
+
+- ``patches``: degrees, knots (float64), 5D control points (x, y, z, s, t)
+  and weights (float32), orientation, domain, material, instance, atlas
+  rectangle, and for culling a bounding sphere and a normal cone;
+- ``seamgraph/*``: the Seam Graph hierarchy exactly as the seamgraph stage
+  wrote it (a cut at any error is ``nmcompile.seamgraph.cut``);
+- ``atlas``: float16 normals, uint16 index map, the normal table;
+- ``materials``, ``instances`` (names).
+
+Example::
+
+    groups = pack(seam.groups, atlas.groups, PackOptions())
+
+Contributor notes:
+
+- Bounding spheres enclose the control points (a NURBS patch lies in the
+  convex hull of its poles), so culling by them is conservative. The centre
+  is the middle of the poles' box (Ritter's sphere was 3-8 % tighter on the
+  car body but is iterative; the box centre is exact to compute and cheap).
+- Normal cones come from the normals of a dense grid (``cone_samples``^2
+  per patch) plus a margin of the largest angle between neighbouring grid
+  normals, so the cone also holds between samples. Back-face culling with a
+  cone is conservative only with that margin; a flat patch gets the margin
+  of its sampling noise (about 1e-7 rad).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import BadInputError, OptionsError
+from .nurbs import Surface, surface_normals_grid
+
+PATCH_KEYS = ("face_id", "instance", "degree_u", "degree_v", "n_poles_u", "n_poles_v", "knots_u",
+              "knots_u_offsets", "knots_v", "knots_v_offsets", "rational", "reversed", "domain", "material",
+              "poles_offsets")
+SEAMGRAPH_GROUPS = ("patches", "loops", "points", "chains", "incidences")
+
+
+@dataclass(frozen=True)
+class PackOptions:
+    """Options of the pack stage.
+
+    cone_samples: normals per direction sampled for each patch's normal cone
+        (default 17, the stretch grid's resolution).
+    """
+
+    cone_samples: int = 17
+
+    def validate(self) -> None:
+        if not 3 <= self.cone_samples <= 257:
+            raise OptionsError(f"pack: cone_samples must be in 3..257, not {self.cone_samples}")
+
+
+def _surface(p: dict, i: int) -> Surface:
+    nu, nv = int(p["n_poles_u"][i]), int(p["n_poles_v"][i])
+    o = p["poles_offsets"]
+    return Surface(int(p["degree_u"][i]), int(p["degree_v"][i]),
+                   p["knots_u"][p["knots_u_offsets"][i]:p["knots_u_offsets"][i + 1]],
+                   p["knots_v"][p["knots_v_offsets"][i]:p["knots_v_offsets"][i + 1]],
+                   p["poles"][o[i]:o[i + 1]].reshape(nu, nv, 4), reversed=bool(p["reversed"][i]))
+
+
+def bounding_spheres(xyz: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """(P, 4) centre and radius enclosing each patch's control points."""
+    P = len(offsets) - 1
+    lo = np.minimum.reduceat(xyz, offsets[:-1], axis=0)
+    hi = np.maximum.reduceat(xyz, offsets[:-1], axis=0)
+    centre = 0.5 * (lo + hi)
+    owner = np.repeat(np.arange(P), np.diff(offsets))
+    r = np.linalg.norm(xyz - centre[owner], axis=1)
+    radius = np.maximum.reduceat(r, offsets[:-1])
+    return np.column_stack([centre, radius * (1 + 1e-6)])
+
+
+def normal_cone(s: Surface, domain, n: int) -> np.ndarray:
+    """(4,) unit axis and half-angle (radians) containing the patch's normals."""
+    u = np.linspace(domain[0], domain[1], n)
+    v = np.linspace(domain[2], domain[3], n)
+    N = surface_normals_grid(s, u, v)  # (n, n, 3), oriented as the face
+    axis = N.reshape(-1, 3).sum(0)
+    norm = np.linalg.norm(axis)
+    if norm < 1e-9:  # normals spread over the sphere: no culling possible
+        return np.array([0.0, 0.0, 1.0, np.pi])
+    axis /= norm
+    ang = np.arccos(np.clip(N.reshape(-1, 3) @ axis, -1, 1)).max()
+    # the normal can turn between samples by up to the neighbour angle
+    du = np.arccos(np.clip(np.einsum("ijk,ijk->ij", N[1:], N[:-1]), -1, 1)).max()
+    dv = np.arccos(np.clip(np.einsum("ijk,ijk->ij", N[:, 1:], N[:, :-1]), -1, 1)).max()
+    return np.array([*axis, min(np.pi, ang + max(du, dv) + 1e-7)])
+
+
+def pack(seam: dict, atlas: dict, options: PackOptions = PackOptions()) -> dict:
+    """Combine the seamgraph and atlas groups into the .nmpack groups."""
+    options.validate()
+    ap, pa = atlas["patches"], atlas["patches_atlas"]
+    sp = seam["patches"]
+    if len(ap["face_id"]) != len(sp["face_id"]) or np.any(ap["face_id"] != sp["face_id"]):
+        raise BadInputError("pack: the seamgraph and atlas artifacts do not describe the same patches")
+    P = len(ap["face_id"])
+    patches = {k: ap[k] for k in PATCH_KEYS}
+    patches["control_points"] = pa["control_points"]
+    patches["weights"] = pa["weights"]
+    patches["atlas_rect"] = pa["rect"]
+    w = ap["poles"][:, 3:4]
+    xyz = ap["poles"][:, :3] / w
+    patches["bounding_sphere"] = bounding_spheres(xyz, ap["poles_offsets"]) if P else np.zeros((0, 4))
+    patches["normal_cone"] = (np.array([normal_cone(_surface(ap, i), ap["domain"][i], options.cone_samples)
+                                        for i in range(P)]) if P else np.zeros((0, 4)))
+    patches["sae_deg"] = pa["sae_nurbs"]
+    groups = {"patches": patches, "materials": dict(atlas["materials"]),
+              "atlas": {k: atlas["atlas"][k] for k in ("normals", "index_map", "table")}}
+    for g in SEAMGRAPH_GROUPS:
+        groups[f"seamgraph/{g}"] = dict(seam[g])
+    return groups
+
+
+def summary(groups: dict, attrs: dict) -> dict:
+    """What `nmcompile info` reports for a .nmpack."""
+    from .seamgraph import cut
+
+    seam = {g: groups[f"seamgraph/{g}"] for g in SEAMGRAPH_GROUPS}
+    a = groups["atlas"]["normals"]
+    return dict(
+        patches=int(len(groups["patches"]["face_id"])),
+        materials=int(len(groups["materials"]["name"])),
+        atlas=dict(width=int(a.shape[1]), height=int(a.shape[0]), utilization=attrs.get("utilization")),
+        sae_deg=attrs.get("sae_deg"),
+        seam_vertices=int(cut(seam, 0.0)["vertices"]),
+        seam_edges=int((seam["chains"]["degenerate"] == 0).sum()),
+        free_edges=int(np.sum((np.bincount(seam["incidences"]["chain"], minlength=len(seam["chains"]["degenerate"])) == 1)
+                              & (seam["chains"]["degenerate"] == 0))),
+        stages=attrs.get("stages"),
+        source_sha256=attrs.get("source_sha256"),
+    )
