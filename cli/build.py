@@ -48,16 +48,21 @@ class RunContext:
     scheduler: str | None = None
     progress: object = None  # cli.progress.Progress
     metadata: dict = field(default_factory=dict)  # for pack: source sha256, options, stage stats
+    work_dir: Path | None = None  # patch cache lives here (set by build)
+    patch_reuse: dict = field(default_factory=dict)  # stage -> patches taken from the patch cache
+    force: bool = False  # --force: recompute every patch too (the cache is still refreshed)
 
     def parallel(self):
-        """A joblib.Parallel for per-patch work (None: run in process)."""
+        """A joblib.Parallel for per-patch work (None: run in process).
+
+        With a scheduler the caller switches joblib to its dask backend
+        (cli.patchwork), which sends the tasks to the cluster.
+        """
         if self.jobs == 1 and not self.scheduler:
             return None
         import joblib
 
-        if self.scheduler:
-            return joblib.Parallel(backend="dask", n_jobs=-1)
-        return joblib.Parallel(n_jobs=self.jobs, backend="loky")
+        return joblib.Parallel(n_jobs=-1 if self.scheduler else self.jobs, backend=None if self.scheduler else "loky")
 
 
 def stage_module(name: str):
@@ -90,9 +95,11 @@ class BuildResult:
     output: Path
     stages: list[StageRecord]
     dependencies: list[Path]
+    patch_reuse: dict = field(default_factory=dict)
 
     def report(self) -> dict:
         return {
+            "patch_reuse": self.patch_reuse,
             "output": str(self.output),
             "stages": {s.name: {"seconds": round(s.seconds, 3), "reused": s.reused, "artifact": str(s.path)}
                        for s in self.stages},
@@ -122,6 +129,8 @@ def build(model: Path, output: Path, options: dict, *, work_dir: Path | None = N
             stages.append(s)
     if stop_after:
         stages = stages[: stages.index(stop_after) + 1]
+    ctx.work_dir = work_dir
+    ctx.force = force
     model_key = sha256_file(model)
     keys: dict[str, str] = {}
     paths: dict[str, Path] = {}
@@ -158,7 +167,7 @@ def build(model: Path, output: Path, options: dict, *, work_dir: Path | None = N
         keys[name], paths[name] = key, path
         records.append(StageRecord(name, key, path, reused, dt))
     _publish(paths[stages[-1]], output)
-    result = BuildResult(output=output, stages=records, dependencies=[model])
+    result = BuildResult(output=output, stages=records, dependencies=[model], patch_reuse=dict(ctx.patch_reuse))
     # Timings live beside the artifacts, not in them (byte-identical outputs).
     report = dict(result.report(), output_sha256=sha256_file(output))
     (work_dir / "build-report.json").write_text(json.dumps(report, indent=1, sort_keys=True))
@@ -178,10 +187,10 @@ def _stage_stats(path: Path) -> dict:
 
 def _available(stage: str) -> bool:
     try:
-        stage_module(stage)
+        mod = stage_module(stage)
     except ModuleNotFoundError:
         return False
-    return True
+    return all(hasattr(mod, a) for a in ("SCHEMA", "INPUTS", "OPTIONS", "run"))
 
 
 def _publish(artifact: Path, output: Path) -> None:

@@ -15,6 +15,7 @@ from nmcompile.artifact import read_artifact, sha256_file, write_artifact
 from nmcompile.stretch import StretchOptions, stretch
 
 from .common import check_output, options_params, require_input
+from .patchwork import map_patches
 
 log = logging.getLogger("nmcompile")
 
@@ -47,6 +48,19 @@ def stretch_stats(st: dict) -> dict:
     }
 
 
+def _stretch_fn(geo, extra, opts):
+    res = stretch(geo, opts)
+    return {k: getattr(res, k) for k in STRETCH_KEYS}
+
+
+def _split(st, geo):
+    return [{k: v[j] for k, v in st.items()} for j in range(len(geo["degree_u"]))]
+
+
+def _merge(per_patch):
+    return {k: np.stack([d[k] for d in per_patch]) for k in STRETCH_KEYS}
+
+
 SCHEMA = "nmcompile.stretch"
 INPUTS = ["read"]
 OPTIONS = StretchOptions
@@ -56,8 +70,7 @@ def run(inputs: dict, opts: StretchOptions, ctx=None):
     """Stretch on the read artifact: (groups, attrs)."""
     art = inputs["read"]
     geo = geometry_of(art.groups)
-    res = stretch(geo, opts)
-    st = {k: getattr(res, k) for k in STRETCH_KEYS}
+    st = map_patches("stretch", _stretch_fn, geo, {}, opts, ctx, _split, _merge)
     stats = stretch_stats(st)
     groups = {"patches": geo, "materials": materials_of(art.groups), "stretch": st}
     return groups, {"resolution_deg": float(opts.resolution), "stats": stats}

@@ -15,10 +15,32 @@ from nmcompile.artifact import read_artifact, sha256_file, write_artifact
 from nmcompile.texfit import TexfitOptions, texfit
 
 from .common import check_output, options_params, require_input
+from .patchwork import map_patches
 from .stage_stretch import STRETCH_KEYS, geometry_of, materials_of
 
 log = logging.getLogger("nmcompile")
 GRID_BYTES = 17 * 17 * 2 * 4
+
+
+TF_KEYS = ("max_error", "rms_error", "vertex_error", "border_error", "min_jacobian", "blend", "bytes_nurbs")
+
+
+def _texfit_fn(geo, extra, opts):
+    res = texfit(geo, extra["grid"], extra["size"], opts)
+    return {"tex_poles": res.tex_poles, **{k: getattr(res, k) for k in TF_KEYS}}
+
+
+def _split(tf, geo):
+    off = geo["poles_offsets"]
+    return [{"tex_poles": tf["tex_poles"][off[j]:off[j + 1]], **{k: tf[k][j] for k in TF_KEYS}}
+            for j in range(len(geo["degree_u"]))]
+
+
+def _merge(per_patch):
+    out = {"tex_poles": np.concatenate([d["tex_poles"] for d in per_patch]) if per_patch
+           else np.zeros((0, 2), np.float32)}
+    out.update({k: np.array([d[k] for d in per_patch]) for k in TF_KEYS})
+    return out
 
 
 SCHEMA = "nmcompile.texfit"
@@ -31,18 +53,16 @@ def run(inputs: dict, opts: TexfitOptions, ctx=None):
     art = inputs["stretch"]
     geo = geometry_of(art.groups)
     st = {k: art.groups["stretch"][k] for k in STRETCH_KEYS}
-    res = texfit(geo, st["grid"], st["size"], opts)
-    tf = {"tex_poles": res.tex_poles, "max_error": res.max_error, "rms_error": res.rms_error,
-          "vertex_error": res.vertex_error, "border_error": res.border_error,
-          "min_jacobian": res.min_jacobian, "blend": res.blend, "bytes_nurbs": res.bytes_nurbs}
-    P = len(res.max_error)
+    tf = map_patches("texfit", _texfit_fn, geo, {"grid": st["grid"], "size": st["size"]}, opts, ctx,
+                     _split, _merge)
+    P = len(tf["max_error"])
     stats = {
         "patches": P,
-        "max_error_texels": float(res.max_error.max()) if P else 0.0,
-        "mean_rms_error_texels": float(res.rms_error.mean()) if P else 0.0,
-        "blended_patches": int((res.blend > 0).sum()),
-        "folded_patches": int((res.min_jacobian <= 0).sum()),
-        "bytes_per_patch_nurbs": float(res.bytes_nurbs.mean()) if P else 0.0,
+        "max_error_texels": float(tf["max_error"].max()) if P else 0.0,
+        "mean_rms_error_texels": float(tf["rms_error"].mean()) if P else 0.0,
+        "blended_patches": int((tf["blend"] > 0).sum()),
+        "folded_patches": int((tf["min_jacobian"] <= 0).sum()),
+        "bytes_per_patch_nurbs": float(tf["bytes_nurbs"].mean()) if P else 0.0,
         "bytes_per_patch_grid": GRID_BYTES,
     }
     groups = {"patches": geo, "materials": materials_of(art.groups), "stretch": st, "texfit": tf}

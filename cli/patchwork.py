@@ -1,0 +1,143 @@
+"""Per-patch work for the driver: fixed chunks, joblib/dask, and a patch cache.
+
+A per-patch stage (stretch, texfit) computes each patch from that patch's
+data alone, so it can run on any subset of patches. The driver uses that
+twice:
+
+- parallel: the patches are cut into chunks of a FIXED size (independent of
+  `-j` and of the backend) and mapped with joblib (local processes) or its
+  dask backend (a dask.distributed cluster); results are concatenated in
+  patch order, so the bytes do not depend on how the work was spread;
+- incremental: each patch's result is stored under the sha256 of that
+  patch's inputs and the stage options (`patch-cache/<stage>/` in the work
+  folder), so recompiling an edited model recomputes only the patches whose
+  geometry changed.
+
+Tests check that all of this gives byte-identical artifacts.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+from pathlib import Path
+
+import numpy as np
+
+from nmcompile import __version__
+
+log = logging.getLogger("nmcompile")
+
+CHUNK = 32  # patches per task: coarse enough for loky's ~80 us per task, fine enough to balance
+CSR_KEYS = {"knots_u": "knots_u_offsets", "knots_v": "knots_v_offsets", "poles": "poles_offsets"}
+
+
+def take(patches: dict, idx: np.ndarray) -> dict:
+    """The read-style patch arrays of the patches `idx` (CSR aware)."""
+    out = {}
+    for k, v in patches.items():
+        if k in CSR_KEYS.values():
+            continue
+        if k in CSR_KEYS:
+            off = patches[CSR_KEYS[k]]
+            parts = [v[off[i]:off[i + 1]] for i in idx]
+            out[k] = np.concatenate(parts) if parts else v[:0]
+            o = np.zeros(len(idx) + 1, np.int64)
+            np.cumsum([len(p) for p in parts], out=o[1:])
+            out[CSR_KEYS[k]] = o
+        elif isinstance(v, list):
+            out[k] = [v[i] for i in idx]
+        else:
+            out[k] = v[idx]
+    return out
+
+
+def patch_keys(stage: str, patches: dict, extra: dict, opts_json: str) -> list[str]:
+    """sha256 per patch of its inputs (geometry + per-patch extras) and the options."""
+    P = len(patches["degree_u"])
+    keys = []
+    for i in range(P):
+        h = hashlib.sha256(f"{stage}|{__version__}|{opts_json}".encode())
+        one = take(patches, np.array([i]))
+        for k in sorted(one):
+            if k in ("face_id", "instance", "material"):  # not geometry: renumbering reuses
+                continue
+            h.update(k.encode())
+            h.update(np.ascontiguousarray(one[k]).tobytes())
+        for k in sorted(extra):
+            h.update(k.encode())
+            h.update(np.ascontiguousarray(extra[k][i]).tobytes())
+        keys.append(h.hexdigest())
+    return keys
+
+
+def map_patches(stage: str, fn, patches: dict, extra: dict, opts, ctx, split, merge):
+    """Run `fn(patch_subset, extra_subset, opts)` over all patches.
+
+    `split(result, subset)` turns a result for the patches of `subset` into
+    one dict of arrays per patch; `merge(list of per-patch dicts)` builds the full result. Without a
+    driver context this is simply `fn` on everything.
+    """
+    P = len(patches["degree_u"])
+    work = getattr(ctx, "work_dir", None)
+    parallel = ctx.parallel() if ctx is not None else None
+    if work is None and parallel is None:
+        return fn(patches, extra, opts)
+    opts_json = json.dumps(_asdict(opts), sort_keys=True)
+    keys = patch_keys(stage, patches, extra, opts_json) if work else [None] * P
+    cache = Path(work) / "patch-cache" / stage if work else None
+    per_patch: list = [None] * P
+    if cache and not getattr(ctx, "force", False):
+        for i, k in enumerate(keys):
+            f = cache / f"{k}.npz"
+            if f.is_file():
+                try:
+                    with np.load(f) as z:
+                        per_patch[i] = {n: z[n] for n in z.files}
+                except (OSError, ValueError):
+                    per_patch[i] = None
+    todo = np.array([i for i in range(P) if per_patch[i] is None], dtype=np.int64)
+    if len(todo):
+        chunks = [todo[j:j + CHUNK] for j in range(0, len(todo), CHUNK)]
+        args = [(take(patches, c), {k: v[c] for k, v in extra.items()}) for c in chunks]
+        if parallel is not None and len(chunks) > 1:
+            from joblib import delayed
+
+            results = _run_parallel(parallel, [delayed(fn)(p, e, opts) for p, e in args], ctx)
+        else:
+            results = [fn(p, e, opts) for p, e in args]
+        for c, (psub, _), r in zip(chunks, args, results):
+            for i, d in zip(c, split(r, psub)):
+                per_patch[i] = d
+                if cache:
+                    _store(cache / f"{keys[i]}.npz", d)
+    if cache is not None:
+        log.debug("%s: %d of %d patches from the patch cache", stage, P - len(todo), P)
+    if ctx is not None:
+        ctx.patch_reuse[stage] = int(P - len(todo))
+    return merge(per_patch)
+
+
+def _run_parallel(parallel, tasks, ctx):
+    if ctx.scheduler:
+        import joblib
+
+        with joblib.parallel_config(backend="dask"):
+            return joblib.Parallel(n_jobs=-1)(tasks)
+    return parallel(tasks)
+
+
+def _store(path: Path, d: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.parent / f".{path.name}.{os.getpid()}.tmp"
+    with open(tmp, "wb") as f:
+        np.savez(f, **d)
+    os.replace(tmp, path)
+
+
+def _asdict(opts) -> dict:
+    import dataclasses
+
+    return dataclasses.asdict(opts)
