@@ -1,0 +1,163 @@
+"""The one-command compile: outputs, cache, incremental patches, -j, dask, depfiles."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from conftest import SAMPLE_MODELS, model_path
+
+NMCOMPILE = [sys.executable, "-m", "nmcompile.cli.main"]
+MODEL = SAMPLE_MODELS / "filleted_part.step"
+
+
+def run(*args, cwd=None):
+    return subprocess.run(NMCOMPILE + [str(a) for a in args], capture_output=True, text=True, cwd=cwd)
+
+
+def sha(p: Path) -> str:
+    return hashlib.sha256(p.read_bytes()).hexdigest()
+
+
+def compile_json(*args):
+    res = run(*args, "--json", "-q")
+    assert res.returncode == 0, res.stderr
+    return json.loads(res.stdout)
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    d = tmp_path_factory.mktemp("compile")
+    out = d / "part.nmpack"
+    rep = compile_json(MODEL, "-o", out, "-M", d / "part.d")
+    return d, out, rep
+
+
+def test_compile_writes_a_valid_nmpack(built):
+    d, out, rep = built
+    assert out.is_file() and not list(d.glob(".*.tmp"))
+    assert all(not s["reused"] for s in rep["stages"].values())
+    res = run("check", out)
+    assert res.returncode == 0, res.stderr
+    info = json.loads(run("info", out, "--json").stdout)
+    stages = set(rep["stages"])
+    assert {"read", "stretch", "texfit", "atlas"} <= stages
+    if "pack" in stages:
+        for key in ("patches", "materials", "atlas", "sae_deg", "seam_vertices", "free_edges", "bytes", "stage_seconds"):
+            assert key in info, key
+        assert info["patches"] == 61 and info["free_edges"] == 0  # a closed solid
+        assert set(info["stage_seconds"]) == stages
+    assert (d / "part.d").read_text() == f"{out}: {MODEL}\n"
+
+
+def test_cache_force_and_jobs_give_identical_bytes(built, tmp_path):
+    d, out, _ = built
+    again = d / "again.nmpack"
+    # same work folder as `built`: every stage is reused
+    rep = compile_json(MODEL, "-o", again, "--work-dir", d / ".nmcompile" / "part")
+    assert all(s["reused"] for s in rep["stages"].values())
+    assert sha(again) == sha(out)
+    forced = tmp_path / "forced.nmpack"
+    rep = compile_json(MODEL, "-o", forced, "--work-dir", d / ".nmcompile" / "part", "--force")
+    assert not any(s["reused"] for s in rep["stages"].values())
+    assert sha(forced) == sha(out)
+    par = tmp_path / "j2.nmpack"
+    compile_json(MODEL, "-o", par, "-j", "2")
+    assert sha(par) == sha(out)
+
+
+def test_option_change_rebuilds_only_downstream(built, tmp_path):
+    d, out, first = built
+    other = tmp_path / "res.nmpack"
+    rep = compile_json(MODEL, "-o", other, "--work-dir", d / ".nmcompile" / "part", "--resolution", "5.625")
+    reused = {k: v["reused"] for k, v in rep["stages"].items()}
+    for upstream in ("read", "polyline", "sew", "seamgraph"):
+        if upstream in reused:
+            assert reused[upstream], upstream
+    for downstream in ("stretch", "texfit", "atlas", "pack"):
+        if downstream in reused:
+            assert not reused[downstream], downstream
+    assert sha(other) != sha(out)
+
+
+def _soup_with_one_face_changed(folder: Path, n_faces: int = 24):
+    """Two STEP files of the same faces, one face scaled in the second."""
+    from OCP.BRep import BRep_Builder
+    from OCP.BRepBuilderAPI import BRepBuilderAPI_Transform
+    from OCP.gp import gp_Pnt, gp_Trsf
+    from OCP.STEPControl import STEPControl_AsIs, STEPControl_Reader, STEPControl_Writer
+    from OCP.TopAbs import TopAbs_FACE
+    from OCP.TopExp import TopExp_Explorer
+    from OCP.TopoDS import TopoDS_Compound
+
+    r = STEPControl_Reader()
+    r.ReadFile(str(SAMPLE_MODELS / "car_body.step"))
+    r.TransferRoots()
+    faces, exp = [], TopExp_Explorer(r.OneShape(), TopAbs_FACE)
+    while exp.More() and len(faces) < n_faces:
+        faces.append(exp.Current())
+        exp.Next()
+    paths = []
+    for k, name in enumerate(("a.step", "b.step")):
+        comp, b = TopoDS_Compound(), BRep_Builder()
+        b.MakeCompound(comp)
+        for i, f in enumerate(faces):
+            if k == 1 and i == 5:
+                t = gp_Trsf()
+                t.SetScale(gp_Pnt(0, 0, 0), 1.05)
+                f = BRepBuilderAPI_Transform(f, t, True).Shape()
+            b.Add(comp, f)
+        w = STEPControl_Writer()
+        w.Transfer(comp, STEPControl_AsIs)
+        w.Write(str(folder / name))
+        paths.append(folder / name)
+    return paths
+
+
+def test_incremental_recompile_recomputes_only_the_changed_patch(tmp_path):
+    a, b = _soup_with_one_face_changed(tmp_path)
+    work = tmp_path / "work"
+    ra = compile_json(a, "-o", tmp_path / "a.nmpack", "--work-dir", work)
+    rb = compile_json(b, "-o", tmp_path / "b.nmpack", "--work-dir", work)
+    assert ra["patch_reuse"] == {"stretch": 0, "texfit": 0}
+    assert rb["patch_reuse"] == {"stretch": 23, "texfit": 23}
+    # and the result is what a clean build of b gives
+    clean = tmp_path / "clean.nmpack"
+    compile_json(b, "-o", clean, "--work-dir", tmp_path / "clean-work")
+    assert sha(clean) == sha(tmp_path / "b.nmpack")
+
+
+def test_dask_cluster_gives_the_same_bytes(built, tmp_path):
+    from distributed import LocalCluster
+
+    d, out, _ = built
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        res = run(MODEL, "-o", tmp_path / "dask.nmpack", "--scheduler", cluster.scheduler_address, "-q")
+    assert res.returncode == 0, res.stderr
+    assert sha(tmp_path / "dask.nmpack") == sha(out)
+
+
+def test_failures_leave_no_output(tmp_path):
+    out = tmp_path / "x.nmpack"
+    res = run(model_path("broken_header_dme_ansys.stp"), "-o", out)
+    assert res.returncode == 65 and "broken_header_dme_ansys.stp" in res.stderr
+    assert not out.exists()
+    res = run(tmp_path / "missing.step", "-o", out)
+    assert res.returncode == 66 and not out.exists()
+    res = run(MODEL, "-o", out, "--set", "stretch.resolution=-1")
+    assert res.returncode == 64 and "stretch" in res.stderr and not out.exists()
+    res = run(MODEL, "-o", out, "--set", "nosuch.x=1")
+    assert res.returncode == 64
+
+
+def test_quiet_and_plain_logs(tmp_path):
+    res = run(MODEL, "-o", tmp_path / "q.nmpack", "-q")
+    assert res.returncode == 0 and res.stdout == "" and res.stderr == ""
+    res = run(MODEL, "-o", tmp_path / "v.nmpack")
+    # not a terminal: one plain line per stage, no carriage returns
+    assert "\r" not in res.stderr and "read: " in res.stderr
