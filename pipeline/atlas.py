@@ -69,7 +69,7 @@ import numpy as np
 from .errors import OptionsError
 from .nurbs import surface_derivs, surface_derivs_grid, surface_normals
 from .sae import angle_deg, bilinear, normal_table, quantize, rms
-from .stretch import patch_surface
+from .model import patch_surface
 from .texfit import grid_lookup, texture_surface
 
 __all__ = ["AtlasOptions", "AtlasResult", "atlas", "pack", "invert_grid", "bake_patch"]

@@ -23,6 +23,17 @@ import numpy as np
 from .nurbs import Curve, Surface
 
 
+def patch_surface(patches: dict, i: int) -> Surface:
+    """Patch ``i`` of a read-style ``patches`` group as a ``nurbs.Surface``."""
+    p = patches
+    nu, nv = int(p["n_poles_u"][i]), int(p["n_poles_v"][i])
+    pw = p["poles"][p["poles_offsets"][i]:p["poles_offsets"][i + 1]].reshape(nu, nv, 4)
+    return Surface(int(p["degree_u"][i]), int(p["degree_v"][i]),
+                   p["knots_u"][p["knots_u_offsets"][i]:p["knots_u_offsets"][i + 1]],
+                   p["knots_v"][p["knots_v_offsets"][i]:p["knots_v_offsets"][i + 1]],
+                   pw, reversed=bool(p["reversed"][i]))
+
+
 class ReadModel:
     """Read-only view of a read artifact's groups (dict of dicts of arrays)."""
 
@@ -42,13 +53,7 @@ class ReadModel:
 
     # ---- patches
     def surface(self, i: int) -> Surface:
-        p = self.g["patches"]
-        nu, nv = int(p["n_poles_u"][i]), int(p["n_poles_v"][i])
-        pw = p["poles"][p["poles_offsets"][i]:p["poles_offsets"][i + 1]].reshape(nu, nv, 4)
-        return Surface(int(p["degree_u"][i]), int(p["degree_v"][i]),
-                       p["knots_u"][p["knots_u_offsets"][i]:p["knots_u_offsets"][i + 1]],
-                       p["knots_v"][p["knots_v_offsets"][i]:p["knots_v_offsets"][i + 1]],
-                       pw, reversed=bool(p["reversed"][i]))
+        return patch_surface(self.g["patches"], i)
 
     def domain(self, i: int) -> np.ndarray:
         """Trimmed parameter bounds (umin, umax, vmin, vmax)."""

@@ -36,6 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import BadInputError, OptionsError
+from .model import patch_surface
 from .nurbs import Surface, surface_normals_grid
 
 PATCH_KEYS = ("face_id", "instance", "degree_u", "degree_v", "n_poles_u", "n_poles_v", "knots_u",
@@ -57,15 +58,6 @@ class PackOptions:
     def validate(self) -> None:
         if not 3 <= self.cone_samples <= 257:
             raise OptionsError(f"pack: cone_samples must be in 3..257, not {self.cone_samples}")
-
-
-def _surface(p: dict, i: int) -> Surface:
-    nu, nv = int(p["n_poles_u"][i]), int(p["n_poles_v"][i])
-    o = p["poles_offsets"]
-    return Surface(int(p["degree_u"][i]), int(p["degree_v"][i]),
-                   p["knots_u"][p["knots_u_offsets"][i]:p["knots_u_offsets"][i + 1]],
-                   p["knots_v"][p["knots_v_offsets"][i]:p["knots_v_offsets"][i + 1]],
-                   p["poles"][o[i]:o[i + 1]].reshape(nu, nv, 4), reversed=bool(p["reversed"][i]))
 
 
 def bounding_spheres(xyz: np.ndarray, offsets: np.ndarray) -> np.ndarray:
@@ -112,7 +104,7 @@ def pack(seam: dict, atlas: dict, options: PackOptions = PackOptions()) -> dict:
     w = ap["poles"][:, 3:4]
     xyz = ap["poles"][:, :3] / w
     patches["bounding_sphere"] = bounding_spheres(xyz, ap["poles_offsets"]) if P else np.zeros((0, 4))
-    patches["normal_cone"] = (np.array([normal_cone(_surface(ap, i), ap["domain"][i], options.cone_samples)
+    patches["normal_cone"] = (np.array([normal_cone(patch_surface(ap, i), ap["domain"][i], options.cone_samples)
                                         for i in range(P)]) if P else np.zeros((0, 4)))
     patches["sae_deg"] = pa["sae_nurbs"]
     groups = {"patches": patches, "materials": dict(atlas["materials"]),
@@ -120,6 +112,55 @@ def pack(seam: dict, atlas: dict, options: PackOptions = PackOptions()) -> dict:
     for g in SEAMGRAPH_GROUPS:
         groups[f"seamgraph/{g}"] = dict(seam[g])
     return groups
+
+
+def consistency(groups: dict) -> list[str]:
+    """Problems beyond the schema: indices in range, texture inside its rectangle.
+
+    The texture surface of each patch is evaluated on a 9x9 grid of its domain
+    and must stay inside its atlas rectangle plus the gutter (bilinear reads
+    never leave the patch's texels).
+    """
+    from .nurbs import surface_points_grid
+
+    p, problems = groups["patches"], []
+    P = len(p["face_id"])
+    M = len(groups["materials"]["name"])
+    AH, AW = groups["atlas"]["normals"].shape[:2]
+    if P and (p["material"].min() < 0 or p["material"].max() >= M):
+        problems.append(f"patches/material: index out of range 0..{M - 1}")
+    r = p["atlas_rect"].astype(np.int64)
+    if P and (np.any(r[:, :2] < 0) or np.any(r[:, 0] + r[:, 2] > AW) or np.any(r[:, 1] + r[:, 3] > AH)):
+        problems.append("patches/atlas_rect: a rectangle lies outside the atlas")
+    idx = groups["atlas"]["index_map"]
+    if idx.size and int(idx.max()) >= len(groups["atlas"]["table"]):
+        problems.append("atlas/index_map: index beyond the normal table")
+    sg = {g: groups[f"seamgraph/{g}"] for g in SEAMGRAPH_GROUPS}
+    if len(sg["patches"]["face_id"]) != P:
+        problems.append("seamgraph/patches: not the same patches as patches/")
+    inc = sg["incidences"]
+    if len(inc["chain"]) and (inc["chain"].max() >= len(sg["chains"]["degenerate"]) or inc["patch"].max() >= P):
+        problems.append("seamgraph/incidences: chain or patch index out of range")
+    cp, off = p["control_points"], p["poles_offsets"]
+    bad = []
+    for i in range(P):
+        nu, nv = int(p["n_poles_u"][i]), int(p["n_poles_v"][i])
+        w = p["weights"][off[i]:off[i + 1]].astype(np.float64)
+        st = cp[off[i]:off[i + 1], 3:].astype(np.float64)
+        t = Surface(int(p["degree_u"][i]), int(p["degree_v"][i]),
+                    p["knots_u"][p["knots_u_offsets"][i]:p["knots_u_offsets"][i + 1]],
+                    p["knots_v"][p["knots_v_offsets"][i]:p["knots_v_offsets"][i + 1]],
+                    np.column_stack([st * w[:, None], np.zeros_like(w), w]).reshape(nu, nv, 4))
+        d = p["domain"][i]
+        tc = surface_points_grid(t, np.linspace(d[0], d[1], 9), np.linspace(d[2], d[3], 9))[..., :2]
+        x0, y0, W, H = r[i]
+        scale = np.array([max(W - 1, 1), max(H - 1, 1)])
+        xy = tc.reshape(-1, 2) * scale
+        if np.any(xy < -1 - 1e-3) or np.any(xy > np.array([W, H]) + 1e-3):  # the 1-texel gutter
+            bad.append(i)
+    if bad:
+        problems.append(f"patches/control_points: texture coordinates leave the atlas rectangle of patches {bad[:10]}")
+    return problems
 
 
 def summary(groups: dict, attrs: dict) -> dict:

@@ -88,6 +88,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import OptionsError
+from .model import patch_surface
 from .nurbs import Surface, surface_normals, surface_normals_grid
 
 __all__ = ["StretchOptions", "StretchResult", "stretch", "edge_signal", "start_parametrization",
@@ -171,17 +172,6 @@ class StretchResult:
 
 # --------------------------------------------------------------------------
 # geometry
-
-
-def patch_surface(patches: dict, i: int) -> Surface:
-    """Patch ``i`` of a read-style ``patches`` group as a ``nurbs.Surface``."""
-    p = patches
-    nu, nv = int(p["n_poles_u"][i]), int(p["n_poles_v"][i])
-    pw = p["poles"][p["poles_offsets"][i]:p["poles_offsets"][i + 1]].reshape(nu, nv, 4)
-    return Surface(int(p["degree_u"][i]), int(p["degree_v"][i]),
-                   p["knots_u"][p["knots_u_offsets"][i]:p["knots_u_offsets"][i + 1]],
-                   p["knots_v"][p["knots_v_offsets"][i]:p["knots_v_offsets"][i + 1]],
-                   pw, reversed=bool(p["reversed"][i]))
 
 
 def _angles(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -64,7 +64,7 @@ import numpy as np
 
 from .errors import OptionsError
 from .nurbs import Surface, basis_derivs, surface_derivs_grid
-from .stretch import patch_surface
+from .model import patch_surface
 
 FIT_BLENDS = (0.0, 0.05, 0.1, 0.2, 0.35, 0.5, 0.75, 1.0)
 

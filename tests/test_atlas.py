@@ -14,7 +14,8 @@ from nmcompile.atlas import AtlasOptions, atlas, bake_patch
 from nmcompile.errors import OptionsError
 from nmcompile.nurbs import surface_derivs, surface_normals
 from nmcompile.sae import QUANT_BOUND_DEG, angle_deg, bilinear, normal_table, quantize
-from nmcompile.stretch import StretchOptions, patch_surface, stretch
+from nmcompile.model import patch_surface
+from nmcompile.stretch import StretchOptions, stretch
 from nmcompile.texfit import texfit, texture_surface
 
 SAE_MAX_DEG = 6.0          # sane range at 11.25 deg per texel (paper: 2.75 .. 4.85)

@@ -10,7 +10,8 @@ import pytest
 from _normalmaps import DEFAULT_MODELS, SLOW_MODELS, analytic_patches, run_texfit
 from nmcompile.errors import OptionsError
 from nmcompile.nurbs import surface_derivs, surface_derivs_grid
-from nmcompile.stretch import StretchOptions, patch_surface, stretch
+from nmcompile.model import patch_surface
+from nmcompile.stretch import StretchOptions, stretch
 from nmcompile.texfit import TexfitOptions, grid_lookup, texfit, texture_surface
 
 # measured bounds (pytest -s prints the figures): the fit follows the grid
