@@ -28,9 +28,9 @@ test-all: $(STAMP)
 
 demo: $(STAMP)
 	@mkdir -p $(OUT)
-	$(VENV)/bin/nmcompile stage read sample_models/wheel_rim.step -o $(OUT)/wheel_rim.read.h5
-	$(VENV)/bin/nmcompile info $(OUT)/wheel_rim.read.h5
-	$(VENV)/bin/nmcompile check $(OUT)/wheel_rim.read.h5
+	$(VENV)/bin/nmcompile sample_models/wheel_rim.step -o $(OUT)/wheel_rim.nmpack -M $(OUT)/wheel_rim.d
+	$(VENV)/bin/nmcompile info $(OUT)/wheel_rim.nmpack
+	$(VENV)/bin/nmcompile check $(OUT)/wheel_rim.nmpack --max-free-edges 0
 
 # Regenerate the bundled sample models (byte-stable) and check them on read-back.
 samples: $(STAMP)

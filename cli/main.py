@@ -155,11 +155,26 @@ def compile_cmd(ctx, model, output, work_dir, force, jobs, scheduler, depfile, s
 @cli.command()
 @click.argument("file", type=click.Path(dir_okay=False))
 @click.option("--json", "as_json", is_flag=True, help="Print the report as JSON.")
-def check(file, as_json):
-    """Validate an artifact against schemas/ (exit 0 valid, 65 not)."""
-    from nmcompile.artifact import check_artifact
+@click.option("--max-sae", type=float, default=None, help=".nmpack: fail when the SAE (degrees) exceeds this.")
+@click.option("--max-free-edges", type=int, default=None, help=".nmpack: fail when more seam edges are free.")
+def check(file, as_json, max_sae, max_free_edges):
+    """Validate an artifact against schemas/ and, for a .nmpack, its consistency
+    and thresholds. Exit 0 when everything holds, 65 when anything fails."""
+    from nmcompile.artifact import check_artifact, read_artifact
 
     report = check_artifact(file)
+    if report["valid"] and report.get("schema") == "nmcompile.pack":
+        from nmcompile.pack import consistency, summary
+
+        art = read_artifact(file)
+        report["problems"].extend(consistency(art.groups))
+        s = summary(art.groups, art.attrs)
+        report["sae_deg"], report["free_edges"] = s["sae_deg"]["nurbs"], s["free_edges"]
+        if max_sae is not None and s["sae_deg"]["nurbs"] > max_sae:
+            report["problems"].append(f"SAE {s['sae_deg']['nurbs']:.3f} deg > --max-sae {max_sae}")
+        if max_free_edges is not None and s["free_edges"] > max_free_edges:
+            report["problems"].append(f"{s['free_edges']} free edges > --max-free-edges {max_free_edges}")
+        report["valid"] = not report["problems"]
     if as_json:
         emit_json(report)
     else:

@@ -46,13 +46,28 @@ def test_compile_writes_a_valid_nmpack(built):
     assert res.returncode == 0, res.stderr
     info = json.loads(run("info", out, "--json").stdout)
     stages = set(rep["stages"])
-    assert {"read", "stretch", "texfit", "atlas"} <= stages
-    if "pack" in stages:
-        for key in ("patches", "materials", "atlas", "sae_deg", "seam_vertices", "free_edges", "bytes", "stage_seconds"):
-            assert key in info, key
-        assert info["patches"] == 61 and info["free_edges"] == 0  # a closed solid
-        assert set(info["stage_seconds"]) == stages
+    assert stages == {"read", "polyline", "sew", "seamgraph", "stretch", "texfit", "atlas", "pack"}
+    for key in ("patches", "materials", "atlas", "sae_deg", "seam_vertices", "free_edges", "bytes", "stage_seconds"):
+        assert key in info, key
+    assert info["patches"] == 61 and info["free_edges"] == 0  # a closed solid
+    assert set(info["stage_seconds"]) == stages
+    assert info["bytes"] == out.stat().st_size
     assert (d / "part.d").read_text() == f"{out}: {MODEL}\n"
+
+
+def test_check_thresholds_and_damage(built, tmp_path):
+    d, out, _ = built
+    res = run("check", out, "--json", "--max-sae", "5", "--max-free-edges", "0")
+    rep = json.loads(res.stdout)
+    assert res.returncode == 0 and rep["valid"] and rep["problems"] == []
+    res = run("check", out, "--json", "--max-sae", "0.001")
+    rep = json.loads(res.stdout)
+    assert res.returncode == 65 and not rep["valid"] and "max-sae" in rep["problems"][0]
+    bad = tmp_path / "bad.nmpack"
+    data = bytearray(out.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    bad.write_bytes(bytes(data))
+    assert run("check", bad).returncode == 65
 
 
 def test_cache_force_and_jobs_give_identical_bytes(built, tmp_path):

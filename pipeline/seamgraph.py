@@ -1,0 +1,492 @@
+"""Stage 4, seamgraph: the multiresolution Seam Graph of the sewn polylines.
+
+A sequence of simplification steps on the sewn graph (Guthe, Meseth & Klein
+2002), ordered by error, gives every point the error at which it disappears;
+a *cut* at any error e is then a mask over flat arrays, no re-simplification
+(:func:`cut`). Layout: ``schemas/nmcompile.seamgraph-1.0.json``.
+
+Example::
+
+    from nmcompile.seamgraph import seamgraph, SeamGraphOptions, cut
+    g = seamgraph(sew_groups, SeamGraphOptions())
+    c = cut(g, 0.5)            # every patch's loops at error 0.5 mm
+    c["loop_patch"], c["xyz"][c["loop_offsets"][0]:c["loop_offsets"][1]], c["vanished"]
+
+The steps
+---------
+* point removal: an interior point of a chain is dropped, its two neighbours
+  joined; the same on every side of the chain (one point list per chain);
+* vertex collapse: a chain reduced to one segment between graph vertices v
+  and w is contracted, v moving onto w (3D only: the UV polygons of the
+  patches keep v's corner, whose 3D position becomes w's, so no UV polygon
+  changes and no triangulation can break; the contracted chain is a
+  zero-length seam, like a pole edge).
+
+Cost: the one-sided Hausdorff distance from the ORIGINAL sewn polyline to
+the simplified one, measured per segment against the original points it
+replaces (the distance to a segment is convex along each original segment,
+so its maximum over the original polyline is at the original points: this is
+exact for that correspondence and an upper bound of the distance to the
+whole simplified graph). The priority queue holds a cheap upper bound
+
+* removal of p between a and b: max(h(a,p), h(p,b)) + dist(p, [a, b]),
+* collapse of v onto w: max(h of the segments at v) + |v - w|,
+
+(h = current error of a segment) and the exact cost is computed only for the
+step popped; when it exceeds the next key in the queue, the step goes back
+with its exact cost as key (lazy evaluation), so steps are applied in
+nearly ascending exact cost. Errors stored are the running maximum along
+the sequence, so a cut at e is exactly the state after a prefix of the sequence: the state that
+every step's checks were made against.
+
+UV validity: a removal is refused (until its neighbourhood changes) when, on
+any non-vanished patch using the chain, another current UV point of that
+patch lies inside or on the triangle (a, p, b) -- given a simple polygon set
+this is equivalent to the new segment crossing nothing and no loop ending up
+on the other side. So every cut at a single e has simple, non-crossing UV
+loops (tested on all models).
+
+A loop with fewer than 3 points left is dropped from the cut (a hole closed);
+a patch vanishes when its outer loop drops or all its outer loop's points
+collapse onto one 3D point; ``patches/vanish_error`` records that error.
+
+Contributor notes
+-----------------
+* Per-chain versus global monotone errors: a cut at one e is a prefix of
+  the global sequence only with the global running maximum; per chain maxima
+  give smaller errors but a cut mixes states never checked together, and the
+  UV guarantee is lost.
+* Re-queueing a popped step by its exact cost (lazy evaluation) changed no
+  cut count on the laptop case, headband or AS1 (steps already come in
+  nearly ascending exact cost); it is kept because it costs nothing.
+* The UV test first counted every point near the line of a thin triangle as
+  inside (an absolute epsilon): straight UV edges (cylinder/plane lines)
+  could then never lose a point; laptop case at 0.01x: 26.9k cut edge nodes
+  against OCCT's 25.0k. Restricting to the triangle's box and an epsilon
+  relative to its own size: 11.5k.
+* The runtime cut with a different e per patch (a seam takes the smallest e
+  of its visible patches) mixes prefixes; its Hausdorff bound still holds
+  per chain, the UV guarantee is only proven for a single e.
+* Rejected removals are retried only when a neighbour on their own chain
+  changes (not when other chains of the patch change): simpler and cheaper;
+  not measured against the alternative.
+* Graph vertices collapse only along a chain already reduced to one
+  segment, and UV-refused removals can block that, so some patches never
+  vanish (``vanish_error`` inf) below max_error.
+"""
+
+from __future__ import annotations
+
+import heapq
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import OptionsError
+from .polyline import parse_tol
+
+__all__ = ["SeamGraphOptions", "seamgraph", "cut", "summary"]
+
+_REMOVE, _COLLAPSE = 0, 1
+
+
+@dataclass(frozen=True)
+class SeamGraphOptions:
+    """Options of the seamgraph stage.
+
+    max_error: stop simplifying beyond this error: mm, or a multiple of the
+        bbox diagonal (default ``"0.1x"``, coarser levels are useless).
+    collapse_vertices: allow vertex collapses (needed for patches to vanish);
+        default True.
+    """
+
+    max_error: str | float = "0.1x"
+    collapse_vertices: bool = True
+
+    def validate(self) -> None:
+        parse_tol(self.max_error, "seamgraph", "max_error")
+        if not isinstance(self.collapse_vertices, bool):
+            raise OptionsError("seamgraph: collapse_vertices must be true or false")
+
+
+def _seg_dist(X, A, B):
+    """Distances of points X (n,3) to the segment [A, B]."""
+    d = B - A
+    dd = float(d @ d)
+    if dd <= 0:
+        return np.linalg.norm(X - A, axis=1)
+    t = np.clip((X - A) @ d / dd, 0.0, 1.0)
+    return np.linalg.norm(X - (A + t[:, None] * d), axis=1)
+
+
+class _State:
+    def __init__(self, g):
+        pts = g["points"]
+        self.pos = pts["position"]
+        self.G = int(pts["graph_vertex"].sum())
+        N = len(self.pos)
+        ch = g["chains"]
+        self.slot_point = ch["point"].astype(np.int64)
+        self.coff = ch["point_offsets"]
+        S = len(self.slot_point)
+        C = len(self.coff) - 1
+        self.slot_chain = np.repeat(np.arange(C), np.diff(self.coff))
+        self.first = np.zeros(S, bool)
+        self.last = np.zeros(S, bool)
+        if C:
+            self.first[self.coff[:-1]] = True
+            self.last[self.coff[1:] - 1] = True
+        self.nxt = np.arange(S) + 1
+        self.prv = np.arange(S) - 1
+        self.nxt[self.last] = -1
+        self.prv[self.first] = -1
+        self.alive = np.ones(S, bool)
+        self.seg_err = np.zeros(S)
+        self.err = np.full(N, np.inf)
+        self.parent = -np.ones(N, np.int64)
+        self.rep = np.arange(N)
+        self.version = np.zeros(S, np.int64)  # candidate stamps per slot
+        self.cversion = np.zeros(C, np.int64)
+        inc = g["incidences"]
+        self.inc_chain = inc["chain"].astype(np.int64)
+        self.inc_patch = inc["patch"].astype(np.int64)
+        self.inc_loop = inc["loop"].astype(np.int64)
+        self.ioff = inc["uv_offsets"]
+        self.uv = inc["uv"]
+        self.chain_incs = [[] for _ in range(C)]
+        for i, c in enumerate(self.inc_chain):
+            self.chain_incs[int(c)].append(i)
+        # rows: one per (incidence, chain slot)
+        I = len(self.inc_chain)
+        nrow = np.diff(self.ioff)
+        self.row_inc = np.repeat(np.arange(I), nrow)
+        self.row_slot = (self.coff[self.inc_chain][self.row_inc] + np.arange(len(self.row_inc))
+                         - self.ioff[:-1][self.row_inc])
+        self.row_point = self.slot_point[self.row_slot]
+        P = len(g["patches"]["face_id"])
+        order = np.argsort(self.inc_patch[self.row_inc], kind="stable")
+        self.prow = order
+        self.poff = np.zeros(P + 1, np.int64)
+        np.cumsum(np.bincount(self.inc_patch[self.row_inc], minlength=P), out=self.poff[1:])
+        self.vanished = np.zeros(P, bool)
+        self.vanish_err = np.full(P, np.inf)
+        # ends attached to each representative graph vertex
+        self.ends = {}
+        for c in range(C):
+            for s in (int(self.coff[c]), int(self.coff[c + 1] - 1)):
+                self.ends.setdefault(int(self.slot_point[s]), []).append(s)
+        lp = g["loops"]
+        self.loop_outer = lp["outer"].astype(bool)
+        self.patch_loff = g["patches"]["loop_offsets"]
+        # loop rows: incidence rows in loop order without each incidence's last row
+        rows, roff = _loop_rows(g)
+        self.loop_rows, self.loop_roff = rows, roff
+        self.loop_alive = np.diff(roff).astype(np.int64)
+        self.running = 0.0
+
+    def cur(self, s):
+        return self.pos[self.rep[self.slot_point[s]]]
+
+    def span(self, a, b):
+        """Original positions of the slots a..b (inclusive)."""
+        return self.pos[self.slot_point[a:b + 1]]
+
+
+def _loop_rows(g):
+    inc = g["incidences"]
+    lp = g["loops"]
+    ioff = inc["uv_offsets"]
+    li = lp["incidence"].astype(np.int64)
+    n = ioff[li + 1] - ioff[li] - 1  # rows per incidence without the last one
+    rev = inc["reversed"][li].astype(bool)
+    total = int(n.sum())
+    start = np.repeat(np.where(rev, ioff[li + 1] - 1, ioff[li]), n)
+    step = np.repeat(np.where(rev, -1, 1), n)
+    k = np.arange(total) - np.repeat(np.cumsum(n) - n, n)
+    rows = start + step * k
+    per_loop = np.add.reduceat(n, lp["incidence_offsets"][:-1]) if len(li) else np.zeros(0, np.int64)
+    per_loop = np.where(np.diff(lp["incidence_offsets"]) > 0, per_loop, 0)
+    roff = np.zeros(len(lp["patch"]) + 1, np.int64)
+    np.cumsum(per_loop, out=roff[1:])
+    return rows.astype(np.int64), roff
+
+
+def seamgraph(groups: dict, options: SeamGraphOptions = SeamGraphOptions(), bbox_mm=None) -> dict:
+    """Sew-artifact groups -> seamgraph-artifact groups (see the module docstring)."""
+    options.validate()
+    x, rel = parse_tol(options.max_error, "seamgraph", "max_error")
+    if rel:
+        if bbox_mm is not None:
+            b = np.asarray(bbox_mm, float)
+        else:
+            P = groups["points"]["position"]
+            b = np.array([P.min(0), P.max(0)]) if len(P) else np.zeros((2, 3))
+        x *= max(float(np.linalg.norm(b[1] - b[0])), 1e-300)
+    max_error = x
+    st = _State(groups)
+    heap = []
+
+    def bound_remove(s):
+        a, b = st.prv[s], st.nxt[s]
+        d = _seg_dist(st.pos[st.slot_point[s]][None], st.cur(a), st.cur(b))[0]
+        return max(st.seg_err[a], st.seg_err[s]) + d
+
+    def bound_collapse(c, flip):
+        f, l = int(st.coff[c]), int(st.coff[c + 1] - 1)
+        v, w = st.rep[st.slot_point[f]], st.rep[st.slot_point[l]]
+        if flip:
+            v, w = w, v
+        h = max(st.seg_err[q] if st.first[q] else st.seg_err[st.prv[q]] for q in st.ends[v])
+        return h + float(np.linalg.norm(st.pos[v] - st.pos[w]))
+
+    def push_remove(s):
+        if st.first[s] or st.last[s] or not st.alive[s]:
+            return
+        st.version[s] += 1
+        heapq.heappush(heap, (bound_remove(s), _REMOVE, int(s), int(st.version[s]), 0))
+
+    def push_collapse(c):
+        if not options.collapse_vertices:
+            return
+        f, l = int(st.coff[c]), int(st.coff[c + 1] - 1)
+        st.cversion[c] += 1
+        if st.nxt[f] != l or st.rep[st.slot_point[f]] == st.rep[st.slot_point[l]]:
+            return
+        for flip in (0, 1):
+            heapq.heappush(heap, (bound_collapse(c, flip), _COLLAPSE, int(c) * 2 + flip, int(st.cversion[c]), 0))
+
+    for s in np.nonzero(~(st.first | st.last))[0]:
+        push_remove(int(s))
+    for c in range(len(st.coff) - 1):
+        push_collapse(c)
+
+    ops = 0
+    while heap:
+        bound, kind, ident, ver, is_exact = heapq.heappop(heap)
+        if bound > max_error:
+            break
+        if kind == _REMOVE:
+            s = ident
+            if ver != st.version[s] or not st.alive[s]:
+                continue
+            if not is_exact:
+                nb = bound_remove(s)
+                if nb > bound:  # stale: a neighbouring segment changed since the push
+                    heapq.heappush(heap, (nb, kind, ident, ver, 0))
+                    continue
+            a, b = int(st.prv[s]), int(st.nxt[s])
+            A, B = st.cur(a), st.cur(b)
+            exact = float(_seg_dist(st.span(a, b), A, B).max())
+            if _requeue(heap, exact, bound, is_exact, kind, ident, ver):
+                continue
+            if not _uv_ok(st, s, a, b):
+                continue
+            st.running = max(st.running, exact)
+            p = st.slot_point[s]
+            st.err[p] = st.running
+            st.alive[s] = False
+            st.nxt[a], st.prv[b] = b, a
+            st.seg_err[a] = exact
+            c = int(st.slot_chain[s])
+            for i in st.chain_incs[c]:
+                st.loop_alive[st.inc_loop[i]] -= 1
+            _check_vanish(st, {int(st.inc_patch[i]) for i in st.chain_incs[c]})
+            push_remove(a)
+            push_remove(b)
+            if st.first[a] and st.last[b]:
+                push_collapse(c)
+            ops += 1
+        else:
+            c, flip = ident // 2, ident % 2
+            if ver != st.cversion[c]:
+                continue
+            f, l = int(st.coff[c]), int(st.coff[c + 1] - 1)
+            v, w = st.rep[st.slot_point[f]], st.rep[st.slot_point[l]]
+            if flip:
+                v, w = w, v
+            if v == w or st.nxt[f] != l:
+                continue
+            if not is_exact:
+                nb = bound_collapse(c, flip)
+                if nb > bound:
+                    heapq.heappush(heap, (nb, kind, ident, ver, 0))
+                    continue
+            W = st.pos[w]
+            exact = 0.0
+            for q in st.ends[v]:
+                if st.first[q]:
+                    a, b = q, int(st.nxt[q])
+                    other = st.cur(b) if st.rep[st.slot_point[b]] != v else W
+                    d = float(_seg_dist(st.span(a, b), W, other).max())
+                    exact = max(exact, d)
+                else:
+                    a, b = int(st.prv[q]), q
+                    other = st.cur(a) if st.rep[st.slot_point[a]] != v else W
+                    d = float(_seg_dist(st.span(a, b), other, W).max())
+                    exact = max(exact, d)
+            if _requeue(heap, exact, bound, is_exact, kind, ident, ver):
+                continue
+            st.running = max(st.running, exact)
+            moved = st.ends.pop(v)
+            st.err[v] = st.running
+            st.parent[v] = w
+            st.rep[st.rep == v] = w
+            st.ends[w].extend(moved)
+            # new segment errors (now that the move is done)
+            touched = set()
+            for q in moved:
+                a, b = (q, int(st.nxt[q])) if st.first[q] else (int(st.prv[q]), q)
+                st.seg_err[a] = float(_seg_dist(st.span(a, b), st.cur(a), st.cur(b)).max())
+                touched.add(int(st.slot_chain[q]))
+            pats = set()
+            for cc in sorted(touched):
+                lo, hi = int(st.coff[cc]), int(st.coff[cc + 1] - 1)
+                if not st.last[st.nxt[lo]]:
+                    push_remove(int(st.nxt[lo]))
+                if not st.first[st.prv[hi]]:
+                    push_remove(int(st.prv[hi]))
+                push_collapse(cc)
+                pats.update(int(st.inc_patch[i]) for i in st.chain_incs[cc])
+            _check_vanish(st, pats)
+            ops += 1
+
+    g = groups
+    pa = g["patches"]
+    return {
+        "patches": dict(face_id=pa["face_id"], instance=pa["instance"], reversed=pa["reversed"],
+                        domain=pa["domain"], loop_offsets=pa["loop_offsets"], vanish_error=st.vanish_err),
+        "loops": dict(patch=g["loops"]["patch"], outer=g["loops"]["outer"],
+                      row=st.loop_rows, row_offsets=st.loop_roff,
+                      row_point=st.row_point[st.loop_rows],
+                      row_end=(st.first | st.last)[st.row_slot[st.loop_rows]].astype(np.uint8)),
+        "points": dict(position=st.pos, graph_vertex=g["points"]["graph_vertex"], error=st.err,
+                       parent=st.parent),
+        "chains": dict(point=g["chains"]["point"], point_offsets=g["chains"]["point_offsets"],
+                       degenerate=g["chains"]["degenerate"]),
+        "incidences": dict(chain=g["incidences"]["chain"], patch=g["incidences"]["patch"],
+                           loop=g["incidences"]["loop"], reversed=g["incidences"]["reversed"],
+                           uv=g["incidences"]["uv"], uv_offsets=g["incidences"]["uv_offsets"],
+                           gap_mm=g["incidences"]["gap_mm"]),
+        "info": dict(chord_tol_mm=g["info"]["chord_tol_mm"], steps=np.array([ops], np.int64)),
+    }
+
+
+def _requeue(heap, exact, key, is_exact, kind, ident, ver) -> bool:
+    """Lazy evaluation: when the exact cost of the popped step exceeds the
+    next key in the queue, put the step back with its exact cost as key."""
+    if is_exact and exact <= key:
+        return False
+    if heap and exact > heap[0][0]:
+        heapq.heappush(heap, (exact, kind, ident, ver, 1))
+        return True
+    return False
+
+
+def _uv_ok(st: _State, s, a, b) -> bool:
+    """No other current UV point of any live patch on the chain inside triangle (a, s, b)."""
+    c = int(st.slot_chain[s])
+    excl = np.array([st.slot_point[a], st.slot_point[s], st.slot_point[b]])
+    for i in st.chain_incs[c]:
+        P = int(st.inc_patch[i])
+        if st.vanished[P]:
+            continue
+        base = int(st.ioff[i]) - int(st.coff[c])
+        ta, ts, tb = st.uv[base + a], st.uv[base + s], st.uv[base + b]
+        rows = st.prow[st.poff[P]:st.poff[P + 1]]
+        rows = rows[st.alive[st.row_slot[rows]]]
+        pts = st.row_point[rows]
+        X = st.uv[rows[~np.isin(pts, excl)]]
+        if not len(X):
+            continue
+        area = (ts[0] - ta[0]) * (tb[1] - ta[1]) - (ts[1] - ta[1]) * (tb[0] - ta[0])
+        if area == 0.0:
+            continue
+        T = np.stack([ta, ts, tb])
+        L2 = float(((T - np.roll(T, 1, axis=0)) ** 2).sum(axis=1).max())
+        eps = 1e-12 * L2
+        lo, hi = T.min(axis=0) - 1e-9 * np.sqrt(L2), T.max(axis=0) + 1e-9 * np.sqrt(L2)
+        X = X[np.all((X >= lo) & (X <= hi), axis=1)]  # only points in the triangle's box
+        if not len(X):
+            continue
+        sg = 1.0 if area > 0 else -1.0
+
+        def side(p, q):
+            return sg * ((q[0] - p[0]) * (X[:, 1] - p[1]) - (q[1] - p[1]) * (X[:, 0] - p[0]))
+
+        inside = (side(ta, ts) >= -eps) & (side(ts, tb) >= -eps) & (side(tb, ta) >= -eps)
+        if inside.any():
+            return False
+    return True
+
+
+def _check_vanish(st: _State, patches) -> None:
+    for P in sorted(patches):
+        if st.vanished[P]:
+            continue
+        outer = int(st.patch_loff[P])  # the outer loop comes first
+        if outer == int(st.patch_loff[P + 1]) or not st.loop_outer[outer]:
+            continue
+        if st.loop_alive[outer] < 3:
+            st.vanished[P] = True
+        else:
+            rows = st.loop_rows[st.loop_roff[outer]:st.loop_roff[outer + 1]]
+            rows = rows[st.alive[st.row_slot[rows]]]
+            r = st.rep[st.row_point[rows]]
+            if (r == r[0]).all():
+                st.vanished[P] = True
+        if st.vanished[P]:
+            st.vanish_err[P] = st.running
+
+
+def cut(groups: dict, e: float) -> dict:
+    """Every patch's loops at error ``e``: one mask over flat arrays, vectorized.
+
+    Returns ``loop_offsets`` (CSR over the kept loops), ``loop_patch``,
+    ``loop_outer``, ``loop_id`` (index in the artifact's loops), ``xyz``
+    (3D points, mm), ``uv``, ``point`` (point id before collapse),
+    ``incidence`` (of each point), ``root`` (point id after collapses),
+    ``vanished`` (bool per patch) and ``vertices`` (distinct 3D points).
+    """
+    pts, lp, inc = groups["points"], groups["loops"], groups["incidences"]
+    err, parent = pts["error"], pts["parent"]
+    rp = lp["row_point"]
+    keep = (lp["row_end"] == 1) | (err[rp] > e)
+    roff = lp["row_offsets"]
+    L = len(lp["patch"])
+    loop_of_row = np.repeat(np.arange(L), np.diff(roff))
+    n_kept = np.bincount(loop_of_row[keep], minlength=L)
+    vanished = groups["patches"]["vanish_error"] <= e
+    keep_loop = (n_kept >= 3) & ~vanished[lp["patch"]]
+    keep &= keep_loop[loop_of_row]
+    pid = rp[keep]
+    # follow collapses: a point whose error is <= e sits on its parent
+    root = pid.copy()
+    while True:
+        mv = (parent[root] >= 0) & (err[root] <= e)
+        if not mv.any():
+            break
+        root = np.where(mv, parent[root], root)
+    kl = np.nonzero(keep_loop)[0]
+    off = np.zeros(len(kl) + 1, np.int64)
+    np.cumsum(n_kept[kl], out=off[1:])
+    return dict(loop_offsets=off, loop_patch=lp["patch"][kl], loop_outer=lp["outer"][kl].astype(bool),
+                loop_id=kl, xyz=pts["position"][root], uv=inc["uv"][lp["row"][keep]], point=pid,
+                incidence=np.repeat(np.arange(len(inc["chain"])), np.diff(inc["uv_offsets"]))[lp["row"][keep]],
+                root=root, vanished=vanished, vertices=int(len(np.unique(root))))
+
+
+def summary(groups: dict, attrs: dict) -> dict:
+    """Counts for ``nmcompile info`` of a seamgraph artifact."""
+    err = groups["points"]["error"]
+    fin = err[np.isfinite(err)]
+    lo = float(fin.min()) if len(fin) else 0.0
+    hi = float(fin.max()) if len(fin) else 0.0
+    out = dict(vertices=int(len(err)), seam_edges=int((groups["chains"]["degenerate"] == 0).sum()),
+               min_error_mm=lo, max_error_mm=hi,
+               patches=int(len(groups["patches"]["face_id"])),
+               vanishing_patches=int(np.isfinite(groups["patches"]["vanish_error"]).sum()))
+    levels = {}
+    for e in ([0.0] + [float(x) for x in np.geomspace(max(lo, hi * 1e-4, 1e-300), hi, 4)] if hi > 0 else [0.0]):
+        levels[f"{e:.6g}"] = cut(groups, e)["vertices"]
+    out["vertices_at_error_mm"] = levels
+    return out
