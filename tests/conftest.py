@@ -13,7 +13,17 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-SHARED_MODELS = Path(os.environ.get("NMCOMPILE_SHARED_MODELS", ROOT.parent / "shared" / "models"))
+def _shared_models() -> Path:
+    """../shared/models beside the checkout (or NMCOMPILE_SHARED_MODELS)."""
+    if os.environ.get("NMCOMPILE_SHARED_MODELS"):
+        return Path(os.environ["NMCOMPILE_SHARED_MODELS"])
+    for cand in (ROOT.parent / "shared" / "models", Path("/work/shared/models")):
+        if cand.is_dir():
+            return cand
+    return ROOT.parent / "shared" / "models"
+
+
+SHARED_MODELS = _shared_models()
 SAMPLE_MODELS = ROOT / "sample_models"
 
 # The three deliberately odd/broken files of shared/models/MANIFEST.md.

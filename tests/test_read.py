@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
+import conftest
 from conftest import ALL_SHARED, GOOD_SHARED, ODD_MODELS, ROOT, SAMPLES, model_path
 from nmcompile import nurbs
 from nmcompile.model import ReadModel
@@ -59,6 +60,12 @@ def run_cli(*args, cwd=None):
 
 
 # ---------------------------------------------------------------- counts
+
+
+def test_the_model_sets_are_there():
+    """The tests below are parametrized over these lists: never let them be empty."""
+    assert len(ALL_SHARED) == 14, f"expected the 14 models of shared/models/MANIFEST.md in {conftest.SHARED_MODELS}"
+    assert len(SAMPLES) == 5
 
 
 @pytest.mark.parametrize("name", GOOD_SHARED + SAMPLES)
