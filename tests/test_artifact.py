@@ -583,9 +583,9 @@ def test_schema_registry() -> None:
         A.register_schema(bad)
 
 
-def test_packaged_read_schema_if_present() -> None:
-    if "nmcompile.read" not in A.known_schemas():
-        pytest.skip("schemas/nmcompile.read-1.0.json not written yet")
-    doc = A.load_schema("nmcompile.read")
-    assert doc["schema"] == "nmcompile.read" and doc["groups"]
+@pytest.mark.parametrize("name", ["nmcompile.read", "nmcompile.polyline", "nmcompile.sew", "nmcompile.seamgraph",
+                                  "nmcompile.stretch", "nmcompile.texfit", "nmcompile.atlas", "nmcompile.pack"])
+def test_packaged_schemas_are_valid(name) -> None:
+    doc = A.load_schema(name)
+    assert doc["schema"] == name and doc["groups"]
     assert A._check_schema_doc(doc) == []

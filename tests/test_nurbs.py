@@ -18,7 +18,6 @@ not import OCP outside the read stage).
 from __future__ import annotations
 
 import functools
-import glob
 import os
 from fractions import Fraction
 from math import comb
@@ -28,7 +27,9 @@ import pytest
 
 from nmcompile import nurbs as nb
 
-MODELS_DIR = "/work/shared/models"
+from conftest import SHARED_MODELS  # noqa: E402
+
+MODELS_DIR = str(SHARED_MODELS)
 TOL = 1e-9
 # Normals at singular points (where OCCT has none): asserted to TOL against
 # the exact limit (rational arithmetic, 1e-12 inside); the comparison with
@@ -40,11 +41,8 @@ OCC_SING_TOL = 1e-6
 NEAR_SING_TOL = 1e-4
 N_PARAMS = 50
 
-ALL_MODELS = sorted(
-    os.path.basename(p)
-    for p in glob.glob(os.path.join(MODELS_DIR, "*"))
-    if os.path.splitext(p)[1].lower() in (".stp", ".step", ".igs", ".iges")
-)
+# The three odd files have no surfaces to compare (tests/test_read.py covers them).
+from conftest import GOOD_SHARED as ALL_MODELS  # noqa: E402
 
 # collected maxima, printed at the end with -s
 REPORT: dict[str, float] = {}
@@ -61,10 +59,6 @@ def _print_report():
         print("\n--- nurbs vs reference: max errors (|d| / max(|ref|, typical)) ---")
         for k in sorted(REPORT):
             print(f"  {k:55s} {REPORT[k]:.3e}")
-
-
-def _slow_enabled(request) -> bool:
-    return "slow" in (request.config.getoption("-m") or "")
 
 
 # ==========================================================================
@@ -499,8 +493,7 @@ def _converted_faces(shape, per_type, rng):
 
 def _check_model_faces(name, max_faces=None, n_params=N_PARAMS):
     shape = load_shape(name)
-    if shape is None:
-        pytest.skip(f"{name}: does not load (broken file)")
+    assert shape is not None, f"{name}: does not load"
     rng = np.random.default_rng(12345)
     faces = list(_bspline_faces(shape))
     worst = {}
@@ -523,8 +516,7 @@ def _check_model_faces(name, max_faces=None, n_params=N_PARAMS):
         for k, e in errs.items():
             worst[k] = max(worst.get(k, 0.0), e)
         checked += 1
-    if checked == 0:
-        pytest.skip(f"{name}: no faces with a surface")
+    assert checked, f"{name}: no faces with a surface"
     _assert_errs(worst, name)
     return checked
 
@@ -538,19 +530,15 @@ def test_model_faces_vs_occ(name):
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ALL_MODELS)
 def test_model_faces_vs_occ_all(name, request):
-    if not _slow_enabled(request):
-        pytest.skip("slow: run with -m slow")
     _check_model_faces(name, max_faces=None, n_params=N_PARAMS)
 
 
 def _check_model_curves(name, max_edges=None, n_params=20):
     shape = load_shape(name)
-    if shape is None:
-        pytest.skip(f"{name}: does not load (broken file)")
+    assert shape is not None, f"{name}: does not load"
     rng = np.random.default_rng(777)
     edges = [e for e in iter_edges(shape) if not BRep_Tool.Degenerated_s(e)]
-    if not edges:
-        pytest.skip(f"{name}: no edges")
+    assert edges, f"{name}: no edges"
     if max_edges is not None and len(edges) > max_edges:
         edges = [edges[i] for i in sorted(rng.permutation(len(edges))[:max_edges])]
     worst = {}
@@ -614,8 +602,6 @@ def test_model_curves_vs_occ(name):
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ALL_MODELS)
 def test_model_curves_vs_occ_all(name, request):
-    if not _slow_enabled(request):
-        pytest.skip("slow: run with -m slow")
     _check_model_curves(name, max_edges=None)
 
 
