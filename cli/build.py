@@ -175,14 +175,13 @@ def build(model: Path, output: Path, options: dict, *, work_dir: Path | None = N
 
 
 def _stage_stats(path: Path) -> dict:
-    """The statistics a stage recorded in its artifact (attrs `stats`), if any."""
-    import h5py
-
-    with h5py.File(path, "r") as f:
-        raw = f.attrs.get("stats")
-    if raw is None:
-        return {}
-    return json.loads(raw.decode() if isinstance(raw, bytes) else raw)
+    """What a stage recorded about its run: its `stats` attribute, else its own
+    root attributes (e.g. the sewing report), never the bookkeeping ones."""
+    art = read_artifact(path)
+    if "stats" in art.attrs:
+        return art.attrs["stats"]
+    skip = {"schema", "schema_version", "producer", "params", "inputs", "bbox_mm", "source_file"}
+    return {k: v for k, v in sorted(art.attrs.items()) if k not in skip and "/" not in k}
 
 
 def _available(stage: str) -> bool:
