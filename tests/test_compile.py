@@ -176,3 +176,30 @@ def test_quiet_and_plain_logs(tmp_path):
     res = run(MODEL, "-o", tmp_path / "v.nmpack")
     # not a terminal: one plain line per stage, no carriage returns
     assert "\r" not in res.stderr and "read: " in res.stderr
+
+
+def test_make_pipeline_rebuilds_only_downstream_of_a_changed_option(tmp_path):
+    """sample_models/Makefile: one target per stage; options are prerequisites."""
+    import os
+    import shutil
+
+    if shutil.which("make") is None:
+        pytest.fail("GNU make is needed for the per-stage Make pipeline")
+    b = tmp_path / "fp"
+    exe = Path(sys.executable).parent / "nmcompile"
+    base = ["make", "-s", "-C", str(SAMPLE_MODELS), "MODEL=filleted_part.step", f"B={b}", f"NMCOMPILE={exe}"]
+    stages = ["read", "polyline", "sew", "seamgraph", "stretch", "texfit", "atlas"]
+
+    def mtimes():
+        files = {s: Path(f"{b}.{s}.h5") for s in stages} | {"pack": Path(f"{b}.nmpack")}
+        return {s: os.stat(f).st_mtime_ns for s, f in files.items()}
+
+    assert subprocess.run(base, capture_output=True, text=True).returncode == 0
+    first = mtimes()
+    assert subprocess.run(base, capture_output=True, text=True).returncode == 0
+    assert mtimes() == first, "nothing changed: nothing rebuilt"
+    res = subprocess.run(base + ["STRETCH_OPTS=--resolution 5.625"], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    after = mtimes()
+    assert [s for s in after if after[s] != first[s]] == ["stretch", "texfit", "atlas", "pack"]
+    assert run("check", f"{b}.nmpack").returncode == 0
