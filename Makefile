@@ -40,6 +40,9 @@ bench: $(STAMP)
 	$(PY) bench/bench_read.py
 	$(PY) bench/bench_nurbs.py
 	$(PY) bench/bench_normalmaps.py
+	$(PY) bench/bench_trimming.py
+	$(PY) bench/bench_compile.py
+	$(PY) bench/bench_compile.py --scaling
 
 clean:
 	rm -rf $(OUT) .pytest_cache

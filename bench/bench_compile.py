@@ -8,8 +8,8 @@ Per model, side by side in one run:
   same chordal tolerance (the polyline stage's), as a ratio;
 - .nmpack bytes against that mesh (float32 positions + normals, uint32
   indices) and against cadquery's GLB export at the same tolerance.
-Then, on the first model: -j 2 against -j 1, and an incremental rebuild
-(one face scaled) against a full compile.
+Then, on the first model, -j 2 against -j 1. `--scaling` compiles 1, 4 and
+16 placed copies of filleted_part and prints milliseconds per patch.
 """
 
 from __future__ import annotations
@@ -78,12 +78,58 @@ def compile_once(model: Path, out: Path, work: Path, jobs: int = 1):
     return time.perf_counter() - t0, res
 
 
+def copies(model: Path, n: int, out: Path) -> Path:
+    """A STEP of n placed copies of `model` (a row, one bbox apart)."""
+    from OCP.Bnd import Bnd_Box
+    from OCP.BRep import BRep_Builder
+    from OCP.BRepBndLib import BRepBndLib
+    from OCP.gp import gp_Trsf, gp_Vec
+    from OCP.STEPControl import STEPControl_AsIs, STEPControl_Reader, STEPControl_Writer
+    from OCP.TopLoc import TopLoc_Location
+    from OCP.TopoDS import TopoDS_Compound
+
+    r = STEPControl_Reader()
+    r.ReadFile(str(model))
+    r.TransferRoots()
+    shape = r.OneShape()
+    box = Bnd_Box()
+    BRepBndLib.Add_s(shape, box, False)
+    x0, _, _, x1, _, _ = box.Get()
+    comp, b = TopoDS_Compound(), BRep_Builder()
+    b.MakeCompound(comp)
+    for i in range(n):
+        t = gp_Trsf()
+        t.SetTranslation(gp_Vec(1.2 * (x1 - x0) * i, 0, 0))
+        b.Add(comp, shape.Moved(TopLoc_Location(t)))
+    w = STEPControl_Writer()
+    w.Transfer(comp, STEPControl_AsIs)
+    w.Write(str(out))
+    return out
+
+
+def scaling(model: Path, tmp: Path, ns=(1, 4, 16)):
+    """Seconds per patch for N placed copies of a model: should stay flat."""
+    for n in ns:
+        src = copies(model, n, tmp / f"copies{n}.step")
+        secs, res = compile_once(src, tmp / f"copies{n}.nmpack", tmp / f"wc{n}")
+        from nmcompile.artifact import read_artifact
+
+        P = len(read_artifact(tmp / f"copies{n}.nmpack").groups["patches"]["face_id"])
+        print(json.dumps(dict(model=model.name, copies=n, patches=P, compile_s=round(secs, 2),
+                              ms_per_patch=round(1000 * secs / P, 1))), flush=True)
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("models", nargs="*")
     ap.add_argument("--quick", action="store_true", help="only the sample models")
+    ap.add_argument("--scaling", action="store_true", help="only the N-copies scaling run (filleted_part)")
     args = ap.parse_args()
     logging.basicConfig(level=logging.ERROR)
+    if args.scaling:
+        with tempfile.TemporaryDirectory() as tmp:
+            scaling(ROOT / "sample_models" / "filleted_part.step", Path(tmp))
+        return 0
     models = [Path(m) for m in args.models] or (DEFAULT[:2] if args.quick else DEFAULT)
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
