@@ -31,7 +31,9 @@ from nmcompile import __version__
 log = logging.getLogger("nmcompile")
 
 CHUNK = 32  # patches per task: coarse enough for loky's ~80 us per task, fine enough to balance
-CSR_KEYS = {"knots_u": "knots_u_offsets", "knots_v": "knots_v_offsets", "poles": "poles_offsets"}
+# flat per-pole arrays and their offsets; tex_poles (texfit's (s, t)) follows the poles
+CSR_KEYS = {"knots_u": "knots_u_offsets", "knots_v": "knots_v_offsets", "poles": "poles_offsets",
+            "tex_poles": "poles_offsets"}
 
 
 def take(patches: dict, idx: np.ndarray) -> dict:

@@ -15,10 +15,11 @@ import click
 import numpy as np
 
 from nmcompile.artifact import read_artifact, sha256_file, write_artifact
-from nmcompile.atlas import AtlasOptions, atlas
+from nmcompile.atlas import AtlasOptions, atlas, bake_patches
 from nmcompile.errors import OutputError
 
 from .common import check_output, options_params, require_input
+from .patchwork import map_patches
 from .stage_stretch import geometry_of, materials_of
 from .stage_texfit import GRID_BYTES
 
@@ -74,6 +75,14 @@ def atlas_stats(res, P, sweeps, sweeps_u, flat, bytes_nurbs, resolution) -> dict
     }
 
 
+def _bake_fn(geo, extra, opts):
+    return bake_patches(geo, extra["grid"], extra["size"], geo["tex_poles"], opts)
+
+
+def _split_bakes(bakes, geo):
+    return bakes
+
+
 SCHEMA = "nmcompile.atlas"
 INPUTS = ["texfit"]
 OPTIONS = AtlasOptions
@@ -84,7 +93,10 @@ def run(inputs: dict, opts: AtlasOptions, ctx=None):
     art = inputs["texfit"]
     geo = geometry_of(art.groups)
     st, tf = art.groups["stretch"], art.groups["texfit"]
-    res = atlas(geo, st["grid"], st["size"], tf["tex_poles"], opts)
+    # The bakes are per patch: cached per patch and spread over workers by the driver.
+    bakes = map_patches("atlas-bake", _bake_fn, dict(geo, tex_poles=tf["tex_poles"]),
+                        {"grid": st["grid"], "size": st["size"]}, opts, ctx, _split_bakes, list)
+    res = atlas(geo, st["grid"], st["size"], tf["tex_poles"], opts, bakes=bakes)
     cp, w = control_points(geo, tf["tex_poles"])
     P = len(res.rects)
     pa = {"rect": res.rects, "control_points": cp, "weights": w, "bake_residual": res.bake_residual,

@@ -294,6 +294,28 @@ def bake_patch(s, domain, grid, size, tex, options: AtlasOptions):
             res.reshape(H, W))
 
 
+def bake_patches(geometry: dict, grid: np.ndarray, size: np.ndarray, tex_poles: np.ndarray,
+                 options: AtlasOptions = AtlasOptions()) -> list[dict]:
+    """Per-patch bakes, independent of the other patches (so they can be cached
+    per patch and spread over workers): ``nurbs``, ``grid`` and ``uniform``
+    normal textures (H, W, 3) and the largest inversion ``residual``."""
+    off = geometry["poles_offsets"]
+    out = []
+    for i in range(len(geometry["degree_u"])):  # inherent: each patch has its own surface
+        s = patch_surface(geometry, i)
+        d = geometry["domain"][i]
+        W, H = int(size[i, 0]), int(size[i, 1])
+        tex = tex_poles[off[i]:off[i + 1]].astype(np.float64).reshape(s.shape[0], s.shape[1], 2)
+        nn, ng, _, _, res = bake_patch(s, d, grid[i], size[i], tex, options)
+        u0, u1, v0, v1 = (float(x) for x in d)
+        ut = u0 + np.arange(W) / max(W - 1, 1) * (u1 - u0)
+        vt = v0 + np.arange(H) / max(H - 1, 1) * (v1 - v0)
+        Vt, Ut = np.meshgrid(vt, ut, indexing="ij")            # rows = y (v)
+        nu_ = surface_normals(s, Ut.ravel(), Vt.ravel()).reshape(H, W, 3)
+        out.append({"nurbs": nn, "grid": ng, "uniform": nu_, "residual": np.float64(res.max())})
+    return out
+
+
 # --------------------------------------------------------------------------
 # main
 
@@ -310,13 +332,17 @@ def _sae_samples(s, domain, W, H, options):
 
 
 def atlas(geometry: dict, grid: np.ndarray, size: np.ndarray, tex_poles: np.ndarray,
-          options: AtlasOptions = AtlasOptions()) -> AtlasResult:
+          options: AtlasOptions = AtlasOptions(), bakes: list[dict] | None = None) -> AtlasResult:
     """Bake and pack the normal atlas of every patch (see module doc).
 
     geometry: read-style ``patches`` arrays; grid (P, 17, 17, 2) and size
     (P, 2) from stretch; tex_poles (NP, 2) normalized (s, t) from texfit.
+    bakes: the patches' ``bake_patches`` results when computed elsewhere
+    (the compile driver caches and distributes them); None bakes here.
     """
     options.validate()
+    if bakes is None:
+        bakes = bake_patches(geometry, grid, size, tex_poles, options)
     P = len(geometry["degree_u"])
     g = options.gutter
     rects, AH = pack(size, options.width, g, options.packing)
@@ -331,18 +357,13 @@ def atlas(geometry: dict, grid: np.ndarray, size: np.ndarray, tex_poles: np.ndar
     residual = np.zeros(P)
     names = ("grid", "grid_quantized", "nurbs", "nurbs_quantized", "uniform", "uniform_quantized")
     samples = []
-    for i in range(P):  # inherent: each patch has its own surface and texture
+    for i in range(P):  # placing precomputed bakes
         s = patch_surface(geometry, i)
         d = geometry["domain"][i]
         W, H = int(size[i, 0]), int(size[i, 1])
         tex = tex_poles[off[i]:off[i + 1]].astype(np.float64).reshape(s.shape[0], s.shape[1], 2)
-        nn, ng, _, _, res = bake_patch(s, d, grid[i], size[i], tex, options)
-        residual[i] = res.max()
-        u0, u1, v0, v1 = (float(x) for x in d)
-        ut = u0 + np.arange(W) / max(W - 1, 1) * (u1 - u0)
-        vt = v0 + np.arange(H) / max(H - 1, 1) * (v1 - v0)
-        Vt, Ut = np.meshgrid(vt, ut, indexing="ij")            # rows = y (v)
-        nu_ = surface_normals(s, Ut.ravel(), Vt.ravel()).reshape(H, W, 3)
+        nn, ng, nu_ = bakes[i]["nurbs"], bakes[i]["grid"], bakes[i]["uniform"]
+        residual[i] = float(bakes[i]["residual"])
         x0, y0 = int(rects[i, 0]), int(rects[i, 1])
         ys, xs = slice(y0 - g, y0 + H + g), slice(x0 - g, x0 + W + g)
         pad = ((g, g), (g, g), (0, 0))

@@ -139,8 +139,8 @@ def test_incremental_recompile_recomputes_only_the_changed_patch(tmp_path):
     work = tmp_path / "work"
     ra = compile_json(a, "-o", tmp_path / "a.nmpack", "--work-dir", work)
     rb = compile_json(b, "-o", tmp_path / "b.nmpack", "--work-dir", work)
-    assert ra["patch_reuse"] == {"stretch": 0, "texfit": 0}
-    assert rb["patch_reuse"] == {"stretch": 23, "texfit": 23}
+    assert ra["patch_reuse"] == {"stretch": 0, "texfit": 0, "atlas-bake": 0}
+    assert rb["patch_reuse"] == {"stretch": 23, "texfit": 23, "atlas-bake": 23}
     # and the result is what a clean build of b gives
     clean = tmp_path / "clean.nmpack"
     compile_json(b, "-o", clean, "--work-dir", tmp_path / "clean-work")
