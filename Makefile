@@ -43,6 +43,7 @@ bench: $(STAMP)
 	$(PY) bench/bench_trimming.py
 	$(PY) bench/bench_compile.py
 	$(PY) bench/bench_compile.py --scaling
+	$(PY) bench/bench_compile.py --incremental
 
 clean:
 	rm -rf $(OUT) .pytest_cache

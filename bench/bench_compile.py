@@ -119,13 +119,38 @@ def scaling(model: Path, tmp: Path, ns=(1, 4, 16)):
                               ms_per_patch=round(1000 * secs / P, 1))), flush=True)
 
 
+def incremental(tmp: Path, n_faces: int = 200):
+    """Recompile after one face changed (patch cache warm) against a clean compile."""
+    sys.path.insert(0, str(ROOT / "tests"))
+    from test_compile import _soup_with_one_face_changed
+
+    a, b = _soup_with_one_face_changed(tmp, n_faces)
+    compile_once(a, tmp / "a.nmpack", tmp / "winc")
+    t_inc, res = compile_once(b, tmp / "b.nmpack", tmp / "winc")
+    t_full, _ = compile_once(b, tmp / "b_full.nmpack", tmp / "wfull")
+    same = (tmp / "b.nmpack").read_bytes() == (tmp / "b_full.nmpack").read_bytes()
+    print(json.dumps(dict(model=f"car_body {n_faces} faces, one scaled", incremental_s=round(t_inc, 2),
+                          full_s=round(t_full, 2), ratio=round(t_inc / t_full, 2), patch_reuse=res.patch_reuse,
+                          identical=same)), flush=True)
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("models", nargs="*")
     ap.add_argument("--quick", action="store_true", help="only the sample models")
     ap.add_argument("--scaling", action="store_true", help="only the N-copies scaling run (filleted_part)")
+    ap.add_argument("--incremental", action="store_true", help="only the one-face-changed rebuild")
+    ap.add_argument("--all", action="store_true", help="every good model of shared/models and the samples")
     args = ap.parse_args()
     logging.basicConfig(level=logging.ERROR)
+    if args.incremental:
+        with tempfile.TemporaryDirectory() as tmp:
+            incremental(Path(tmp))
+        return 0
+    if args.all:
+        odd = {"broken_header_dme_ansys.stp", "odd_tessellated_nist_ftc_08.stp", "odd_wireframe_only_analysissitus.igs"}
+        args.models = [str(p) for p in sorted(MODELS.iterdir()) if p.suffix.lower() in (".stp", ".step", ".igs", ".iges")
+                       and p.name not in odd] + [str(p) for p in sorted((ROOT / "sample_models").glob("*.st*p"))]
     if args.scaling:
         with tempfile.TemporaryDirectory() as tmp:
             scaling(ROOT / "sample_models" / "filleted_part.step", Path(tmp))
