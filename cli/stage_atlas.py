@@ -20,7 +20,7 @@ from nmcompile.errors import OutputError
 
 from .common import check_output, options_params, require_input
 from .patchwork import map_patches
-from .stage_stretch import geometry_of, materials_of
+from .stage_stretch import geometry_of, instances_of, materials_of
 from .stage_texfit import GRID_BYTES
 
 log = logging.getLogger("nmcompile")
@@ -107,7 +107,8 @@ def run(inputs: dict, opts: AtlasOptions, ctx=None):
     resolution = float(art.attrs["resolution_deg"])
     stats = atlas_stats(res, P, st["sweeps"], st["sweeps_uniform"], st["flat"], tf["bytes_nurbs"], resolution)
     stats["materials"] = int(len(art.groups["materials"]["name"]))
-    groups = {"patches": geo, "materials": materials_of(art.groups), "patches_atlas": pa,
+    groups = {"patches": geo, "materials": materials_of(art.groups), "instances": instances_of(art.groups),
+              "patches_atlas": pa,
               "atlas": {"normals": res.normals, "index_map": res.index_map, "owner": res.owner, "table": res.table}}
     attrs = {"resolution_deg": resolution, "atlas_width": int(res.normals.shape[1]),
              "atlas_height": int(res.normals.shape[0]), "gutter": int(opts.gutter),

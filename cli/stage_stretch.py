@@ -30,6 +30,11 @@ def geometry_of(groups: dict) -> dict:
     return {k: groups["patches"][k] for k in GEOMETRY_KEYS}
 
 
+def instances_of(groups: dict) -> dict:
+    """The placed instances' name paths (product / part), carried to the .nmpack."""
+    return {"name": [str(x) for x in groups["instances"]["name"]]}
+
+
 def materials_of(groups: dict) -> dict:
     m = groups["materials"]
     return {"name": [str(x) for x in m["name"]], "rgba": m["rgba"]}
@@ -72,7 +77,8 @@ def run(inputs: dict, opts: StretchOptions, ctx=None):
     geo = geometry_of(art.groups)
     st = map_patches("stretch", _stretch_fn, geo, {}, opts, ctx, _split, _merge)
     stats = stretch_stats(st)
-    groups = {"patches": geo, "materials": materials_of(art.groups), "stretch": st}
+    groups = {"patches": geo, "materials": materials_of(art.groups), "instances": instances_of(art.groups),
+              "stretch": st}
     return groups, {"resolution_deg": float(opts.resolution), "stats": stats}
 
 

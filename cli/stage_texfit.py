@@ -16,7 +16,7 @@ from nmcompile.texfit import TexfitOptions, texfit
 
 from .common import check_output, options_params, require_input
 from .patchwork import map_patches
-from .stage_stretch import STRETCH_KEYS, geometry_of, materials_of
+from .stage_stretch import STRETCH_KEYS, geometry_of, instances_of, materials_of
 
 log = logging.getLogger("nmcompile")
 GRID_BYTES = 17 * 17 * 2 * 4
@@ -65,7 +65,8 @@ def run(inputs: dict, opts: TexfitOptions, ctx=None):
         "bytes_per_patch_nurbs": float(tf["bytes_nurbs"].mean()) if P else 0.0,
         "bytes_per_patch_grid": GRID_BYTES,
     }
-    groups = {"patches": geo, "materials": materials_of(art.groups), "stretch": st, "texfit": tf}
+    groups = {"patches": geo, "materials": materials_of(art.groups), "instances": instances_of(art.groups),
+              "stretch": st, "texfit": tf}
     return groups, {"resolution_deg": float(art.attrs["resolution_deg"]), "stats": stats}
 
 

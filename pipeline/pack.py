@@ -10,7 +10,7 @@ map and the 8192-normal table). Output groups (``schemas/nmcompile.pack-1.0.json
 - ``seamgraph/*``: the Seam Graph hierarchy exactly as the seamgraph stage
   wrote it (a cut at any error is ``nmcompile.seamgraph.cut``);
 - ``atlas``: float16 normals, uint16 index map, the normal table;
-- ``materials``, ``instances`` (names).
+- ``materials``, ``instances`` (name paths, product / part).
 
 Example::
 
@@ -107,7 +107,7 @@ def pack(seam: dict, atlas: dict, options: PackOptions = PackOptions()) -> dict:
     patches["normal_cone"] = (np.array([normal_cone(patch_surface(ap, i), ap["domain"][i], options.cone_samples)
                                         for i in range(P)]) if P else np.zeros((0, 4)))
     patches["sae_deg"] = pa["sae_nurbs"]
-    groups = {"patches": patches, "materials": dict(atlas["materials"]),
+    groups = {"patches": patches, "materials": dict(atlas["materials"]), "instances": dict(atlas["instances"]),
               "atlas": {k: atlas["atlas"][k] for k in ("normals", "index_map", "table")}}
     for g in SEAMGRAPH_GROUPS:
         groups[f"seamgraph/{g}"] = dict(seam[g])
@@ -136,6 +136,8 @@ def consistency(groups: dict) -> list[str]:
     if idx.size and int(idx.max()) >= len(groups["atlas"]["table"]):
         problems.append("atlas/index_map: index beyond the normal table")
     sg = {g: groups[f"seamgraph/{g}"] for g in SEAMGRAPH_GROUPS}
+    if P and p["instance"].max() >= len(groups["instances"]["name"]):
+        problems.append("patches/instance: index beyond instances/name")
     if len(sg["patches"]["face_id"]) != P:
         problems.append("seamgraph/patches: not the same patches as patches/")
     inc = sg["incidences"]
