@@ -140,9 +140,18 @@ def consistency(groups: dict) -> list[str]:
         problems.append("patches/instance: index beyond instances/name")
     if len(sg["patches"]["face_id"]) != P:
         problems.append("seamgraph/patches: not the same patches as patches/")
-    inc = sg["incidences"]
-    if len(inc["chain"]) and (inc["chain"].max() >= len(sg["chains"]["degenerate"]) or inc["patch"].max() >= P):
+    inc, ch = sg["incidences"], sg["chains"]
+    if len(inc["chain"]) and (inc["chain"].max() >= len(ch["degenerate"]) or inc["patch"].max() >= P):
         problems.append("seamgraph/incidences: chain or patch index out of range")
+    else:
+        # watertight by construction: every side of a seam walks the chain's own
+        # points, one UV vertex per chain point, so neighbours share vertices
+        n_uv = np.diff(inc["uv_offsets"])
+        n_pts = np.diff(ch["point_offsets"])[inc["chain"]]
+        if np.any(n_uv != n_pts):
+            problems.append(f"seamgraph/incidences: {int(np.sum(n_uv != n_pts))} seam sides do not follow their chain's points")
+        if len(ch["point"]) and ch["point"].max() >= len(sg["points"]["position"]):
+            problems.append("seamgraph/chains: point index out of range")
     cp, off = p["control_points"], p["poles_offsets"]
     bad = []
     for i in range(P):

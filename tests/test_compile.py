@@ -63,6 +63,25 @@ def test_check_thresholds_and_damage(built, tmp_path):
     res = run("check", out, "--json", "--max-sae", "0.001")
     rep = json.loads(res.stdout)
     assert res.returncode == 65 and not rep["valid"] and "max-sae" in rep["problems"][0]
+    # schema-valid but inconsistent: an index out of range, a texture leaving its rectangle
+    from nmcompile.artifact import read_artifact, write_artifact
+
+    art = read_artifact(out)
+    for what in ("material", "texture"):
+        g = {k: dict(v) for k, v in art.groups.items()}
+        p = g["patches"]
+        if what == "material":
+            p["material"] = p["material"].copy()
+            p["material"][3] = len(g["materials"]["name"])
+        else:
+            p["control_points"] = p["control_points"].copy()
+            p["control_points"][p["poles_offsets"][2]:p["poles_offsets"][3], 3] += 5.0
+        f = tmp_path / f"{what}.nmpack"
+        write_artifact(f, "nmcompile.pack", g, params=art.params, inputs=art.inputs, attrs=art.attrs)
+        res = run("check", f, "--json")
+        rep = json.loads(res.stdout)
+        assert res.returncode == 65 and len(rep["problems"]) == 1, rep
+        assert ("material" if what == "material" else "atlas rectangle") in rep["problems"][0]
     bad = tmp_path / "bad.nmpack"
     data = bytearray(out.read_bytes())
     data[len(data) // 2] ^= 0xFF
