@@ -34,6 +34,8 @@ from nmcompile import __version__
 from nmcompile.artifact import check_artifact, is_temp_path, read_artifact, sha256_file, write_artifact
 from nmcompile.errors import OutputError
 
+from .common import options_params
+
 log = logging.getLogger("nmcompile")
 
 # Stage order of DESIGN.md. pack takes the last artifact of both branches.
@@ -160,7 +162,7 @@ def build(model: Path, output: Path, options: dict, *, work_dir: Path | None = N
                                 # statistics, never timings: the .nmpack must not depend on the run
                                 "stages": {r.name: _stage_stats(paths[r.name]) for r in records}}
             groups, attrs = mod.run(inputs, opts, ctx)
-            write_artifact(path, mod.SCHEMA, groups, params=dataclasses.asdict(opts), inputs=hashes, attrs=attrs)
+            write_artifact(path, mod.SCHEMA, groups, params=options_params(opts), inputs=hashes, attrs=attrs)
         dt = time.perf_counter() - t0
         if ctx.progress:
             ctx.progress.end(name, dt, reused)
