@@ -107,7 +107,6 @@ def test_loops_close_in_uv_and_3d(name, read_model):
     vtol = r.groups["vertices"]["tolerance"]
     vpos = r.groups["vertices"]["position"]
     evert = r.groups["edges"]["vertices"]
-    worst = 0.0
     wrong_orientation = []
     for i in range(m.n_patches):
         s = m.surface(i)
@@ -126,7 +125,6 @@ def test_loops_close_in_uv_and_3d(name, read_model):
             vgap = np.linalg.norm(vpos[va] - vpos[vb], axis=1)
             assert np.all((va == vb) | (vgap <= vtol[va] + vtol[vb])), f"{name}: patch {i} loop {loop}: uses do not chain"
             bound = np.maximum(etol[e_a] + etol[e_b], vtol[va] + vtol[vb]) + 1e-9
-            worst = max(worst, float((gap3 / bound).max()))
             assert np.all(gap3 <= bound), f"{name}: patch {i} loop {loop}: UV gap {gap3.max():.3g} mm > tolerance"
             # 3D: each use's curve ends within tolerance of its vertices
             for k, e in zip(uses, m.use_edge[uses]):
@@ -176,7 +174,7 @@ def test_pcurves_on_surface_stay_within_edge_tolerance(name, read_model):
     vpos = r.groups["vertices"]["position"]
     evert = r.groups["edges"]["vertices"]
     n = 1000
-    ratios, projected = [], 0
+    ratios = []
     for i in range(m.n_patches):
         s = m.surface(i)
         uses = [k for loop in m.loops_of(i) for k in m.uses_of(loop)]
@@ -193,7 +191,6 @@ def test_pcurves_on_surface_stay_within_edge_tolerance(name, read_model):
             d = np.linalg.norm(p - nurbs.curve_points(c, t[j]), axis=1)
             far = d > etol[e]
             if far.any():
-                projected += 1
                 d[far] = _distance_to_curve(c, m.edge_range[e], p[far])
             ratios.append(d.max() / (etol[e] + 1e-9))
     ratios = np.array(ratios)
