@@ -1,0 +1,245 @@
+"""``nmpreview``: render an ``.nmpack`` with view-dependent LOD (console script).
+
+    nmpreview car.nmpack -o frame.png [--size 1024x768] [--camera auto |
+        --eye X,Y,Z --target X,Y,Z --up X,Y,Z] [--fov 35] [--pixel-error 0.67]
+        [--shading vertex|normalmap|lut|envmap|isophotes|reflection-lines] [--env FILE.exr]
+    nmpreview car.nmpack --path orbit.json -o frames/%04d.png --stats stats.csv
+    nmpreview car.nmpack --compare --json
+
+Exit codes are nmcompile's: 64 usage, 65 bad input, 66 missing input,
+70 no OpenGL context, 73 output not creatable, 74 I/O.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import logging
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import click
+import numpy as np
+
+from nmcompile.cli.common import check_output, emit_json, require_input, setup_logging
+from nmcompile.cli.main import _hoist_global_flags
+from nmcompile.errors import NmError, OptionsError, OutputError
+
+log = logging.getLogger("nmcompile.preview")
+
+STAT_FIELDS = ("frame", "visible", "frustum_culled", "backface_culled", "triangles", "vertices", "seam_vertices",
+               "retessellated", "new_triangles", "updated_triangles", "deferred", "max_error_px", "mean_error_px",
+               "ms_view", "ms_cut", "ms_tessellate", "ms_render")
+
+
+def _vec3(text, name):
+    try:
+        v = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        v = ()
+    if len(v) != 3 or not all(np.isfinite(v)):
+        raise OptionsError(f"preview: --{name} needs three numbers X,Y,Z, got {text!r}")
+    return v
+
+
+def _size(text):
+    try:
+        w, h = (int(x) for x in text.lower().split("x"))
+    except ValueError:
+        raise OptionsError(f"preview: --size needs WIDTHxHEIGHT, got {text!r}") from None
+    return w, h
+
+
+def write_png(path, rgba: np.ndarray) -> None:
+    """Atomically: a temp file in the target folder, then rename."""
+    from PIL import Image
+
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent or ".")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            Image.fromarray(rgba, "RGBA").save(f, format="PNG", optimize=False)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _write_text(path, text: str) -> None:
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent or ".")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _frame_path(pattern: str, k: int) -> Path:
+    if "%" in pattern:
+        try:
+            return Path(pattern % k)
+        except (TypeError, ValueError):
+            raise OptionsError(f"preview: -o {pattern!r}: a frame pattern needs one %d") from None
+    p = Path(pattern)
+    if p.suffix.lower() == ".png":
+        return p.with_name(f"{p.stem}_{k:04d}.png")
+    return p / f"frame_{k:04d}.png"
+
+
+@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@click.argument("model", type=click.Path(dir_okay=False))
+@click.option("-o", "--output", help="PNG to write; with --path a pattern (frames/%04d.png) or a folder.")
+@click.option("--size", default="1024x768", show_default=True, help="Image size WIDTHxHEIGHT.")
+@click.option("--camera", type=click.Choice(["auto"]), default="auto", show_default=True,
+              help="auto frames the whole model (unless --eye is given).")
+@click.option("--eye", help="Camera position X,Y,Z (model units).")
+@click.option("--target", help="Point looked at X,Y,Z (default: the model's centre).")
+@click.option("--up", default="0,0,1", show_default=True, help="Up direction X,Y,Z.")
+@click.option("--fov", type=float, default=35.0, show_default=True, help="Vertical field of view, degrees.")
+@click.option("--pixel-error", type=float, default=0.67, show_default=True,
+              help="Screen-space tolerance of the tessellation, pixels.")
+@click.option("--shading", type=click.Choice(["vertex", "normalmap", "lut", "envmap", "isophotes",
+                                              "reflection-lines"]), default="normalmap", show_default=True)
+@click.option("--env", type=click.Path(dir_okay=False), help="Latitude-longitude OpenEXR for --shading envmap.")
+@click.option("--path", "path_file", type=click.Path(dir_okay=False), help="Camera keyframes (JSON): render a sequence.")
+@click.option("--budget-new", type=int, default=1000, show_default=True,
+              help="With --path: triangles per frame for patches entering the view.")
+@click.option("--budget-updated", type=int, default=10000, show_default=True,
+              help="With --path: triangles per frame for re-tessellated patches.")
+@click.option("--stats", "stats_file", type=click.Path(dir_okay=False),
+              help="Per-frame statistics, .csv or .json.")
+@click.option("--compare", is_flag=True, help="Measure normal error against an exact-normal reference frame.")
+@click.option("--json", "as_json", is_flag=True, help="Print the result as JSON.")
+@click.option("-q", "--quiet", is_flag=True, help="Errors only.")
+@click.option("-v", "--verbose", count=True, help="More detail.")
+def command(model, output, size, camera, eye, target, up, fov, pixel_error, shading, env, path_file, budget_new,
+            budget_updated, stats_file, compare, as_json, quiet, verbose):
+    """Render MODEL.nmpack with view-dependent LOD and normal maps."""
+    from .lod import Lod, LodOptions
+    from .render import Renderer, load_environment
+    from .scene import load_scene
+    from .view import Camera, auto_camera, load_path
+
+    setup_logging(quiet, verbose)
+    if not (pixel_error > 0):
+        raise OptionsError("preview: --pixel-error must be positive")
+    if not output and not compare:
+        raise OptionsError("preview: give -o FILE.png (or --compare)")
+    if budget_new < 0 or budget_updated < 0:
+        raise OptionsError("preview: budgets must be >= 0 triangles")
+    w, h = _size(size)
+    require_input(model)
+    if env:
+        require_input(env)
+    if path_file:
+        require_input(path_file)
+    if output and not path_file:
+        check_output(output)
+    if stats_file:
+        check_output(stats_file)
+    scene = load_scene(model)
+    environment = load_environment(env) if env else None
+    centre, radius = scene.bounds
+    if eye:
+        cam = Camera(_vec3(eye, "eye"), _vec3(target, "target") if target else tuple(centre), _vec3(up, "up"),
+                     fov, w, h)
+        cam.validate()
+        cam = cam.with_depth_range(centre, radius)
+    else:
+        cam = auto_camera(scene.bounds, (w, h), fov, up=_vec3(up, "up"))
+        cam.validate()
+    renderer = Renderer(scene, environment)
+    mapped = shading != "vertex"
+    if compare:
+        from .compare import compare as run_compare
+
+        res = run_compare(scene, renderer, cam, pixel_error)
+        if as_json:
+            emit_json(res)
+        else:
+            for k in ("vertex", "normalmap", "normalmap_relaxed"):
+                click.echo(f"{k}: mean {res[k]['mean_deg']:.3f} deg, p95 {res[k]['p95_deg']:.3f} deg "
+                           f"over {res[k]['pixels']} pixels")
+            click.echo(f"triangles: {res['triangles']} (reference {res['reference_triangles']})")
+        if not output:
+            return
+    if path_file:
+        cams = load_path(path_file, scene.bounds, (w, h), fov)
+        paths = [_frame_path(output, k) for k in range(len(cams))] if output else []
+        for p in paths[:1]:
+            if p.parent and not p.parent.is_dir():
+                raise OutputError(f"{p}: cannot create output: folder {p.parent} does not exist")
+        lod = Lod(scene, LodOptions(pixel_error=pixel_error, normal_mapped=mapped, budget_new=budget_new,
+                                    budget_updated=budget_updated))
+    else:
+        cams = [cam]
+        paths = [Path(output)] if output else []
+        lod = Lod(scene, LodOptions(pixel_error=pixel_error, normal_mapped=mapped))
+    rows = []
+    for k, c in enumerate(cams):
+        meshes, stats = lod.frame(c)
+        t = time.perf_counter()
+        img = renderer.render(meshes, c, shading)
+        stats["ms_render"] = (time.perf_counter() - t) * 1e3
+        if paths:
+            write_png(paths[k], img)
+        rows.append({f: stats[f] for f in STAT_FIELDS})
+        log.info("frame %d: %d patches, %d triangles, max error %.2f px", k, stats["visible"], stats["triangles"],
+                 stats["max_error_px"])
+    if stats_file:
+        if str(stats_file).lower().endswith(".json"):
+            _write_text(stats_file, json.dumps(rows, indent=1) + "\n")
+        else:
+            buf = io.StringIO()
+            wr = csv.DictWriter(buf, fieldnames=STAT_FIELDS, lineterminator="\n")
+            wr.writeheader()
+            wr.writerows(rows)
+            _write_text(stats_file, buf.getvalue())
+    if as_json and not compare:
+        emit_json(rows if path_file else rows[0])
+
+
+def main(argv=None):
+    """Entry point: one line and a distinct exit code for every failure."""
+    from nmcompile.artifact import ArtifactError
+
+    argv = _hoist_global_flags(list(sys.argv[1:] if argv is None else argv))
+    try:
+        command.main(args=argv, prog_name="nmpreview", standalone_mode=False)
+    except click.exceptions.Exit as exc:
+        sys.exit(exc.exit_code)
+    except click.ClickException as exc:
+        exc.show()
+        sys.exit(64)
+    except (click.exceptions.Abort, KeyboardInterrupt):
+        click.echo("nmpreview: interrupted", err=True)
+        sys.exit(130)
+    except NmError as exc:
+        click.echo(f"nmpreview: error: {exc}", err=True)
+        sys.exit(exc.exit_code)
+    except ArtifactError as exc:
+        click.echo(f"nmpreview: error: {exc}", err=True)
+        sys.exit(65)
+    except OSError as exc:
+        click.echo(f"nmpreview: error: {exc.filename or ''}: {exc.strerror or exc}", err=True)
+        sys.exit(74)
+    except Exception as exc:
+        if log.isEnabledFor(logging.DEBUG):
+            log.exception("internal error")
+        msg = " ".join(f"{type(exc).__name__}: {exc}".split())
+        click.echo(f"nmpreview: internal error: {msg} (run with -v for a traceback)", err=True)
+        sys.exit(70)
+    sys.exit(0)
+
+
+if __name__ == "__main__":
+    main()

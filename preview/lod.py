@@ -1,0 +1,200 @@
+"""One frame of view-dependent LOD: errors, the Seam Graph cut, culling, re-tessellation.
+
+``Lod.frame(camera)`` runs steps 1-4 of a frame and returns the visible
+patches' meshes and the frame's statistics:
+
+1. the error every patch may have (``view.view_errors``), relaxed by sin(alpha)
+   for normal-mapped shading;
+2. the Seam Graph cut where every point takes the lowest error of its
+   visible patches (``seamgraph.cut`` with one error per patch);
+3. frustum and normal-cone culling (in 1);
+4. re-tessellation of the patches whose triangulation left its valid range
+   ``[measured error, hysteresis x target]``, most urgent first, within the
+   budgets of new and updated triangles; a patch whose seams changed (a
+   neighbour moved to another error, or appeared) is re-triangulated too,
+   and counts against the budget.
+
+Crack-freeness does not depend on the budget: every drawn patch is
+triangulated against the current cut, whose points both sides share.
+
+Budgets: a patch that is visible and has no triangulation yet is always
+tessellated (a hole is worse than a late frame), and so is every patch whose
+seams changed; the optional updates (too coarse, then too fine, most urgent
+first) are taken while the triangles they add, their neighbours' included,
+stay within the budget, and a rejected update is rolled back.  The first
+frame is the load: no budget.
+
+Example::
+
+    lod = Lod(scene, LodOptions(pixel_error=0.67, normal_mapped=True))
+    meshes, stats = lod.frame(camera)
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from nmcompile.errors import OptionsError
+from nmcompile.seamgraph import cut
+
+from .tessellate import PatchMesh, TessellateOptions, tessellate
+from .view import Camera, view_errors
+
+
+@dataclass(frozen=True)
+class LodOptions:
+    """Options of the LOD.
+
+    pixel_error: screen-space tolerance, pixels (the paper's 0.67).
+    normal_mapped: shading reads normals from the normal map, so the visible
+        error is the geometric error times sin(alpha).
+    budget_new / budget_updated: triangles per frame for patches entering
+        the view / re-tessellated ones (the paper: 1,000 and 10,000); None:
+        unlimited.
+    hysteresis: a triangulation made for error e stays valid while the
+        wanted error is below hysteresis * e (and above its measured error).
+    min_sin: floor of sin(alpha) (see ``view``).
+    """
+
+    pixel_error: float = 0.67
+    normal_mapped: bool = True
+    budget_new: int | None = None
+    budget_updated: int | None = None
+    hysteresis: float = 2.0
+    min_sin: float = 0.1
+    tessellate: TessellateOptions = field(default_factory=TessellateOptions)
+
+    def validate(self) -> None:
+        if not (self.pixel_error > 0):
+            raise OptionsError("preview: pixel_error must be positive")
+        for b in (self.budget_new, self.budget_updated):
+            if b is not None and b < 0:
+                raise OptionsError("preview: budgets must be >= 0 triangles")
+        if not (self.hysteresis >= 1):
+            raise OptionsError("preview: hysteresis must be >= 1")
+        if not (0 < self.min_sin <= 1):
+            raise OptionsError("preview: min_sin must be in (0, 1]")
+        self.tessellate.validate()
+
+
+class Lod:
+    """LOD state across frames: the triangulation of each patch and its key."""
+
+    def __init__(self, scene, options: LodOptions = LodOptions()):
+        options.validate()
+        self.scene = scene
+        self.o = options
+        P = scene.n_patches
+        self.applied = np.full(P, np.inf)  # error each triangulation was made for
+        self.meshes: dict[int, PatchMesh] = {}
+        self.keys: dict[int, tuple] = {}
+        self.frame_index = 0
+
+    # -- the cut and per-patch boundaries ---------------------------------
+    def _cut(self, visible):
+        e = np.where(visible, self.applied, np.inf)
+        cu = cut(self.scene.seam, e)
+        lp = cu["loop_patch"]
+        first = np.searchsorted(lp, np.arange(self.scene.n_patches), side="left")
+        last = np.searchsorted(lp, np.arange(self.scene.n_patches), side="right")
+        return cu, first, last
+
+    def _boundary(self, cu, first, last, i):
+        a, b = int(first[i]), int(last[i])
+        off = cu["loop_offsets"]
+        lo, hi = int(off[a]), int(off[b])
+        return (lo, hi, off[a:b + 1] - lo)
+
+    def _key(self, cu, first, last, i):
+        lo, hi, loff = self._boundary(cu, first, last, i)
+        return (float(self.applied[i]), cu["root"][lo:hi].tobytes(), loff.tobytes())
+
+    def _tessellate(self, cu, first, last, i) -> PatchMesh:
+        lo, hi, loff = self._boundary(cu, first, last, i)
+        return tessellate(self.scene.geometry[i], self.scene.texture[i], cu["uv"][lo:hi], loff,
+                          cu["xyz"][lo:hi], cu["root"][lo:hi], float(self.applied[i]), self.o.tessellate)
+
+    def _refresh(self, cu, first, last, visible):
+        """Re-triangulate visible patches whose key changed; returns {patch: mesh}."""
+        out = {}
+        for i in np.nonzero(visible)[0]:
+            i = int(i)
+            k = self._key(cu, first, last, i)
+            if self.keys.get(i) != k:
+                out[i] = (k, self._tessellate(cu, first, last, i))
+        return out
+
+    # -- one frame ---------------------------------------------------------
+    def frame(self, cam: Camera):
+        t0 = time.perf_counter()
+        s = self.scene
+        o = self.o
+        vt = view_errors(cam, s.spheres, s.cones, s.two_sided, o.pixel_error, o.normal_mapped, o.min_sin)
+        visible = vt.visible
+        desired = vt.error
+        t1 = time.perf_counter()
+        first_frame = self.frame_index == 0
+        had = np.array([i in self.meshes for i in range(s.n_patches)], bool)
+        measured = np.array([self.meshes[i].error if i in self.meshes else np.inf for i in range(s.n_patches)])
+        missing = visible & ~np.isfinite(self.applied)
+        coarse = visible & np.isfinite(self.applied) & (measured > desired)
+        fine = visible & np.isfinite(self.applied) & ~coarse & (desired > o.hysteresis * self.applied)
+        # mandatory: patches with no triangulation yet
+        self.applied[missing] = desired[missing]
+        budgeted = not first_frame and (o.budget_new is not None or o.budget_updated is not None)
+        stats = dict(frame=self.frame_index, visible=int(visible.sum()), frustum_culled=vt.frustum_culled,
+                     backface_culled=vt.backface_culled, new_triangles=0, updated_triangles=0,
+                     retessellated=0, deferred=0)
+        if not budgeted:
+            self.applied[coarse | fine] = desired[coarse | fine]
+            cu, first, last = self._cut(visible)
+            t2 = time.perf_counter()
+            done = self._refresh(cu, first, last, visible)
+            self._commit(done, had, stats)
+        else:
+            cu, first, last = self._cut(visible)
+            done = self._refresh(cu, first, last, visible)  # mandatory work
+            self._commit(done, had, stats)
+            t2 = time.perf_counter()
+            urgency = np.where(coarse, measured / desired, np.where(fine, desired / (o.hysteresis * self.applied), 0))
+            order = np.argsort(-(urgency + coarse * 1e6), kind="stable")
+            cand = [int(i) for i in order if coarse[i] or fine[i]]
+            bn = np.inf if o.budget_new is None else o.budget_new
+            bu = np.inf if o.budget_updated is None else o.budget_updated
+            for n, i in enumerate(cand):
+                old = self.applied[i]
+                self.applied[i] = desired[i]
+                cu2, f2, l2 = self._cut(visible)
+                trial = self._refresh(cu2, f2, l2, visible)
+                add_new = sum(len(m.triangles) for j, (k, m) in trial.items() if not had[j])
+                add_upd = sum(len(m.triangles) for j, (k, m) in trial.items() if had[j])
+                if (stats["new_triangles"] + add_new > bn or stats["updated_triangles"] + add_upd > bu):
+                    self.applied[i] = old  # roll back; later ones wait for the next frame
+                    stats["deferred"] = len(cand) - n
+                    break
+                self._commit(trial, had, stats)
+                cu, first, last = cu2, f2, l2
+        t3 = time.perf_counter()
+        meshes = {int(i): self.meshes[int(i)] for i in np.nonzero(visible)[0] if int(i) in self.meshes}
+        tri = sum(len(m.triangles) for m in meshes.values())
+        vis_err = [m.error / vt.pixel_size[i] * vt.sin_alpha[i] for i, m in meshes.items() if len(m.triangles)]
+        stats.update(triangles=int(tri), vertices=int(sum(len(m.xyz) for m in meshes.values())),
+                     seam_vertices=int(cu["vertices"]),
+                     max_error_px=float(max(vis_err)) if vis_err else 0.0,
+                     mean_error_px=float(np.mean(vis_err)) if vis_err else 0.0,
+                     ms_view=(t1 - t0) * 1e3, ms_cut=(t2 - t1) * 1e3, ms_tessellate=(t3 - t2) * 1e3)
+        self.frame_index += 1
+        return meshes, stats
+
+    def _commit(self, done, had, stats):
+        for i, (k, m) in done.items():
+            self.meshes[i] = m
+            self.keys[i] = k
+            if had[i]:
+                stats["updated_triangles"] += len(m.triangles)
+            else:
+                stats["new_triangles"] += len(m.triangles)
+            stats["retessellated"] += 1

@@ -1,0 +1,311 @@
+"""Rendering with moderngl on a headless EGL context (Mesa llvmpipe without a GPU).
+
+Shading modes (``SHADINGS``):
+
+- ``vertex``: Phong lighting per vertex, interpolated (the paper's "OpenGL");
+- ``normalmap``: Phong per pixel with the normal read from the atlas
+  (bilinear, float16);
+- ``lut``: per pixel, the atlas index map (nearest) into the 8,192-normal table;
+- ``envmap``: normal-mapped lookups into a diffuse and a Phong-prefiltered
+  specular latitude-longitude environment (``--env FILE.exr`` or a built-in
+  studio environment);
+- ``isophotes``: bands of equal n.l, normal-mapped;
+- ``reflection-lines``: the reflection of parallel light lines, normal-mapped.
+
+Internal modes ``normals-vertex`` / ``normals-map`` write the unit normal
+and ``surface-id`` the patch id and (u, v) into a float framebuffer, for
+``--compare``; ``facing`` writes front / back faces, for the crack test.
+
+Positions are sent relative to the eye (float64 subtraction, then float32),
+so large coordinates do not cost depth or position precision.
+
+Example::
+
+    r = Renderer(scene)
+    rgba = r.render(meshes, camera, "normalmap")   # (H, W, 4) uint8
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from nmcompile.errors import BadInputError, NmError
+
+SHADINGS = ("vertex", "normalmap", "lut", "envmap", "isophotes", "reflection-lines")
+_MODE = {"vertex": 0, "normalmap": 1, "lut": 2, "envmap": 3, "isophotes": 4, "reflection-lines": 5,
+         "normals-vertex": 10, "normals-map": 11, "surface-id": 12, "facing": 13}
+FLOAT_MODES = ("normals-vertex", "normals-map", "surface-id")
+
+
+class RenderError(NmError):
+    """No OpenGL context could be created (exit 70, a software problem here)."""
+
+    exit_code = 70
+
+
+_VS = """
+#version 330
+in vec3 in_pos; in vec3 in_normal; in vec2 in_tex; in vec4 in_color; in vec4 in_info;
+uniform mat4 u_mvp; uniform int u_mode; uniform vec3 u_light; uniform vec2 u_atlas;
+out vec3 v_normal; out vec3 v_view; out vec2 v_tex; out vec4 v_color; out vec4 v_info; out vec3 v_lit;
+vec3 phong(vec3 n, vec3 v, vec3 albedo) {
+    float d = max(dot(n, u_light), 0.0);
+    vec3 h = normalize(u_light + v);
+    float s = pow(max(dot(n, h), 0.0), 48.0) * step(0.0, dot(n, u_light));
+    return albedo * (0.18 + 0.82 * d) + vec3(0.35 * s);
+}
+void main() {
+    gl_Position = u_mvp * vec4(in_pos, 1.0);
+    v_normal = in_normal; v_view = -in_pos; v_tex = (in_tex + 0.5) / u_atlas;
+    v_color = in_color; v_info = in_info;
+    vec3 n = normalize(in_normal); vec3 v = normalize(-in_pos);
+    if (in_info.w > 0.5 && dot(n, v) < 0.0) n = -n;
+    v_lit = phong(n, v, in_color.rgb);
+}
+"""
+
+_FS = """
+#version 330
+in vec3 v_normal; in vec3 v_view; in vec2 v_tex; in vec4 v_color; in vec4 v_info; in vec3 v_lit;
+uniform int u_mode; uniform vec3 u_light; uniform vec3 u_lines; uniform vec3 u_lines_up;
+uniform sampler2D u_normals; uniform usampler2D u_index; uniform sampler2D u_table;
+uniform sampler2D u_env_diffuse; uniform sampler2D u_env_specular; uniform vec2 u_atlas;
+out vec4 f_color;
+const float PI = 3.14159265358979;
+vec3 phong(vec3 n, vec3 v, vec3 albedo) {
+    float d = max(dot(n, u_light), 0.0);
+    vec3 h = normalize(u_light + v);
+    float s = pow(max(dot(n, h), 0.0), 48.0) * step(0.0, dot(n, u_light));
+    return albedo * (0.18 + 0.82 * d) + vec3(0.35 * s);
+}
+vec2 latlong(vec3 d) {
+    return vec2(atan(d.y, d.x) / (2.0 * PI) + 0.5, acos(clamp(d.z, -1.0, 1.0)) / PI);
+}
+void main() {
+    vec3 v = normalize(v_view);
+    bool two_sided = v_info.w > 0.5;
+    if (u_mode == 13) { f_color = gl_FrontFacing ? vec4(0.0, 1.0, 0.0, 1.0) : vec4(1.0, 0.0, 0.0, 1.0); return; }
+    if (u_mode == 12) { f_color = vec4(v_info.x, v_info.y, v_info.z, 1.0); return; }
+    if (u_mode == 0) { f_color = vec4(v_lit, 1.0); return; }
+    vec3 n;
+    if (u_mode == 10) n = normalize(v_normal);
+    else if (u_mode == 2) {
+        ivec2 t = ivec2(floor(v_tex * u_atlas));
+        uint k = texelFetch(u_index, t, 0).r;
+        n = texelFetch(u_table, ivec2(int(k % 128u), int(k / 128u)), 0).xyz;
+    } else n = normalize(texture(u_normals, v_tex).xyz);
+    if (two_sided && !gl_FrontFacing) n = -n;
+    if (u_mode == 10 || u_mode == 11) { f_color = vec4(n, 1.0); return; }
+    vec3 albedo = v_color.rgb;
+    if (u_mode == 1 || u_mode == 2) { f_color = vec4(phong(n, v, albedo), 1.0); return; }
+    if (u_mode == 3) {
+        vec3 r = reflect(-v, n);
+        vec3 diff = texture(u_env_diffuse, latlong(n)).rgb;
+        vec3 spec = texture(u_env_specular, latlong(r)).rgb;
+        vec3 c = albedo * diff + 0.45 * spec;
+        f_color = vec4(c / (1.0 + c), 1.0);  // Reinhard: HDR environments stay in range
+        return;
+    }
+    if (u_mode == 4) {
+        float k = dot(n, u_light);
+        float band = step(0.5, fract(k * 10.0));
+        f_color = vec4(mix(vec3(0.08), albedo * 0.5 + 0.5, band), 1.0);
+        return;
+    }
+    // reflection lines: light tubes parallel to u_lines, stacked along u_lines_up
+    vec3 r = reflect(-v, n);
+    vec3 side = cross(u_lines, u_lines_up);
+    float a = atan(dot(r, u_lines_up), dot(r, side));
+    float line = step(0.5, fract(a * 12.0 / PI));
+    f_color = vec4(mix(vec3(0.05), vec3(0.95), line), 1.0);
+}
+"""
+
+
+def studio_environment(width: int = 128) -> np.ndarray:
+    """A built-in latitude-longitude HDR environment: sky gradient, floor,
+    a key softbox and a rim light (z up)."""
+    h = width // 2
+    th = (np.arange(h) + 0.5) / h * np.pi
+    ph = ((np.arange(width) + 0.5) / width - 0.5) * 2 * np.pi
+    TH, PH = np.meshgrid(th, ph, indexing="ij")
+    d = np.stack([np.sin(TH) * np.cos(PH), np.sin(TH) * np.sin(PH), np.cos(TH)], -1)
+    z = d[..., 2:3]
+    sky = np.where(z > 0, (1 - z) * np.array([0.55, 0.6, 0.7]) + z * np.array([0.25, 0.35, 0.6]),
+                   np.array([0.18, 0.16, 0.14]) * (1 + z))
+    key = np.array([0.4, -0.6, 0.7]) / np.linalg.norm([0.4, -0.6, 0.7])
+    rim = np.array([-0.7, 0.5, 0.3]) / np.linalg.norm([-0.7, 0.5, 0.3])
+    sky = sky + 12.0 * (d @ key > 0.97)[..., None] + 4.0 * (d @ rim > 0.985)[..., None]
+    return sky.astype(np.float32)
+
+
+def load_environment(path) -> np.ndarray:
+    """An RGB latitude-longitude environment from an OpenEXR file."""
+    import OpenEXR
+
+    try:
+        with OpenEXR.File(str(path)) as f:
+            ch = f.channels()
+            if "RGB" in ch:
+                img = np.asarray(ch["RGB"].pixels, dtype=np.float32)
+            elif all(c in ch for c in "RGB"):
+                img = np.stack([np.asarray(ch[c].pixels, dtype=np.float32) for c in "RGB"], -1)
+            else:
+                raise ValueError(f"no RGB channels (has {', '.join(sorted(ch))})")
+    except FileNotFoundError:
+        raise BadInputError(f"{path}: no such environment file") from None
+    except Exception as exc:  # OpenEXR raises plain exceptions for damaged files
+        raise BadInputError(f"{path}: not a readable OpenEXR environment ({exc})") from None
+    if img.ndim != 3 or img.shape[2] != 3 or img.shape[1] < 4 or img.shape[0] < 2:
+        raise BadInputError(f"{path}: the environment must be an RGB latitude-longitude image")
+    return np.nan_to_num(img, nan=0.0, posinf=0.0, neginf=0.0)
+
+
+def prefilter(env: np.ndarray, exponent: float, out_width: int = 64, in_width: int = 128) -> np.ndarray:
+    """Convolve a latitude-longitude environment with a normalized cos^n lobe
+    (n=1: diffuse irradiance / pi; n=64: Phong specular)."""
+    h, w = env.shape[:2]
+    # box-downsample the input to in_width x in_width/2 (area weighted)
+    iw, ih = min(in_width, w), min(in_width // 2, h)
+    ys = (np.arange(h) * ih // h)
+    xs = (np.arange(w) * iw // w)
+    acc = np.zeros((ih, iw, 3))
+    np.add.at(acc, (ys[:, None], xs[None, :]), env)
+    cnt = np.zeros((ih, iw))
+    np.add.at(cnt, (ys[:, None], xs[None, :]), 1)
+    src = acc / np.maximum(cnt, 1)[..., None]
+
+    def dirs(W, H):
+        th = (np.arange(H) + 0.5) / H * np.pi
+        ph = ((np.arange(W) + 0.5) / W - 0.5) * 2 * np.pi
+        TH, PH = np.meshgrid(th, ph, indexing="ij")
+        return np.stack([np.sin(TH) * np.cos(PH), np.sin(TH) * np.sin(PH), np.cos(TH)], -1), np.sin(TH)
+
+    di, sin_i = dirs(iw, ih)
+    do, _ = dirs(out_width, out_width // 2)
+    wi = (sin_i * (2 * np.pi / iw) * (np.pi / ih)).ravel().astype(np.float32)
+    K = np.maximum(do.reshape(-1, 3).astype(np.float32) @ di.reshape(-1, 3).T.astype(np.float32), 0) ** exponent
+    K *= wi[None, :]
+    out = (K @ src.reshape(-1, 3).astype(np.float32)) / np.maximum(K.sum(1, keepdims=True), 1e-20)
+    return out.reshape(out_width // 2, out_width, 3).astype(np.float32)
+
+
+class Renderer:
+    """A headless moderngl context with the scene's atlas textures."""
+
+    def __init__(self, scene, env: np.ndarray | None = None):
+        import moderngl
+
+        try:
+            self.ctx = moderngl.create_standalone_context(backend="egl", require=330)
+        except Exception as exc:
+            raise RenderError(f"preview: no headless OpenGL (EGL) context: {exc}; "
+                              "install libegl1 libegl-mesa0 libgl1 libgl1-mesa-dri") from None
+        ctx = self.ctx
+        self.prog = ctx.program(vertex_shader=_VS, fragment_shader=_FS)
+        AH, AW = scene.atlas_normals.shape[:2]
+        self.atlas_size = (float(max(AW, 1)), float(max(AH, 1)))
+        N = np.ascontiguousarray(scene.atlas_normals if AH else np.zeros((1, 1, 3), np.float16))
+        self.t_normals = ctx.texture((N.shape[1], N.shape[0]), 3, N.astype(np.float16).tobytes(), dtype="f2")
+        self.t_normals.filter = (moderngl.LINEAR, moderngl.LINEAR)
+        self.t_normals.repeat_x = self.t_normals.repeat_y = False
+        I = np.ascontiguousarray(scene.index_map if AH else np.zeros((1, 1), np.uint16))
+        self.t_index = ctx.texture((I.shape[1], I.shape[0]), 1, I.astype(np.uint16).tobytes(), dtype="u2")
+        self.t_index.filter = (moderngl.NEAREST, moderngl.NEAREST)
+        T = np.zeros((64, 128, 3), np.float32)
+        T.reshape(-1, 3)[:len(scene.table)] = scene.table[:8192]
+        self.t_table = ctx.texture((128, 64), 3, T.tobytes(), dtype="f4")
+        self.t_table.filter = (moderngl.NEAREST, moderngl.NEAREST)
+        env = studio_environment() if env is None else env
+        self.t_env = []
+        for n in (1.0, 64.0):
+            E = np.ascontiguousarray(prefilter(env, n))
+            t = ctx.texture((E.shape[1], E.shape[0]), 3, E.tobytes(), dtype="f4")
+            t.filter = (moderngl.LINEAR, moderngl.LINEAR)
+            self.t_env.append(t)
+        self.scene = scene
+        self._fbo = {}
+
+    def _target(self, w, h, float_out):
+        key = (w, h, float_out)
+        if key not in self._fbo:
+            ctx = self.ctx
+            col = ctx.texture((w, h), 4, dtype="f4") if float_out else ctx.renderbuffer((w, h), 4)
+            self._fbo[key] = ctx.framebuffer(color_attachments=[col], depth_attachment=ctx.depth_renderbuffer((w, h)))
+        return self._fbo[key]
+
+    def vertex_arrays(self, meshes: dict, eye) -> np.ndarray:
+        """Interleaved float32 vertex data of the meshes (eye-relative) and int32 indices."""
+        s = self.scene
+        parts, idx, base = [], [], 0
+        rect = s.patches["atlas_rect"].astype(np.float64)
+        for i in sorted(meshes):
+            m = meshes[i]
+            if not len(m.triangles):
+                continue
+            x0, y0, W, H = rect[i]
+            tex = np.column_stack([x0 + m.st[:, 0] * (W - 1), y0 + m.st[:, 1] * (H - 1)])
+            n = len(m.xyz)
+            info = np.column_stack([np.full(n, float(i)), m.uv, np.full(n, float(s.two_sided[i]))])
+            parts.append(np.column_stack([m.xyz - np.asarray(eye, float), m.normal, tex,
+                                          np.repeat(s.patch_rgba[i][None], n, 0), info]))
+            idx.append(m.triangles.astype(np.int64) + base)
+            base += n
+        if not parts:
+            return np.zeros((0, 16), np.float32), np.zeros((0, 3), np.int32)
+        return np.concatenate(parts).astype(np.float32), np.concatenate(idx).astype(np.int32)
+
+    def render(self, meshes: dict, cam, mode: str = "normalmap", background=(0.0, 0.0, 0.0, 0.0)) -> np.ndarray:
+        """(H, W, 4) image, top row first: uint8 for shading modes, float32 for FLOAT_MODES."""
+        if mode not in _MODE:
+            raise ValueError(f"unknown shading {mode!r}")
+        ctx = self.ctx
+        float_out = mode in FLOAT_MODES
+        fbo = self._target(cam.width, cam.height, float_out)
+        fbo.use()
+        ctx.viewport = (0, 0, cam.width, cam.height)
+        ctx.enable(ctx.DEPTH_TEST)
+        ctx.disable(ctx.CULL_FACE)
+        fbo.clear(*background, depth=1.0)
+        verts, tris = self.vertex_arrays(meshes, cam.eye)
+        if len(tris):
+            V = cam.view_matrix().copy()
+            V[:3, 3] = 0.0  # positions are eye-relative
+            mvp = (cam.projection() @ V).astype(np.float32)
+            p = self.prog
+            p["u_mvp"].write(mvp.T.tobytes())
+            R, U, F = cam.basis()
+            light = -F + 0.6 * U - 0.4 * R
+            _set(p, "u_light", tuple(light / np.linalg.norm(light)))
+            _set(p, "u_mode", _MODE[mode])
+            _set(p, "u_atlas", self.atlas_size)
+            _set(p, "u_lines", tuple(R))
+            _set(p, "u_lines_up", tuple(U))
+            for unit, (name, tex) in enumerate((("u_normals", self.t_normals), ("u_index", self.t_index),
+                                                ("u_table", self.t_table), ("u_env_diffuse", self.t_env[0]),
+                                                ("u_env_specular", self.t_env[1]))):
+                tex.use(unit)
+                _set(p, name, unit)
+            vbo = ctx.buffer(verts.tobytes())
+            ibo = ctx.buffer(tris.tobytes())
+            vao = ctx.vertex_array(p, [(vbo, "3f 3f 2f 4f 4f", "in_pos", "in_normal", "in_tex", "in_color", "in_info")],
+                                   index_buffer=ibo, index_element_size=4, skip_errors=True)
+            vao.render()
+            ctx.finish()
+            vao.release()
+            vbo.release()
+            ibo.release()
+        if float_out:
+            data = fbo.color_attachments[0].read()
+            img = np.frombuffer(data, np.float32).reshape(cam.height, cam.width, 4)
+        else:
+            img = np.frombuffer(fbo.read(components=4), np.uint8).reshape(cam.height, cam.width, 4)
+        return np.ascontiguousarray(img[::-1])
+
+    def release(self):
+        self.ctx.release()
+
+
+def _set(prog, name, value):
+    if name in prog:  # the compiler drops uniforms a mode does not use
+        prog[name].value = value

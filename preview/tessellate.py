@@ -1,0 +1,419 @@
+"""Tessellate one trimmed patch to a geometric error, crack-free against its neighbours.
+
+1. A kd-tree over the parameter rectangle of the patch's trim loops: every
+   cell is sampled on a (k+1)^2 grid and compared with its two triangles
+   (split along the (u0, v0)-(u1, v1) diagonal); a cell whose largest
+   distance exceeds the error is split along the u or v line through that
+   sample (across its longer side in 3D), until the bound holds.  All cells
+   of one depth are evaluated in one vectorized call.
+2. The corners of the leaf cells that lie inside the trim region, and the
+   loop points of the current Seam Graph cut, go into a constrained Delaunay
+   triangulation (``pythoncdt``) with the loop segments as constraints; the
+   triangles outside the region or in holes are erased (even-odd depth).
+3. A check pass samples every triangle (centroid, three inner points, the
+   midpoints of inner edges) against the surface at the same barycentric
+   parameters; triangles still above the error get their worst sample as a
+   new vertex, and the CDT is redone (``refine_passes`` times at most).
+   The measured error is the largest sampled distance of the final mesh.
+
+Boundary vertices take their 3D position from the Seam Graph (``seam_xyz``),
+so both patches along a seam use the same points and no crack opens.
+Texture coordinates come from the texture NURBS (same knots and weights as
+the geometry), normals from the exact surface normal.
+
+Example::
+
+    mesh = tessellate(geometry, texture, loops_uv, loop_offsets, seam_xyz, seam_id,
+                      error=0.05, options=TessellateOptions())
+    mesh.xyz, mesh.triangles, mesh.error
+
+Contributor notes:
+
+* CDT library: ``pythoncdt`` (MPL-2.0, exact predicates, accepts numpy
+  buffers) over Shewchuk's ``triangle`` (whose licence forbids commercial
+  use, which our users are) and over a Delaunay-then-recover-edges scheme on
+  scipy (which needs Steiner points on seams, i.e. T-junctions against the
+  neighbour).
+* The parameter plane is scaled before the CDT so that the median kd leaf
+  is square.  Scaling by the mean 3D speeds instead made Delaunay connect
+  the long thin cells of ruled surfaces (wheel rim, 1e-4 x) across columns:
+  the check pass then needed 9+ passes and still left 1.5x the error.
+* Distances are parametric (surface point against the triangle point with
+  the same barycentric parameters): an upper bound of the true distance.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pythoncdt as cdt
+
+from nmcompile.errors import OptionsError
+from nmcompile.nurbs import Surface, surface_normals, surface_points
+
+# barycentric sample points of the check pass: centroid and three inner points
+_BARY = np.array([[1 / 3, 1 / 3, 1 / 3], [0.6, 0.2, 0.2], [0.2, 0.6, 0.2], [0.2, 0.2, 0.6]])
+
+
+@dataclass(frozen=True)
+class TessellateOptions:
+    """Options of the tessellation.
+
+    samples: grid intervals per cell side for the kd-tree's error estimate
+        (4: 25 samples per cell).
+    max_depth: deepest kd-tree split (a cell is at least 2^-max_depth of the
+        loops' parameter box).
+    start_cells: the kd-tree starts from up to this many cells per direction,
+        aligned with knot spans, so a sample grid cannot step over a span.
+    refine_passes: check-and-insert passes after the CDT.
+    """
+
+    samples: int = 4
+    max_depth: int = 18
+    start_cells: int = 8
+    refine_passes: int = 16
+
+    def validate(self) -> None:
+        if not (2 <= self.samples <= 16):
+            raise OptionsError("tessellate: samples must be in 2..16")
+        if not (1 <= self.max_depth <= 40):
+            raise OptionsError("tessellate: max_depth must be in 1..40")
+        if not (1 <= self.start_cells <= 64):
+            raise OptionsError("tessellate: start_cells must be in 1..64")
+        if not (0 <= self.refine_passes <= 64):
+            raise OptionsError("tessellate: refine_passes must be in 0..64")
+
+
+@dataclass
+class PatchMesh:
+    """One patch's triangulation."""
+
+    uv: np.ndarray  # (n, 2) parameters
+    xyz: np.ndarray  # (n, 3) positions, mm
+    normal: np.ndarray  # (n, 3) unit normals, oriented as the face
+    st: np.ndarray  # (n, 2) texture coordinates in [0, 1]
+    triangles: np.ndarray  # (m, 3) int32, counter-clockwise seen from the normal side
+    seam_point: np.ndarray  # (n,) Seam Graph point id (after collapse) or -1 inside
+    error: float  # measured largest distance, mm
+    target: float  # the error asked for, mm
+    crossings: int = 0  # vertices the CDT added where trim segments crossed
+
+
+def _span_cuts(knots, lo, hi, n_max):
+    """Up to n_max cells over [lo, hi], with knot values as cut candidates."""
+    k = np.unique(knots[(knots > lo) & (knots < hi)])
+    cuts = np.concatenate([[lo], k, [hi]])
+    if len(cuts) - 1 > n_max:
+        cuts = cuts[np.round(np.linspace(0, len(cuts) - 1, n_max + 1)).astype(int)]
+    return cuts
+
+
+def _kd_cells(s: Surface, box, error, o: TessellateOptions):
+    """Leaf cells (k, 4) = u0, u1, v0, v1 whose two triangles are within ``error``."""
+    u0, u1, v0, v1 = box
+    cu = _span_cuts(s.knots_u, u0, u1, o.start_cells)
+    cv = _span_cuts(s.knots_v, v0, v1, o.start_cells)
+    U0, V0 = np.meshgrid(cu[:-1], cv[:-1], indexing="ij")
+    U1, V1 = np.meshgrid(cu[1:], cv[1:], indexing="ij")
+    cells = np.column_stack([U0.ravel(), U1.ravel(), V0.ravel(), V1.ravel()])
+    min_du = (u1 - u0) * 2.0 ** -o.max_depth
+    min_dv = (v1 - v0) * 2.0 ** -o.max_depth
+    k = o.samples
+    f = np.linspace(0.0, 1.0, k + 1)
+    A, B = np.meshgrid(f, f, indexing="ij")  # a along u, b along v
+    A, B = A.ravel(), B.ravel()
+    lower = A >= B
+    leaves = []
+    for _ in range(o.max_depth + 1):
+        if not len(cells):
+            break
+        du = cells[:, 1] - cells[:, 0]
+        dv = cells[:, 3] - cells[:, 2]
+        uu = cells[:, :1] + du[:, None] * A
+        vv = cells[:, 2:3] + dv[:, None] * B
+        S = surface_points(s, uu.ravel(), vv.ravel()).reshape(len(cells), -1, 3)
+        P00, Pm0, P0m, Pmm = S[:, 0], S[:, k * (k + 1)], S[:, k], S[:, -1]
+        a, b = A[None, :, None], B[None, :, None]
+        lin_lo = P00[:, None] + a * (Pm0 - P00)[:, None] + b * (Pmm - Pm0)[:, None]
+        lin_hi = P00[:, None] + b * (P0m - P00)[:, None] + a * (Pmm - P0m)[:, None]
+        lin = np.where(lower[None, :, None], lin_lo, lin_hi)
+        d = np.linalg.norm(S - lin, axis=2)
+        worst = d.argmax(1)
+        split = (d.max(1) > error) & ((du > min_du) | (dv > min_dv))
+        leaves.append(cells[~split])
+        if not split.any():
+            break
+        c, w = cells[split], worst[split]
+        S_c = S[split]
+        len_u = np.linalg.norm(S_c[:, k * (k + 1)] - S_c[:, 0], axis=1) + np.linalg.norm(S_c[:, -1] - S_c[:, k], axis=1)
+        len_v = np.linalg.norm(S_c[:, k] - S_c[:, 0], axis=1) + np.linalg.norm(S_c[:, -1] - S_c[:, k * (k + 1)], axis=1)
+        fa = np.clip(A[w], 0.25, 0.75)
+        fb = np.clip(B[w], 0.25, 0.75)
+        along_u = len_u >= len_v  # split across the longer side: a u line
+        along_u = np.where(c[:, 1] - c[:, 0] <= min_du, False, np.where(c[:, 3] - c[:, 2] <= min_dv, True, along_u))
+        us = c[:, 0] + fa * (c[:, 1] - c[:, 0])
+        vs = c[:, 2] + fb * (c[:, 3] - c[:, 2])
+        first = c.copy()
+        second = c.copy()
+        first[along_u, 1] = us[along_u]
+        second[along_u, 0] = us[along_u]
+        first[~along_u, 3] = vs[~along_u]
+        second[~along_u, 2] = vs[~along_u]
+        cells = np.concatenate([first, second])
+    return np.concatenate(leaves) if leaves else np.zeros((0, 4))
+
+
+def _inside(pts, seg_a, seg_b):
+    """Even-odd point-in-region test of pts (n, 2) against segments a -> b."""
+    inside = np.zeros(len(pts), bool)
+    for lo in range(0, len(pts), 2048):
+        p = pts[lo:lo + 2048]
+        ya, yb = seg_a[None, :, 1], seg_b[None, :, 1]
+        py = p[:, 1:2]
+        straddle = (ya > py) != (yb > py)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            x = seg_a[None, :, 0] + (py - ya) * (seg_b[None, :, 0] - seg_a[None, :, 0]) / (yb - ya)
+        inside[lo:lo + 2048] = (np.count_nonzero(straddle & (p[:, :1] < x), axis=1) % 2) == 1
+    return inside
+
+
+def _seg_distance(pts, seg_a, seg_b):
+    """Distance of every point to the nearest segment."""
+    out = np.full(len(pts), np.inf)
+    d = seg_b - seg_a
+    dd = np.maximum(np.einsum("ij,ij->i", d, d), 1e-300)
+    for lo in range(0, len(pts), 2048):
+        p = pts[lo:lo + 2048, None, :]
+        t = np.clip(np.einsum("nij,ij->ni", p - seg_a[None], d) / dd, 0, 1)
+        q = seg_a[None] + t[..., None] * d[None]
+        out[lo:lo + 2048] = np.linalg.norm(p - q, axis=2).min(1)
+    return out
+
+
+def _cell_edges(corners, usable, cells):
+    """Corner-id segments along the sides of ``cells``, split at every usable
+    corner lying on a side (the hanging corners of smaller neighbours):
+    collinear overlapping constraints are what the CDT cannot resolve."""
+    if not len(cells):
+        return np.zeros((0, 2), np.int64)
+    ids = np.nonzero(usable)[0]
+    out = []
+    for axis in (0, 1):  # axis 0: sides along u (v constant); axis 1: along v
+        lines, line = np.unique(corners[ids, 1 - axis], return_inverse=True)
+        places, place = np.unique(corners[ids, axis], return_inverse=True)
+        key = line.ravel() * (len(places) + 1) + place.ravel()  # exact: corners share split values
+        order = np.argsort(key)
+        key, key_id = key[order], ids[order]
+        if axis == 0:
+            sides = np.concatenate([cells[:, [2, 0, 1]], cells[:, [3, 0, 1]]])  # v, u0, u1
+        else:
+            sides = np.concatenate([cells[:, [0, 2, 3]], cells[:, [1, 2, 3]]])  # u, v0, v1
+        li = np.searchsorted(lines, sides[:, 0]) * (len(places) + 1)
+        a = np.searchsorted(key, li + np.searchsorted(places, sides[:, 1]))
+        b = np.searchsorted(key, li + np.searchsorted(places, sides[:, 2]))
+        n = b - a
+        step = np.arange(int(n.sum())) - np.repeat(np.cumsum(n) - n, n)
+        i0 = np.repeat(a, n) + step
+        out.append(np.column_stack([key_id[i0], key_id[i0 + 1]]))
+    e = np.concatenate(out)
+    return np.unique(np.sort(e, axis=1), axis=0)
+
+
+def _hits_rect(lo, hi, seg_a, seg_b):
+    """(k,) bool: some segment meets the rectangle [lo, hi] (Liang-Barsky, vectorized)."""
+    hit = np.zeros(len(lo), bool)
+    d = seg_b - seg_a
+    for c0 in range(0, len(lo), 512):
+        L, H = lo[c0:c0 + 512, None, :], hi[c0:c0 + 512, None, :]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t1 = (L - seg_a[None]) / d[None]
+            t2 = (H - seg_a[None]) / d[None]
+        tmin = np.where(np.isnan(t1), -np.inf, np.minimum(t1, t2))
+        tmax = np.where(np.isnan(t1), np.inf, np.maximum(t1, t2))
+        # a segment parallel to an axis must lie within that slab
+        par = d[None] == 0
+        inside_slab = (seg_a[None] >= L) & (seg_a[None] <= H)
+        tmin = np.where(par, np.where(inside_slab, -np.inf, np.inf), tmin)
+        tmax = np.where(par, np.where(inside_slab, np.inf, -np.inf), tmax)
+        t0 = np.maximum(tmin.max(2), 0.0)
+        t1_ = np.minimum(tmax.min(2), 1.0)
+        hit[c0:c0 + 512] = (t0 <= t1_).any(1)
+    return hit
+
+
+def _triangulate(verts, edges):
+    """CDT of verts (n, 2) with constraint edges; returns triangles and all vertices."""
+    t = cdt.Triangulation(cdt.VertexInsertionOrder.AUTO, cdt.IntersectingConstraintEdges.TRY_RESOLVE, 0.0)
+    t.insert_vertices(np.ascontiguousarray(verts, dtype=np.float64))
+    t.insert_edges(np.ascontiguousarray(edges, dtype=np.uint32))
+    t.erase_outer_triangles_and_holes()
+    tri = t.triangles_array()["vertices"].astype(np.int64)
+    v = t.vertices_array()
+    return tri, np.column_stack([v["x"], v["y"]])
+
+
+def tessellate(geometry: Surface, texture: Surface, loop_uv: np.ndarray, loop_offsets: np.ndarray,
+               seam_xyz: np.ndarray, seam_id: np.ndarray, error: float,
+               options: TessellateOptions = TessellateOptions()) -> PatchMesh:
+    """Triangulate one patch trimmed by its loops of the current cut.
+
+    loop_uv (n, 2) / seam_xyz (n, 3) / seam_id (n,): the loops' points in
+    order, ``loop_offsets`` CSR over loops (each loop implicitly closed).
+    """
+    options.validate()
+    if not (error > 0 and np.isfinite(error)):
+        raise OptionsError("tessellate: error must be a positive number")
+    loop_uv = np.asarray(loop_uv, dtype=np.float64)
+    n_loop = len(loop_uv)
+    if n_loop < 3:
+        return _empty(error)
+    nxt = np.arange(1, n_loop + 1)
+    nxt[loop_offsets[1:] - 1] = loop_offsets[:-1]
+    d0 = np.asarray(geometry.domain)
+    lo = np.maximum(loop_uv.min(0), d0[[0, 2]])
+    hi = np.minimum(loop_uv.max(0), d0[[1, 3]])
+    if np.any(hi <= lo):
+        return _empty(error)
+    box = (lo[0], hi[0], lo[1], hi[1])
+    cells = _kd_cells(geometry, box, error, options)
+    # scale the parameter plane so the median leaf cell is square: the cells
+    # carry the error metric, and Delaunay on near-square cells keeps them
+    ratio = np.exp(np.median(np.log((cells[:, 1] - cells[:, 0]) / (cells[:, 3] - cells[:, 2]))))
+    scale = np.array([1.0, ratio]) if ratio <= 1 else np.array([1.0 / ratio, 1.0])
+    scale = scale / (hi - lo).max()
+    origin = lo
+
+    def to_plane(uv):
+        return (uv - origin) * scale
+
+    # loop points, merged where two coincide in the plane (a collapsed spike)
+    P = to_plane(loop_uv)
+    _, first, inv = np.unique(P, axis=0, return_index=True, return_inverse=True)
+    keep_v = np.sort(first)
+    remap = np.empty(len(first), np.int64)
+    remap[np.argsort(first)] = np.arange(len(first))
+    inv = inv.ravel()
+    vid = remap[inv]  # loop point -> CDT vertex
+    e = np.column_stack([vid, vid[nxt]])
+    e = e[e[:, 0] != e[:, 1]]
+    if len(e):
+        e = np.unique(np.sort(e, axis=1), axis=0)
+    B = P[keep_v]
+    bnd_xyz = np.asarray(seam_xyz, dtype=np.float64)[keep_v]
+    bnd_uv = loop_uv[keep_v]
+    bnd_id = np.asarray(seam_id)[keep_v]
+    if len(e) < 3:
+        return _empty(error)
+    seg_a, seg_b = B[e[:, 0]], B[e[:, 1]]
+    # kd corners inside the region, away from the trim segments
+    corners, cid = np.unique(np.concatenate([cells[:, [0, 2]], cells[:, [1, 2]], cells[:, [1, 3]], cells[:, [0, 3]]]),
+                             axis=0, return_inverse=True)
+    cid = cid.ravel().reshape(4, -1).T  # (k, 4) corner ids, counter-clockwise
+    C = to_plane(corners)
+    gap = 1e-7 * float((B.max(0) - B.min(0)).max())
+    ok = _inside(C, seg_a, seg_b)
+    ok[ok] = _seg_distance(C[ok], seg_a, seg_b) > gap
+    inner_uv = corners[ok]
+    # the edges of cells clear of every trim segment stay edges of the mesh:
+    # Delaunay over the bare corners ties thin cells across columns
+    lo_c, hi_c = to_plane(cells[:, [0, 2]]) - gap, to_plane(cells[:, [1, 3]]) + gap
+    clear = ok[cid].all(1) & ~_hits_rect(lo_c, hi_c, seg_a, seg_b)
+    index = np.cumsum(ok) - 1 + len(B)
+    ce = _cell_edges(corners, ok, cells[clear])
+    ce = index[ce] if len(ce) else ce
+    constraints = np.concatenate([e, ce]) if len(ce) else e
+    crossings = 0
+    for p in range(options.refine_passes + 1):
+        verts = np.concatenate([B, to_plane(inner_uv)])
+        tri, all_v = _triangulate(verts, constraints)
+        n_in = len(verts)
+        extra = all_v[n_in:]  # intersections of crossing trim segments
+        crossings = len(extra)
+        uv = np.concatenate([bnd_uv, inner_uv, extra / scale + origin])
+        nb = len(B)
+        xyz = np.empty((len(uv), 3))
+        xyz[:nb] = bnd_xyz
+        xyz[nb:] = surface_points(geometry, uv[nb:, 0], uv[nb:, 1]) if len(uv) > nb else 0
+        if not len(tri):
+            return _empty(error)
+        err_t, worst_uv, inner_side = _triangle_errors(geometry, uv, xyz, tri, nb, e)
+        bad = err_t > error
+        if not bad.any() or p == options.refine_passes:
+            break
+        # split the longest inner side of every failing triangle (Rivara-like):
+        # inserting the worst sample alone let Delaunay re-form long slivers
+        tb = tri[bad]
+        T = to_plane(uv)[tb]
+        side = np.linalg.norm(T[:, [1, 2, 0]] - T, axis=2)  # side k: vertex k -> k+1
+        ends_a, ends_b = tb, tb[:, [1, 2, 0]]
+        side = np.where(inner_side[bad] & (ends_a < n_in) & (ends_b < n_in), side, -1.0)
+        k = side.argmax(1)
+        r = np.arange(len(tb))
+        has = side[r, k] > 0
+        sa, sb = ends_a[r, k][has], ends_b[r, k][has]
+        pair, first = np.unique(np.sort(np.column_stack([sa, sb]), axis=1), axis=0, return_index=True)
+        mid = 0.5 * (uv[pair[:, 0]] + uv[pair[:, 1]])
+        lone = worst_uv[bad][~has]
+        new_uv = np.concatenate([mid, lone])
+        base = len(B) + len(inner_uv)
+        new_id = base + np.arange(len(mid))
+        # a split constraint side becomes two constraints through its midpoint
+        code = constraints[:, 0] * (n_in + 1) + constraints[:, 1]
+        cs = np.sort(constraints, axis=1)
+        code = cs[:, 0] * (n_in + 1) + cs[:, 1]
+        pcode = pair[:, 0] * (n_in + 1) + pair[:, 1]
+        hit = np.isin(code, pcode)
+        if hit.any():
+            where = np.searchsorted(pcode, code[hit])  # pcode is sorted (np.unique)
+            m_id = new_id[where]
+            constraints = np.concatenate([cs[~hit], np.column_stack([cs[hit, 0], m_id]),
+                                          np.column_stack([m_id, cs[hit, 1]])])
+        inner_uv = np.concatenate([inner_uv, new_uv])
+    # counter-clockwise in (u, v) faces along Su x Sv; a reversed face flips
+    if geometry.reversed:
+        tri = tri[:, ::-1]
+    used = np.zeros(len(uv), bool)
+    used[tri.ravel()] = True
+    new_index = np.cumsum(used) - 1
+    tri = new_index[tri].astype(np.int32)
+    uv, xyz = uv[used], xyz[used]
+    seam_point = np.full(len(used), -1, np.int64)
+    seam_point[:nb] = bnd_id
+    seam_point = seam_point[used]
+    d = np.asarray(geometry.domain)
+    uvc = np.column_stack([np.clip(uv[:, 0], d[0], d[1]), np.clip(uv[:, 1], d[2], d[3])])
+    normal = surface_normals(geometry, uvc[:, 0], uvc[:, 1])
+    st = surface_points(texture, uvc[:, 0], uvc[:, 1])[:, :2]
+    return PatchMesh(uv=uv, xyz=xyz, normal=normal, st=st, triangles=tri, seam_point=seam_point,
+                     error=float(err_t.max()) if len(err_t) else 0.0, target=float(error), crossings=crossings)
+
+
+def _triangle_errors(s: Surface, uv, xyz, tri, nb, boundary_edges):
+    """Largest sampled distance per triangle and the parameters where it is."""
+    bary = _BARY
+    # midpoints of edges that are not trim segments (those are the seam's own chords)
+    m = len(tri)
+    e_all = np.stack([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]], axis=1)  # (m, 3, 2)
+    es = np.sort(e_all, axis=2)
+    code = es[..., 0] * (len(uv) + 1) + es[..., 1]
+    bcode = np.sort(boundary_edges, axis=1)
+    bcode = bcode[:, 0] * (len(uv) + 1) + bcode[:, 1]
+    inner_edge = ~np.isin(code, bcode)
+    mids = np.array([[0.5, 0.5, 0], [0, 0.5, 0.5], [0.5, 0, 0.5]])
+    W = np.concatenate([bary, mids])  # (7, 3)
+    UVt = uv[tri]  # (m, 3, 2)
+    Xt = xyz[tri]
+    suv = np.einsum("kj,mjd->mkd", W, UVt)
+    lin = np.einsum("kj,mjd->mkd", W, Xt)
+    S = surface_points(s, suv[..., 0].ravel(), suv[..., 1].ravel()).reshape(m, len(W), 3)
+    d = np.linalg.norm(S - lin, axis=2)
+    d[:, 4:] = np.where(inner_edge, d[:, 4:], 0.0)
+    w = d.argmax(1)
+    return d[np.arange(m), w], suv[np.arange(m), w], inner_edge
+
+
+def _empty(error) -> PatchMesh:
+    z2, z3 = np.zeros((0, 2)), np.zeros((0, 3))
+    return PatchMesh(uv=z2, xyz=z3, normal=z3, st=z2, triangles=np.zeros((0, 3), np.int32),
+                     seam_point=np.zeros(0, np.int64), error=0.0, target=float(error))
