@@ -19,7 +19,7 @@ triangulated against the current cut, whose points both sides share.
 
 Budgets: a patch that is visible and has no triangulation yet is always
 tessellated (a hole is worse than a late frame), and so is every patch whose
-seams changed; the optional updates (too coarse, then too fine, most urgent
+seams changed (``forced_triangles``, outside the budgets); the optional updates (too coarse, then too fine, most urgent
 first) are taken while the triangles they add, their neighbours' included,
 stay within the budget, and a rejected update is rolled back.  The first
 frame is the load: no budget.
@@ -147,7 +147,7 @@ class Lod:
         budgeted = not first_frame and (o.budget_new is not None or o.budget_updated is not None)
         stats = dict(frame=self.frame_index, visible=int(visible.sum()), frustum_culled=vt.frustum_culled,
                      backface_culled=vt.backface_culled, new_triangles=0, updated_triangles=0,
-                     retessellated=0, deferred=0)
+                     forced_triangles=0, retessellated=0, deferred=0)
         if not budgeted:
             self.applied[coarse | fine] = desired[coarse | fine]
             cu, first, last = self._cut(visible)
@@ -157,7 +157,7 @@ class Lod:
         else:
             cu, first, last = self._cut(visible)
             done = self._refresh(cu, first, last, visible)  # mandatory work
-            self._commit(done, had, stats)
+            self._commit(done, had, stats, forced=True)
             t2 = time.perf_counter()
             urgency = np.where(coarse, measured / desired, np.where(fine, desired / (o.hysteresis * self.applied), 0))
             order = np.argsort(-(urgency + coarse * 1e6), kind="stable")
@@ -189,11 +189,13 @@ class Lod:
         self.frame_index += 1
         return meshes, stats
 
-    def _commit(self, done, had, stats):
+    def _commit(self, done, had, stats, forced=False):
         for i, (k, m) in done.items():
             self.meshes[i] = m
             self.keys[i] = k
-            if had[i]:
+            if forced:
+                stats["forced_triangles"] += len(m.triangles)
+            elif had[i]:
                 stats["updated_triangles"] += len(m.triangles)
             else:
                 stats["new_triangles"] += len(m.triangles)

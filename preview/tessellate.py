@@ -8,8 +8,9 @@
    of one depth are evaluated in one vectorized call.
 2. The corners of the leaf cells that lie inside the trim region, and the
    loop points of the current Seam Graph cut, go into a constrained Delaunay
-   triangulation (``pythoncdt``) with the loop segments as constraints; the
-   triangles outside the region or in holes are erased (even-odd depth).
+   triangulation (``pythoncdt``) with the loop segments and the sides of the
+   kd cells clear of the trim as constraints; triangles whose centroid is
+   outside the region (even-odd over the trim segments) are dropped.
 3. A check pass samples every triangle (centroid, three inner points, the
    midpoints of inner edges) against the surface at the same barycentric
    parameters; triangles still above the error get their worst sample as a
@@ -242,15 +243,77 @@ def _hits_rect(lo, hi, seg_a, seg_b):
     return hit
 
 
-def _triangulate(verts, edges):
-    """CDT of verts (n, 2) with constraint edges; returns triangles and all vertices."""
+def _inside_regions(tri, V, trim, seg_a, seg_b):
+    """(t,) bool: triangles inside the trim region.  Triangles joined across
+    non-trim edges form regions; each region is in or out as a whole, by
+    the area-weighted even-odd vote of its centroids (a centroid test alone
+    misjudged slivers along collinear boundary points, leaving T-joints)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    t = len(tri)
+    E = np.sort(np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]]), axis=1)
+    n = int(V.shape[0]) + 1
+    code = E[:, 0] * n + E[:, 1]
+    ts = np.sort(trim, axis=1)
+    wall = np.isin(code, ts[:, 0] * n + ts[:, 1])
+    owner = np.tile(np.arange(t), 3)
+    order = np.argsort(code, kind="stable")
+    c, o, w = code[order], owner[order], wall[order]
+    pair = (c[1:] == c[:-1]) & ~w[1:]
+    g = coo_matrix((np.ones(int(pair.sum())), (o[:-1][pair], o[1:][pair])), shape=(t, t))
+    k, label = connected_components(g, directed=False)
+    P = V[tri]
+    area = 0.5 * np.abs((P[:, 1, 0] - P[:, 0, 0]) * (P[:, 2, 1] - P[:, 0, 1])
+                        - (P[:, 1, 1] - P[:, 0, 1]) * (P[:, 2, 0] - P[:, 0, 0]))
+    ins = _inside(P.mean(1), seg_a, seg_b)
+    keep = (np.bincount(label, area * ins, k) > 0.5 * np.bincount(label, area, k))[label]
+    # a flat sliver on collinear boundary points (ulps off a domain side) with
+    # an open non-trim side is no surface: dropping it makes the boundary run
+    # through the middle point, as on the neighbour
+    side = np.linalg.norm(P[:, [1, 2, 0]] - P, axis=2).max(1)
+    flat = area <= 1e-9 * side * side
+    while (keep & flat).any():  # slivers nest in fans: peel from the outside
+        kc = np.tile(keep, 3)
+        _, inv_k = np.unique(code[kc], return_inverse=True)
+        inv_k = inv_k.ravel()
+        open_side = np.zeros(len(code), bool)
+        open_side[kc] = (np.bincount(inv_k)[inv_k] == 1) & ~wall[kc]
+        peel = keep & flat & open_side.reshape(3, t).any(0)
+        if not peel.any():
+            break
+        keep &= ~peel
+    return keep
+
+
+def _triangulate(verts, edges, seg_a, seg_b, n_trim):
+    """CDT of verts (n, 2) with constraint edges, kept where the trim segments
+    seg_a -> seg_b say inside (even-odd at each centroid: the CDT's own hole
+    detection would count the kd cell constraints as walls too).  Returns
+    triangles and all vertices (crossing constraints may add some)."""
+    # the CDT refuses points a few ulps apart: merge them on a 1e-11 grid
+    # (the plane is normalized to unit size) and keep the first as representative
+    _, first, inv = np.unique(np.round(verts / 1e-11), axis=0, return_index=True, return_inverse=True)
+    rep = np.sort(first)
+    rank = np.empty(len(first), np.int64)
+    rank[np.argsort(first)] = np.arange(len(first))
+    to_cdt = rank[inv.ravel()]
+    e = to_cdt[edges]
+    is_trim = np.arange(len(e)) < n_trim  # the first n_trim edges are the loops'
+    ok = e[:, 0] != e[:, 1]
+    e, is_trim = e[ok], is_trim[ok]
     t = cdt.Triangulation(cdt.VertexInsertionOrder.AUTO, cdt.IntersectingConstraintEdges.TRY_RESOLVE, 0.0)
-    t.insert_vertices(np.ascontiguousarray(verts, dtype=np.float64))
-    t.insert_edges(np.ascontiguousarray(edges, dtype=np.uint32))
-    t.erase_outer_triangles_and_holes()
+    t.insert_vertices(np.ascontiguousarray(verts[rep], dtype=np.float64))
+    t.insert_edges(np.ascontiguousarray(e, dtype=np.uint32))
+    t.erase_super_triangle()
     tri = t.triangles_array()["vertices"].astype(np.int64)
     v = t.vertices_array()
-    return tri, np.column_stack([v["x"], v["y"]])
+    V = np.column_stack([v["x"], v["y"]])
+    if len(tri):
+        tri = tri[_inside_regions(tri, V, e[is_trim], seg_a, seg_b)]
+    # back to the caller's indices; crossing vertices follow the input ones
+    back = np.concatenate([rep, len(verts) + np.arange(len(V) - len(rep))])
+    return back[tri], np.concatenate([verts, V[len(rep):]])
 
 
 def tessellate(geometry: Surface, texture: Surface, loop_uv: np.ndarray, loop_offsets: np.ndarray,
@@ -289,7 +352,8 @@ def tessellate(geometry: Surface, texture: Surface, loop_uv: np.ndarray, loop_of
 
     # loop points, merged where two coincide in the plane (a collapsed spike)
     P = to_plane(loop_uv)
-    _, first, inv = np.unique(P, axis=0, return_index=True, return_inverse=True)
+    # the CDT treats points a few ulps apart as duplicates: merge on a 1e-11 grid
+    _, first, inv = np.unique(np.round(P / 1e-11), axis=0, return_index=True, return_inverse=True)
     keep_v = np.sort(first)
     remap = np.empty(len(first), np.int64)
     remap[np.argsort(first)] = np.arange(len(first))
@@ -326,7 +390,7 @@ def tessellate(geometry: Surface, texture: Surface, loop_uv: np.ndarray, loop_of
     crossings = 0
     for p in range(options.refine_passes + 1):
         verts = np.concatenate([B, to_plane(inner_uv)])
-        tri, all_v = _triangulate(verts, constraints)
+        tri, all_v = _triangulate(verts, constraints, seg_a, seg_b, len(e))
         n_in = len(verts)
         extra = all_v[n_in:]  # intersections of crossing trim segments
         crossings = len(extra)

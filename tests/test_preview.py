@@ -1,0 +1,265 @@
+"""The previewer on real compiled models: cracks, LOD monotonicity, budgets,
+every shading mode, identical output, error bounds, and the CLI contract."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import SAMPLE_MODELS
+
+NMCOMPILE = [sys.executable, "-m", "nmcompile.cli.main"]
+NMPREVIEW = [sys.executable, "-m", "nmcompile.preview.cli"]
+CLOSED = ("filleted_part.step", "wheel_rim.step")
+
+
+def run(cmd, *args):
+    return subprocess.run(cmd + [str(a) for a in args], capture_output=True, text=True)
+
+
+@pytest.fixture(scope="session")
+def packs(tmp_path_factory):
+    """The sample models compiled once per session."""
+    out = tmp_path_factory.mktemp("packs")
+    paths = {}
+    for name in CLOSED + ("car_body.step",):
+        dst = out / (Path(name).stem + ".nmpack")
+        res = run(NMCOMPILE, SAMPLE_MODELS / name, "-o", dst, "-q", "-j", "2")
+        assert res.returncode == 0, res.stderr
+        paths[name] = dst
+    return paths
+
+
+@pytest.fixture(scope="session")
+def scenes(packs):
+    from nmcompile.preview.scene import load_scene
+
+    return {k: load_scene(p) for k, p in packs.items()}
+
+
+@pytest.fixture(scope="session")
+def renderer_of(scenes):
+    from nmcompile.preview.render import Renderer
+
+    cache = {}
+
+    def get(name):
+        if name not in cache:
+            cache[name] = Renderer(scenes[name])
+        return cache[name]
+
+    return get
+
+
+def _views(scene, n=6, size=(320, 240)):
+    from nmcompile.preview.view import auto_camera
+
+    dirs = [(1, -1.6, 0.9), (-1, 1, 0.4), (0.2, 0.1, -1), (1, 0.2, 0.05), (-0.3, -1, -0.6), (0.05, 0.05, 1)]
+    ups = [(0, 0, 1)] * 5 + [(0, 1, 0)]
+    return [auto_camera(scene.bounds, size, 35, d, u) for d, u in list(zip(dirs, ups))[:n]]
+
+
+def _boundary_edges(m):
+    """Edges used by one triangle of a patch mesh, as sorted vertex pairs."""
+    e = np.sort(np.concatenate([m.triangles[:, [0, 1]], m.triangles[:, [1, 2]], m.triangles[:, [2, 0]]]), axis=1)
+    u, c = np.unique(e, axis=0, return_counts=True)
+    return u[c == 1]
+
+
+@pytest.mark.parametrize("name", CLOSED)
+def test_no_cracks_geometric(scenes, name):
+    """Mixed cut from a close, wide view with every patch kept: each mesh's
+    boundary runs through Seam Graph points only, those points have one 3D
+    position whichever patch uses them, and every boundary edge of a closed
+    model is used by exactly two patches."""
+    from nmcompile.preview.lod import Lod, LodOptions
+    from nmcompile.preview.view import Camera
+
+    scene = scenes[name]
+    c, r = scene.bounds
+    scene_all = type(scene)(**{k: getattr(scene, k) for k in scene.__dataclass_fields__})
+    scene_all.__dict__["two_sided"] = np.ones(scene.n_patches, bool)  # no back-face culling
+    cam = Camera(tuple(c + np.array([0.9, -0.6, 0.5]) * r), tuple(c), (0, 0, 1), 150, 640, 480
+                 ).with_depth_range(c, r)
+    meshes, stats = Lod(scene_all, LodOptions(pixel_error=0.67, normal_mapped=False)).frame(cam)
+    assert stats["visible"] == scene.n_patches
+    errors = [m.target for m in meshes.values()]
+    assert max(errors) > 4 * min(errors)  # the cut really is mixed
+    pos = {}
+    counts = {}
+    for i, m in meshes.items():
+        be = _boundary_edges(m)
+        assert np.all(m.seam_point[be] >= 0), f"patch {i}: a boundary vertex is not a Seam Graph point"
+        for p, x in zip(m.seam_point[m.seam_point >= 0], m.xyz[m.seam_point >= 0]):
+            q = pos.setdefault(int(p), x)
+            assert np.array_equal(q, x), f"patch {i}: seam point {p} moved"
+        for a, b in np.sort(m.seam_point[be], axis=1):
+            if a != b:  # both ends on one 3D point: a pole, with no neighbour
+                counts[(a, b)] = counts.get((a, b), 0) + 1
+    n = np.array(list(counts.values()))
+    assert len(n) > 100
+    assert np.all((n >= 2) & (n % 2 == 0)), f"{int(np.sum(n == 1))} of {len(n)} seam edges have one side only"
+
+
+@pytest.mark.parametrize("name", CLOSED)
+def test_no_cracks_in_images(scenes, renderer_of, name):
+    """From six views of a closed model no back face shows: a crack would show
+    the inside of the far wall (front faces green, back faces red)."""
+    from nmcompile.preview.lod import Lod, LodOptions
+
+    scene = scenes[name]
+    lod = Lod(scene, LodOptions(pixel_error=1.0))
+    for cam in _views(scene):
+        meshes, _ = lod.frame(cam)
+        img = renderer_of(name).render(meshes, cam, "facing")
+        cover = img[..., 3] > 0
+        back = cover & (img[..., 0] > 128)
+        assert cover.mean() > 0.05
+        assert back.sum() == 0, f"{int(back.sum())} back-face pixels seen through cracks"
+
+
+def test_triangles_fall_as_pixel_error_grows(scenes):
+    from nmcompile.preview.lod import Lod, LodOptions
+
+    scene = scenes["car_body.step"]
+    cam = _views(scene, 1)[0]
+    counts = []
+    for px in (0.25, 0.5, 1, 2, 4, 8):
+        _, st = Lod(scene, LodOptions(pixel_error=px, normal_mapped=False)).frame(cam)
+        counts.append(st["triangles"])
+    assert all(a >= b for a, b in zip(counts, counts[1:])), counts
+    assert counts[0] > 3 * counts[-1], counts
+
+
+def test_error_bound_by_dense_sampling(scenes):
+    """Dense random points of every triangle against the surface at the same
+    barycentric parameters: within the target (plus a margin for what the
+    7-point check can miss), and the reported error is honest."""
+    from nmcompile.nurbs import surface_points
+    from nmcompile.preview.lod import Lod, LodOptions
+
+    scene = scenes["car_body.step"]
+    cam = _views(scene, 1)[0]
+    meshes, _ = Lod(scene, LodOptions(pixel_error=0.67, normal_mapped=False)).frame(cam)
+    rng = np.random.default_rng(1)
+    worst = []
+    for i, m in meshes.items():
+        if not len(m.triangles):
+            continue
+        w = rng.dirichlet((1, 1, 1), size=64)
+        uv = np.einsum("kj,mjd->mkd", w, m.uv[m.triangles])
+        lin = np.einsum("kj,mjd->mkd", w, m.xyz[m.triangles])
+        S = surface_points(scene.geometry[i], uv[..., 0].ravel(), uv[..., 1].ravel()).reshape(lin.shape)
+        d = np.linalg.norm(S - lin, axis=2).max()
+        worst.append(d / m.target)
+        assert m.error <= 2.0 * m.target
+    worst = np.array(worst)
+    assert np.quantile(worst, 0.95) <= 1.0, np.quantile(worst, 0.95)
+    assert worst.max() <= 2.0, worst.max()
+
+
+def test_budgets_hold_along_a_path(scenes):
+    """An orbit that approaches the model: new and updated triangles stay in
+    their budgets; deferred work is caught up later."""
+    from nmcompile.preview.lod import Lod, LodOptions
+    from nmcompile.preview.view import Camera
+
+    scene = scenes["car_body.step"]
+    c, r = scene.bounds
+    lod = Lod(scene, LodOptions(pixel_error=0.67, budget_new=1000, budget_updated=3000))
+    rows = []
+    for k, a in enumerate(np.linspace(0, np.pi / 2, 12)):
+        d = 3.2 - 2.0 * k / 11
+        eye = c + r * d * np.array([np.cos(a), np.sin(a), 0.4])
+        meshes, st = lod.frame(Camera(tuple(eye), tuple(c), (0, 0, 1), 35, 480, 360).with_depth_range(c, r))
+        rows.append(st)
+    for st in rows[1:]:
+        assert st["new_triangles"] <= 1000 and st["updated_triangles"] <= 3000, st
+    assert sum(st["deferred"] for st in rows) > 0  # the budget binds
+    assert sum(st["updated_triangles"] for st in rows[1:]) > 0
+
+
+def test_every_shading_mode_is_a_real_image_and_repeatable(scenes, renderer_of):
+    from nmcompile.preview.lod import Lod, LodOptions
+    from nmcompile.preview.render import SHADINGS
+
+    name = "wheel_rim.step"
+    scene = scenes[name]
+    cam = _views(scene, 1)[0]
+    meshes, _ = Lod(scene, LodOptions()).frame(cam)
+    digests = {}
+    for mode in SHADINGS:
+        img = renderer_of(name).render(meshes, cam, mode)
+        cover = img[..., 3] > 0
+        assert 0.1 < cover.mean() < 0.95, mode
+        colours = np.unique(img[cover][:, :3], axis=0)
+        assert len(colours) > 16, (mode, len(colours))
+        again = renderer_of(name).render(meshes, cam, mode)
+        assert np.array_equal(img, again), mode
+        digests[mode] = hashlib.sha256(img.tobytes()).hexdigest()
+    assert len(set(digests.values())) == len(SHADINGS)
+
+
+def test_cli_frame_is_identical_across_processes(packs, tmp_path):
+    pack = packs["filleted_part.step"]
+    outs = []
+    for k in range(2):
+        out = tmp_path / f"f{k}.png"
+        res = run(NMPREVIEW, pack, "-o", out, "--size", "320x240", "--shading", "envmap", "-q")
+        assert res.returncode == 0, res.stderr
+        assert res.stderr == ""
+        outs.append(out.read_bytes())
+    assert outs[0] == outs[1]
+    assert not list(tmp_path.glob(".*.tmp"))
+
+
+def test_cli_path_writes_frames_and_stats(packs, tmp_path):
+    path = tmp_path / "orbit.json"
+    path.write_text(json.dumps({"frames": 4, "relative": True, "keyframes": [
+        {"eye": [3, 0, 1]}, {"eye": [0, 3, 1]}, {"eye": [-2, 0, 0.5]}]}))
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    res = run(NMPREVIEW, packs["wheel_rim.step"], "--path", path, "-o", frames / "%03d.png", "--size", "200x150",
+              "--stats", tmp_path / "stats.csv", "-q")
+    assert res.returncode == 0, res.stderr
+    assert sorted(p.name for p in frames.iterdir()) == ["000.png", "001.png", "002.png", "003.png"]
+    lines = (tmp_path / "stats.csv").read_text().splitlines()
+    assert lines[0].startswith("frame,visible,") and len(lines) == 5
+    head = lines[0].split(",")
+    for row in lines[1:]:
+        r = dict(zip(head, row.split(",")))
+        assert int(r["triangles"]) > 0 and float(r["max_error_px"]) > 0
+
+
+def test_cli_compare_json(packs):
+    res = run(NMPREVIEW, packs["car_body.step"], "--compare", "--json", "--size", "320x240")
+    assert res.returncode == 0, res.stderr
+    out = json.loads(res.stdout)
+    for k in ("vertex", "normalmap"):
+        assert out[k]["pixels"] > 5000
+        assert 0 < out[k]["mean_deg"] < out[k]["p95_deg"] < 30
+    assert out["reference_triangles"] > out["triangles"] > 0
+
+
+def test_cli_errors(packs, tmp_path):
+    bad = tmp_path / "bad.nmpack"
+    bad.write_text("not hdf5")
+    cases = [
+        ((tmp_path / "missing.nmpack", "-o", tmp_path / "x.png"), 66),
+        ((bad, "-o", tmp_path / "x.png"), 65),
+        ((packs["filleted_part.step"], "-o", tmp_path / "x.png", "--size", "big"), 64),
+        ((packs["filleted_part.step"], "-o", tmp_path / "no" / "x.png"), 73),
+        ((packs["filleted_part.step"], "-o", tmp_path / "x.png", "--eye", "1,2"), 64),
+        ((packs["filleted_part.step"], "-o", tmp_path / "x.png", "--shading", "envmap", "--env", bad), 65),
+    ]
+    for args, code in cases:
+        res = run(NMPREVIEW, *args)
+        assert res.returncode == code, (args, res.returncode, res.stderr)
+        assert len(res.stderr.strip().splitlines()) == 1, res.stderr
+    assert not (tmp_path / "x.png").exists()
