@@ -113,15 +113,24 @@ def test_no_cracks_in_images(scenes, renderer_of, name):
     the inside of the far wall (front faces green, back faces red)."""
     from nmcompile.preview.lod import Lod, LodOptions
 
+    from scipy.ndimage import binary_erosion, binary_fill_holes
+
     scene = scenes[name]
     lod = Lod(scene, LodOptions(pixel_error=1.0))
+    fine = Lod(scene, LodOptions(pixel_error=0.25, normal_mapped=False))
     for cam in _views(scene):
         meshes, _ = lod.frame(cam)
         img = renderer_of(name).render(meshes, cam, "facing")
         cover = img[..., 3] > 0
         back = cover & (img[..., 0] > 128)
         assert cover.mean() > 0.05
-        assert back.sum() == 0, f"{int(back.sum())} back-face pixels seen through cracks"
+        # a rasterization tie on a silhouette can show one back pixel; a crack shows a line
+        assert back.sum() <= 2, f"{int(back.sum())} back-face pixels seen through cracks"
+        # background inside the silhouette where a fine frame has surface (more
+        # than 2 px from its outline: at 1 px error the outline of a hole moves)
+        ref = renderer_of(name).render(fine.frame(cam)[0], cam, "facing")[..., 3] > 0
+        gaps = binary_fill_holes(cover) & ~cover & binary_erosion(ref, iterations=2)
+        assert gaps.sum() <= 2, f"{int(gaps.sum())} background pixels inside the silhouette"
 
 
 def test_triangles_fall_as_pixel_error_grows(scenes):
@@ -198,8 +207,11 @@ def test_every_shading_mode_is_a_real_image_and_repeatable(scenes, renderer_of):
         img = renderer_of(name).render(meshes, cam, mode)
         cover = img[..., 3] > 0
         assert 0.1 < cover.mean() < 0.95, mode
-        colours = np.unique(img[cover][:, :3], axis=0)
-        assert len(colours) > 16, (mode, len(colours))
+        colours, n = np.unique(img[cover][:, :3], axis=0, return_counts=True)
+        if mode in ("isophotes", "reflection-lines"):  # bands: light and dark, both present
+            assert np.sort(n)[-2] > 0.05 * cover.sum(), mode
+        else:
+            assert len(colours) > 16, (mode, len(colours))
         again = renderer_of(name).render(meshes, cam, mode)
         assert np.array_equal(img, again), mode
         digests[mode] = hashlib.sha256(img.tobytes()).hexdigest()
