@@ -31,6 +31,7 @@ demo: $(STAMP)
 	$(VENV)/bin/nmcompile sample_models/wheel_rim.step -o $(OUT)/wheel_rim.nmpack -M $(OUT)/wheel_rim.d
 	$(VENV)/bin/nmcompile info $(OUT)/wheel_rim.nmpack
 	$(VENV)/bin/nmcompile check $(OUT)/wheel_rim.nmpack --max-free-edges 0
+	$(VENV)/bin/nmpreview $(OUT)/wheel_rim.nmpack -o $(OUT)/wheel_rim.png --shading envmap
 
 # Regenerate the bundled sample models (byte-stable) and check them on read-back.
 samples: $(STAMP)
@@ -44,6 +45,7 @@ bench: $(STAMP)
 	$(PY) bench/bench_compile.py
 	$(PY) bench/bench_compile.py --scaling
 	$(PY) bench/bench_compile.py --incremental
+	$(PY) bench/bench_preview.py
 
 clean:
 	rm -rf $(OUT) .pytest_cache

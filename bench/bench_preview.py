@@ -1,0 +1,147 @@
+"""Previewer benchmark, side by side in one run.
+
+1. The paper's Table 2 on a freeform model (default: the sample car body):
+   an orbit that approaches the model, per-vertex against normal-map
+   shading (normal-mapped LOD uses the sin(alpha) relaxation): maximum
+   triangles, mean frame time (LOD + render), maximum visible error in
+   pixels, and memory (vertex + index bytes of the largest frame, and the
+   process's peak RSS).
+2. Our tessellation against OCCT's BRepMesh_IncrementalMesh at the same
+   chordal error (x bbox diagonal), triangles per model.
+3. Tessellation throughput: triangles per second of a full first frame.
+
+    .venv/bin/python bench/bench_preview.py [PACK.nmpack MODEL.step] [--frames 24] [--size 1024x768]
+
+Without arguments it compiles sample_models/car_body.step into bench/out/.
+"""
+
+from __future__ import annotations
+
+import argparse
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "bench"))
+
+
+def orbit(scene, frames, size):
+    from nmcompile.preview.view import Camera
+
+    c, r = scene.bounds
+    cams = []
+    for k, a in enumerate(np.linspace(0, np.pi, frames)):
+        d = 3.0 - 1.8 * k / max(frames - 1, 1)
+        eye = c + r * d * np.array([np.cos(a), np.sin(a), 0.45])
+        cams.append(Camera(tuple(eye), tuple(c), (0, 0, 1), 35, *size).with_depth_range(c, r))
+    return cams
+
+
+def table2(scene, renderer, cams, shading):
+    from nmcompile.preview.lod import Lod, LodOptions
+
+    lod = Lod(scene, LodOptions(pixel_error=0.67, normal_mapped=shading != "vertex",
+                                budget_new=1000, budget_updated=10000))
+    tris, ms, err, mem = [], [], [], []
+    for cam in cams:
+        t = time.perf_counter()
+        meshes, st = lod.frame(cam)
+        renderer.render(meshes, cam, shading)
+        ms.append((time.perf_counter() - t) * 1e3)
+        tris.append(st["triangles"])
+        err.append(st["max_error_px"])
+        mem.append(st["vertices"] * 64 + st["triangles"] * 12)
+    return dict(max_triangles=max(tris), mean_ms=float(np.mean(ms[1:] or ms)), first_ms=ms[0],
+                max_error_px=max(err), max_buffer_mb=max(mem) / 2**20)
+
+
+def ours_at_chordal(scene, rel):
+    from nmcompile.preview.lod import Lod, LodOptions
+
+    # every patch at one error (x the bbox diagonal of the seam points, as OCCT's box)
+    X = scene.seam["points"]["position"]
+    diag = float(np.linalg.norm(X.max(0) - X.min(0)))
+    lod = Lod(scene, LodOptions(normal_mapped=False))
+    lod.applied[:] = rel * diag
+    cu, f, l = lod._cut(np.ones(scene.n_patches, bool))
+    t = time.perf_counter()
+    n = sum(len(lod._tessellate(cu, f, l, i).triangles) for i in range(scene.n_patches))
+    return n, time.perf_counter() - t
+
+
+def occt_triangles(model: Path, deflection_rel: float):
+    from bench_trimming import occt_shape
+    from OCP.Bnd import Bnd_Box
+    from OCP.BRep import BRep_Tool
+    from OCP.BRepBndLib import BRepBndLib
+    from OCP.BRepMesh import BRepMesh_IncrementalMesh
+    from OCP.BRepTools import BRepTools
+    from OCP.TopAbs import TopAbs_FACE
+    from OCP.TopExp import TopExp_Explorer
+    from OCP.TopLoc import TopLoc_Location
+    from OCP.TopoDS import TopoDS
+
+    shape = occt_shape(model)
+    box = Bnd_Box()
+    BRepBndLib.Add_s(shape, box)
+    x0, y0, z0, x1, y1, z1 = box.Get()
+    diag = float(np.linalg.norm([x1 - x0, y1 - y0, z1 - z0]))
+    BRepTools.Clean_s(shape)
+    t = time.perf_counter()
+    BRepMesh_IncrementalMesh(shape, deflection_rel * diag, False, 0.5, False)
+    dt = time.perf_counter() - t
+    n = 0
+    ex = TopExp_Explorer(shape, TopAbs_FACE)
+    while ex.More():
+        tri = BRep_Tool.Triangulation_s(TopoDS.Face_s(ex.Current()), TopLoc_Location())
+        if tri is not None:
+            n += tri.NbTriangles()
+        ex.Next()
+    return n, dt
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("pack", nargs="?")
+    ap.add_argument("model", nargs="?")
+    ap.add_argument("--frames", type=int, default=24)
+    ap.add_argument("--size", default="1024x768")
+    a = ap.parse_args()
+    size = tuple(int(x) for x in a.size.split("x"))
+    model = Path(a.model) if a.model else ROOT / "sample_models" / "car_body.step"
+    pack = Path(a.pack) if a.pack else ROOT / "bench" / "out" / "car_body.nmpack"
+    if not pack.exists():
+        pack.parent.mkdir(parents=True, exist_ok=True)
+        subprocess.run([sys.executable, "-m", "nmcompile.cli.main", str(model), "-o", str(pack), "-q"], check=True)
+
+    from nmcompile.preview.render import Renderer
+    from nmcompile.preview.scene import load_scene
+
+    scene = load_scene(pack)
+    renderer = Renderer(scene)
+    cams = orbit(scene, a.frames, size)
+    print(f"# Table 2 ({pack.name}, {scene.n_patches} patches, {a.frames} frames at {size[0]}x{size[1]}, "
+          f"budgets 1,000 new / 10,000 updated)")
+    print("| shading | max triangles | first frame ms | mean frame ms | max visible error px | max buffers MB |")
+    print("|---|---|---|---|---|---|")
+    for shading in ("vertex", "normalmap"):
+        r = table2(scene, renderer, cams, shading)
+        print(f"| {shading} | {r['max_triangles']:,} | {r['first_ms']:.0f} | {r['mean_ms']:.0f} | "
+              f"{r['max_error_px']:.2f} | {r['max_buffer_mb']:.2f} |")
+    print(f"peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
+    print("\n# triangles at one chordal error (x bbox diagonal): ours (Seam Graph cut + kd/CDT) vs BRepMesh")
+    print("| error | ours | ours s | BRepMesh | BRepMesh s | ratio | our throughput tri/s |")
+    print("|---|---|---|---|---|---|---|")
+    for rel in (1e-2, 1e-3, 1e-4):
+        n, dt = ours_at_chordal(load_scene(pack), rel)
+        m, dm = occt_triangles(model, rel)
+        print(f"| {rel:g} | {n:,} | {dt:.2f} | {m:,} | {dm:.2f} | {n / max(m, 1):.2f} | {n / dt:,.0f} |")
+
+
+if __name__ == "__main__":
+    main()
