@@ -19,8 +19,8 @@ triangulated against the current cut, whose points both sides share.
 
 Budgets: a patch that is visible and has no triangulation yet is always
 tessellated (a hole is worse than a late frame), and so is every patch whose
-seams changed (``forced_triangles``, outside the budgets); the optional updates (too coarse, then too fine, most urgent
-first) are taken while the triangles they add, their neighbours' included,
+seams changed (``forced_triangles``, outside the budgets); the optional
+updates (too coarse, then too fine, most urgent first) are taken while the triangles they add, their neighbours' included,
 stay within the budget, and a rejected update is rolled back.  The first
 frame is the load: no budget.
 
