@@ -220,40 +220,46 @@ def _hoist_global_flags(argv: list[str]) -> list[str]:
     return head + rest
 
 
-def main(argv=None):
-    """Entry point: map every failure to its exit code and one line."""
+def run_guarded(command, argv, prog: str) -> None:
+    """Run a click command; map every failure to its exit code and one line
+    (shared by nmcompile and nmpreview)."""
     from nmcompile.artifact import ArtifactError
 
     argv = _hoist_global_flags(list(sys.argv[1:] if argv is None else argv))
     try:
-        cli.main(args=argv, prog_name="nmcompile", standalone_mode=False)
+        command.main(args=argv, prog_name=prog, standalone_mode=False)
     except click.exceptions.Exit as exc:
         sys.exit(exc.exit_code)
     except click.ClickException as exc:
         exc.show()
         sys.exit(exc.exit_code if exc.exit_code != 2 else 64)
     except click.exceptions.Abort:
-        click.echo("nmcompile: interrupted", err=True)
+        click.echo(f"{prog}: interrupted", err=True)
         sys.exit(130)
     except KeyboardInterrupt:
-        click.echo("nmcompile: interrupted", err=True)
+        click.echo(f"{prog}: interrupted", err=True)
         sys.exit(130)
     except NmError as exc:
-        click.echo(f"nmcompile: error: {exc}", err=True)
+        click.echo(f"{prog}: error: {exc}", err=True)
         sys.exit(exc.exit_code)
     except ArtifactError as exc:  # an input artifact is invalid or damaged
-        click.echo(f"nmcompile: error: {exc}", err=True)
+        click.echo(f"{prog}: error: {exc}", err=True)
         sys.exit(EX_DATAERR)
     except OSError as exc:  # disk full, permissions, vanished folder
-        click.echo(f"nmcompile: error: {exc.filename or ''}: {exc.strerror or exc}", err=True)
+        click.echo(f"{prog}: error: {exc.filename or ''}: {exc.strerror or exc}", err=True)
         sys.exit(EX_IOERR)
     except Exception as exc:  # a bug: say so, in one line unless -v
         if log.isEnabledFor(logging.DEBUG):
             logging.getLogger("nmcompile").exception("internal error")
         msg = " ".join(f"{type(exc).__name__}: {exc}".split())
-        click.echo(f"nmcompile: internal error: {msg} (run with -v for a traceback)", err=True)
+        click.echo(f"{prog}: internal error: {msg} (run with -v for a traceback)", err=True)
         sys.exit(EX_SOFTWARE)
     sys.exit(0)
+
+
+def main(argv=None):
+    """Entry point of nmcompile."""
+    run_guarded(cli, argv, "nmcompile")
 
 
 if __name__ == "__main__":

@@ -17,7 +17,6 @@ import io
 import json
 import logging
 import os
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -26,8 +25,8 @@ import click
 import numpy as np
 
 from nmcompile.cli.common import check_output, emit_json, require_input, setup_logging
-from nmcompile.cli.main import _hoist_global_flags
-from nmcompile.errors import NmError, OptionsError, OutputError
+from nmcompile.cli.main import run_guarded
+from nmcompile.errors import OptionsError, OutputError
 
 log = logging.getLogger("nmcompile.preview")
 
@@ -209,36 +208,8 @@ def command(model, output, size, camera, eye, target, up, fov, pixel_error, shad
 
 
 def main(argv=None):
-    """Entry point: one line and a distinct exit code for every failure."""
-    from nmcompile.artifact import ArtifactError
-
-    argv = _hoist_global_flags(list(sys.argv[1:] if argv is None else argv))
-    try:
-        command.main(args=argv, prog_name="nmpreview", standalone_mode=False)
-    except click.exceptions.Exit as exc:
-        sys.exit(exc.exit_code)
-    except click.ClickException as exc:
-        exc.show()
-        sys.exit(64)
-    except (click.exceptions.Abort, KeyboardInterrupt):
-        click.echo("nmpreview: interrupted", err=True)
-        sys.exit(130)
-    except NmError as exc:
-        click.echo(f"nmpreview: error: {exc}", err=True)
-        sys.exit(exc.exit_code)
-    except ArtifactError as exc:
-        click.echo(f"nmpreview: error: {exc}", err=True)
-        sys.exit(65)
-    except OSError as exc:
-        click.echo(f"nmpreview: error: {exc.filename or ''}: {exc.strerror or exc}", err=True)
-        sys.exit(74)
-    except Exception as exc:
-        if log.isEnabledFor(logging.DEBUG):
-            log.exception("internal error")
-        msg = " ".join(f"{type(exc).__name__}: {exc}".split())
-        click.echo(f"nmpreview: internal error: {msg} (run with -v for a traceback)", err=True)
-        sys.exit(70)
-    sys.exit(0)
+    """Entry point of nmpreview: nmcompile's failure-to-exit-code mapping."""
+    run_guarded(command, argv, "nmpreview")
 
 
 if __name__ == "__main__":

@@ -423,7 +423,6 @@ def tessellate(geometry: Surface, texture: Surface, loop_uv: np.ndarray, loop_of
         base = len(B) + len(inner_uv)
         new_id = base + np.arange(len(mid))
         # a split constraint side becomes two constraints through its midpoint
-        code = constraints[:, 0] * (n_in + 1) + constraints[:, 1]
         cs = np.sort(constraints, axis=1)
         code = cs[:, 0] * (n_in + 1) + cs[:, 1]
         pcode = pair[:, 0] * (n_in + 1) + pair[:, 1]
