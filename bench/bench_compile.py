@@ -71,7 +71,8 @@ def occt_mesh(path: Path, deflection: float):
 
 
 def compile_once(model: Path, out: Path, work: Path, jobs: int = 1):
-    from nmcompile.cli.build import RunContext, build
+    from nmcompile.build import build
+    from nmcompile.stage import RunContext
 
     t0 = time.perf_counter()
     res = build(model, out, {}, work_dir=work, ctx=RunContext(jobs=jobs))

@@ -77,10 +77,10 @@ def our_edge_nodes(sg: dict, e: float) -> int:
 
 def main(argv=None):
     sys.path.insert(0, str(ROOT))
-    from nmcompile.polyline import polyline
+    from nmcompile.polyline import PolylineOptions, polyline
     from nmcompile.read import read
-    from nmcompile.seamgraph import seamgraph
-    from nmcompile.sew import sew
+    from nmcompile.seamgraph import SeamGraphOptions, seamgraph
+    from nmcompile.sew import SewOptions, sew
 
     ap = argparse.ArgumentParser()
     ap.add_argument("models", nargs="*")
@@ -98,12 +98,11 @@ def main(argv=None):
         bbox = r.attrs["bbox_mm"]
         diag = float(np.linalg.norm(np.subtract(bbox[1], bbox[0])))
         t0 = time.perf_counter()
-        pl = polyline(r.groups, bbox_mm=bbox)
+        pl = polyline(r.groups, PolylineOptions(), r.attrs["extent_mm"])
         t1 = time.perf_counter()
-        sw = sew(pl, bbox_mm=bbox)
-        sw.pop("report")
+        sw, _ = sew(pl, SewOptions(), r.attrs["extent_mm"])
         t2 = time.perf_counter()
-        sg = seamgraph(sw, bbox_mm=bbox)
+        sg = seamgraph(sw, SeamGraphOptions(), r.attrs["extent_mm"])
         t3 = time.perf_counter()
         chord = float(pl["info"]["chord_tol_mm"][0])
         cols = []

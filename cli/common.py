@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import logging
 import os
@@ -64,6 +63,25 @@ def check_output(path) -> Path:
     return p
 
 
-def options_params(opts) -> dict:
-    """A stage options dataclass as the artifact's `params` JSON."""
-    return {k: v for k, v in sorted(dataclasses.asdict(opts).items())}
+def refuse_overwrite(output: Path, inputs: list[Path]) -> None:
+    """An output path that names one of the inputs would destroy it: refuse (exit 73)."""
+    for src in inputs:
+        try:
+            same = output.exists() and os.path.samefile(output, src)
+        except OSError:
+            same = False
+        if same or output.resolve() == Path(src).resolve():
+            raise OutputError(f"{output}: is the input {src}; choose another output path")
+
+
+def log_stage(name: str, sources: str, stats: dict, out: Path) -> None:
+    """The one log line of `nmcompile stage NAME`: its statistics, compactly."""
+    def fmt(v):
+        if isinstance(v, float):
+            return f"{v:.4g}"
+        if isinstance(v, dict):
+            return "{" + ", ".join(f"{k} {fmt(x)}" for k, x in v.items()) + "}"
+        return str(v)
+
+    text = ", ".join(f"{k} {fmt(v)}" for k, v in stats.items())
+    logging.getLogger("nmcompile").info("%s %s: %s -> %s", name, sources, text, out)

@@ -16,18 +16,20 @@ import importlib
 import json
 import logging
 import sys
+from pathlib import Path
 
 import click
 
 from nmcompile import __version__
 from nmcompile.errors import EX_DATAERR, EX_IOERR, EX_SOFTWARE, NmError
 
+from nmcompile.stage import PIPELINE, RunContext, stages
+
 from .common import emit_json, setup_logging
 
 log = logging.getLogger("nmcompile")
 
-# Stage commands live in cli/stage_<name>.py, each exposing a click `command`.
-STAGES = ["read", "polyline", "sew", "seamgraph", "stretch", "texfit", "atlas", "pack"]
+# The stage commands are generated from the stages' declarations (nmcompile.stage).
 
 
 class _DefaultCompile(click.Group):
@@ -55,40 +57,76 @@ def cli(ctx, quiet, verbose):
 
 @cli.group()
 def stage():
-    """Run one stage: nmcompile stage NAME IN -o OUT.h5"""
+    """Run one stage: nmcompile stage NAME IN... -o OUT.h5"""
 
 
-for _name in STAGES:
-    try:
-        _mod = importlib.import_module(f"nmcompile.cli.stage_{_name}")
-    except ModuleNotFoundError as _exc:
-        if _exc.name != f"nmcompile.cli.stage_{_name}":
-            raise
-        continue
-    stage.add_command(_mod.command, _name)
+def _stage_command(st) -> click.Command:
+    """`nmcompile stage NAME`: its inputs, -o, and one option per field of its options dataclass."""
+    from nmcompile.options import option_fields
+
+    params: list[click.Parameter] = []
+    for i in st.inputs:
+        params.append(click.Argument([f"in_{i}"], metavar="MODEL" if i == "model" else f"{i.upper()}.h5",
+                                     type=click.Path(dir_okay=False)))
+    params.append(click.Option(["-o", "--output"], required=True, type=click.Path(dir_okay=False),
+                               help=f"{st.name} artifact (.h5)" if st.name != "pack" else "Output .nmpack."))
+    for f in option_fields(st.options):
+        m = f.metadata["option"]
+        flag = m["flag"] or "--" + f.name.replace("_", "-")
+        if m["kind"] == "bool":
+            decl = [f"{flag}/--no-{flag[2:]}", f"opt_{f.name}"]
+            params.append(click.Option(decl, default=f.default, show_default=True, help=m["help"]))
+        else:
+            typ = click.Choice(m["choices"]) if m["choices"] else str
+            metavar = None if m["choices"] else {"int": "INTEGER", "float": "NUMBER", "length": "MM|Nx"}.get(m["kind"])
+            params.append(click.Option([flag, f"opt_{f.name}"], type=typ, default=str(f.default), show_default=True,
+                                       metavar=metavar, help=m["help"]))
+    if st.name == "atlas":
+        params.append(click.Option(["--export-dir"], type=click.Path(file_okay=False), default=None,
+                                   help="Also write the atlas as OpenEXR (half) and 8-bit PNG here."))
+
+    def callback(output, export_dir=None, **kw):
+        from nmcompile.build import load_stage, run_stage, write_stage
+        from nmcompile.files import sha256_file
+
+        from .common import check_output, log_stage, require_input, refuse_overwrite
+
+        opts = st.options.from_text({k[4:]: v for k, v in kw.items() if k.startswith("opt_")})
+        opts.validate()
+        srcs = {i: require_input(kw[f"in_{i}"]) for i in st.inputs}
+        out = check_output(output)
+        refuse_overwrite(out, list(srcs.values()))
+        if st.inputs == ("model",):
+            inputs = {"model": srcs["model"]}
+        else:
+            inputs = {i: load_stage(p, i) for i, p in srcs.items()}
+        data = run_stage(st.name, inputs, opts)
+        write_stage(out, st.name, data, opts, {p.name: sha256_file(p) for p in srcs.values()})
+        if export_dir is not None:
+            from .images import export_atlas_images
+
+            export_atlas_images(data.groups["atlas"]["normals"], Path(export_dir), out.stem)
+        log_stage(st.name, ", ".join(p.name for p in srcs.values()), st.stats(data), out)
+
+    return click.Command(st.name, params=params, callback=callback, help=st.help, short_help=st.help)
 
 
-def _set_option(options: dict, stage: str, field: str, value):
-    import dataclasses
+for _st in stages():
+    stage.add_command(_stage_command(_st), _st.name)
 
-    from .build import stage_module
 
-    cls = stage_module(stage).OPTIONS
-    names = {f.name: f for f in dataclasses.fields(cls)}
-    if field not in names:
-        raise click.UsageError(f"--set {stage}.{field}: {stage} has no option {field} (it has {', '.join(names)})")
-    cur = options.get(stage) or cls()
-    default = getattr(cur, field)
-    try:
-        if isinstance(default, bool):
-            value = str(value).lower() in ("1", "true", "yes", "on")
-        elif isinstance(default, int):
-            value = int(value)
-        elif isinstance(default, float):
-            value = float(value)
-    except ValueError:
-        raise click.UsageError(f"--set {stage}.{field}={value}: not a {type(default).__name__}") from None
-    options[stage] = dataclasses.replace(cur, **{field: value})
+def _parse_sets(sets) -> dict:
+    """--set STAGE.OPTION=VALUE ... -> {stage: {option: text}} (checked by build.resolve_options)."""
+    values: dict = {}
+    for item in sets:
+        if "=" not in item or "." not in item.split("=", 1)[0]:
+            raise click.UsageError(f"--set {item}: expected STAGE.OPTION=VALUE")
+        lhs, value = item.split("=", 1)
+        stage_name, field = lhs.split(".", 1)
+        if stage_name not in PIPELINE:
+            raise click.UsageError(f"--set {item}: unknown stage {stage_name} (stages: {', '.join(PIPELINE)})")
+        values.setdefault(stage_name, {})[field] = value
+    return values
 
 
 @cli.command("compile")
@@ -100,42 +138,38 @@ def _set_option(options: dict, stage: str, field: str, value):
 @click.option("-j", "--jobs", type=click.IntRange(1, 512), default=1, show_default=True, help="Local worker processes.")
 @click.option("--scheduler", default=None, help="dask.distributed scheduler address (tcp://host:8786).")
 @click.option("-M", "--depfile", type=click.Path(dir_okay=False), default=None, help="Write a gcc-style depfile.")
-@click.option("--strict", is_flag=True, help="read: a face that cannot become a patch is an error.")
-@click.option("--chord-tol", default=None, help="polyline: mm, or a multiple of the bbox diagonal ('1e-4x').")
-@click.option("--sew-tol", default=None, help="sew: mm, or a multiple of the bbox diagonal.")
-@click.option("--resolution", type=float, default=None, help="stretch: degrees of normal change per texel.")
-@click.option("--set", "sets", multiple=True, metavar="STAGE.OPTION=VALUE", help="Any stage option.")
+@click.option("--strict", is_flag=True, help="read.strict: a face that cannot become a patch is an error.")
+@click.option("--chord-tol", default=None, help="polyline.chord_tol: mm, or a multiple of the model's extent ('1e-4x').")
+@click.option("--sew-tol", default=None, help="sew.sew_tol: mm, or a multiple of the model's extent.")
+@click.option("--resolution", default=None, help="stretch.resolution: degrees of normal change per texel.")
+@click.option("--set", "sets", multiple=True, metavar="STAGE.OPTION=VALUE",
+              help="Any stage option (nmcompile stage NAME --help lists them).")
 @click.option("--json", "as_json", is_flag=True, help="Print the final report as JSON.")
-@click.pass_context
-def compile_cmd(ctx, model, output, work_dir, force, jobs, scheduler, depfile, strict, chord_tol, sew_tol,
+def compile_cmd(model, output, work_dir, force, jobs, scheduler, depfile, strict, chord_tol, sew_tol,
                 resolution, sets, as_json):
     """Compile MODEL (STEP/IGES/BREP) into OUTPUT.nmpack, reusing cached stages."""
-    from pathlib import Path
+    from nmcompile.build import build, resolve_options, write_depfile
 
-    from .build import PIPELINE, RunContext, build, write_depfile
-    from .common import check_output, require_input
+    from .common import check_output, refuse_overwrite, require_input
     from .progress import Progress
 
+    values: dict = {}
+    for stage_name, field, value in (("read", "strict", True if strict else None),
+                                     ("polyline", "chord_tol", chord_tol), ("sew", "sew_tol", sew_tol),
+                                     ("stretch", "resolution", resolution)):
+        if value is not None:
+            values.setdefault(stage_name, {})[field] = value
+    for stage_name, fields in _parse_sets(sets).items():
+        values.setdefault(stage_name, {}).update(fields)
+    options = resolve_options(values)  # every option of every stage, before anything runs
     src = require_input(model)
     out = check_output(output)
-    options: dict = {}
-    for flag, stage, field, value in (("--strict", "read", "strict", strict or None),
-                                      ("--chord-tol", "polyline", "chord_tol", chord_tol),
-                                      ("--sew-tol", "sew", "sew_tol", sew_tol),
-                                      ("--resolution", "stretch", "resolution", resolution)):
-        if value is not None:
-            _set_option(options, stage, field, value)
-    for item in sets:
-        if "=" not in item or "." not in item.split("=", 1)[0]:
-            raise click.UsageError(f"--set {item}: expected STAGE.OPTION=VALUE")
-        lhs, value = item.split("=", 1)
-        stage_name, field = lhs.split(".", 1)
-        if stage_name not in PIPELINE:
-            raise click.UsageError(f"--set {item}: unknown stage {stage_name} (stages: {', '.join(PIPELINE)})")
-        _set_option(options, stage_name, field, value)
+    refuse_overwrite(out, [src])
+    if depfile:
+        refuse_overwrite(check_output(depfile), [src])
     quiet = logging.getLogger("nmcompile").level >= logging.ERROR
-    progress = Progress(PIPELINE, quiet=quiet)
-    runctx = RunContext(jobs=jobs, scheduler=scheduler, progress=progress)
+    runctx = RunContext(jobs=jobs, scheduler=scheduler, progress=Progress(list(PIPELINE), quiet=quiet))
+    client = None
     if scheduler:
         from distributed import Client
 
@@ -143,13 +177,33 @@ def compile_cmd(ctx, model, output, work_dir, force, jobs, scheduler, depfile, s
             client = Client(scheduler, timeout=30)
         except OSError as exc:
             raise click.UsageError(f"--scheduler {scheduler}: cannot connect ({exc})") from None
-    result = build(src, out, options, work_dir=Path(work_dir) if work_dir else None, force=force, ctx=runctx)
-    if scheduler:
-        client.close()
+    try:
+        result = build(src, out, options, work_dir=Path(work_dir) if work_dir else None, force=force, ctx=runctx)
+    finally:
+        if client is not None:
+            client.close()
     if depfile:
         write_depfile(Path(depfile), out, result.dependencies)
     if as_json:
         emit_json(result.report())
+
+
+@cli.command("options")
+@click.option("--json", "as_json", is_flag=True, help="As JSON: {stage: {option: default}}.")
+def options_cmd(as_json):
+    """Every stage option with its default: what --set STAGE.OPTION=VALUE and `stage NAME` take."""
+    from nmcompile.options import option_fields
+
+    if as_json:
+        emit_json({st.name: st.options().as_dict() for st in stages()})
+        return
+    for st in stages():
+        for f in option_fields(st.options):
+            click.echo(f"{st.name}.{f.name}={_text(f.default)}  {f.metadata['option']['help']}")
+
+
+def _text(v) -> str:
+    return str(v).lower() if isinstance(v, bool) else str(v)
 
 
 @cli.command()

@@ -78,12 +78,9 @@ Why the writer looks the way it does
 from __future__ import annotations
 
 import copy
-import errno
-import hashlib
 import json
 import os
 import re
-import secrets
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -93,6 +90,7 @@ import h5py
 import numpy as np
 
 from . import __version__
+from .files import atomic_write, sha256_file
 
 __all__ = [
     "ArtifactError",
@@ -179,15 +177,6 @@ class SchemaError(ValueError):
 
 # --------------------------------------------------------------------------
 # small helpers
-
-
-def sha256_file(path: str | os.PathLike) -> str:
-    """Hex sha256 of a file's bytes (read in 1 MiB blocks)."""
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def is_temp_path(path: str | os.PathLike) -> bool:
@@ -838,11 +827,7 @@ def write_artifact(path: str | os.PathLike, schema: str,
         parts = gname.split("/")
         all_groups.update("/".join(parts[: i + 1]) for i in range(len(parts)))
 
-    folder = path.parent if str(path.parent) else Path(".")
-    if not folder.is_dir():  # an output problem (OSError), not bad data
-        raise FileNotFoundError(errno.ENOENT, "output folder does not exist", str(folder))
-    tmp = folder / f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp"
-    try:
+    def write(tmp: Path) -> None:
         with h5py.File(tmp, "w", libver=LIBVER, track_order=False) as f:
             _write_attrs(f, root_attrs)
             handles: dict[str, h5py.Group] = {"": f["/"]}
@@ -859,26 +844,8 @@ def write_artifact(path: str | os.PathLike, schema: str,
                     if (gname, dname) in arrays:
                         _write_dataset(g, dname, arrays[(gname, dname)], datasets[dname]["dtype"])
             f.flush()
-        fd = os.open(tmp, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-    try:  # make the rename itself durable
-        dfd = os.open(folder, os.O_RDONLY)
-        try:
-            os.fsync(dfd)
-        finally:
-            os.close(dfd)
-    except OSError:  # pragma: no cover - e.g. file systems without dir fsync
-        pass
+
+    atomic_write(path, write)
 
 
 # --------------------------------------------------------------------------

@@ -63,56 +63,35 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import numpy as np
 
 from .errors import OptionsError
+from .options import StageOptions, option
 from .nurbs import surface_derivs, surface_derivs_grid, surface_normals
 from .sae import angle_deg, bilinear, normal_table, quantize, rms
-from .model import patch_surface
+from .model import GRID_BYTES, Patches, carried_forward, patch_surface
+from .patchwork import map_patches
+from .stage import Stage, StageData
 from .texfit import grid_lookup, texture_surface
 
-__all__ = ["AtlasOptions", "AtlasResult", "atlas", "pack", "invert_grid", "bake_patch"]
+__all__ = ["AtlasOptions", "AtlasResult", "atlas", "pack_rects", "invert_grid", "bake_patch", "STAGE"]
 
 
 @dataclass(frozen=True)
-class AtlasOptions:
-    """Options of the atlas stage.
+class AtlasOptions(StageOptions):
+    """Options of the atlas stage (each field: default, help, bounds)."""
 
-    width: atlas width in texels (default 1024).
-    gutter: replicated border texels around every patch (default 1; >= 1,
-        which is what bilinear filtering needs).
-    newton_iters: Newton steps on t per texel (default 12).
-    newton_tol: stop when |t(u, v) - texel centre| is below this, texels
-        (default 1e-6).
-    sae_samples: least SAE samples per direction and patch (default 32).
-    sae_max_samples: cap per direction (default 256).
-    packing: "skyline" (default) or "shelf".
-    """
-
-    width: int = 1024
-    gutter: int = 1
-    newton_iters: int = 12
-    newton_tol: float = 1e-6
-    sae_samples: int = 32
-    sae_max_samples: int = 256
-    packing: str = "skyline"
-
-    def validate(self) -> None:
-        if not (isinstance(self.width, int) and 8 <= self.width <= 65536):
-            raise OptionsError("atlas: width must be an integer in [8, 65536] texels")
-        if not (isinstance(self.gutter, int) and 1 <= self.gutter <= 16):
-            raise OptionsError("atlas: gutter must be an integer in [1, 16] texels")
-        if not (isinstance(self.newton_iters, int) and self.newton_iters >= 0):
-            raise OptionsError("atlas: newton_iters must be an integer >= 0")
-        if not (math.isfinite(self.newton_tol) and self.newton_tol > 0):
-            raise OptionsError("atlas: newton_tol must be > 0 texels")
-        if not (isinstance(self.sae_samples, int) and self.sae_samples >= 2):
-            raise OptionsError("atlas: sae_samples must be an integer >= 2")
-        if not (isinstance(self.sae_max_samples, int) and self.sae_max_samples >= self.sae_samples):
-            raise OptionsError("atlas: sae_max_samples must be an integer >= sae_samples")
-        if self.packing not in ("skyline", "shelf"):
-            raise OptionsError("atlas: packing must be skyline or shelf")
+    stage: ClassVar[str] = "atlas"
+    width: int = option(1024, "Atlas width, texels.", ge=8, le=65536)
+    gutter: int = option(1, "Replicated border texels around every patch (>= 1, which bilinear filtering needs).",
+                         ge=1, le=16)
+    newton_iters: int = option(12, "Newton steps on t per texel.", ge=0)
+    newton_tol: float = option(1e-6, "Stop when |t(u, v) - texel centre| is below this, texels.", gt=0)
+    sae_samples: int = option(32, "Least SAE samples per direction and patch.", ge=2)
+    sae_max_samples: int = option(256, "Cap on the SAE samples per direction.", ge="@sae_samples")
+    packing: str = option("skyline", "Rectangle packing: skyline or shelf.", choices=("skyline", "shelf"))
 
 
 @dataclass
@@ -133,7 +112,7 @@ class AtlasResult:
 # packing
 
 
-def pack(size: np.ndarray, width: int, gutter: int, method: str = "skyline"):
+def pack_rects(size: np.ndarray, width: int, gutter: int, method: str = "skyline"):
     """Pack textures ``size`` (P, 2) with gutters into a ``width``-wide atlas.
 
     "skyline" (default): tallest first, each at the lowest position of the
@@ -345,7 +324,7 @@ def atlas(geometry: dict, grid: np.ndarray, size: np.ndarray, tex_poles: np.ndar
         bakes = bake_patches(geometry, grid, size, tex_poles, options)
     P = len(geometry["degree_u"])
     g = options.gutter
-    rects, AH = pack(size, options.width, g, options.packing)
+    rects, AH = pack_rects(size, options.width, g, options.packing)
     AH = max(AH, 1)
     AW = options.width
     normals = np.zeros((AH, AW, 3), dtype=np.float16)
@@ -412,12 +391,78 @@ def atlas(geometry: dict, grid: np.ndarray, size: np.ndarray, tex_poles: np.ndar
                        utilization=texels / float(AH * AW))
 
 
-def summary(groups: dict, attrs: dict) -> dict:
-    """Counts for ``nmcompile info`` of an atlas artifact."""
-    a = groups["atlas"]
-    return dict(
-        patches=int(len(groups["patches_atlas"]["rect"])),
-        atlas_size=[int(a["normals"].shape[1]), int(a["normals"].shape[0])],
-        utilization=attrs.get("utilization"),
-        sae_deg=attrs.get("sae_deg"),
-    )
+# --------------------------------------------------------------------------
+# the stage
+
+
+def control_points(geo: dict, tex_poles: np.ndarray):
+    """(NP, 5) float32 (x, y, z, s, t) and (NP,) float32 weights: the 5D NURBS the runtime evaluates."""
+    pw = geo["poles"]
+    w = pw[:, 3]
+    cp = np.empty((len(pw), 5), dtype=np.float32)
+    cp[:, :3] = pw[:, :3] / w[:, None]
+    cp[:, 3:] = tex_poles
+    return cp, w.astype(np.float32)
+
+
+def atlas_stats(res, P, sweeps, sweeps_u, flat, bytes_nurbs, resolution) -> dict:
+    nf = flat == 0
+    sae = res.sae
+    return {
+        "patches": int(P),
+        "atlas_width": int(res.normals.shape[1]),
+        "atlas_height": int(res.normals.shape[0]),
+        "utilization": float(res.utilization),
+        "sae_grid_deg": sae["grid"], "sae_grid_quantized_deg": sae["grid_quantized"],
+        "sae_nurbs_deg": sae["nurbs"], "sae_nurbs_quantized_deg": sae["nurbs_quantized"],
+        "sae_uniform_deg": sae["uniform"],
+        "stretch_over_uniform": (sae["nurbs"] / sae["uniform"]) if sae["uniform"] > 0 else None,
+        "bytes_per_patch_grid": GRID_BYTES,
+        "bytes_per_patch_nurbs": float(bytes_nurbs.mean()) if P else 0.0,
+        "sweeps_stretch_start": float(sweeps[nf].mean()) if nf.any() else 0.0,
+        "sweeps_uniform_start": float(sweeps_u[nf].mean()) if nf.any() else 0.0,
+        "bake_residual_max_texels": float(res.bake_residual.max()) if P else 0.0,
+        "fixed_128_bytes": int(P) * 128 * 128 * 3,
+        "atlas_rgb8_bytes": int(res.normals.shape[0] * res.normals.shape[1] * 3),
+        "resolution_deg": float(resolution),
+    }
+
+
+def _bake_chunk(geo, extra, options):
+    return bake_patches(geo, extra["grid"], extra["size"], geo["tex_poles"], options)
+
+
+def run(inputs: dict, options: AtlasOptions, ctx=None) -> StageData:
+    """Bake, pack and measure the normal atlas of the texfit stage's result."""
+    tf_data = inputs["texfit"]
+    g = tf_data.groups
+    geo = Patches.of(g["patches"])
+    st, tf = g["stretch"], g["texfit"]
+    # The bakes are per patch: cached per patch and spread over workers by ctx.
+    bakes = map_patches("atlas-bake", _bake_chunk, Patches(geo, tex_poles=tf["tex_poles"]),
+                        {"grid": st["grid"], "size": st["size"]}, options, ctx, lambda r, sub: r, list)
+    res = atlas(geo, st["grid"], st["size"], tf["tex_poles"], options, bakes=bakes)
+    cp, w = control_points(geo, tf["tex_poles"])
+    P = len(res.rects)
+    pa = {"rect": res.rects, "control_points": cp, "weights": w, "bake_residual": res.bake_residual,
+          "area": res.patch_area, "sweeps": st["sweeps"], "sweeps_uniform": st["sweeps_uniform"],
+          "bytes_nurbs": tf["bytes_nurbs"]}
+    for k, v in res.patch_sae.items():
+        pa[f"sae_{k}"] = v
+    resolution = float(tf_data.attrs["resolution_deg"])
+    stats = atlas_stats(res, P, st["sweeps"], st["sweeps_uniform"], st["flat"], tf["bytes_nurbs"], resolution)
+    stats["materials"] = int(len(g["materials"]["name"]))
+    groups = dict(carried_forward(g), patches=geo, patches_atlas=pa,
+                  atlas={"normals": res.normals, "index_map": res.index_map, "owner": res.owner, "table": res.table})
+    attrs = {"resolution_deg": resolution, "atlas_width": int(res.normals.shape[1]),
+             "atlas_height": int(res.normals.shape[0]), "gutter": int(options.gutter),
+             "utilization": float(res.utilization), "sae_deg": res.sae, "stats": stats}
+    return StageData(groups, attrs)
+
+
+def stats(data: StageData) -> dict:
+    return data.attrs["stats"]
+
+
+STAGE = Stage(name="atlas", schema="nmcompile.atlas", inputs=("texfit",), options=AtlasOptions, run=run,
+              stats=stats, help="Bake the normal textures, pack the atlas, build the index map, measure the SAE.")

@@ -23,15 +23,106 @@ import numpy as np
 from .nurbs import Curve, Surface
 
 
+# The geometry of a patch as every stage after read carries it forward.
+PATCH_KEYS = ("face_id", "instance", "degree_u", "degree_v", "n_poles_u", "n_poles_v", "knots_u",
+              "knots_u_offsets", "knots_v", "knots_v_offsets", "poles", "poles_offsets", "rational",
+              "reversed", "domain", "material")
+# flat per-pole arrays and their offsets; texfit's (s, t) poles and the pack's
+# 5D control points and weights follow the poles
+CSR_KEYS = {"knots_u": "knots_u_offsets", "knots_v": "knots_v_offsets", "poles": "poles_offsets",
+            "tex_poles": "poles_offsets", "control_points": "poles_offsets", "weights": "poles_offsets"}
+# bytes of the stretch grid (17 x 17 float32 (s, t)) that the NURBS texture replaces
+GRID_BYTES = 17 * 17 * 2 * 4
+
+
+class Patches(dict):
+    """A ``patches`` group: {name: array}, one entry per patch or CSR-flat per pole.
+
+    Read-style groups hold homogeneous ``poles`` (x w, y w, z w, w); the
+    ``.nmpack`` holds 5D ``control_points`` (x, y, z, s, t) and ``weights``.
+    Either way ``surface(i)`` is patch i's geometry and ``texture_surface(i)``
+    its texture NURBS t(u, v) (same knots and weights), and ``take(idx)`` a
+    subset with its offsets rebuilt.
+
+    Example::
+
+        geo = Patches.of(art.groups["patches"])     # the geometry keys only
+        s = geo.surface(3); part = geo.take(np.array([3, 7]))
+    """
+
+    @classmethod
+    def of(cls, group: dict, keys=PATCH_KEYS) -> "Patches":
+        return cls({k: group[k] for k in keys})
+
+    @property
+    def n_patches(self) -> int:
+        return len(self["degree_u"])
+
+    def _slice(self, key: str, i: int):
+        off = self[CSR_KEYS[key]]
+        return self[key][off[i]:off[i + 1]]
+
+    def _homogeneous(self, i: int, texture: bool) -> np.ndarray:
+        nu, nv = int(self["n_poles_u"][i]), int(self["n_poles_v"][i])
+        if "poles" in self:
+            pw = self._slice("poles", i)
+            if not texture:
+                return pw.reshape(nu, nv, 4)
+            w = pw[:, 3:].astype(np.float64)
+            st = self._slice("tex_poles", i).astype(np.float64)
+        else:
+            cp = self._slice("control_points", i).astype(np.float64)
+            w = self._slice("weights", i).astype(np.float64)[:, None]
+            st = cp[:, 3:5]
+            if not texture:
+                return np.concatenate([cp[:, :3] * w, w], axis=1).reshape(nu, nv, 4)
+        xyz = np.column_stack([st, np.zeros(len(st))])
+        return np.concatenate([xyz * w, w], axis=1).reshape(nu, nv, 4)
+
+    def _make(self, i: int, pw: np.ndarray) -> Surface:
+        return Surface(int(self["degree_u"][i]), int(self["degree_v"][i]), self._slice("knots_u", i),
+                       self._slice("knots_v", i), pw, reversed=bool(self["reversed"][i]))
+
+    def surface(self, i: int) -> Surface:
+        """Patch ``i`` as a ``nurbs.Surface`` (x, y, z)."""
+        return self._make(i, self._homogeneous(i, texture=False))
+
+    def texture_surface(self, i: int) -> Surface:
+        """The texture NURBS of patch ``i``: (s, t, 0) with the geometry's knots and weights."""
+        return self._make(i, self._homogeneous(i, texture=True))
+
+    def take(self, idx) -> "Patches":
+        """The patches ``idx`` (in that order), CSR arrays sliced and their offsets rebuilt."""
+        idx = np.asarray(idx, dtype=np.int64)
+        out = Patches()
+        for k, v in self.items():
+            if k in CSR_KEYS.values():
+                continue
+            if k in CSR_KEYS:
+                off = self[CSR_KEYS[k]]
+                parts = [v[off[i]:off[i + 1]] for i in idx]
+                out[k] = np.concatenate(parts) if parts else v[:0]
+                o = np.zeros(len(idx) + 1, np.int64)
+                np.cumsum([len(q) for q in parts], out=o[1:])
+                out[CSR_KEYS[k]] = o
+            elif isinstance(v, list):
+                out[k] = [v[i] for i in idx]
+            else:
+                out[k] = v[idx]
+        return out
+
+
+def carried_forward(groups: dict) -> dict:
+    """The groups every stage after read carries forward unchanged: materials and instances."""
+    m = groups["materials"]
+    return {"materials": {"name": [str(x) for x in m["name"]], "rgba": m["rgba"]},
+            # the placed instances' name paths (product / part), carried to the .nmpack
+            "instances": {"name": [str(x) for x in groups["instances"]["name"]]}}
+
+
 def patch_surface(patches: dict, i: int) -> Surface:
-    """Patch ``i`` of a read-style ``patches`` group as a ``nurbs.Surface``."""
-    p = patches
-    nu, nv = int(p["n_poles_u"][i]), int(p["n_poles_v"][i])
-    pw = p["poles"][p["poles_offsets"][i]:p["poles_offsets"][i + 1]].reshape(nu, nv, 4)
-    return Surface(int(p["degree_u"][i]), int(p["degree_v"][i]),
-                   p["knots_u"][p["knots_u_offsets"][i]:p["knots_u_offsets"][i + 1]],
-                   p["knots_v"][p["knots_v_offsets"][i]:p["knots_v_offsets"][i + 1]],
-                   pw, reversed=bool(p["reversed"][i]))
+    """Patch ``i`` of a ``patches`` group as a ``nurbs.Surface``."""
+    return Patches(patches).surface(i)
 
 
 class ReadModel:

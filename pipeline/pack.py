@@ -32,10 +32,13 @@ Contributor notes:
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
-from .errors import BadInputError, OptionsError
+from .errors import BadInputError
+from .options import StageOptions, option
+from .stage import Stage, StageData
 from .model import patch_surface
 from .nurbs import Surface, surface_normals_grid
 
@@ -46,18 +49,12 @@ SEAMGRAPH_GROUPS = ("patches", "loops", "points", "chains", "incidences")
 
 
 @dataclass(frozen=True)
-class PackOptions:
-    """Options of the pack stage.
+class PackOptions(StageOptions):
+    """Options of the pack stage (each field: default, help, bounds)."""
 
-    cone_samples: normals per direction sampled for each patch's normal cone
-        (default 17, the stretch grid's resolution).
-    """
-
-    cone_samples: int = 17
-
-    def validate(self) -> None:
-        if not 3 <= self.cone_samples <= 257:
-            raise OptionsError(f"pack: cone_samples must be in 3..257, not {self.cone_samples}")
+    stage: ClassVar[str] = "pack"
+    cone_samples: int = option(17, "Normals per direction sampled for each patch's normal cone (17: the "
+                               "stretch grid's resolution).", ge=3, le=257)
 
 
 def bounding_spheres(xyz: np.ndarray, offsets: np.ndarray) -> np.ndarray:
@@ -89,7 +86,7 @@ def normal_cone(s: Surface, domain, n: int) -> np.ndarray:
     return np.array([*axis, min(np.pi, ang + max(du, dv) + 1e-7)])
 
 
-def pack(seam: dict, atlas: dict, options: PackOptions = PackOptions()) -> dict:
+def pack(seam: dict, atlas: dict, options: PackOptions) -> dict:
     """Combine the seamgraph and atlas groups into the .nmpack groups."""
     options.validate()
     ap, pa = atlas["patches"], atlas["patches_atlas"]
@@ -172,6 +169,41 @@ def consistency(groups: dict) -> list[str]:
     if bad:
         problems.append(f"patches/control_points: texture coordinates leave the atlas rectangle of patches {bad[:10]}")
     return problems
+
+
+# --------------------------------------------------------------------------
+# the stage
+
+
+def run(inputs: dict, options: PackOptions, ctx=None) -> StageData:
+    """Pack the seamgraph and atlas stages' results into the .nmpack.
+
+    ``ctx.metadata`` (filled by the compile driver) adds the source sha256
+    and the options and statistics of every stage; a standalone pack
+    records what its two inputs carry.
+    """
+    seam, atl = inputs["seamgraph"], inputs["atlas"]
+    groups = pack(seam.groups, atl.groups, options)
+    meta = getattr(ctx, "metadata", None) or {}
+    from .atlas import STAGE as ATLAS
+    from .seamgraph import STAGE as SEAMGRAPH
+
+    stages = meta.get("stages") or {"seamgraph": SEAMGRAPH.stats(seam), "atlas": ATLAS.stats(atl)}
+    opts = meta.get("options") or {"seamgraph": seam.params, "atlas": atl.params}
+    attrs = dict(source_file=str(seam.attrs.get("source_file", "")), source_sha256=meta.get("source_sha256", ""),
+                 bbox_mm=seam.attrs.get("bbox_mm"), chord_tol_mm=float(seam.attrs["chord_tol_mm"]),
+                 resolution_deg=float(atl.attrs["resolution_deg"]), utilization=float(atl.attrs["utilization"]),
+                 sae_deg=atl.attrs["sae_deg"], options=opts, stages=stages)
+    return StageData(groups, attrs)
+
+
+def stats(data: StageData) -> dict:
+    g = data.groups
+    return {"patches": int(len(g["patches"]["face_id"])), "sae_deg": data.attrs["sae_deg"]}
+
+
+STAGE = Stage(name="pack", schema="nmcompile.pack", inputs=("seamgraph", "atlas"), options=PackOptions, run=run,
+              stats=stats, help="Pack the Seam Graph and the normal atlas into one .nmpack.")
 
 
 def summary(groups: dict, attrs: dict) -> dict:

@@ -10,7 +10,7 @@ Example::
     from nmcompile.read import read
     from nmcompile.polyline import polyline, PolylineOptions
     r = read("model.step")
-    g = polyline(r.groups, PolylineOptions(chord_tol="1e-4x"), bbox_mm=r.attrs["bbox_mm"])
+    g = polyline(r.groups, PolylineOptions(chord_tol="1e-4x"), r.attrs["extent_mm"])
     g["edges"]["points"][g["edges"]["point_offsets"][7]:g["edges"]["point_offsets"][8]]
 
 How the bound is proven
@@ -71,51 +71,31 @@ Contributor notes
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 from math import comb
 
 import numpy as np
 
-from .errors import BadInputError, OptionsError
+from .errors import BadInputError
+from .options import StageOptions, option
+from .scale import resolve_length
+from .stage import Stage, StageData
 from .model import ReadModel
 from .nurbs import Curve, curve_derivs, curve_points
 
-__all__ = ["PolylineOptions", "polyline", "parse_tol", "summary"]
+__all__ = ["PolylineOptions", "polyline", "summary", "STAGE"]
 
 MAX_DEPTH = 48  # bisections of one Bezier piece (2^-48 of its parameter span)
 ACCEPT_MARGIN = 1e-9  # relative safety margin on the accept test
 
 
-def parse_tol(value, stage: str, name: str) -> tuple[float, bool]:
-    """``1e-4x`` -> (1e-4, relative=True); ``0.01`` -> (0.01, False)."""
-    text = str(value).strip().lower()
-    rel = text.endswith("x")
-    try:
-        x = float(text[:-1] if rel else text)
-    except ValueError:
-        raise OptionsError(f"{stage}: {name} must be a number of mm or a multiple of the bbox diagonal "
-                           f"like '1e-4x', not {value!r}") from None
-    if not np.isfinite(x) or x <= 0:
-        raise OptionsError(f"{stage}: {name} must be > 0, not {value!r}")
-    return x, rel
-
-
 @dataclass(frozen=True)
-class PolylineOptions:
-    """Options of the polyline stage.
+class PolylineOptions(StageOptions):
+    """Options of the polyline stage (each field: default, help, bounds)."""
 
-    chord_tol: bound on the distance between an edge polyline and its exact
-        curve: mm (``0.01``) or a multiple of the model's bounding-box
-        diagonal (``"1e-4x"``, the default).
-    """
-
-    chord_tol: str | float = "1e-4x"
-
-    def validate(self) -> None:
-        parse_tol(self.chord_tol, "polyline", "chord_tol")
-
-    def resolve(self, diag: float) -> float:
-        x, rel = parse_tol(self.chord_tol, "polyline", "chord_tol")
-        return x * diag if rel else x
+    stage: ClassVar[str] = "polyline"
+    chord_tol: str = option("1e-4x", "Max distance polyline-curve: mm, or a multiple of the model's extent ('1e-4x').",
+                            kind="length")
 
 
 # --------------------------------------------------------------------------
@@ -220,29 +200,17 @@ def _refine(B: np.ndarray, rng: np.ndarray, owner: np.ndarray, tol: float, scale
 # the stage
 
 
-def _diag(groups: dict, bbox_mm) -> float:
-    if bbox_mm is not None:
-        b = np.asarray(bbox_mm, dtype=np.float64)
-    else:  # the control polygons' box contains the edges
-        pw = groups["edges"]["poles"]
-        P = pw[:, :3] / pw[:, 3:]
-        b = np.array([P.min(0), P.max(0)]) if len(P) else np.zeros((2, 3))
-    d = float(np.linalg.norm(b[1] - b[0]))
-    return d if d > 0 else 1.0
-
-
-def polyline(groups: dict, options: PolylineOptions = PolylineOptions(), bbox_mm=None) -> dict:
+def polyline(groups: dict, options: PolylineOptions, extent_mm: float) -> dict:
     """Read-artifact groups -> polyline-artifact groups (see the module docstring).
 
-    ``bbox_mm`` ([[x0,y0,z0],[x1,y1,z1]], the read artifact's attribute) sets
-    the scale of a relative ``chord_tol``; when None, the box of the edges'
-    control points is used. The resolved tolerance in mm is returned as
+    ``extent_mm`` (the read stage's measure of the model) scales a relative
+    ``chord_tol``. The resolved tolerance in mm is returned as
     ``groups["info"]["chord_tol_mm"]`` (one value), so later stages need
     nothing but the groups.
     """
     options.validate()
     m = ReadModel(groups)
-    tol = options.resolve(_diag(groups, bbox_mm))
+    tol = resolve_length(options.chord_tol, extent_mm, "polyline", "chord_tol")
     E = m.n_edges
     e = groups["edges"]
     vpos = groups["vertices"]["position"]
@@ -368,3 +336,24 @@ def summary(groups: dict, attrs: dict) -> dict:
         chord_tol_mm=attrs.get("chord_tol_mm"),
         max_bound_mm=float(e["bound"].max()) if len(n) else 0.0,
     )
+
+
+# --------------------------------------------------------------------------
+# the stage
+
+
+def run(inputs: dict, options: PolylineOptions, ctx=None) -> StageData:
+    """Polylines of the read stage's edges and uses."""
+    rd = inputs["read"]
+    groups = polyline(rd.groups, options, rd.attrs["extent_mm"])
+    attrs = dict(source_file=rd.attrs.get("source_file", ""), bbox_mm=rd.attrs["bbox_mm"],
+                 extent_mm=rd.attrs["extent_mm"], chord_tol_mm=float(groups["info"]["chord_tol_mm"][0]))
+    return StageData(groups, attrs)
+
+
+def stats(data: StageData) -> dict:
+    return {"chord_tol_mm": data.attrs["chord_tol_mm"]}
+
+
+STAGE = Stage(name="polyline", schema="nmcompile.polyline", inputs=("read",), options=PolylineOptions, run=run,
+              stats=stats, help="Edges to 3D polylines within chord_tol, uses to matching UV polylines.")

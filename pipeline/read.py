@@ -45,11 +45,15 @@ import os
 import re
 import tempfile
 from dataclasses import dataclass, field
+from typing import ClassVar
 from pathlib import Path
 
 import numpy as np
 
-from .errors import BadInputError, MissingInputError, OptionsError
+from .errors import BadInputError, MissingInputError
+from .options import StageOptions, option
+from .scale import model_extent
+from .stage import Stage, StageData
 
 log = logging.getLogger("nmcompile.read")
 
@@ -59,29 +63,18 @@ DEFAULT_MATERIAL = ("default", (0.8, 0.8, 0.8, 1.0))
 
 
 @dataclass(frozen=True)
-class ReadOptions:
-    """Options of the read stage.
+class ReadOptions(StageOptions):
+    """Options of the read stage (each field: default, help, bounds)."""
 
-    strict: a face that cannot become a patch is an error instead of a
-        listed, skipped face.
-    format: "auto" (from the file extension, then the file's first bytes),
-        "step", "iges" or "brep".
-    """
-
-    strict: bool = False
-    format: str = "auto"
-
-    def validate(self) -> None:
-        if self.format not in ("auto", "step", "iges", "brep"):
-            raise OptionsError(f"read: format must be auto, step, iges or brep, not {self.format!r}")
+    stage: ClassVar[str] = "read"
+    strict: bool = option(False, "A face that cannot become a patch is an error instead of a listed, skipped face.")
+    format: str = option("auto", "auto (from the file extension, then the file's first bytes), step, iges or brep.",
+                         choices=("auto", "step", "iges", "brep"))
 
 
 @dataclass
-class ReadResult:
-    groups: dict
-    attrs: dict
+class ReadResult(StageData):
     skipped: list = field(default_factory=list)  # (face_id, instance, reason)
-    occt_log: str = ""
 
 
 # --------------------------------------------------------------------------
@@ -622,7 +615,6 @@ def read(path, options: ReadOptions = ReadOptions()) -> ReadResult:
     from OCP.BRep import BRep_Tool
     from OCP.TopAbs import TopAbs_FACE, TopAbs_REVERSED
     from OCP.TopExp import TopExp_Explorer
-    from OCP.TopLoc import TopLoc_Location
     from OCP.TopoDS import TopoDS
     from OCP.TopTools import TopTools_IndexedMapOfShape
 
@@ -683,8 +675,9 @@ def read(path, options: ReadOptions = ReadOptions()) -> ReadResult:
 
     groups = _assemble(patches, topo, leaves, materials, material_names, skipped)
     _honest_tolerances(groups)
-    attrs = dict(source_file=path.name, source_format=fmt, source_unit=unit, length_unit="mm", bbox_mm=bbox)
-    return ReadResult(groups=groups, attrs=attrs, skipped=skipped, occt_log=occt_text)
+    attrs = dict(source_file=path.name, source_format=fmt, source_unit=unit, length_unit="mm", bbox_mm=bbox,
+                 extent_mm=model_extent(bbox))
+    return ReadResult(groups=groups, attrs=attrs, skipped=skipped)
 
 
 def _bbox(leaves) -> list:
@@ -890,3 +883,20 @@ def summary(groups: dict, attrs: dict) -> dict:
         bbox_mm=attrs.get("bbox_mm"),
         source_unit=attrs.get("source_unit"),
     )
+
+
+# --------------------------------------------------------------------------
+# the stage
+
+
+def run(inputs: dict, options: ReadOptions, ctx=None) -> ReadResult:
+    """The read stage on ``inputs["model"]`` (a model file path)."""
+    return read(inputs["model"], options)
+
+
+def stats(data: StageData) -> dict:
+    return {k: data.attrs[k] for k in ("length_unit", "source_format", "source_unit")}
+
+
+STAGE = Stage(name="read", schema="nmcompile.read", inputs=("model",), options=ReadOptions, run=run, stats=stats,
+              help="Read a STEP / IGES / BREP model into B-spline patches and trims.")

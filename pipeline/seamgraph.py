@@ -79,11 +79,13 @@ from __future__ import annotations
 
 import heapq
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
-from .errors import OptionsError
-from .polyline import parse_tol
+from .options import StageOptions, option
+from .scale import resolve_length
+from .stage import Stage, StageData
 
 __all__ = ["SeamGraphOptions", "seamgraph", "cut", "summary"]
 
@@ -91,22 +93,14 @@ _REMOVE, _COLLAPSE = 0, 1
 
 
 @dataclass(frozen=True)
-class SeamGraphOptions:
-    """Options of the seamgraph stage.
+class SeamGraphOptions(StageOptions):
+    """Options of the seamgraph stage (each field: default, help, bounds)."""
 
-    max_error: stop simplifying beyond this error: mm, or a multiple of the
-        bbox diagonal (default ``"0.1x"``, coarser levels are useless).
-    collapse_vertices: allow vertex collapses (needed for patches to vanish);
-        default True.
-    """
-
-    max_error: str | float = "0.1x"
-    collapse_vertices: bool = True
-
-    def validate(self) -> None:
-        parse_tol(self.max_error, "seamgraph", "max_error")
-        if not isinstance(self.collapse_vertices, bool):
-            raise OptionsError("seamgraph: collapse_vertices must be true or false")
+    stage: ClassVar[str] = "seamgraph"
+    max_error: str = option("0.1x", "Stop simplifying beyond this error: mm, or a multiple of the model's extent "
+                            "(coarser levels are useless).", kind="length")
+    collapse_vertices: bool = option(True, "Allow vertex collapses (needed for patches to vanish); "
+                                     "false: only chain points are removed.")
 
 
 def _seg_dist(X, A, B):
@@ -211,18 +205,13 @@ def _loop_rows(g):
     return rows.astype(np.int64), roff
 
 
-def seamgraph(groups: dict, options: SeamGraphOptions = SeamGraphOptions(), bbox_mm=None) -> dict:
-    """Sew-artifact groups -> seamgraph-artifact groups (see the module docstring)."""
+def seamgraph(groups: dict, options: SeamGraphOptions, extent_mm: float) -> dict:
+    """Sew-artifact groups -> seamgraph-artifact groups (see the module docstring).
+
+    ``extent_mm`` (the read stage's measure of the model) scales a relative ``max_error``.
+    """
     options.validate()
-    x, rel = parse_tol(options.max_error, "seamgraph", "max_error")
-    if rel:
-        if bbox_mm is not None:
-            b = np.asarray(bbox_mm, float)
-        else:
-            P = groups["points"]["position"]
-            b = np.array([P.min(0), P.max(0)]) if len(P) else np.zeros((2, 3))
-        x *= max(float(np.linalg.norm(b[1] - b[0])), 1e-300)
-    max_error = x
+    max_error = resolve_length(options.max_error, extent_mm, "seamgraph", "max_error")
     st = _State(groups)
     heap = []
 
@@ -503,3 +492,29 @@ def summary(groups: dict, attrs: dict) -> dict:
         levels[f"{e:.6g}"] = cut(groups, e)["vertices"]
     out["vertices_at_error_mm"] = levels
     return out
+
+
+# --------------------------------------------------------------------------
+# the stage
+
+
+def run(inputs: dict, options: SeamGraphOptions, ctx=None) -> StageData:
+    """The multiresolution Seam Graph of the sew stage's result."""
+    sw = inputs["sew"]
+    groups = seamgraph(sw.groups, options, sw.attrs["extent_mm"])
+    err = groups["points"]["error"]
+    fin = err[np.isfinite(err)]
+    attrs = dict(source_file=sw.attrs.get("source_file", ""), bbox_mm=sw.attrs["bbox_mm"],
+                 extent_mm=sw.attrs["extent_mm"], chord_tol_mm=float(sw.attrs["chord_tol_mm"]),
+                 min_error_mm=float(fin.min()) if len(fin) else 0.0,
+                 max_error_mm=float(fin.max()) if len(fin) else 0.0,
+                 steps=int(groups["info"]["steps"][0]))
+    return StageData(groups, attrs)
+
+
+def stats(data: StageData) -> dict:
+    return {k: data.attrs[k] for k in ("chord_tol_mm", "max_error_mm", "min_error_mm", "steps")}
+
+
+STAGE = Stage(name="seamgraph", schema="nmcompile.seamgraph", inputs=("sew",), options=SeamGraphOptions, run=run,
+              stats=stats, help="Multiresolution Seam Graph: point errors for crack-free cuts at any error.")

@@ -61,12 +61,14 @@ Contributor notes
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .errors import OptionsError
-from .polyline import parse_tol
+from .options import StageOptions, option
+from .scale import resolve_length
+from .stage import Stage, StageData
 
 __all__ = ["SewOptions", "sew", "summary"]
 
@@ -74,26 +76,14 @@ MODES = ("auto", "topology", "geometric")
 
 
 @dataclass(frozen=True)
-class SewOptions:
-    """Options of the sew stage.
+class SewOptions(StageOptions):
+    """Options of the sew stage (each field: default, help, bounds)."""
 
-    sew_tol: modelling tolerance for geometric sewing: mm, or a multiple of
-        the bbox diagonal (default ``"1e-5x"``: 0.015 mm on a 1.5 m car nose).
-    mode: ``"auto"`` (CAD adjacency, geometric sewing of the remaining free
-        edges; default), ``"topology"`` (adjacency only) or ``"geometric"``.
-    """
-
-    sew_tol: str | float = "1e-5x"
-    mode: str = "auto"
-
-    def validate(self) -> None:
-        parse_tol(self.sew_tol, "sew", "sew_tol")
-        if self.mode not in MODES:
-            raise OptionsError(f"sew: mode must be one of {', '.join(MODES)}, not {self.mode!r}")
-
-    def resolve(self, diag: float) -> float:
-        x, rel = parse_tol(self.sew_tol, "sew", "sew_tol")
-        return x * diag if rel else x
+    stage: ClassVar[str] = "sew"
+    sew_tol: str = option("1e-5x", "Modelling tolerance for geometric sewing: mm, or a multiple of the model's "
+                          "extent (default 1e-5x: 0.015 mm on a 1.5 m car nose).", kind="length")
+    mode: str = option("auto", "auto: CAD adjacency, then geometric sewing of the remaining free edges; "
+                       "topology: adjacency only; geometric: geometry only.", choices=MODES)
 
 
 class _UF:
@@ -143,20 +133,13 @@ def _to_polyline(X, P):
     return d[np.arange(n), k], k, t.reshape(n, m)[np.arange(n), k]
 
 
-def _diag(groups, bbox_mm):
-    if bbox_mm is not None:
-        b = np.asarray(bbox_mm, float)
-    else:
-        P = groups["edges"]["points"]
-        b = np.array([P.min(0), P.max(0)]) if len(P) else np.zeros((2, 3))
-    d = float(np.linalg.norm(b[1] - b[0]))
-    return d if d > 0 else 1.0
+def sew(groups: dict, options: SewOptions, extent_mm: float) -> tuple[dict, dict]:
+    """Polyline-artifact groups -> (sew-artifact groups, sewing report); see the module docstring.
 
-
-def sew(groups: dict, options: SewOptions = SewOptions(), bbox_mm=None) -> dict:
-    """Polyline-artifact groups -> sew-artifact groups (see the module docstring)."""
+    ``extent_mm`` (the read stage's measure of the model) scales a relative ``sew_tol``.
+    """
     options.validate()
-    tol = options.resolve(_diag(groups, bbox_mm))
+    tol = resolve_length(options.sew_tol, extent_mm, "sew", "sew_tol")
     chord = float(groups["info"]["chord_tol_mm"][0])
     e, u, lp = groups["edges"], groups["uses"], groups["loops"]
     E, U = len(e["vertices"]), len(u["edge"])
@@ -402,8 +385,7 @@ def sew(groups: dict, options: SewOptions = SewOptions(), bbox_mm=None) -> dict:
                            reversed=np.array([x[3] for x in inc], np.uint8), uv=inc_uv, uv_offsets=i_off,
                            gap_mm=np.array([x[5] for x in inc], np.float64)),
         "info": dict(chord_tol_mm=groups["info"]["chord_tol_mm"], sew_tol_mm=np.array([tol])),
-        "report": report,
-    }
+    }, report
 
 
 def summary(groups: dict, attrs: dict) -> dict:
@@ -414,3 +396,28 @@ def summary(groups: dict, attrs: dict) -> dict:
     rep["points"] = int(len(groups["points"]["position"]))
     rep["patches"] = int(len(groups["patches"]["face_id"]))
     return rep
+
+
+# --------------------------------------------------------------------------
+# the stage
+
+REPORT_KEYS = ("seam_edges", "free_edges", "manifold_edges", "nonmanifold_edges", "degenerate_edges",
+               "graph_vertices", "max_gap_closed_mm", "sew_tol_mm", "sewn_geometrically", "t_junction_splits")
+
+
+def run(inputs: dict, options: SewOptions, ctx=None) -> StageData:
+    """Sew the polyline stage's result; the attrs carry the sewing report."""
+    pl = inputs["polyline"]
+    groups, report = sew(pl.groups, options, pl.attrs["extent_mm"])
+    attrs = dict(report, source_file=pl.attrs.get("source_file", ""), bbox_mm=pl.attrs["bbox_mm"],
+                 extent_mm=pl.attrs["extent_mm"], chord_tol_mm=float(pl.attrs["chord_tol_mm"]))
+    return StageData(groups, attrs)
+
+
+def stats(data: StageData) -> dict:
+    """The sewing report and the chord tolerance it sewed at."""
+    return {k: data.attrs[k] for k in sorted(REPORT_KEYS + ("chord_tol_mm",))}
+
+
+STAGE = Stage(name="sew", schema="nmcompile.sew", inputs=("polyline",), options=SewOptions, run=run, stats=stats,
+              help="Join the polylines of adjacent patches into one non-manifold graph.")

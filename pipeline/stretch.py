@@ -82,13 +82,15 @@ Contributor notes (what was measured, ``bench/bench_normalmaps.py``):
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import numpy as np
 
-from .errors import OptionsError
-from .model import patch_surface
+from .model import Patches, carried_forward, patch_surface
+from .options import StageOptions, option
+from .patchwork import map_patches
+from .stage import Stage, StageData
 from .nurbs import Surface, surface_normals, surface_normals_grid
 
 __all__ = ["StretchOptions", "StretchResult", "stretch", "edge_signal", "start_parametrization",
@@ -102,55 +104,25 @@ _OFFSETS = ((1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (-1, -1), (1, -1), (-1, 1)
 
 
 @dataclass(frozen=True)
-class StretchOptions:
-    """Options of the stretch stage.
+class StretchOptions(StageOptions):
+    """Options of the stretch stage (each field: default, help, bounds)."""
 
-    resolution: degrees of normal change per texel (default 11.25; the paper
-        also uses 5.625).
-    substeps: normal samples per grid edge for the arclength S (default 8;
-        measured against 64 on the real models: S_umax within 0.9 % at 8,
-        0.3 % at 16, for half the time of 16).
-    tolerance: convergence, in texels: stop when no vertex moved more (0.1).
-    max_sweeps: hard cap on sweeps (reached = not converged, recorded).
-    relax: over-relaxation w of the local step, 0 < w < 2 (default 1.0,
-        the plain local minimization as in the paper; see the notes).
-    method: "gauss-seidel" (multicolour, default) or "jacobi" (measured only).
-    diagonals: include the cell diagonals in the energy (default True).
-    flat_deg: a patch whose S_umax and S_vmax are both below this (degrees)
-        is flat: 2x2 texels, uniform parametrization.
-    max_texels: cap on the texture width/height (the atlas is 1024 wide).
-    uniform_start: also minimize from the uniform grid to count its sweeps
-        (for the report; the result does not depend on it).
-    """
-
-    resolution: float = 11.25
-    substeps: int = 8
-    tolerance: float = 0.1
-    max_sweeps: int = 2000
-    relax: float = 1.0
-    method: str = "gauss-seidel"
-    diagonals: bool = True
-    flat_deg: float = 0.01
-    max_texels: int = 512
-    uniform_start: bool = True
-
-    def validate(self) -> None:
-        if not (math.isfinite(self.resolution) and self.resolution > 0):
-            raise OptionsError("stretch: resolution must be > 0 degrees")
-        if not (isinstance(self.substeps, int) and self.substeps >= 1):
-            raise OptionsError("stretch: substeps must be an integer >= 1")
-        if not (math.isfinite(self.tolerance) and self.tolerance > 0):
-            raise OptionsError("stretch: tolerance must be > 0 texels")
-        if not (isinstance(self.max_sweeps, int) and self.max_sweeps >= 1):
-            raise OptionsError("stretch: max_sweeps must be an integer >= 1")
-        if not (0 < self.relax < 2):
-            raise OptionsError("stretch: relax must be in (0, 2)")
-        if self.method not in ("gauss-seidel", "jacobi"):
-            raise OptionsError("stretch: method must be gauss-seidel or jacobi")
-        if not (self.flat_deg >= 0):
-            raise OptionsError("stretch: flat_deg must be >= 0 degrees")
-        if not (isinstance(self.max_texels, int) and 2 <= self.max_texels <= 1000):
-            raise OptionsError("stretch: max_texels must be an integer in [2, 1000]")
+    stage: ClassVar[str] = "stretch"
+    resolution: float = option(11.25, "Degrees of normal change per texel (the paper also uses 5.625).", gt=0)
+    substeps: int = option(8, "Normal samples per grid edge for the arclength S (measured against 64: "
+                           "S_umax within 0.9 % at 8, 0.3 % at 16, for half the time of 16).", ge=1)
+    tolerance: float = option(0.1, "Convergence: stop when no vertex moved more than this, texels.", gt=0)
+    max_sweeps: int = option(2000, "Hard cap on sweeps (reached = not converged, recorded).", ge=1)
+    relax: float = option(1.0, "Over-relaxation w of the local step, 0 < w < 2 (1: the paper's plain local "
+                          "minimization).", gt=0, lt=2)
+    method: str = option("gauss-seidel", "gauss-seidel (multicolour) or jacobi (measured only).",
+                         choices=("gauss-seidel", "jacobi"))
+    diagonals: bool = option(True, "Include the cell diagonals in the energy.")
+    flat_deg: float = option(0.01, "A patch whose S_umax and S_vmax are both below this (degrees) is flat: "
+                             "2x2 texels, uniform parametrization.", ge=0)
+    max_texels: int = option(512, "Cap on the texture width/height, texels.", ge=2, le=1000)
+    uniform_start: bool = option(True, "Also minimize from the uniform grid to count its sweeps (for the "
+                                 "report; the result does not depend on it).")
 
 
 @dataclass
@@ -441,18 +413,51 @@ def stretch(patches: dict, options: StretchOptions = StretchOptions()) -> Stretc
         energy_end=energy(X, L, options.diagonals), start_blend=blend, edge_signal=sig)
 
 
-def summary(groups: dict, attrs: dict) -> dict:
-    """Counts for ``nmcompile info`` of a stretch artifact."""
-    s = groups["stretch"]
-    size = s["size"]
-    nf = s["flat"] == 0
-    return dict(
-        patches=int(len(size)),
-        flat_patches=int((~nf).sum()),
-        texels=int((size[:, 0].astype(np.int64) * size[:, 1]).sum()),
-        largest_texture=[int(size[:, 0].max()), int(size[:, 1].max())] if len(size) else [0, 0],
-        mean_sweeps=float(s["sweeps"][nf].mean()) if nf.any() else 0.0,
-        mean_sweeps_uniform=float(s["sweeps_uniform"][nf].mean()) if nf.any() else 0.0,
-        not_converged=int((s["converged"] == 0).sum()),
-        resolution_deg=attrs.get("resolution_deg"),
-    )
+# --------------------------------------------------------------------------
+# the stage
+
+STRETCH_KEYS = ("grid", "size", "s_max", "flat", "sweeps", "sweeps_uniform", "converged",
+                "energy_start", "energy_end", "start_blend")
+
+
+def stretch_stats(st: dict) -> dict:
+    nf = st["flat"] == 0
+    size = st["size"].astype(np.int64)
+    return {
+        "patches": int(len(size)),
+        "flat_patches": int((~nf).sum()),
+        "texels": int((size[:, 0] * size[:, 1]).sum()),
+        "sweeps_stretch_start": float(st["sweeps"][nf].mean()) if nf.any() else 0.0,
+        "sweeps_uniform_start": float(st["sweeps_uniform"][nf].mean()) if nf.any() else 0.0,
+        "not_converged": int((st["converged"] == 0).sum()),
+    }
+
+
+def _stretch_chunk(geo, extra, options):
+    res = stretch(geo, options)
+    return {k: getattr(res, k) for k in STRETCH_KEYS}
+
+
+def _split(st, geo):
+    return [{k: v[j] for k, v in st.items()} for j in range(len(geo["degree_u"]))]
+
+
+def _merge(per_patch):
+    return {k: np.stack([d[k] for d in per_patch]) for k in STRETCH_KEYS}
+
+
+def run(inputs: dict, options: StretchOptions, ctx=None) -> StageData:
+    """Stretch every patch of the read stage's result (per patch: cached and spread by ``ctx``)."""
+    rd = inputs["read"]
+    geo = Patches.of(rd.groups["patches"])
+    st = map_patches("stretch", _stretch_chunk, geo, {}, options, ctx, _split, _merge)
+    groups = dict(carried_forward(rd.groups), patches=geo, stretch=st)
+    return StageData(groups, {"resolution_deg": float(options.resolution), "stats": stretch_stats(st)})
+
+
+def stats(data: StageData) -> dict:
+    return data.attrs["stats"]
+
+
+STAGE = Stage(name="stretch", schema="nmcompile.stretch", inputs=("read",), options=StretchOptions, run=run,
+              stats=stats, help="Signal-stretch parametrization of every patch's normal map.")

@@ -59,12 +59,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
-from .errors import OptionsError
+from .model import GRID_BYTES, Patches, carried_forward, patch_surface
 from .nurbs import Surface, basis_derivs, surface_derivs_grid
-from .model import patch_surface
+from .options import StageOptions, option
+from .patchwork import map_patches
+from .stage import Stage, StageData
 
 FIT_BLENDS = (0.0, 0.05, 0.1, 0.2, 0.35, 0.5, 0.75, 1.0)
 
@@ -73,38 +76,20 @@ __all__ = ["TexfitOptions", "TexfitResult", "texfit", "texture_surface", "grid_l
 
 
 @dataclass(frozen=True)
-class TexfitOptions:
-    """Options of the texfit stage.
+class TexfitOptions(StageOptions):
+    """Options of the texfit stage (each field: default, help, bounds)."""
 
-    min_samples: uniform fit samples per direction (default 33: two per grid
-        cell plus the end), merged with p+2 samples in every knot span.
-    max_samples: cap per direction (default 4097).
-    border_weight: least-squares weight of the samples on the domain border
-        (default 100; 1 = unweighted).
-    regularization: weight of a second-difference smoothing of the control
-        points, relative to the data term (default 1e-6): keeps control
-        points of basis functions that barely reach into the domain bounded.
-    check_samples: samples per direction for the reported fit error and
-        orientation check (default 65).
-    """
-
-    min_samples: int = 33
-    max_samples: int = 4097
-    border_weight: float = 100.0
-    regularization: float = 1e-6
-    check_samples: int = 65
-
-    def validate(self) -> None:
-        if not (isinstance(self.min_samples, int) and self.min_samples >= 2):
-            raise OptionsError("texfit: min_samples must be an integer >= 2")
-        if not (isinstance(self.max_samples, int) and self.max_samples >= self.min_samples):
-            raise OptionsError("texfit: max_samples must be an integer >= min_samples")
-        if not (math.isfinite(self.border_weight) and self.border_weight > 0):
-            raise OptionsError("texfit: border_weight must be > 0")
-        if not (0 <= self.regularization < 1):
-            raise OptionsError("texfit: regularization must be in [0, 1)")
-        if not (isinstance(self.check_samples, int) and self.check_samples >= 2):
-            raise OptionsError("texfit: check_samples must be an integer >= 2")
+    stage: ClassVar[str] = "texfit"
+    min_samples: int = option(33, "Uniform fit samples per direction (two per grid cell plus the end), merged "
+                              "with p+2 samples in every knot span.", ge=2)
+    max_samples: int = option(4097, "Cap on the fit samples per direction.", ge="@min_samples")
+    border_weight: float = option(100.0, "Least-squares weight of the samples on the domain border "
+                                  "(1 = unweighted).", gt=0)
+    regularization: float = option(1e-6, "Weight of a second-difference smoothing of the control points, "
+                                   "relative to the data term: keeps control points of basis functions that "
+                                   "barely reach into the domain bounded.", ge=0, lt=1)
+    check_samples: int = option(65, "Samples per direction for the reported fit error and orientation check.",
+                                ge=2)
 
 
 @dataclass
@@ -329,14 +314,59 @@ def texfit(geometry: dict, grid: np.ndarray, size: np.ndarray,
                         bytes_nurbs=npoles * 2 * 4, blend=blend)
 
 
-def summary(groups: dict, attrs: dict) -> dict:
-    """Counts for ``nmcompile info`` of a texfit artifact."""
-    f = groups["texfit"]
-    return dict(
-        patches=int(len(f["max_error"])),
-        max_error_texels=float(f["max_error"].max()) if len(f["max_error"]) else 0.0,
-        mean_rms_error_texels=float(f["rms_error"].mean()) if len(f["rms_error"]) else 0.0,
-        folded_patches=int((f["min_jacobian"] <= 0).sum()),
-        bytes_per_patch_nurbs=float(f["bytes_nurbs"].mean()) if len(f["bytes_nurbs"]) else 0.0,
-        bytes_per_patch_grid=17 * 17 * 2 * 4,
-    )
+# --------------------------------------------------------------------------
+# the stage
+
+TF_KEYS = ("max_error", "rms_error", "vertex_error", "border_error", "min_jacobian", "blend", "bytes_nurbs")
+
+
+def texfit_stats(tf: dict) -> dict:
+    P = len(tf["max_error"])
+    return {
+        "patches": P,
+        "max_error_texels": float(tf["max_error"].max()) if P else 0.0,
+        "mean_rms_error_texels": float(tf["rms_error"].mean()) if P else 0.0,
+        "blended_patches": int((tf["blend"] > 0).sum()),
+        "folded_patches": int((tf["min_jacobian"] <= 0).sum()),
+        "bytes_per_patch_nurbs": float(tf["bytes_nurbs"].mean()) if P else 0.0,
+        "bytes_per_patch_grid": GRID_BYTES,
+    }
+
+
+def _texfit_chunk(geo, extra, options):
+    res = texfit(geo, extra["grid"], extra["size"], options)
+    return {"tex_poles": res.tex_poles, **{k: getattr(res, k) for k in TF_KEYS}}
+
+
+def _split(tf, geo):
+    off = geo["poles_offsets"]
+    return [{"tex_poles": tf["tex_poles"][off[j]:off[j + 1]], **{k: tf[k][j] for k in TF_KEYS}}
+            for j in range(len(geo["degree_u"]))]
+
+
+def _merge(per_patch):
+    out = {"tex_poles": np.concatenate([d["tex_poles"] for d in per_patch]) if per_patch
+           else np.zeros((0, 2), np.float32)}
+    out.update({k: np.array([d[k] for d in per_patch]) for k in TF_KEYS})
+    return out
+
+
+def run(inputs: dict, options: TexfitOptions, ctx=None) -> StageData:
+    """Fit every patch's texture surface to the stretch stage's grid (per patch: cached and spread by ``ctx``)."""
+    sr = inputs["stretch"]
+    from .stretch import STRETCH_KEYS
+
+    geo = Patches.of(sr.groups["patches"])
+    st = {k: sr.groups["stretch"][k] for k in STRETCH_KEYS}
+    tf = map_patches("texfit", _texfit_chunk, geo, {"grid": st["grid"], "size": st["size"]}, options, ctx,
+                     _split, _merge)
+    groups = dict(carried_forward(sr.groups), patches=geo, stretch=st, texfit=tf)
+    return StageData(groups, {"resolution_deg": float(sr.attrs["resolution_deg"]), "stats": texfit_stats(tf)})
+
+
+def stats(data: StageData) -> dict:
+    return data.attrs["stats"]
+
+
+STAGE = Stage(name="texfit", schema="nmcompile.texfit", inputs=("stretch",), options=TexfitOptions, run=run,
+              stats=stats, help="Fit NURBS texture surfaces t(u,v) to the grid parametrizations.")

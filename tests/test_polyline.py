@@ -77,8 +77,8 @@ def test_chord_bound_dense(read_model, name):
 @pytest.mark.parametrize("name", ["repatch_hpdc_analysissitus.stp", "bearing_surfaces_occt.iges"])
 def test_absolute_tolerance_and_counts(read_model, name):
     r = read_model(name)
-    coarse = polyline(r.groups, PolylineOptions(chord_tol=0.05), bbox_mm=r.attrs["bbox_mm"])
-    fine = polyline(r.groups, PolylineOptions(chord_tol=0.005), bbox_mm=r.attrs["bbox_mm"])
+    coarse = polyline(r.groups, PolylineOptions(chord_tol=0.05), r.attrs["extent_mm"])
+    fine = polyline(r.groups, PolylineOptions(chord_tol=0.005), r.attrs["extent_mm"])
     assert coarse["info"]["chord_tol_mm"][0] == 0.05
     assert len(fine["edges"]["points"]) > len(coarse["edges"]["points"])
     a, b, _ = dense_check(r, coarse, 1000)
@@ -130,8 +130,8 @@ def test_loops_orientation(read_model):
 
 def test_deterministic(read_model):
     r = read_model("repatch_hpdc_analysissitus.stp")
-    a = polyline(r.groups, bbox_mm=r.attrs["bbox_mm"])
-    b = polyline(r.groups, bbox_mm=r.attrs["bbox_mm"])
+    a = polyline(r.groups, PolylineOptions(), r.attrs["extent_mm"])
+    b = polyline(r.groups, PolylineOptions(), r.attrs["extent_mm"])
     for g in a:
         for k in a[g]:
             assert np.array_equal(np.asarray(a[g][k]), np.asarray(b[g][k]))

@@ -90,8 +90,7 @@ SOUPS += [(m, "1e-5x") for m in SAMPLES if m == "surface_soup.iges"]
 @pytest.mark.parametrize("name,tol", SOUPS)
 def test_counts_match_occt(read_model, name, tol):
     r, pl, *_ = stages(read_model, name)
-    s = sew(pl, SewOptions(sew_tol=tol), bbox_mm=r.attrs["bbox_mm"])
-    rep = s["report"]
+    s, rep = sew(pl, SewOptions(sew_tol=tol), r.attrs["extent_mm"])
     assert rep["sewn_geometrically"] > 0
     occt = _occt_sewing(model_path(name), rep["sew_tol_mm"])
     ours = (rep["free_edges"], rep["manifold_edges"], rep["nonmanifold_edges"])
@@ -102,8 +101,8 @@ def test_counts_match_occt(read_model, name, tol):
 
 def test_topology_mode_leaves_soup_unsewn(read_model):
     r, pl, *_ = stages(read_model, "propeller_shaft_bladex.iges")
-    s = sew(pl, SewOptions(mode="topology"), bbox_mm=r.attrs["bbox_mm"])
-    assert s["report"]["manifold_edges"] == 0 and s["report"]["free_edges"] == s["report"]["seam_edges"]
+    s, report = sew(pl, SewOptions(mode="topology"), r.attrs["extent_mm"])
+    assert report["manifold_edges"] == 0 and report["free_edges"] == report["seam_edges"]
 
 
 def test_bad_options():

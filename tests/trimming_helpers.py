@@ -11,16 +11,14 @@ _cache: dict = {}
 def stages(read_model, name):
     """(read result, polyline groups, sew groups, seamgraph groups) of a model."""
     if name not in _cache:
-        from nmcompile.polyline import polyline
-        from nmcompile.seamgraph import seamgraph
-        from nmcompile.sew import sew
+        from nmcompile.polyline import PolylineOptions, polyline
+        from nmcompile.seamgraph import SeamGraphOptions, seamgraph
+        from nmcompile.sew import SewOptions, sew
 
         r = read_model(name)
-        bbox = r.attrs["bbox_mm"]
-        pl = polyline(r.groups, bbox_mm=bbox)
-        sw = sew(pl, bbox_mm=bbox)
-        report = sw.pop("report")
-        sg = seamgraph(sw, bbox_mm=bbox)
+        pl = polyline(r.groups, PolylineOptions(), r.attrs["extent_mm"])
+        sw, report = sew(pl, SewOptions(), r.attrs["extent_mm"])
+        sg = seamgraph(sw, SeamGraphOptions(), r.attrs["extent_mm"])
         _cache[name] = (r, pl, sw, report, sg)
     return _cache[name]
 

@@ -21,39 +21,23 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-import os
 from pathlib import Path
 
 import numpy as np
 
 from nmcompile import __version__
 
+from .files import atomic_write
+from .model import Patches
+
 log = logging.getLogger("nmcompile")
 
 CHUNK = 32  # patches per task: coarse enough for loky's ~80 us per task, fine enough to balance
-# flat per-pole arrays and their offsets; tex_poles (texfit's (s, t)) follows the poles
-CSR_KEYS = {"knots_u": "knots_u_offsets", "knots_v": "knots_v_offsets", "poles": "poles_offsets",
-            "tex_poles": "poles_offsets"}
 
 
-def take(patches: dict, idx: np.ndarray) -> dict:
-    """The read-style patch arrays of the patches `idx` (CSR aware)."""
-    out = {}
-    for k, v in patches.items():
-        if k in CSR_KEYS.values():
-            continue
-        if k in CSR_KEYS:
-            off = patches[CSR_KEYS[k]]
-            parts = [v[off[i]:off[i + 1]] for i in idx]
-            out[k] = np.concatenate(parts) if parts else v[:0]
-            o = np.zeros(len(idx) + 1, np.int64)
-            np.cumsum([len(p) for p in parts], out=o[1:])
-            out[CSR_KEYS[k]] = o
-        elif isinstance(v, list):
-            out[k] = [v[i] for i in idx]
-        else:
-            out[k] = v[idx]
-    return out
+def take(patches: dict, idx: np.ndarray) -> Patches:
+    """The patch arrays of the patches ``idx`` (CSR aware)."""
+    return Patches(patches).take(idx)
 
 
 def patch_keys(stage: str, patches: dict, extra: dict, opts_json: str) -> list[str]:
@@ -98,7 +82,7 @@ def map_patches(stage: str, fn, patches: dict, extra: dict, opts, ctx, split, me
                 try:
                     with np.load(f) as z:
                         per_patch[i] = {n: z[n] for n in z.files}
-                except (OSError, ValueError):
+                except Exception:  # a damaged entry (bad zip, truncated): recompute it
                     per_patch[i] = None
     todo = np.array([i for i in range(P) if per_patch[i] is None], dtype=np.int64)
     if len(todo):
@@ -133,13 +117,13 @@ def _run_parallel(parallel, tasks, ctx):
 
 def _store(path: Path, d: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.parent / f".{path.name}.{os.getpid()}.tmp"
-    with open(tmp, "wb") as f:
-        np.savez(f, **d)
-    os.replace(tmp, path)
+
+    def write(tmp):
+        with open(tmp, "wb") as f:
+            np.savez(f, **d)
+
+    atomic_write(path, write, durable=False)
 
 
 def _asdict(opts) -> dict:
-    import dataclasses
-
-    return dataclasses.asdict(opts)
+    return opts.as_dict()
