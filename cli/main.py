@@ -21,11 +21,11 @@ from pathlib import Path
 import click
 
 from nmcompile import __version__
-from nmcompile.errors import EX_DATAERR, EX_IOERR, EX_SOFTWARE, NmError
+from nmcompile.errors import EX_DATAERR
 
 from nmcompile.stage import PIPELINE, RunContext, stages
 
-from .common import emit_json, setup_logging
+from nmcompile.console import emit_json, run_guarded, setup_logging
 
 log = logging.getLogger("nmcompile")
 
@@ -89,7 +89,7 @@ def _stage_command(st) -> click.Command:
         from nmcompile.build import load_stage, run_stage, write_stage
         from nmcompile.files import sha256_file
 
-        from .common import check_output, log_stage, require_input, refuse_overwrite
+        from nmcompile.console import check_output, log_stage, refuse_overwrite, require_input
 
         opts = st.options.from_text({k[4:]: v for k, v in kw.items() if k.startswith("opt_")})
         opts.validate()
@@ -150,7 +150,7 @@ def compile_cmd(model, output, work_dir, force, jobs, scheduler, depfile, strict
     """Compile MODEL (STEP/IGES/BREP) into OUTPUT.nmpack, reusing cached stages."""
     from nmcompile.build import build, resolve_options, write_depfile
 
-    from .common import check_output, refuse_overwrite, require_input
+    from nmcompile.console import check_output, refuse_overwrite, require_input
     from .progress import Progress
 
     values: dict = {}
@@ -260,55 +260,6 @@ def info(file, as_json):
     else:
         for k, v in out.items():
             click.echo(f"{k}: {json.dumps(v) if isinstance(v, (list, dict)) else v}")
-
-
-def _hoist_global_flags(argv: list[str]) -> list[str]:
-    """Accept -q/-v anywhere (`nmcompile stage read X -o Y -q`), as farms write them."""
-    flags = {"-q", "--quiet", "-v", "-vv", "-vvv", "--verbose"}
-    head, rest = [], []
-    for i, a in enumerate(argv):
-        if a == "--":
-            rest.extend(argv[i:])
-            break
-        (head if a in flags else rest).append(a)
-    return head + rest
-
-
-def run_guarded(command, argv, prog: str) -> None:
-    """Run a click command; map every failure to its exit code and one line
-    (shared by nmcompile and nmpreview)."""
-    from nmcompile.artifact import ArtifactError
-
-    argv = _hoist_global_flags(list(sys.argv[1:] if argv is None else argv))
-    try:
-        command.main(args=argv, prog_name=prog, standalone_mode=False)
-    except click.exceptions.Exit as exc:
-        sys.exit(exc.exit_code)
-    except click.ClickException as exc:
-        exc.show()
-        sys.exit(exc.exit_code if exc.exit_code != 2 else 64)
-    except click.exceptions.Abort:
-        click.echo(f"{prog}: interrupted", err=True)
-        sys.exit(130)
-    except KeyboardInterrupt:
-        click.echo(f"{prog}: interrupted", err=True)
-        sys.exit(130)
-    except NmError as exc:
-        click.echo(f"{prog}: error: {exc}", err=True)
-        sys.exit(exc.exit_code)
-    except ArtifactError as exc:  # an input artifact is invalid or damaged
-        click.echo(f"{prog}: error: {exc}", err=True)
-        sys.exit(EX_DATAERR)
-    except OSError as exc:  # disk full, permissions, vanished folder
-        click.echo(f"{prog}: error: {exc.filename or ''}: {exc.strerror or exc}", err=True)
-        sys.exit(EX_IOERR)
-    except Exception as exc:  # a bug: say so, in one line unless -v
-        if log.isEnabledFor(logging.DEBUG):
-            logging.getLogger("nmcompile").exception("internal error")
-        msg = " ".join(f"{type(exc).__name__}: {exc}".split())
-        click.echo(f"{prog}: internal error: {msg} (run with -v for a traceback)", err=True)
-        sys.exit(EX_SOFTWARE)
-    sys.exit(0)
 
 
 def main(argv=None):

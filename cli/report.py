@@ -109,7 +109,7 @@ def command(models, resolutions, as_json):
     """Table 1 of the paper (SAE, atlas, bytes, sweeps) for any models."""
     from nmcompile.errors import UsageError
 
-    from .common import emit_json, require_input
+    from nmcompile.console import emit_json, require_input
 
     try:
         res = [float(x) for x in resolutions.split(",") if x.strip()]

@@ -24,8 +24,7 @@ from pathlib import Path
 import click
 import numpy as np
 
-from nmcompile.cli.common import check_output, emit_json, require_input, setup_logging
-from nmcompile.cli.main import run_guarded
+from nmcompile.console import check_output, emit_json, require_input, run_guarded, setup_logging
 from nmcompile.errors import OptionsError, OutputError
 
 log = logging.getLogger("nmcompile.preview")

@@ -6,7 +6,7 @@ patches' meshes and the frame's statistics:
 1. the error every patch may have (``view.view_errors``), relaxed by sin(alpha)
    for normal-mapped shading;
 2. the Seam Graph cut where every point takes the lowest error of its
-   visible patches (``seamgraph.cut`` with one error per patch);
+   visible patches (``seamcut.cut`` with one error per patch);
 3. frustum and normal-cone culling (in 1);
 4. re-tessellation of the patches whose triangulation left its valid range
    ``[measured error, hysteresis x target]``, most urgent first, within the
@@ -38,7 +38,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from nmcompile.errors import OptionsError
-from nmcompile.seamgraph import cut
+from nmcompile.seamcut import cut
 
 from .tessellate import PatchMesh, TessellateOptions, tessellate
 from .view import Camera, view_errors

@@ -34,7 +34,7 @@ class Scene:
 
     path: str
     patches: dict
-    seam: dict  # the Seam Graph groups, as ``nmcompile.seamgraph.cut`` takes them
+    seam: dict  # the Seam Graph groups, as ``nmcompile.seamcut.cut`` takes them
     atlas_normals: np.ndarray  # (AH, AW, 3) float16
     index_map: np.ndarray  # (AH, AW) uint16
     table: np.ndarray  # (8192, 3) float32

@@ -71,3 +71,35 @@ def read_model():
 
 def pytest_report_header(config):
     return f"shared models: {SHARED_MODELS} ({len(ALL_SHARED)} files); sample models: {len(SAMPLES)}"
+
+
+# --------------------------------------------------------------------------
+# compiled packs, one build per model and option set for the whole session
+
+_packs: dict = {}
+
+
+@pytest.fixture(scope="session")
+def compiled(tmp_path_factory):
+    """compiled(name, **options) -> Path of the .nmpack of that model, built once per session.
+
+    Built in process with ``nmcompile.build.build`` (the CLI is what
+    test_compile tests, not what every test pays for). ``options`` as
+    ``build.resolve_options`` takes them: ``compiled("wheel_rim.step",
+    stretch={"resolution": "5.625"})``. The work folder (stage artifacts,
+    patch cache) is ``path.parent / ".nmcompile" / path.stem``.
+    """
+    from nmcompile.build import build
+
+    root = tmp_path_factory.mktemp("packs")
+
+    def get(name: str, **options) -> Path:
+        key = (name, repr(sorted((k, sorted(v.items())) for k, v in options.items())))
+        if key not in _packs:
+            out = root / f"{Path(name).stem}-{len(_packs)}" / f"{Path(name).stem}.nmpack"
+            out.parent.mkdir()
+            build(model_path(name), out, options)
+            _packs[key] = out
+        return _packs[key]
+
+    return get

@@ -1,4 +1,11 @@
-"""Plumbing shared by the commands: logging, JSON output, artifact I/O edges."""
+"""The edge where a command meets its user: log lines, exit codes, JSON, paths.
+
+Shared by ``nmcompile`` and ``nmpreview`` (neither imports the other's CLI):
+``run_guarded`` maps every failure to its exit code (BSD sysexits, see
+``errors``) and one line on stderr; ``require_input`` / ``check_output`` /
+``refuse_overwrite`` fail early with the file named; ``setup_logging`` gives
+plain, timestamp-free lines on stderr (farm logs diff cleanly).
+"""
 
 from __future__ import annotations
 
@@ -10,7 +17,9 @@ from pathlib import Path
 
 import click
 
-from nmcompile.errors import MissingInputError, OutputError
+from nmcompile.errors import EX_DATAERR, EX_IOERR, EX_SOFTWARE, MissingInputError, NmError, OutputError
+
+log = logging.getLogger("nmcompile")
 
 
 def setup_logging(quiet: bool, verbose: int) -> None:
@@ -85,3 +94,52 @@ def log_stage(name: str, sources: str, stats: dict, out: Path) -> None:
 
     text = ", ".join(f"{k} {fmt(v)}" for k, v in stats.items())
     logging.getLogger("nmcompile").info("%s %s: %s -> %s", name, sources, text, out)
+
+
+def _hoist_global_flags(argv: list[str]) -> list[str]:
+    """Accept -q/-v anywhere (`nmcompile stage read X -o Y -q`), as farms write them."""
+    flags = {"-q", "--quiet", "-v", "-vv", "-vvv", "--verbose"}
+    head, rest = [], []
+    for i, a in enumerate(argv):
+        if a == "--":
+            rest.extend(argv[i:])
+            break
+        (head if a in flags else rest).append(a)
+    return head + rest
+
+
+def run_guarded(command, argv, prog: str) -> None:
+    """Run a click command; map every failure to its exit code and one line
+    (shared by nmcompile and nmpreview)."""
+    from nmcompile.artifact import ArtifactError
+
+    argv = _hoist_global_flags(list(sys.argv[1:] if argv is None else argv))
+    try:
+        command.main(args=argv, prog_name=prog, standalone_mode=False)
+    except click.exceptions.Exit as exc:
+        sys.exit(exc.exit_code)
+    except click.ClickException as exc:
+        exc.show()
+        sys.exit(exc.exit_code if exc.exit_code != 2 else 64)
+    except click.exceptions.Abort:
+        click.echo(f"{prog}: interrupted", err=True)
+        sys.exit(130)
+    except KeyboardInterrupt:
+        click.echo(f"{prog}: interrupted", err=True)
+        sys.exit(130)
+    except NmError as exc:
+        click.echo(f"{prog}: error: {exc}", err=True)
+        sys.exit(exc.exit_code)
+    except ArtifactError as exc:  # an input artifact is invalid or damaged
+        click.echo(f"{prog}: error: {exc}", err=True)
+        sys.exit(EX_DATAERR)
+    except OSError as exc:  # disk full, permissions, vanished folder
+        click.echo(f"{prog}: error: {exc.filename or ''}: {exc.strerror or exc}", err=True)
+        sys.exit(EX_IOERR)
+    except Exception as exc:  # a bug: say so, in one line unless -v
+        if log.isEnabledFor(logging.DEBUG):
+            logging.getLogger("nmcompile").exception("internal error")
+        msg = " ".join(f"{type(exc).__name__}: {exc}".split())
+        click.echo(f"{prog}: internal error: {msg} (run with -v for a traceback)", err=True)
+        sys.exit(EX_SOFTWARE)
+    sys.exit(0)
