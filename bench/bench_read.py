@@ -35,7 +35,8 @@ def occt_read(path: Path):
 
 
 def main():
-    from nmcompile.read import _captured_stdout, read
+    from nmcompile.occt_console import captured_stdout
+    from nmcompile.read import read
 
     ap = argparse.ArgumentParser()
     ap.add_argument("models", nargs="*")
@@ -51,7 +52,7 @@ def main():
     for p in paths:
         t_occ, t_nm = [], []
         for _ in range(args.repeat):
-            with _captured_stdout():
+            with captured_stdout():
                 t0 = time.perf_counter()
                 occt_read(p)
                 t_occ.append(time.perf_counter() - t0)

@@ -1,0 +1,255 @@
+"""Loading a CAD file into placed parts: STEP / IGES through XCAF, or a BREP.
+
+``load_model(path, fmt)`` reads the file with OCCT's reader for its format
+(``detect_format``) and walks the XCAF document's assembly tree into
+``Leaf`` records, one per placed part: its located shape, the name path,
+the 3x4 placement, the part colour and the per-face colours (sRGB + alpha).
+It also reports the length unit the file declares (informative: coordinates
+come out in millimetres) and ``model_bbox`` measures the placed model.
+
+Separate from the face conversion (``cad_faces``) because this is about the
+document -- assembly structure, names, colours, placements, units -- and
+not about geometry; part of the read stage, so it may import OCP (lazily,
+inside the functions, so importing the package stays cheap).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .errors import BadInputError
+from .occt_console import captured_stdout, occt_reason
+
+__all__ = ["FORMATS", "Leaf", "detect_format", "load_model", "model_bbox"]
+
+log = logging.getLogger("nmcompile.read")
+
+FORMATS = {".step": "step", ".stp": "step", ".p21": "step", ".iges": "iges", ".igs": "iges",
+           ".brep": "brep", ".brp": "brep"}
+
+
+def detect_format(path: Path, fmt: str) -> str:
+    """``fmt`` unless "auto": then from the extension, else from the first bytes."""
+    if fmt != "auto":
+        return fmt
+    ext = path.suffix.lower()
+    if ext in FORMATS:
+        return FORMATS[ext]
+    head = path.open("rb").read(2048)
+    if b"ISO-10303-21" in head:
+        return "step"
+    if b"DBRep_DrawableShape" in head or b"CASCADE Topology" in head:
+        return "brep"
+    if len(head) > 72 and head[72:73] in (b"S", b"G"):
+        return "iges"
+    raise BadInputError(f"{path}: unknown model format (expected .step/.stp, .iges/.igs or .brep)")
+
+
+@dataclass
+class Leaf:
+    """A placed part: its part-local shape, placement and names."""
+
+    name_path: str
+    shape: object  # located TopoDS_Shape
+    transform: np.ndarray  # 3x4
+    color: tuple | None
+    face_colors: object  # _FaceColors of the part's faces
+
+
+class _FaceColors:
+    """Face -> rgba by the face's TShape (placements stripped on both sides)."""
+
+    def __init__(self):
+        from OCP.TopTools import TopTools_IndexedMapOfShape
+
+        self.map = TopTools_IndexedMapOfShape()
+        self.rgba: list = []
+
+    def add(self, face, rgba):
+        from OCP.TopLoc import TopLoc_Location
+
+        face = face.Located(TopLoc_Location())
+        if self.map.FindIndex(face) == 0:
+            self.map.Add(face)
+            self.rgba.append(rgba)
+
+    def get(self, face, default):
+        from OCP.TopLoc import TopLoc_Location
+
+        k = self.map.FindIndex(face.Located(TopLoc_Location()))
+        return self.rgba[k - 1] if k else default
+
+
+def _label_name(label):
+    from OCP.TDataStd import TDataStd_Name
+
+    # FindAttribute on a missing name segfaulted (STACK-NOTES): test first.
+    if not label.IsAttribute(TDataStd_Name.GetID_s()):
+        return None
+    n = TDataStd_Name()
+    label.FindAttribute(TDataStd_Name.GetID_s(), n)
+    return n.Get().ToExtString()
+
+
+def _label_color(color_tool, label):
+    from OCP.Quantity import Quantity_ColorRGBA, Quantity_TOC_sRGB
+    from OCP.XCAFDoc import XCAFDoc_ColorGen, XCAFDoc_ColorSurf, XCAFDoc_ColorTool
+
+    for kind in (XCAFDoc_ColorSurf, XCAFDoc_ColorGen):
+        c = Quantity_ColorRGBA()
+        if XCAFDoc_ColorTool.GetColor_s(label, kind, c):
+            rgb = c.GetRGB().Values(Quantity_TOC_sRGB)
+            return (round(rgb[0], 6), round(rgb[1], 6), round(rgb[2], 6), round(c.Alpha(), 6))
+    return None
+
+
+def _trsf_matrix(loc) -> np.ndarray:
+    t = loc.Transformation()
+    return np.array([[t.Value(i, j) for j in range(1, 5)] for i in range(1, 4)], dtype=np.float64)
+
+
+def _xcaf_leaves(doc):
+    from OCP.TDF import TDF_Label, TDF_LabelSequence
+    from OCP.TopLoc import TopLoc_Location
+    from OCP.XCAFDoc import XCAFDoc_DocumentTool, XCAFDoc_ShapeTool
+
+    shape_tool = XCAFDoc_DocumentTool.ShapeTool_s(doc.Main())
+    color_tool = XCAFDoc_DocumentTool.ColorTool_s(doc.Main())
+    leaves: list[Leaf] = []
+
+    def face_colors(label):
+        subs = TDF_LabelSequence()
+        XCAFDoc_ShapeTool.GetSubShapes_s(label, subs)
+        out = _FaceColors()
+        for i in range(1, subs.Length() + 1):
+            sl = subs.Value(i)
+            c = _label_color(color_tool, sl)
+            if c is None:
+                continue
+            sub = XCAFDoc_ShapeTool.GetShape_s(sl)
+            from OCP.TopAbs import TopAbs_FACE
+            from OCP.TopExp import TopExp_Explorer
+
+            exp = TopExp_Explorer(sub, TopAbs_FACE)
+            while exp.More():
+                out.add(exp.Current(), c)
+                exp.Next()
+        return out
+
+    def walk(label, loc, path, inherited):
+        name = _label_name(label) or "part"
+        color = _label_color(color_tool, label) or inherited
+        if XCAFDoc_ShapeTool.IsAssembly_s(label):
+            comps = TDF_LabelSequence()
+            XCAFDoc_ShapeTool.GetComponents_s(label, comps, False)
+            for i in range(1, comps.Length() + 1):
+                comp = comps.Value(i)
+                ref = TDF_Label()
+                XCAFDoc_ShapeTool.GetReferredShape_s(comp, ref)
+                cloc = loc.Multiplied(XCAFDoc_ShapeTool.GetLocation_s(comp))
+                cname = _label_name(comp) or _label_name(ref) or "component"
+                ccolor = _label_color(color_tool, comp) or color
+                walk(ref, cloc, path + [cname], ccolor)
+            return
+        shape = XCAFDoc_ShapeTool.GetShape_s(label)
+        if shape.IsNull():
+            return
+        part_path = path if path else [name]
+        located = shape.Moved(loc)
+        leaves.append(Leaf("/".join(part_path), located, _trsf_matrix(loc), color, face_colors(label)))
+
+    roots = TDF_LabelSequence()
+    shape_tool.GetFreeShapes(roots)
+    for i in range(1, roots.Length() + 1):
+        root = roots.Value(i)
+        walk(root, TopLoc_Location(), [_label_name(root) or f"root{i}"], None)
+    return leaves
+
+
+def load_model(path: Path, fmt: str):
+    """Read the file; return (placed leaves, the unit the file declares).
+
+    OCCT's console output goes to the log (``captured_stdout``).
+    """
+    from OCP.IFSelect import IFSelect_RetDone
+    from OCP.TCollection import TCollection_ExtendedString
+    from OCP.TDocStd import TDocStd_Document
+    from OCP.UnitsMethods import UnitsMethods_LengthUnit
+    from OCP.XCAFDoc import XCAFDoc_DocumentTool
+
+    unit = "unknown"
+    if fmt == "brep":
+        from OCP.BRep import BRep_Builder
+        from OCP.BRepTools import BRepTools
+        from OCP.TopoDS import TopoDS_Shape
+
+        shape = TopoDS_Shape()
+        with captured_stdout() as out:
+            ok = BRepTools.Read_s(shape, str(path), BRep_Builder())
+        if not ok or shape.IsNull():
+            raise BadInputError(f"{path}: not a readable OCCT .brep file {occt_reason(out['text'])}".strip())
+        ident = np.hstack([np.eye(3), np.zeros((3, 1))])
+        return [Leaf(path.stem, shape, ident, None, _FaceColors())], "mm (assumed: .brep has no unit)"
+
+    doc = TDocStd_Document(TCollection_ExtendedString("MDTV-XCAF"))
+    # Coordinates come out in millimetres whatever the file declares.
+    XCAFDoc_DocumentTool.SetLengthUnit_s(doc, 1.0, UnitsMethods_LengthUnit.UnitsMethods_LengthUnit_Millimeter)
+    with captured_stdout() as out:
+        if fmt == "step":
+            from OCP.STEPCAFControl import STEPCAFControl_Reader
+
+            reader = STEPCAFControl_Reader()
+        else:
+            from OCP.IGESCAFControl import IGESCAFControl_Reader
+
+            reader = IGESCAFControl_Reader()
+        reader.SetColorMode(True)
+        reader.SetNameMode(True)
+        status = reader.ReadFile(str(path))
+        if status == IFSelect_RetDone:
+            unit = _declared_unit(reader, fmt)
+            transferred = reader.Transfer(doc)
+        else:
+            transferred = False
+    if status != IFSelect_RetDone:
+        reason = occt_reason(out["text"]) or f"OCCT status {status.name}"
+        raise BadInputError(f"{path}: unreadable {fmt.upper()} file: {reason}")
+    if not transferred:
+        raise BadInputError(f"{path}: OCCT could not transfer the {fmt.upper()} model: {occt_reason(out['text'])}")
+    with captured_stdout():
+        leaves = _xcaf_leaves(doc)
+    return leaves, unit
+
+
+def _declared_unit(reader, fmt: str) -> str:
+    try:
+        if fmt == "step":
+            from OCP.TColStd import TColStd_SequenceOfAsciiString
+
+            lu, au, su = (TColStd_SequenceOfAsciiString() for _ in range(3))
+            reader.ChangeReader().FileUnits(lu, au, su)
+            names = sorted({lu.Value(i).ToCString() for i in range(1, lu.Length() + 1)})
+            return ",".join(names) or "unknown"
+        return reader.IGESModel().GlobalSection().UnitName().ToCString() or "unknown"
+    except Exception as exc:  # the unit is informative only
+        log.debug("declared unit not found: %s", exc)
+        return "unknown"
+
+
+
+def model_bbox(leaves) -> list:
+    """Axis-aligned box of the model in mm (edge/vertex tolerances included)."""
+    from OCP.Bnd import Bnd_Box
+    from OCP.BRepBndLib import BRepBndLib
+
+    box = Bnd_Box()
+    for leaf in leaves:
+        BRepBndLib.Add_s(leaf.shape, box, False)
+    if box.IsVoid():
+        return [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]
+    x0, y0, z0, x1, y1, z1 = box.Get()
+    return [[round(x0, 9), round(y0, 9), round(z0, 9)], [round(x1, 9), round(y1, 9), round(z1, 9)]]

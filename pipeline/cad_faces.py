@@ -1,0 +1,344 @@
+"""OCCT faces to B-spline patches, trimming loops and the shared topology.
+
+``collect_faces`` turns every face of every placed part (``cad_assembly.Leaf``)
+into a patch record -- its B-spline surface as arrays, its trimming loops as
+ordered edge ``Use``s with their pcurves, parameter domain, tolerance,
+orientation and material -- or a listed skip; ``Topology`` numbers the
+edges and vertices the faces share, with each edge's 3D B-spline.
+
+Separate from the document loading (``cad_assembly``) because this is the
+geometry: conversion to B-splines and topology, whatever file it came
+from. Part of the read stage, so it may import OCP (lazily).
+
+Notes:
+
+- Faces are converted one by one with ``BRepBuilderAPI_NurbsConvert``;
+  converting the whole shape at once corrupted pcurves on a filleted
+  revolved part (STACK-NOTES). Each converted edge is mapped back to its
+  original edge with ``ModifiedShape`` so the topology (shared edges between
+  faces) survives conversion.
+- Uses are chained into loops by UV end points rather than trusting
+  ``BRepTools_WireExplorer`` (which dropped edges on some faces) or the
+  stored order of the wire.
+- Periodic knot vectors are made non-periodic on a copy (exact, but
+  unclamped): the evaluator supports unclamped knots.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from .occt_console import captured_stdout
+
+__all__ = ["Topology", "Use", "collect_faces", "convert_face"]
+
+
+def collect_faces(leaves: list, topo: Topology, material: Callable) -> tuple[list[dict], list[tuple]]:
+    """Every distinct face of the placed ``leaves``: (patches, skipped).
+
+    A patch is a dict (face_id, instance, surface, loops, domain, tolerance,
+    reversed, material, surface_type); ``material(rgba or None)`` gives its
+    material index. A face that cannot become a patch is listed in
+    ``skipped`` as (face_id, instance, reason). Face ids count distinct
+    located faces in traversal order, skipped ones included.
+    """
+    from OCP.BRep import BRep_Tool
+    from OCP.TopAbs import TopAbs_FACE, TopAbs_REVERSED
+    from OCP.TopExp import TopExp_Explorer
+    from OCP.TopoDS import TopoDS
+    from OCP.TopTools import TopTools_IndexedMapOfShape
+
+    face_map = TopTools_IndexedMapOfShape()
+    patches: list[dict] = []
+    skipped: list[tuple] = []
+    with captured_stdout():
+        for inst, leaf in enumerate(leaves):
+            exp = TopExp_Explorer(leaf.shape, TopAbs_FACE)
+            while exp.More():
+                face = TopoDS.Face_s(exp.Current())
+                exp.Next()
+                if face_map.FindIndex(face):
+                    continue
+                face_id = face_map.Add(face) - 1
+                stype = _surface_type(face)
+                if BRep_Tool.Surface_s(face) is None or stype == "OtherSurface":
+                    skipped.append((face_id, inst, "no surface (tessellated-only face)"))
+                    continue
+                try:
+                    surface, loops, domain, tol = convert_face(face, topo)
+                except Exception as exc:  # any OCCT failure is reported per face
+                    skipped.append((face_id, inst, f"conversion failed: {' '.join(str(exc).split()) or type(exc).__name__}"))
+                    continue
+                rgba = leaf.face_colors.get(face, leaf.color)
+                patches.append(dict(face_id=face_id, instance=inst, surface=surface, loops=loops, domain=domain,
+                                    tolerance=tol, reversed=face.Orientation() == TopAbs_REVERSED,
+                                    material=material(rgba), surface_type=stype))
+    return patches, skipped
+
+
+def _bspline_surface(face):
+    from OCP.BRep import BRep_Tool
+    from OCP.GeomConvert import GeomConvert
+
+    surf = BRep_Tool.Surface_s(face)
+    bs = GeomConvert.SurfaceToBSplineSurface_s(surf)
+    if bs.IsUPeriodic() or bs.IsVPeriodic():
+        bs = bs.Copy()  # OCP returns the most derived type: a Geom_BSplineSurface
+        if bs.IsUPeriodic():
+            bs.SetUNotPeriodic()
+        if bs.IsVPeriodic():
+            bs.SetVNotPeriodic()
+    nu, nv = bs.NbUPoles(), bs.NbVPoles()
+    poles = bs.Poles()
+    weights = bs.Weights() if bs.IsURational() or bs.IsVRational() else None
+    pw = np.empty((nu, nv, 4))
+    for i in range(1, nu + 1):
+        for j in range(1, nv + 1):
+            p = poles.Value(i, j)
+            w = weights.Value(i, j) if weights is not None else 1.0
+            pw[i - 1, j - 1] = (p.X() * w, p.Y() * w, p.Z() * w, w)
+    ku = bs.UKnotSequence()
+    kv = bs.VKnotSequence()
+    knots_u = np.array([ku.Value(i) for i in range(ku.Lower(), ku.Upper() + 1)])
+    knots_v = np.array([kv.Value(i) for i in range(kv.Lower(), kv.Upper() + 1)])
+    return bs.UDegree(), bs.VDegree(), knots_u, knots_v, pw, weights is not None
+
+
+def _bspline_curve3d(curve, first, last):
+    from OCP.Geom import Geom_BSplineCurve, Geom_TrimmedCurve
+    from OCP.GeomConvert import GeomConvert
+
+    bs = curve if isinstance(curve, Geom_BSplineCurve) else None
+    if bs is None:
+        # Lines are infinite: trim before conversion (STACK-NOTES).
+        bs = GeomConvert.CurveToBSplineCurve_s(Geom_TrimmedCurve(curve, first, last))
+    if bs.IsPeriodic():
+        bs = bs.Copy()
+        bs.SetNotPeriodic()
+    n = bs.NbPoles()
+    poles, rational = bs.Poles(), bs.IsRational()
+    weights = bs.Weights() if rational else None
+    pw = np.empty((n, 4))
+    for i in range(1, n + 1):
+        p = poles.Value(i)
+        w = weights.Value(i) if rational else 1.0
+        pw[i - 1] = (p.X() * w, p.Y() * w, p.Z() * w, w)
+    ks = bs.KnotSequence()
+    return bs.Degree(), np.array([ks.Value(i) for i in range(ks.Lower(), ks.Upper() + 1)]), pw
+
+
+def _bspline_curve2d(curve, first, last):
+    from OCP.Geom2d import Geom2d_BSplineCurve, Geom2d_TrimmedCurve
+    from OCP.Geom2dConvert import Geom2dConvert
+
+    bs = curve if isinstance(curve, Geom2d_BSplineCurve) else None
+    if bs is None:
+        bs = Geom2dConvert.CurveToBSplineCurve_s(Geom2d_TrimmedCurve(curve, first, last))
+    if bs.IsPeriodic():
+        bs = bs.Copy()
+        bs.SetNotPeriodic()
+    n = bs.NbPoles()
+    poles, rational = bs.Poles(), bs.IsRational()
+    weights = bs.Weights() if rational else None
+    pw = np.empty((n, 3))
+    for i in range(1, n + 1):
+        p = poles.Value(i)
+        w = weights.Value(i) if rational else 1.0
+        pw[i - 1] = (p.X() * w, p.Y() * w, w)
+    ks = bs.KnotSequence()
+    return bs.Degree(), np.array([ks.Value(i) for i in range(ks.Lower(), ks.Upper() + 1)]), pw
+
+
+@dataclass
+class Use:
+    edge: int
+    reversed: bool
+    seam: bool
+    degenerate: bool
+    rng: tuple
+    degree: int
+    knots: np.ndarray
+    pw: np.ndarray
+    uv_start: np.ndarray = None
+    uv_end: np.ndarray = None
+    v_start: int = -1
+    v_end: int = -1
+
+
+def _chain(uses: list[Use]) -> list[Use]:
+    """Order uses head to tail: by shared vertex first, then nearest in UV.
+
+    The vertex decides (UV end points of broken sliver faces can point the
+    wrong way); UV breaks ties between uses starting at the same vertex
+    (seams, poles) and bridges files whose loops do not share vertices.
+    """
+    if len(uses) <= 2:
+        return uses
+    rest = list(range(1, len(uses)))
+    order = [0]
+    while rest:
+        cur = uses[order[-1]]
+        d = [float(np.linalg.norm(uses[k].uv_start - cur.uv_end)) + (0.0 if uses[k].v_start == cur.v_end else 1e300)
+             for k in rest]
+        if min(d) >= 1e300:
+            d = [float(np.linalg.norm(uses[k].uv_start - cur.uv_end)) for k in rest]
+        order.append(rest.pop(int(np.argmin(d))))
+    return [uses[k] for k in order]
+
+
+class Topology:
+    """Global edge and vertex tables, keyed by located OCCT shapes."""
+
+    def __init__(self):
+        from OCP.TopTools import TopTools_IndexedMapOfShape
+
+        self.edge_map = TopTools_IndexedMapOfShape()
+        self.vertex_map = TopTools_IndexedMapOfShape()
+        self.edges: list[dict] = []
+        self.vertices: list[tuple] = []
+
+    def vertex(self, v) -> int:
+        from OCP.BRep import BRep_Tool
+
+        idx = self.vertex_map.FindIndex(v)
+        if idx == 0:
+            idx = self.vertex_map.Add(v)
+            p = BRep_Tool.Pnt_s(v)
+            self.vertices.append(((p.X(), p.Y(), p.Z()), BRep_Tool.Tolerance_s(v)))
+        return idx - 1
+
+    def edge(self, orig_edge, conv_edge) -> int:
+        """Index of an original edge; its geometry taken from the converted edge."""
+        from OCP.BRep import BRep_Tool
+        from OCP.TopAbs import TopAbs_FORWARD
+        from OCP.TopExp import TopExp
+        from OCP.TopoDS import TopoDS
+
+        idx = self.edge_map.FindIndex(orig_edge)
+        if idx:
+            return idx - 1
+        idx = self.edge_map.Add(orig_edge) - 1
+        fwd = TopoDS.Edge_s(orig_edge.Oriented(TopAbs_FORWARD))
+        v0 = self.vertex(TopExp.FirstVertex_s(fwd))
+        v1 = self.vertex(TopExp.LastVertex_s(fwd))
+        ce = TopoDS.Edge_s(conv_edge.Oriented(TopAbs_FORWARD))
+        first, last = BRep_Tool.Range_s(ce)
+        # The flag lives on the original edge; conversion may not carry it.
+        degenerate = BRep_Tool.Degenerated_s(orig_edge) or BRep_Tool.Degenerated_s(ce)
+        if degenerate:
+            p = np.array(self.vertices[v0][0])
+            deg, knots, pw = 1, np.array([first, first, last, last]), np.array([[*p, 1.0], [*p, 1.0]])
+        else:
+            curve = BRep_Tool.Curve_s(ce, 0.0, 0.0)
+            deg, knots, pw = _bspline_curve3d(curve, first, last)
+        self.edges.append(dict(degree=deg, knots=knots, pw=pw, range=(first, last), vertices=(v0, v1),
+                               tolerance=BRep_Tool.Tolerance_s(orig_edge), degenerate=degenerate,
+                               seam=False, faces=set()))
+        return idx
+
+
+def convert_face(face, topo: Topology):
+    """One face to (surface arrays, loops of uses, domain). Raises on failure."""
+    from OCP.BRep import BRep_Tool
+    from OCP.BRepBuilderAPI import BRepBuilderAPI_NurbsConvert
+    from OCP.BRepTools import BRepTools
+    from OCP.TopAbs import TopAbs_EDGE, TopAbs_FORWARD, TopAbs_REVERSED, TopAbs_WIRE
+    from OCP.TopExp import TopExp_Explorer
+    from OCP.TopoDS import TopoDS
+    from OCP.TopTools import TopTools_IndexedMapOfShape
+
+    fwd_face = TopoDS.Face_s(face.Oriented(TopAbs_FORWARD))
+    conv_edges = TopTools_IndexedMapOfShape()
+    originals = []
+    if _already_bspline(fwd_face):
+        # Nothing to convert: NurbsConvert would only spend ~50 ms per face.
+        nface = fwd_face
+    else:
+        conv = BRepBuilderAPI_NurbsConvert(fwd_face, True)
+        if not conv.IsDone():
+            raise ValueError("BRepBuilderAPI_NurbsConvert failed")
+        nface = TopoDS.Face_s(conv.Shape())
+    exp = TopExp_Explorer(fwd_face, TopAbs_EDGE)
+    while exp.More():
+        e = TopoDS.Edge_s(exp.Current())
+        ne = e if nface is fwd_face else TopoDS.Edge_s(conv.ModifiedShape(e))
+        if conv_edges.FindIndex(ne) == 0:
+            conv_edges.Add(ne)
+            originals.append(e)
+        exp.Next()
+    surface = _bspline_surface(nface)
+    umin, umax, vmin, vmax = BRepTools.UVBounds_s(nface)
+
+    outer = BRepTools.OuterWire_s(nface)
+    loops = []
+    wexp = TopExp_Explorer(nface, TopAbs_WIRE)
+    while wexp.More():
+        wire = wexp.Current()
+        uses = []
+        eexp = TopExp_Explorer(wire, TopAbs_EDGE)
+        while eexp.More():
+            ne = TopoDS.Edge_s(eexp.Current())
+            k = conv_edges.FindIndex(ne)
+            if k == 0:
+                raise ValueError("edge lost in NURBS conversion")
+            eid = topo.edge(originals[k - 1], ne)
+            first, last = BRep_Tool.Range_s(ne, nface)
+            c2d = BRep_Tool.CurveOnSurface_s(ne, nface, 0.0, 0.0)
+            if c2d is None:
+                raise ValueError(f"edge {eid} has no pcurve on the face")
+            deg, knots, pw = _bspline_curve2d(c2d, first, last)
+            rev = ne.Orientation() == TopAbs_REVERSED
+            seam = BRep_Tool.IsClosed_s(ne, nface)
+            use = Use(eid, rev, seam, topo.edges[eid]["degenerate"], (first, last), deg, knots, pw)
+            pa, pb = c2d.Value(first), c2d.Value(last)
+            a, b = np.array([pa.X(), pa.Y()]), np.array([pb.X(), pb.Y()])
+            use.uv_start, use.uv_end = (b, a) if rev else (a, b)
+            v0, v1 = topo.edges[eid]["vertices"]
+            use.v_start, use.v_end = (v1, v0) if rev else (v0, v1)
+            uses.append(use)
+            eexp.Next()
+        if uses:
+            loops.append((wire.IsSame(outer), _chain(uses)))
+        wexp.Next()
+    if not loops:
+        raise ValueError("face has no trimming loop")
+    loops.sort(key=lambda l: not l[0])  # outer loop first, stable otherwise
+    return surface, loops, (umin, umax, vmin, vmax), BRep_Tool.Tolerance_s(nface)
+
+
+def _already_bspline(face) -> bool:
+    """True when the surface, every pcurve and every 3D curve is a B-spline or line.
+
+    Lines convert exactly with the same parameter, so such a face keeps the
+    SameParameter property without OCCT's conversion.
+    """
+    from OCP.BRep import BRep_Tool
+    from OCP.Geom import Geom_BSplineCurve, Geom_BSplineSurface, Geom_Line
+    from OCP.Geom2d import Geom2d_BSplineCurve, Geom2d_Line
+    from OCP.TopAbs import TopAbs_EDGE
+    from OCP.TopExp import TopExp_Explorer
+    from OCP.TopoDS import TopoDS
+
+    if not isinstance(BRep_Tool.Surface_s(face), Geom_BSplineSurface):
+        return False
+    exp = TopExp_Explorer(face, TopAbs_EDGE)
+    while exp.More():
+        e = TopoDS.Edge_s(exp.Current())
+        exp.Next()
+        if not isinstance(BRep_Tool.CurveOnSurface_s(e, face, 0.0, 0.0), (Geom2d_BSplineCurve, Geom2d_Line)):
+            return False
+        if BRep_Tool.Degenerated_s(e):
+            continue
+        if not isinstance(BRep_Tool.Curve_s(e, 0.0, 0.0), (Geom_BSplineCurve, Geom_Line)):
+            return False
+    return True
+
+
+def _surface_type(face) -> str:
+    from OCP.BRepAdaptor import BRepAdaptor_Surface
+
+    name = str(BRepAdaptor_Surface(face).GetType()).split(".")[-1]
+    return name.replace("GeomAbs_", "").replace("SurfaceOf", "")
