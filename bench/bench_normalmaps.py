@@ -6,8 +6,10 @@
 * bytes per patch: NURBS texture (float32 s,t per pole) vs the 17x17 grid
   (2,312 bytes) vs a fixed 128x128 RGB8 texture;
 * SAE grid vs NURBS, hardware (continuous) and software (8192-normal table),
-  and the uniform baseline, at 11.25 and 5.625 degrees;
-* atlas size and utilization, times per stage.
+  and the uniform baseline, at 11.25 and 5.625 degrees (the NURBS figures
+  from the atlas stage, the baselines from ``nmcompile.analysis``, through
+  ``nmcompile.cli.report.model_rows``);
+* atlas size and utilization, times per stage (and of the baselines).
 
     .venv/bin/python bench/bench_normalmaps.py [MODEL ...] [--json OUT] [--no-solvers]
 
@@ -33,7 +35,8 @@ FREEFORM = ["race_car_nose_ansys.stp", "repatch_hpdc_analysissitus.stp", "sungla
 
 
 def main():
-    from nmcompile.cli.report import PATCH_KEYS, format_table, load_groups, model_rows
+    from nmcompile.cli.report import format_table, load_groups, model_rows
+    from nmcompile.model import Patches
     from nmcompile.stretch import StretchOptions, energy, minimize, start_parametrization, stretch, uniform_grid
 
     ap = argparse.ArgumentParser()
@@ -56,7 +59,7 @@ def main():
         print(f"# {m.name}: read {t_read:.1f} s", flush=True)
         if a.no_solvers:
             continue
-        p = {k: groups["patches"][k] for k in PATCH_KEYS}
+        p = Patches.of(groups["patches"])
         for res in resolutions:
             base = stretch(p, StretchOptions(resolution=res, uniform_start=False))
             nf = base.flat == 0
@@ -83,14 +86,15 @@ def main():
     print(format_table(rows))
     print()
     print("model | res | NURBS bytes/patch mean / median | grid | 128x128 RGB8 MB | atlas RGB8 KB | texels"
-          " | fit max texels | blended fits | bake residual max | s stretch / texfit / atlas")
+          " | fit max texels | blended fits | bake residual max | s stretch / texfit / atlas / baselines")
     for r in rows:
         s = r["seconds"]
         print(f"{r['model']} | {r['resolution_deg']:g} | {r['bytes_per_patch_nurbs']:.0f} / "
               f"{r['bytes_per_patch_nurbs_median']:.0f} | {r['bytes_per_patch_grid']} | "
               f"{r['fixed_128_bytes'] / 2**20:.1f} | {r['atlas_rgb8_bytes'] / 1024:.1f} | {r['texels']} | "
               f"{r['fit_max_error_texels']:.2f} | {r['fit_blended_patches']} | "
-              f"{r['bake_residual_max_texels']:.1e} | {s['stretch']:.1f} / {s['texfit']:.1f} / {s['atlas']:.1f}")
+              f"{r['bake_residual_max_texels']:.1e} | {s['stretch']:.1f} / {s['texfit']:.1f} / {s['atlas']:.1f}"
+              f" / {s['analysis']:.1f}")
     if solver_rows:
         print()
         print("update rule | model | res | sweeps from stretch start | from uniform | E stretch start"

@@ -1,11 +1,10 @@
 """`nmcompile report MODEL... [--resolution 5.625,11.25] [--json]`
 
 The paper's Table 1 for any set of models: runs read -> stretch -> texfit ->
-atlas in memory (no artifacts written) and prints one row per model and
-resolution.  MODEL may be a CAD file or a read artifact (.h5).
-
-Not yet registered in cli/main.py (owned by the lead): add
-``cli.add_command(importlib.import_module("nmcompile.cli.report").command, "report")``.
+atlas in memory (no artifacts written), measures the grid and uniform
+baselines against the shipped NURBS atlas (``nmcompile.analysis``) and
+prints one row per model and resolution.  MODEL may be a CAD file or a read
+artifact (.h5).
 """
 
 from __future__ import annotations
@@ -16,11 +15,9 @@ from pathlib import Path
 import click
 import numpy as np
 
-GRID_BYTES = 17 * 17 * 2 * 4
+from nmcompile.model import GRID_BYTES, Patches
+
 FIXED_TEXTURE_BYTES = 128 * 128 * 3          # the paper's fixed 128x128 RGB8 texture per patch
-PATCH_KEYS = ("face_id", "instance", "degree_u", "degree_v", "n_poles_u", "n_poles_v", "knots_u",
-              "knots_u_offsets", "knots_v", "knots_v_offsets", "poles", "poles_offsets", "rational",
-              "reversed", "domain", "material")
 
 
 def load_groups(path) -> dict:
@@ -37,12 +34,13 @@ def load_groups(path) -> dict:
 
 def model_rows(name: str, groups: dict, resolutions, stretch_kw=None) -> list[dict]:
     """One report row per resolution (keys as ``nmcompile report --json``)."""
+    from nmcompile.analysis import baselines
     from nmcompile.atlas import atlas
     from nmcompile.stretch import StretchOptions, stretch
     from nmcompile.texfit import texfit
 
-    p = {k: groups["patches"][k] for k in PATCH_KEYS}
-    P = len(p["degree_u"])
+    p = Patches.of(groups["patches"])
+    P = p.n_patches
     rows = []
     for res in resolutions:
         t0 = time.perf_counter()
@@ -52,8 +50,10 @@ def model_rows(name: str, groups: dict, resolutions, stretch_kw=None) -> list[di
         t2 = time.perf_counter()
         at = atlas(p, st.grid, st.size, tf.tex_poles)
         t3 = time.perf_counter()
+        base = baselines(p, st.grid, st.size, tf.tex_poles, at)
+        t4 = time.perf_counter()
         nf = st.flat == 0
-        sae = at.sae
+        sae = base.sae
         rows.append({
             "model": name, "resolution_deg": float(res),
             "materials": int(len(groups["materials"]["name"])), "patches": int(P),
@@ -62,7 +62,7 @@ def model_rows(name: str, groups: dict, resolutions, stretch_kw=None) -> list[di
             "sae_grid_deg": sae["grid"], "sae_grid_quantized_deg": sae["grid_quantized"],
             "sae_nurbs_deg": sae["nurbs"], "sae_nurbs_quantized_deg": sae["nurbs_quantized"],
             "sae_uniform_deg": sae["uniform"], "sae_uniform_quantized_deg": sae["uniform_quantized"],
-            "stretch_over_uniform": (sae["nurbs"] / sae["uniform"]) if sae["uniform"] > 0 else None,
+            "stretch_over_uniform": base.stretch_over_uniform,
             "bytes_per_patch_grid": GRID_BYTES,
             "bytes_per_patch_nurbs": float(tf.bytes_nurbs.mean()) if P else 0.0,
             "bytes_per_patch_nurbs_median": float(np.median(tf.bytes_nurbs)) if P else 0.0,
@@ -75,7 +75,7 @@ def model_rows(name: str, groups: dict, resolutions, stretch_kw=None) -> list[di
             "fit_max_error_texels": float(tf.max_error.max()) if P else 0.0,
             "fit_blended_patches": int((tf.blend > 0).sum()),
             "bake_residual_max_texels": float(at.bake_residual.max()) if P else 0.0,
-            "seconds": {"stretch": t1 - t0, "texfit": t2 - t1, "atlas": t3 - t2},
+            "seconds": {"stretch": t1 - t0, "texfit": t2 - t1, "atlas": t3 - t2, "analysis": t4 - t3},
         })
     return rows
 

@@ -1,4 +1,4 @@
-"""Stage 7, atlas: bake every patch's normal texture and pack them into one atlas.
+"""Stage 7, atlas: bake every patch's normal texture, measure it, pack them into one atlas.
 
 Per patch (texture ``W x H`` texels from the stretch stage, texture surface
 t(u, v) from texfit):
@@ -9,17 +9,24 @@ t(u, v) from texfit):
    texel; (u, v) may leave the trimmed domain into the rest of the surface
    (texels outside the trimmed region still get the surface normal);
 2. the texel gets the exact unit normal there, oriented as the face;
-3. patches are packed (shelves, tallest first) into an atlas ``width``
-   (1024) texels wide and as tall as needed, each with a ``gutter`` of
+3. patches are packed (``packing``: skyline by default, or shelves; tallest
+   first) into an atlas ``width`` (1024) texels wide and as tall as needed,
+   each with a ``gutter`` of
    replicated border texels: any bilinear lookup at texel coordinates in
    [-gutter, W-1+gutter) x [-gutter, H-1+gutter) reads only the patch's own
    texels and equals the clamp-to-edge lookup, so filtering never mixes two
    patches (the artefact the paper leaves open);
 4. the index map for software shading: every atlas texel's normal as a
    uint16 index into the 8,192-entry table of :mod:`nmcompile.sae`;
-5. the SAE of the grid and of the NURBS parametrization, continuous and
-   quantized, and of the uniform parametrization with the same texel
-   budget (the baseline), over dense samples of each patch.
+5. the SAE of what ships, over dense samples of each patch: the NURBS
+   texture read back continuously (the float16 atlas, hardware filtering)
+   and quantized (through the index map and table, software shading).
+
+Steps 1, 2 and 5 are per patch (``bake_patches``): the stage runs them
+through the patch cache and workers; ``atlas`` only places the bakes,
+builds the index map and sums the patches' SAE.  The Table-1 baselines
+(the stretch grid looked up directly, the uniform parametrization) are not
+part of the asset: :mod:`nmcompile.analysis` measures them.
 
 Atlas texture coordinates: for patch p with ``rect = (x0, y0, W, H)`` (the
 texture proper, gutter outside it) and texture coordinate (s, t) in [0, 1]
@@ -33,7 +40,7 @@ Example::
     res = atlas(geometry, grid, size, tex_poles, AtlasOptions())
     res.normals        # (atlas_height, 1024, 3) float16
     res.rects          # (P, 4) int32 x0, y0, W, H
-    res.sae            # dict of model-level SAE values, degrees
+    res.sae            # {"nurbs": .., "nurbs_quantized": ..} model-level SAE, degrees
 
 Contributor notes:
 
@@ -57,6 +64,16 @@ Contributor notes:
   samples per texel), weighted by the surface area ``|Su x Sv| du dv``.
   Samples are not clipped by the trimming loops: the texture covers the
   whole rectangle, and the read artifact's loops are not carried here.
+* The SAE is measured per patch on the patch's own texture padded with the
+  gutter (``sae.read_back``): a lookup clamped into the gutter reads the
+  same texels there as on the packed atlas, so the figures are those of a
+  lookup on the atlas (up to the rounding of the texel offset: 2e-13 deg
+  per patch measured; the tests check it) and are cached and computed in
+  parallel with the bake.  Atlas schema 1.0 measured six variants (grid and
+  uniform too) in a serial loop over the packed atlas after the bakes, each
+  lookup converting the whole atlas to float64, again on every recompile:
+  on the wheel rim the stage took 9.0-9.8 s CPU (4.0-4.8 s with every bake
+  from the patch cache), now 6.4-7.5 s (0.1-0.2 s).
 """
 
 from __future__ import annotations
@@ -70,13 +87,17 @@ import numpy as np
 from .errors import OptionsError
 from .options import StageOptions, option
 from .nurbs import surface_derivs, surface_derivs_grid, surface_normals
-from .sae import angle_deg, bilinear, normal_table, quantize, rms
+from .sae import angle_deg, normal_table, pad, patch_samples, quantize, read_back, sample_count
 from .model import GRID_BYTES, Patches, carried_forward, patch_surface
 from .patchwork import map_patches
 from .stage import Stage, StageData
-from .texfit import grid_lookup, texture_surface
+from .texfit import texture_surface
 
-__all__ = ["AtlasOptions", "AtlasResult", "atlas", "pack_rects", "invert_grid", "bake_patch", "STAGE"]
+__all__ = ["AtlasOptions", "AtlasResult", "atlas", "pack_rects", "invert_grid", "bake_patch", "bake_patches",
+           "SAE_NAMES", "STAGE"]
+
+# The SAE figures the atlas ships: NURBS texture, continuous and through the table.
+SAE_NAMES = ("nurbs", "nurbs_quantized")
 
 
 @dataclass(frozen=True)
@@ -102,9 +123,9 @@ class AtlasResult:
     rects: np.ndarray          # (P, 4) int32 x0, y0, W, H (texture proper)
     owner: np.ndarray          # (AH, AW) int32 patch of each texel incl. gutter, -1 empty
     bake_residual: np.ndarray  # (P,) max |t(u,v) - texel centre| over the texels, texels
-    patch_sae: dict = field(default_factory=dict)   # name -> (P,) degrees
+    patch_sae: dict = field(default_factory=dict)   # SAE_NAMES -> (P,) degrees
     patch_area: np.ndarray = None                    # (P,) SAE weight of each patch
-    sae: dict = field(default_factory=dict)          # name -> model-level degrees
+    sae: dict = field(default_factory=dict)          # SAE_NAMES -> model-level degrees
     utilization: float = 0.0
 
 
@@ -252,12 +273,11 @@ def _newton_t(st, scale, u, v, tx, ty, iters, tol, kdom):
 
 
 def bake_patch(s, domain, grid, size, tex, options: AtlasOptions):
-    """Bake one patch: returns (normals_nurbs (H, W, 3), normals_grid (H, W, 3),
-    u, v (H, W) of the NURBS inversion, residual (H, W) texels).  Row = y."""
+    """Bake one patch: returns (normals (H, W, 3), u, v (H, W) of the
+    inversion of t, residual (H, W) texels).  Row = y.  ``grid`` (the
+    stretch grid) only sets the resolution of the start's bilinear image."""
     W, H = int(size[0]), int(size[1])
     Y, X = np.mgrid[0:H, 0:W].astype(np.float64)
-    gu, gv = invert_grid(grid, domain, X.ravel(), Y.ravel())
-    n_grid = surface_normals(s, gu, gv)
     st = texture_surface(s, tex)
     scale = np.array([max(W - 1, 1), max(H - 1, 1)], dtype=np.float64)
     # start: invert t's own piecewise bilinear image on a 33 x 33 grid (t may
@@ -269,45 +289,46 @@ def bake_patch(s, domain, grid, size, tex, options: AtlasOptions):
     u, v, res = _newton_t(st, scale, su, sv, X.ravel(), Y.ravel(),
                           options.newton_iters, options.newton_tol, s.domain)
     n_nurbs = surface_normals(s, u, v)
-    return (n_nurbs.reshape(H, W, 3), n_grid.reshape(H, W, 3), u.reshape(H, W), v.reshape(H, W),
-            res.reshape(H, W))
+    return n_nurbs.reshape(H, W, 3), u.reshape(H, W), v.reshape(H, W), res.reshape(H, W)
+
+
+def sae_sums(exact: np.ndarray, w: np.ndarray, tc: np.ndarray, nurbs: np.ndarray, gutter: int,
+             table: np.ndarray) -> dict:
+    """``sum(w * angle**2)`` of one patch's shipped texture at its SAE samples:
+    ``nurbs`` (H, W, 3) float64 as the atlas stores it (float16, padded) and
+    as the index map decodes it; ``tc`` the samples' texel-centre coordinates."""
+    padded = pad(nurbs, gutter)
+    textures = {"nurbs": padded.astype(np.float16), "nurbs_quantized": table[quantize(padded)]}
+    return {k: float(np.sum(w * angle_deg(exact, read_back(textures[k], tc, gutter)) ** 2)) for k in SAE_NAMES}
 
 
 def bake_patches(geometry: dict, grid: np.ndarray, size: np.ndarray, tex_poles: np.ndarray,
                  options: AtlasOptions = AtlasOptions()) -> list[dict]:
-    """Per-patch bakes, independent of the other patches (so they can be cached
-    per patch and spread over workers): ``nurbs``, ``grid`` and ``uniform``
-    normal textures (H, W, 3) and the largest inversion ``residual``."""
+    """Per-patch bakes and their SAE, independent of the other patches (so
+    they can be cached per patch and spread over workers): the ``nurbs``
+    normal texture (H, W, 3), the largest inversion ``residual``, the SAE
+    weight ``sae_area`` and ``sae_sq_<name>`` = sum(w * angle**2) for each
+    of ``SAE_NAMES``."""
     off = geometry["poles_offsets"]
+    table = normal_table()
     out = []
     for i in range(len(geometry["degree_u"])):  # inherent: each patch has its own surface
         s = patch_surface(geometry, i)
         d = geometry["domain"][i]
         W, H = int(size[i, 0]), int(size[i, 1])
         tex = tex_poles[off[i]:off[i + 1]].astype(np.float64).reshape(s.shape[0], s.shape[1], 2)
-        nn, ng, _, _, res = bake_patch(s, d, grid[i], size[i], tex, options)
-        u0, u1, v0, v1 = (float(x) for x in d)
-        ut = u0 + np.arange(W) / max(W - 1, 1) * (u1 - u0)
-        vt = v0 + np.arange(H) / max(H - 1, 1) * (v1 - v0)
-        Vt, Ut = np.meshgrid(vt, ut, indexing="ij")            # rows = y (v)
-        nu_ = surface_normals(s, Ut.ravel(), Vt.ravel()).reshape(H, W, 3)
-        out.append({"nurbs": nn, "grid": ng, "uniform": nu_, "residual": np.float64(res.max())})
+        nn, _, _, res = bake_patch(s, d, grid[i], size[i], tex, options)
+        U, V, exact, w = patch_samples(s, d, sample_count(W, H, options.sae_samples, options.sae_max_samples))
+        scale = np.array([max(W - 1, 1), max(H - 1, 1)], dtype=np.float64)
+        tc = surface_derivs(texture_surface(s, tex), U, V, 0)[0, 0][:, :2] * scale
+        sq = sae_sums(exact, w, tc, nn, options.gutter, table)
+        out.append({"nurbs": nn, "residual": np.float64(res.max()), "sae_area": np.float64(w.sum()),
+                    **{f"sae_sq_{k}": np.float64(v) for k, v in sq.items()}})
     return out
 
 
 # --------------------------------------------------------------------------
 # main
-
-
-def _sae_samples(s, domain, W, H, options):
-    u0, u1, v0, v1 = (float(x) for x in domain)
-    n = int(min(options.sae_max_samples, max(options.sae_samples, 4 * max(W, H))))
-    us = u0 + (np.arange(n) + 0.5) / n * (u1 - u0)
-    vs = v0 + (np.arange(n) + 0.5) / n * (v1 - v0)
-    D = surface_derivs_grid(s, us, vs, 1)
-    area = np.linalg.norm(np.cross(D[1, 0], D[0, 1]), axis=-1) * ((u1 - u0) / n) * ((v1 - v0) / n)
-    U, V = np.meshgrid(us, vs, indexing="ij")
-    return U.ravel(), V.ravel(), area.ravel()
 
 
 def atlas(geometry: dict, grid: np.ndarray, size: np.ndarray, tex_poles: np.ndarray,
@@ -327,66 +348,25 @@ def atlas(geometry: dict, grid: np.ndarray, size: np.ndarray, tex_poles: np.ndar
     rects, AH = pack_rects(size, options.width, g, options.packing)
     AH = max(AH, 1)
     AW = options.width
-    normals = np.zeros((AH, AW, 3), dtype=np.float16)
     owner = np.full((AH, AW), -1, dtype=np.int32)
     exact = np.zeros((AH, AW, 3))          # float64 NURBS-baked normals (for the index map)
-    grid_tex = np.zeros((AH, AW, 3), dtype=np.float16)
-    unif_tex = np.zeros((AH, AW, 3), dtype=np.float16)
-    off = geometry["poles_offsets"]
-    residual = np.zeros(P)
-    names = ("grid", "grid_quantized", "nurbs", "nurbs_quantized", "uniform", "uniform_quantized")
-    samples = []
     for i in range(P):  # placing precomputed bakes
-        s = patch_surface(geometry, i)
-        d = geometry["domain"][i]
-        W, H = int(size[i, 0]), int(size[i, 1])
-        tex = tex_poles[off[i]:off[i + 1]].astype(np.float64).reshape(s.shape[0], s.shape[1], 2)
-        nn, ng, nu_ = bakes[i]["nurbs"], bakes[i]["grid"], bakes[i]["uniform"]
-        residual[i] = float(bakes[i]["residual"])
-        x0, y0 = int(rects[i, 0]), int(rects[i, 1])
+        x0, y0, W, H = (int(x) for x in rects[i])
         ys, xs = slice(y0 - g, y0 + H + g), slice(x0 - g, x0 + W + g)
-        pad = ((g, g), (g, g), (0, 0))
-        exact[ys, xs] = np.pad(nn, pad, mode="edge")
-        grid_tex[ys, xs] = np.pad(ng, pad, mode="edge")
-        unif_tex[ys, xs] = np.pad(nu_, pad, mode="edge")
+        exact[ys, xs] = pad(bakes[i]["nurbs"], g)
         owner[ys, xs] = i
-        samples.append((s, d, tex, W, H, x0, y0))
-    normals[:] = exact.astype(np.float16)
+    normals = exact.astype(np.float16)
     index_map = quantize(exact)
-    table = normal_table()
-    empty = owner < 0
-    index_map[empty] = 0
-    q_tex = table[index_map]
-    gq_tex = table[quantize(grid_tex.astype(np.float64))]
-    uq_tex = table[quantize(unif_tex.astype(np.float64))]
-    textures = {"grid": grid_tex, "grid_quantized": gq_tex, "nurbs": normals, "nurbs_quantized": q_tex,
-                "uniform": unif_tex, "uniform_quantized": uq_tex}
-    patch_sae = {k: np.zeros(P) for k in names}
-    area = np.zeros(P)
-    sums = {k: 0.0 for k in names}
-    for i, (s, d, tex, W, H, x0, y0) in enumerate(samples):
-        U, V, w = _sae_samples(s, d, W, H, options)
-        n_exact = surface_normals(s, U, V)
-        scale = np.array([max(W - 1, 1), max(H - 1, 1)], dtype=np.float64)
-        st = texture_surface(s, tex)
-        tc_n = surface_derivs(st, U, V, 0)[0, 0][:, :2] * scale
-        tc_g = grid_lookup(grid[i], d, U, V)
-        u0, u1, v0, v1 = (float(x) for x in d)
-        tc_u = np.stack([(U - u0) / (u1 - u0) * scale[0], (V - v0) / (v1 - v0) * scale[1]], axis=-1)
-        coords = {"grid": tc_g, "nurbs": tc_n, "uniform": tc_u}
-        area[i] = w.sum()
-        for k in names:
-            tc = coords[k.split("_")[0]]
-            # clamp into the gutter (t may overshoot the rectangle slightly)
-            x = x0 + np.clip(tc[:, 0], -g, W - 1 + g - 1e-9)
-            y = y0 + np.clip(tc[:, 1], -g, H - 1 + g - 1e-9)
-            ang = angle_deg(n_exact, bilinear(textures[k], x, y))
-            patch_sae[k][i] = rms(ang, w)
-            sums[k] += float(np.sum(w * ang ** 2))
+    index_map[owner < 0] = 0
+    residual = np.array([float(b["residual"]) for b in bakes], dtype=np.float64)
+    # model-level SAE: area-weighted RMS over all patches, from the per-patch sums
+    area = np.array([float(b["sae_area"]) for b in bakes], dtype=np.float64)
+    sq = {k: np.array([float(b[f"sae_sq_{k}"]) for b in bakes], dtype=np.float64) for k in SAE_NAMES}
+    patch_sae = {k: np.sqrt(np.divide(v, area, out=np.zeros(P), where=area > 0)) for k, v in sq.items()}
     tot = float(area.sum())
-    sae = {k: (math.sqrt(sums[k] / tot) if tot > 0 else 0.0) for k in names}
+    sae = {k: (math.sqrt(float(v.sum()) / tot) if tot > 0 else 0.0) for k, v in sq.items()}
     texels = float((size[:, 0].astype(np.int64) * size[:, 1]).sum())
-    return AtlasResult(normals=normals, index_map=index_map, table=table, rects=rects, owner=owner,
+    return AtlasResult(normals=normals, index_map=index_map, table=normal_table(), rects=rects, owner=owner,
                        bake_residual=residual, patch_sae=patch_sae, patch_area=area, sae=sae,
                        utilization=texels / float(AH * AW))
 
@@ -413,10 +393,7 @@ def atlas_stats(res, P, sweeps, sweeps_u, flat, bytes_nurbs, resolution) -> dict
         "atlas_width": int(res.normals.shape[1]),
         "atlas_height": int(res.normals.shape[0]),
         "utilization": float(res.utilization),
-        "sae_grid_deg": sae["grid"], "sae_grid_quantized_deg": sae["grid_quantized"],
         "sae_nurbs_deg": sae["nurbs"], "sae_nurbs_quantized_deg": sae["nurbs_quantized"],
-        "sae_uniform_deg": sae["uniform"],
-        "stretch_over_uniform": (sae["nurbs"] / sae["uniform"]) if sae["uniform"] > 0 else None,
         "bytes_per_patch_grid": GRID_BYTES,
         "bytes_per_patch_nurbs": float(bytes_nurbs.mean()) if P else 0.0,
         "sweeps_stretch_start": float(sweeps[nf].mean()) if nf.any() else 0.0,

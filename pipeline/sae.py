@@ -1,6 +1,8 @@
 """Signal approximation error (SAE) and the 8,192-entry normal table.
 
-Used by the atlas stage (and the report / benchmarks).  No stage of its own.
+Used by the atlas stage (the shipped NURBS figures) and by
+:mod:`nmcompile.analysis` (the grid and uniform baselines).  No stage of its
+own.
 
 * The normal table: 64 elevation x 128 azimuth steps of 2.8125 degrees.
   Entry ``k = e * 128 + a`` is the unit vector at polar angle
@@ -13,13 +15,19 @@ Used by the atlas stage (and the report / benchmarks).  No stage of its own.
   texel-centre coordinates (texel (i, j) has its centre at x = i, y = j).
 * SAE (DESIGN.md): the area-weighted RMS, in degrees, of the angle between
   the exact unit normal and the normalized bilinear read-back, over dense
-  samples of each patch.
+  samples of each patch.  ``patch_samples`` gives those samples (exact
+  normals and area weights), ``read_back`` the lookup of a patch texture
+  padded with its gutter, which reads the same texels as a lookup on the
+  packed atlas, so every patch is measured on its own (cached, in parallel).
 
 Example::
 
     from nmcompile.sae import normal_table, quantize, bilinear, angle_deg
     idx = quantize(normals)          # uint16
     back = normal_table()[idx]       # within QUANT_BOUND_DEG of normals
+    U, V, exact, w = patch_samples(surface, domain, sample_count(W, H, 32, 256))
+    ang = angle_deg(exact, read_back(pad(texture, 1), texel_coords, 1))
+    sae = rms(ang, w)
 """
 
 from __future__ import annotations
@@ -28,8 +36,10 @@ import math
 
 import numpy as np
 
+from .nurbs import surface_derivs_grid, surface_normals
+
 __all__ = ["N_AZIMUTH", "N_ELEVATION", "STEP_DEG", "QUANT_BOUND_DEG", "normal_table", "quantize",
-           "bilinear", "angle_deg", "rms"]
+           "bilinear", "angle_deg", "rms", "sample_count", "patch_samples", "pad", "read_back"]
 
 N_AZIMUTH = 128
 N_ELEVATION = 64
@@ -92,3 +102,43 @@ def rms(angles: np.ndarray, weights: np.ndarray) -> float:
     """Weighted RMS; 0 when the total weight is 0."""
     w = float(np.sum(weights))
     return math.sqrt(float(np.sum(weights * angles ** 2)) / w) if w > 0 else 0.0
+
+
+# --------------------------------------------------------------------------
+# per-patch measurement
+
+
+def sample_count(W: int, H: int, least: int, cap: int) -> int:
+    """SAE samples per direction of a ``W x H``-texel patch: at least four
+    per texel, no fewer than ``least``, no more than ``cap``."""
+    return int(min(cap, max(least, 4 * max(W, H))))
+
+
+def patch_samples(s, domain, n: int):
+    """The SAE samples of one patch: cell midpoints of ``n x n`` cells over
+    its domain rectangle.  Returns flat (U, V), the exact unit normals
+    there (N, 3) and the area weights ``|Su x Sv| du dv`` (N,)."""
+    u0, u1, v0, v1 = (float(x) for x in domain)
+    us = u0 + (np.arange(n) + 0.5) / n * (u1 - u0)
+    vs = v0 + (np.arange(n) + 0.5) / n * (v1 - v0)
+    D = surface_derivs_grid(s, us, vs, 1)
+    area = np.linalg.norm(np.cross(D[1, 0], D[0, 1]), axis=-1) * ((u1 - u0) / n) * ((v1 - v0) / n)
+    U, V = np.meshgrid(us, vs, indexing="ij")
+    U, V = U.ravel(), V.ravel()
+    return U, V, surface_normals(s, U, V), area.ravel()
+
+
+def pad(tex: np.ndarray, gutter: int) -> np.ndarray:
+    """A patch texture (H, W, C) with ``gutter`` replicated border texels, as the atlas stores it."""
+    return np.pad(tex, ((gutter, gutter), (gutter, gutter), (0, 0)), mode="edge")
+
+
+def read_back(padded: np.ndarray, tc: np.ndarray, gutter: int) -> np.ndarray:
+    """Bilinear lookup of a ``pad``-ded patch texture at texel-centre
+    coordinates ``tc`` (N, 2) of the texture proper.  Coordinates are
+    clamped into the gutter (t may overshoot the rectangle slightly); there
+    the lookup reads exactly the texels it reads on the packed atlas."""
+    H, W = padded.shape[0] - 2 * gutter, padded.shape[1] - 2 * gutter
+    x = gutter + np.clip(tc[:, 0], -gutter, W - 1 + gutter - 1e-9)
+    y = gutter + np.clip(tc[:, 1], -gutter, H - 1 + gutter - 1e-9)
+    return bilinear(padded, x, y)

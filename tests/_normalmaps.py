@@ -1,5 +1,5 @@
-"""Shared, cached runs of stretch -> texfit -> atlas for the normal-map tests
-(tests/test_stretch.py, test_texfit.py, test_atlas.py).
+"""Shared, cached runs of stretch -> texfit -> atlas (-> analysis baselines)
+for the normal-map tests (tests/test_stretch.py, test_texfit.py, test_atlas.py).
 
 Models: the default run covers the freeform shared models the MANIFEST
 lists first that read quickly, one mechanical model with planes, and the
@@ -92,6 +92,17 @@ def run_atlas(read_model, name, resolution=11.25, full=False):
     c = run_texfit(read_model, name, resolution, full)
     if "atlas" not in c:
         c["atlas"] = atlas(c["patches"], c["stretch"].grid, c["stretch"].size, c["texfit"].tex_poles)
+    return c
+
+
+def run_analysis(read_model, name, resolution=11.25, full=False):
+    """run_atlas plus the Table-1 baselines (``nmcompile.analysis``) under "baselines"."""
+    from nmcompile.analysis import baselines
+
+    c = run_atlas(read_model, name, resolution, full)
+    if "baselines" not in c:
+        c["baselines"] = baselines(c["patches"], c["stretch"].grid, c["stretch"].size, c["texfit"].tex_poles,
+                                   c["atlas"])
     return c
 
 

@@ -1,4 +1,5 @@
-"""atlas stage: bake, pack with gutters, index map, SAE; CLI chain and export."""
+"""atlas stage: bake, pack with gutters, index map, SAE; CLI chain and export;
+the Table-1 baselines of nmcompile.analysis against the shipped atlas."""
 
 from __future__ import annotations
 
@@ -8,12 +9,13 @@ import sys
 import numpy as np
 import pytest
 
-from _normalmaps import DEFAULT_MODELS, SLOW_MODELS, analytic_patches, run_atlas
+from _normalmaps import DEFAULT_MODELS, SLOW_MODELS, analytic_patches, run_analysis, run_atlas
 from conftest import model_path
-from nmcompile.atlas import AtlasOptions, atlas, bake_patch
+from nmcompile.analysis import NAMES, baselines
+from nmcompile.atlas import SAE_NAMES, AtlasOptions, atlas, bake_patch, pack_rects
 from nmcompile.errors import OptionsError
 from nmcompile.nurbs import surface_derivs, surface_normals
-from nmcompile.sae import QUANT_BOUND_DEG, angle_deg, bilinear, normal_table, quantize
+from nmcompile.sae import QUANT_BOUND_DEG, angle_deg, bilinear, normal_table, patch_samples, quantize, sample_count
 from nmcompile.model import patch_surface
 from nmcompile.stretch import StretchOptions, stretch
 from nmcompile.texfit import texfit, texture_surface
@@ -24,7 +26,8 @@ HALF16 = 0.06              # degrees: float16 rounding of a unit normal (measure
 
 def _check(p, r, f, a, dense_patches=6):
     P = len(p["degree_u"])
-    g = AtlasOptions().gutter
+    o = AtlasOptions()
+    g = o.gutter
     AH, AW = a.normals.shape[:2]
     assert AW == 1024 and a.normals.dtype == np.float16 and a.index_map.dtype == np.uint16
     # rectangles: sizes from stretch; gutters included they never overlap
@@ -70,10 +73,12 @@ def _check(p, r, f, a, dense_patches=6):
     # dense check: baked texels = exact normal at the inverted (u, v), and
     # t(u, v) = the texel centre, re-evaluated independently
     off = p["poles_offsets"]
+    atlas64 = a.normals.astype(np.float64)
+    decoded = a.table[a.index_map].astype(np.float64)
     for i in rng.choice(P, size=min(P, dense_patches), replace=False):
         s = patch_surface(p, i)
         tex = f.tex_poles[off[i]:off[i + 1]].astype(float).reshape(s.shape[0], s.shape[1], 2)
-        _, _, u, v, _ = bake_patch(s, p["domain"][i], r.grid[i], r.size[i], tex, AtlasOptions())
+        _, u, v, _ = bake_patch(s, p["domain"][i], r.grid[i], r.size[i], tex, AtlasOptions())
         Yc, Xc = np.mgrid[0:H[i], 0:W[i]]
         t = surface_derivs(texture_surface(s, tex), u.ravel(), v.ravel(), 0)[0, 0][:, :2]
         t = t * np.maximum(r.size[i] - 1, 1)
@@ -81,11 +86,27 @@ def _check(p, r, f, a, dense_patches=6):
         exact = surface_normals(s, u.ravel(), v.ravel())
         baked = a.normals[y0[i]:y0[i] + H[i], x0[i]:x0[i] + W[i]].reshape(-1, 3).astype(np.float64)
         assert angle_deg(exact, baked).max() < HALF16
-    # SAE: finite, sane, quantized not below the float error by much
+        # the per-patch SAE (measured on the patch's own padded texture) is
+        # the SAE of lookups on the packed atlas, hardware and software
+        n = sample_count(W[i], H[i], o.sae_samples, o.sae_max_samples)
+        U, V, n_exact, w = patch_samples(s, p["domain"][i], n)
+        tc = surface_derivs(texture_surface(s, tex), U, V, 0)[0, 0][:, :2] * np.maximum(r.size[i] - 1, 1)
+        xs = x0[i] + np.clip(tc[:, 0], -g, W[i] - 1 + g - 1e-9)
+        ys = y0[i] + np.clip(tc[:, 1], -g, H[i] - 1 + g - 1e-9)
+        for k, tex_atlas in (("nurbs", atlas64), ("nurbs_quantized", decoded)):
+            sae = np.sqrt(np.sum(w * angle_deg(n_exact, bilinear(tex_atlas, xs, ys)) ** 2) / w.sum())
+            assert abs(sae - a.patch_sae[k][i]) <= 1e-9 * max(1.0, sae), (k, i)
+        assert abs(w.sum() - a.patch_area[i]) <= 1e-12 * a.patch_area[i]
+    # SAE: what ships only; finite, sane
+    assert set(a.sae) == set(a.patch_sae) == set(SAE_NAMES)
     for k, v in a.sae.items():
         assert np.isfinite(v) and 0 <= v < SAE_MAX_DEG, (k, v)
     for k, v in a.patch_sae.items():
         assert np.isfinite(v).all() and (v >= 0).all()
+    # model level: the area-weighted RMS of the patches
+    for k in SAE_NAMES:
+        assert np.isclose(a.sae[k], np.sqrt(np.sum(a.patch_area * a.patch_sae[k] ** 2) / a.patch_area.sum()),
+                          rtol=1e-12, atol=0)
 
 
 def test_analytic_sae_about_zero():
@@ -97,7 +118,29 @@ def test_analytic_sae_about_zero():
     assert a.patch_sae["nurbs"][f["plane"]] < 1e-6 and tuple(a.rects[f["plane"], 2:]) == (2, 2)
     assert a.patch_sae["nurbs"][f["cylinder"]] < 0.3     # measured 0.13
     assert a.patch_sae["nurbs"][f["sphere"]] < 0.3       # measured 0.22
-    assert a.patch_sae["grid"][f["sphere"]] < 0.1        # measured 0.06
+    b = baselines(g, r.grid, r.size, t.tex_poles, a)
+    _check_baselines(a, b)
+    assert b.patch_sae["grid"][f["sphere"]] < 0.1        # measured 0.06
+    assert b.patch_sae["grid"][f["plane"]] < 1e-6 and b.patch_sae["uniform"][f["plane"]] < 1e-6
+    # without an atlas the baselines run it: the same figures
+    b2 = baselines(g, r.grid, r.size, t.tex_poles)
+    assert all(np.array_equal(b.patch_sae[k], b2.patch_sae[k]) for k in NAMES) and b.sae == b2.sae
+
+
+def _check_baselines(a, b):
+    """The analysis baselines: every Table-1 figure, finite and sane, measured on
+    the same samples as the atlas (same area weights), the NURBS ones the atlas's."""
+    assert tuple(b.patch_sae) == tuple(b.sae) == NAMES
+    assert np.array_equal(b.patch_area, a.patch_area)
+    for k in SAE_NAMES:
+        assert b.sae[k] == a.sae[k] and np.array_equal(b.patch_sae[k], a.patch_sae[k])
+    for k in NAMES:
+        assert np.isfinite(b.sae[k]) and 0 <= b.sae[k] < SAE_MAX_DEG, (k, b.sae[k])
+        assert np.isfinite(b.patch_sae[k]).all() and (b.patch_sae[k] >= 0).all(), k
+        assert np.isclose(b.sae[k], np.sqrt(np.sum(b.patch_area * b.patch_sae[k] ** 2) / b.patch_area.sum()),
+                          rtol=1e-12, atol=0), k
+    u = b.sae["uniform"]
+    assert b.stretch_over_uniform == (b.sae["nurbs"] / u if u > 0 else None)
 
 
 def test_quantization_bound_on_random_normals():
@@ -120,9 +163,8 @@ def test_real_models(read_model, name):
     a = c["atlas"]
     _check(c["patches"], c["stretch"], c["texfit"], a)
     s = a.sae
-    print(f"\n{name}: atlas {a.normals.shape[0]}x1024, utilization {a.utilization:.3f}; SAE grid "
-          f"{s['grid']:.2f}/{s['grid_quantized']:.2f}, NURBS {s['nurbs']:.2f}/{s['nurbs_quantized']:.2f}, "
-          f"uniform {s['uniform']:.2f} deg; bake residual {a.bake_residual.max():.1e}")
+    print(f"\n{name}: atlas {a.normals.shape[0]}x1024, utilization {a.utilization:.3f}; SAE NURBS "
+          f"{s['nurbs']:.2f}/{s['nurbs_quantized']:.2f} deg; bake residual {a.bake_residual.max():.1e}")
 
 
 def test_stretch_beats_uniform_on_freeform(read_model):
@@ -130,8 +172,48 @@ def test_stretch_beats_uniform_on_freeform(read_model):
     parametrization.  On the strongly curved freeform models the signal
     stretch lowers the SAE (measured: race car 0.36x, propeller 0.26x)."""
     for name in ("race_car_nose_ansys.stp", "propeller_shaft_bladex.iges"):
-        a = run_atlas(read_model, name)["atlas"]
-        assert a.sae["nurbs"] < 0.8 * a.sae["uniform"], (name, a.sae)
+        c = run_analysis(read_model, name)
+        a, b = c["atlas"], c["baselines"]
+        _check_baselines(a, b)
+        s = b.sae
+        print(f"\n{name}: SAE grid {s['grid']:.2f}/{s['grid_quantized']:.2f}, NURBS {s['nurbs']:.2f}/"
+              f"{s['nurbs_quantized']:.2f}, uniform {s['uniform']:.2f}/{s['uniform_quantized']:.2f} deg")
+        assert b.stretch_over_uniform < 0.8, (name, s)
+
+
+@pytest.mark.parametrize("gutter", [1, 2])
+def test_pack_rects(gutter):
+    """Shelf and skyline packing: every rectangle (gutter included) inside the
+    atlas, none overlapping, the height tight; deterministic; the skyline
+    (the default) no taller than the shelves on random sets sized like real
+    patch textures (log-normal: many small, a few large; measured 0.68x the
+    shelf height on average over 30 sets, never taller).  Not a guarantee:
+    on sizes uniform in 2..59 the skyline was taller on 7 of 30 sets, by up
+    to 2.4 %."""
+    width = 256
+    for seed in range(4):
+        rng = np.random.default_rng(seed)
+        size = np.clip(np.exp(rng.normal(2.5, 0.9, (80, 2))), 2, 200).astype(np.int32)
+        size[:5] = (2, 2)                                      # ties: the index breaks them
+        heights = {}
+        for method in ("shelf", "skyline"):
+            rects, AH = pack_rects(size, width, gutter, method)
+            again = pack_rects(size.copy(), width, gutter, method)
+            assert np.array_equal(rects, again[0]) and AH == again[1]
+            assert rects.dtype == np.int32 and np.array_equal(rects[:, 2:], size)
+            x0, y0, W, H = (rects[:, k].astype(int) - (gutter if k < 2 else 0) for k in range(4))
+            W, H = W + 2 * gutter, H + 2 * gutter               # gutters included
+            assert (x0 >= 0).all() and (x0 + W <= width).all() and (y0 >= 0).all()
+            assert (y0 + H).max() == AH
+            paint = np.zeros((AH, width), dtype=np.int64)
+            for i in range(len(size)):
+                paint[y0[i]:y0[i] + H[i], x0[i]:x0[i] + W[i]] += 1
+            assert paint.max() == 1, method
+            heights[method] = AH
+        assert heights["skyline"] <= heights["shelf"], (seed, heights)
+    assert pack_rects(np.zeros((0, 2), np.int32), width, gutter)[1] == 0
+    with pytest.raises(OptionsError, match="wider than the atlas"):
+        pack_rects(np.array([[width - 2 * gutter + 1, 4]]), width, gutter)
 
 
 def test_options_validated():
@@ -183,7 +265,11 @@ def test_cli_chain_deterministic_and_export(tmp_path):
     pa = art.groups["patches_atlas"]
     assert pa["control_points"].dtype == np.float32 and pa["control_points"].shape[1] == 5
     assert art.groups["atlas"]["table"].shape == (8192, 3)
-    assert set(art.attrs["sae_deg"]) >= {"grid", "grid_quantized", "nurbs", "nurbs_quantized", "uniform"}
+    assert art.version == "1.1" and set(art.attrs["sae_deg"]) == set(SAE_NAMES)
+    assert {f"sae_{k}" for k in SAE_NAMES} <= set(pa) and not any(
+        k.startswith(("sae_grid", "sae_uniform")) for k in pa)            # baselines: nmcompile.analysis
+    assert not any(k.startswith(("sae_grid", "sae_uniform")) or k == "stretch_over_uniform"
+                   for k in art.attrs["stats"])
     assert _nm("check", d / "m.atlas.h5").returncode == 0
     # a stage given the wrong artifact kind fails with a data error, one line
     bad = _nm("stage", "atlas", d / "m.stretch.h5", "-o", d / "x.h5")
@@ -195,7 +281,7 @@ def test_cli_bad_option(tmp_path):
     assert res.returncode == 66
     (tmp_path / "x.h5").write_bytes(b"")
     res = _nm("stage", "stretch", tmp_path / "x.h5", "-o", tmp_path / "o.h5", "--resolution", "0")
-    assert res.returncode == 64 and "stretch: resolution must be > 0 degrees" in res.stderr
+    assert res.returncode == 64 and "stretch: resolution must be > 0" in res.stderr
 
 
 @pytest.mark.slow
