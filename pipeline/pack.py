@@ -18,10 +18,16 @@ Example::
 
 Contributor notes:
 
-- Bounding spheres enclose the control points (a NURBS patch lies in the
-  convex hull of its poles), so culling by them is conservative. The centre
-  is the middle of the poles' box (Ritter's sphere was 3-8 % tighter on the
-  car body but is iterative; the box centre is exact to compute and cheap).
+- Bounding spheres enclose the trimmed patch, so culling and LOD distances
+  by them are conservative: the poles of the sub-patch over the trim's
+  parameter box (knot insertion; a NURBS patch lies in the convex hull of
+  its poles) and the Seam Graph loop points, plus 1 %; the control-point
+  sphere of the whole surface where that is smaller. (The control points
+  alone gave a plane converted with a huge untrimmed extent a sphere 100x
+  the trimmed piece, and 2x on some rational patches of the wheel rim.)
+  The centre is the middle of the points' box (Ritter's sphere was 3-8 %
+  tighter on the car body but is iterative; the box centre is exact to
+  compute and cheap).
 - Normal cones come from the normals of a dense grid (``cone_samples``^2
   per patch) plus a margin of the largest angle between neighbouring grid
   normals, so the cone also holds between samples. Back-face culling with a
@@ -57,7 +63,7 @@ class PackOptions(StageOptions):
                                "stretch grid's resolution).", ge=3, le=257)
 
 
-def bounding_spheres(xyz: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+def _pole_spheres(xyz: np.ndarray, offsets: np.ndarray) -> np.ndarray:
     """(P, 4) centre and radius enclosing each patch's control points."""
     P = len(offsets) - 1
     lo = np.minimum.reduceat(xyz, offsets[:-1], axis=0)
@@ -67,6 +73,89 @@ def bounding_spheres(xyz: np.ndarray, offsets: np.ndarray) -> np.ndarray:
     r = np.linalg.norm(xyz - centre[owner], axis=1)
     radius = np.maximum.reduceat(r, offsets[:-1])
     return np.column_stack([centre, radius * (1 + 1e-6)])
+
+
+def _restriction(U: np.ndarray, p: int, a: float, b: float, refine: int) -> np.ndarray:
+    """(k, n) matrix taking the n poles of a degree-p B-spline on knots U to
+    k poles whose convex hull holds the curve over [a, b]: a and b inserted
+    up to multiplicity p and ``refine - 1`` evenly spaced knots between them
+    once each (the polygon then hugs the curve), computed at once as the
+    discrete B-splines of the refined knots (the Oslo algorithm), and the
+    rows of the spans in [a, b] kept (span j lies in the hull of poles
+    j - p .. j)."""
+    t = np.linspace(a, b, refine + 1)
+    t[0], t[-1] = a, b
+    want = np.ones(len(t), np.int64)
+    want[[0, -1]] = p
+    have = np.count_nonzero(U[None, :] == t[:, None], axis=1)
+    tau = np.sort(np.concatenate([U, np.repeat(t, np.maximum(want - have, 0))]))
+    ka = int(np.searchsorted(tau, a, side="right")) - 1
+    kb = int(np.searchsorted(tau, b, side="left")) - 1
+    m = len(tau) - p - 1
+    A = ((U[:-1] <= tau[:m, None]) & (tau[:m, None] < U[1:])).astype(np.float64)
+    for k in range(1, p + 1):  # alpha_{j,k}(i) from alpha_{j,k-1}(i), alpha_{j+1,k-1}(i)
+        x, j = tau[k:m + k, None], np.arange(A.shape[1] - 1)
+        d1, d2 = U[j + k] - U[j], U[j + k + 1] - U[j + 1]
+        w1 = np.where(d1 > 0, (x - U[j]) / np.where(d1 > 0, d1, 1.0), 0.0)
+        w2 = np.where(d2 > 0, (U[j + k + 1] - x) / np.where(d2 > 0, d2, 1.0), 0.0)
+        A = w1 * A[:, :-1] + w2 * A[:, 1:]
+    return A[ka - p:kb + 1]
+
+
+def bounding_spheres(patches: dict, seam: dict, refine: int = 32, margin: float = 0.01) -> np.ndarray:
+    """(P, 4) centre (mm) and radius of a sphere around each trimmed patch.
+
+    The surface over the parameter box of the patch's trim (its Seam Graph
+    loop points and ``domain``, which OCCT takes from the trim pcurves) lies
+    in the convex hull of the poles of that sub-patch (knot insertion at the
+    box sides and ``refine`` spans per direction; weights positive); the
+    sphere encloses those poles and the loop points' 3D positions (sewn, so
+    up to the sewing gap off the surface), plus ``margin`` of its radius.
+    The control-point sphere of the whole surface is kept where it is
+    smaller (and where the box is empty or a weight is not positive).
+    Either radius then grows by 2^-22 of the distance of its far side from
+    the origin: the .nmpack stores the control points as float32, and the
+    surface the previewer draws from them moves by up to 2^-24 of that.
+    """
+    P = len(patches["degree_u"])
+    if not P:
+        return np.zeros((0, 4))
+    pw = patches["poles"]
+    out = _pole_spheres(pw[:, :3] / pw[:, 3:4], patches["poles_offsets"])
+    lp = seam["loops"]
+    row_patch = lp["patch"][np.repeat(np.arange(len(lp["patch"])), np.diff(lp["row_offsets"]))]
+    uv = seam["incidences"]["uv"][lp["row"]]
+    xyz = seam["points"]["position"][lp["row_point"]]
+    order = np.argsort(row_patch, kind="stable")
+    bounds = np.searchsorted(row_patch[order], np.arange(P + 1))
+    cache = {}  # many patches share knots and box (Bezier patches over [0, 1]^2)
+
+    def restriction(U, q, a, b):
+        key = (U.tobytes(), q, float(a), float(b))
+        if key not in cache:
+            cache[key] = _restriction(U, q, a, b, refine)
+        return cache[key]
+
+    for i in range(P):
+        rows = order[bounds[i]:bounds[i + 1]]
+        s = patch_surface(patches, i)
+        if not len(rows) or np.any(s.Pw[..., 3] <= 0):
+            continue
+        d, k = patches["domain"][i], s.domain
+        lo = np.maximum(np.minimum(uv[rows].min(0), d[[0, 2]]), [k[0], k[2]])
+        hi = np.minimum(np.maximum(uv[rows].max(0), d[[1, 3]]), [k[1], k[3]])
+        if not np.all(hi > lo):
+            continue
+        Au = restriction(s.knots_u, s.degree_u, lo[0], hi[0])
+        Av = restriction(s.knots_v, s.degree_v, lo[1], hi[1])
+        net = np.tensordot(Av, np.tensordot(Au, s.Pw, axes=(1, 0)), axes=(1, 1)).reshape(-1, 4)
+        X = np.concatenate([net[:, :3] / net[:, 3:], xyz[rows]])
+        c = 0.5 * (X.min(0) + X.max(0))
+        r = float(np.linalg.norm(X - c, axis=1).max()) * (1 + margin)
+        if r < out[i, 3]:
+            out[i] = [*c, r]
+    out[:, 3] += 2.0 ** -22 * (np.linalg.norm(out[:, :3], axis=1) + out[:, 3])
+    return out
 
 
 def normal_cone(s: Surface, domain, n: int) -> np.ndarray:
@@ -98,9 +187,7 @@ def pack(seam: dict, atlas: dict, options: PackOptions) -> dict:
     patches["control_points"] = pa["control_points"]
     patches["weights"] = pa["weights"]
     patches["atlas_rect"] = pa["rect"]
-    w = ap["poles"][:, 3:4]
-    xyz = ap["poles"][:, :3] / w
-    patches["bounding_sphere"] = bounding_spheres(xyz, ap["poles_offsets"]) if P else np.zeros((0, 4))
+    patches["bounding_sphere"] = bounding_spheres(ap, seam)
     patches["normal_cone"] = (np.array([normal_cone(patch_surface(ap, i), ap["domain"][i], options.cone_samples)
                                         for i in range(P)]) if P else np.zeros((0, 4)))
     patches["sae_deg"] = pa["sae_nurbs"]

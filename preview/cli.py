@@ -16,16 +16,15 @@ import csv
 import io
 import json
 import logging
-import os
-import tempfile
 import time
 from pathlib import Path
 
 import click
 import numpy as np
 
-from nmcompile.console import check_output, emit_json, require_input, run_guarded, setup_logging
+from nmcompile.console import check_output, emit_json, refuse_overwrite, require_input, run_guarded, setup_logging
 from nmcompile.errors import OptionsError, OutputError
+from nmcompile.files import atomic_write
 
 log = logging.getLogger("nmcompile.preview")
 
@@ -53,32 +52,15 @@ def _size(text):
 
 
 def write_png(path, rgba: np.ndarray) -> None:
-    """Atomically: a temp file in the target folder, then rename."""
+    """Atomically (``nmcompile.files.atomic_write``): whole or not at all."""
     from PIL import Image
 
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent or ".")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            Image.fromarray(rgba, "RGBA").save(f, format="PNG", optimize=False)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    image = Image.fromarray(rgba, "RGBA")
+    atomic_write(path, lambda tmp: image.save(tmp, format="PNG", optimize=False))
 
 
 def _write_text(path, text: str) -> None:
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent or ".")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write(path, lambda tmp: tmp.write_text(text))
 
 
 def _frame_path(pattern: str, k: int) -> Path:
@@ -140,10 +122,11 @@ def command(model, output, size, camera, eye, target, up, fov, pixel_error, shad
         require_input(env)
     if path_file:
         require_input(path_file)
+    inputs = [Path(x) for x in (model, env, path_file) if x]  # an output over one would destroy it (exit 73)
     if output and not path_file:
-        check_output(output)
+        refuse_overwrite(check_output(output), inputs)
     if stats_file:
-        check_output(stats_file)
+        refuse_overwrite(check_output(stats_file), inputs)
     scene = load_scene(model)
     environment = load_environment(env) if env else None
     centre, radius = scene.bounds
@@ -176,6 +159,8 @@ def command(model, output, size, camera, eye, target, up, fov, pixel_error, shad
         for p in paths[:1]:
             if p.parent and not p.parent.is_dir():
                 raise OutputError(f"{p}: cannot create output: folder {p.parent} does not exist")
+        for p in paths:
+            refuse_overwrite(p, inputs)
         lod = Lod(scene, LodOptions(pixel_error=pixel_error, normal_mapped=mapped, budget_new=budget_new,
                                     budget_updated=budget_updated))
     else:

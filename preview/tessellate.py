@@ -323,117 +323,168 @@ def tessellate(geometry: Surface, texture: Surface, loop_uv: np.ndarray, loop_of
 
     loop_uv (n, 2) / seam_xyz (n, 3) / seam_id (n,): the loops' points in
     order, ``loop_offsets`` CSR over loops (each loop implicitly closed).
+    The steps, each arrays in and arrays out: ``_trim_box``, ``_kd_cells``,
+    ``_plane`` (the CDT's scaled parameter plane), ``_trim_edges`` (loop
+    points merged, loop segments), ``_inner_corners`` (kd corners and cell
+    sides as constraints), ``_refine`` (CDT and check passes, with
+    ``_split_failing``), ``_finish`` (orientation, normals, texture).
     """
     options.validate()
     if not (error > 0 and np.isfinite(error)):
         raise OptionsError("tessellate: error must be a positive number")
     loop_uv = np.asarray(loop_uv, dtype=np.float64)
-    n_loop = len(loop_uv)
-    if n_loop < 3:
+    if len(loop_uv) < 3:
         return _empty(error)
-    nxt = np.arange(1, n_loop + 1)
-    nxt[loop_offsets[1:] - 1] = loop_offsets[:-1]
-    d0 = np.asarray(geometry.domain)
+    box = _trim_box(geometry, loop_uv)
+    if box is None:
+        return _empty(error)
+    cells = _kd_cells(geometry, box, error, options)
+    origin, scale = _plane(cells, box)
+    P = _to_plane(loop_uv, origin, scale)
+    keep_v, e = _trim_edges(P, loop_offsets)
+    B = P[keep_v]
+    if len(e) < 3:
+        return _empty(error)
+    inner_uv, constraints = _inner_corners(cells, origin, scale, B, e)
+    res = _refine(geometry, B, loop_uv[keep_v], np.asarray(seam_xyz, dtype=np.float64)[keep_v], e, inner_uv,
+                  constraints, origin, scale, error, options.refine_passes)
+    if res is None:
+        return _empty(error)
+    tri, uv, xyz, err_t, crossings = res
+    return _finish(geometry, texture, uv, xyz, tri, np.asarray(seam_id)[keep_v], err_t, error, crossings)
+
+
+def _trim_box(s: Surface, loop_uv):
+    """(u0, u1, v0, v1): the loops' parameter box inside the surface's domain, or None if empty."""
+    d0 = np.asarray(s.domain)
     lo = np.maximum(loop_uv.min(0), d0[[0, 2]])
     hi = np.minimum(loop_uv.max(0), d0[[1, 3]])
     if np.any(hi <= lo):
-        return _empty(error)
-    box = (lo[0], hi[0], lo[1], hi[1])
-    cells = _kd_cells(geometry, box, error, options)
-    # scale the parameter plane so the median leaf cell is square: the cells
-    # carry the error metric, and Delaunay on near-square cells keeps them
+        return None
+    return (lo[0], hi[0], lo[1], hi[1])
+
+
+def _plane(cells, box):
+    """Origin and per-axis scale of the CDT's plane: the median leaf cell is
+    square (the cells carry the error metric, and Delaunay on near-square
+    cells keeps them), within the unit square (the box's longer side in
+    (u, v) is the unit)."""
+    lo = np.array([box[0], box[2]])
+    hi = np.array([box[1], box[3]])
     ratio = np.exp(np.median(np.log((cells[:, 1] - cells[:, 0]) / (cells[:, 3] - cells[:, 2]))))
     scale = np.array([1.0, ratio]) if ratio <= 1 else np.array([1.0 / ratio, 1.0])
-    scale = scale / (hi - lo).max()
-    origin = lo
+    return lo, scale / (hi - lo).max()
 
-    def to_plane(uv):
-        return (uv - origin) * scale
 
-    # loop points, merged where two coincide in the plane (a collapsed spike)
-    P = to_plane(loop_uv)
-    # the CDT treats points a few ulps apart as duplicates: merge on a 1e-11 grid
+def _to_plane(uv, origin, scale):
+    return (uv - origin) * scale
+
+
+def _trim_edges(P, loop_offsets):
+    """Loop points in the plane (n, 2) merged where they coincide (a collapsed
+    spike; the CDT treats points a few ulps apart as duplicates: merged on a
+    1e-11 grid): the kept points' indices (first of each) and the loop
+    segments (k, 2) between kept points, unique, each loop closed."""
+    n_loop = len(P)
+    nxt = np.arange(1, n_loop + 1)
+    nxt[loop_offsets[1:] - 1] = loop_offsets[:-1]
     _, first, inv = np.unique(np.round(P / 1e-11), axis=0, return_index=True, return_inverse=True)
     keep_v = np.sort(first)
     remap = np.empty(len(first), np.int64)
     remap[np.argsort(first)] = np.arange(len(first))
-    inv = inv.ravel()
-    vid = remap[inv]  # loop point -> CDT vertex
+    vid = remap[inv.ravel()]  # loop point -> CDT vertex
     e = np.column_stack([vid, vid[nxt]])
     e = e[e[:, 0] != e[:, 1]]
     if len(e):
         e = np.unique(np.sort(e, axis=1), axis=0)
-    B = P[keep_v]
-    bnd_xyz = np.asarray(seam_xyz, dtype=np.float64)[keep_v]
-    bnd_uv = loop_uv[keep_v]
-    bnd_id = np.asarray(seam_id)[keep_v]
-    if len(e) < 3:
-        return _empty(error)
+    return keep_v, e
+
+
+def _inner_corners(cells, origin, scale, B, e):
+    """The kd corners inside the trim region and away from its segments
+    (their (u, v)), and the constraints: the loop segments ``e`` followed by
+    the sides of the cells clear of every trim segment, as indices into the
+    CDT's vertices (B, then the inner corners).  Delaunay over the bare
+    corners ties thin cells across columns; their sides keep them."""
     seg_a, seg_b = B[e[:, 0]], B[e[:, 1]]
-    # kd corners inside the region, away from the trim segments
     corners, cid = np.unique(np.concatenate([cells[:, [0, 2]], cells[:, [1, 2]], cells[:, [1, 3]], cells[:, [0, 3]]]),
                              axis=0, return_inverse=True)
     cid = cid.ravel().reshape(4, -1).T  # (k, 4) corner ids, counter-clockwise
-    C = to_plane(corners)
+    C = _to_plane(corners, origin, scale)
     gap = 1e-7 * float((B.max(0) - B.min(0)).max())
     ok = _inside(C, seg_a, seg_b)
     ok[ok] = _seg_distance(C[ok], seg_a, seg_b) > gap
-    inner_uv = corners[ok]
-    # the edges of cells clear of every trim segment stay edges of the mesh:
-    # Delaunay over the bare corners ties thin cells across columns
-    lo_c, hi_c = to_plane(cells[:, [0, 2]]) - gap, to_plane(cells[:, [1, 3]]) + gap
+    lo_c = _to_plane(cells[:, [0, 2]], origin, scale) - gap
+    hi_c = _to_plane(cells[:, [1, 3]], origin, scale) + gap
     clear = ok[cid].all(1) & ~_hits_rect(lo_c, hi_c, seg_a, seg_b)
     index = np.cumsum(ok) - 1 + len(B)
     ce = _cell_edges(corners, ok, cells[clear])
     ce = index[ce] if len(ce) else ce
-    constraints = np.concatenate([e, ce]) if len(ce) else e
-    crossings = 0
-    for p in range(options.refine_passes + 1):
-        verts = np.concatenate([B, to_plane(inner_uv)])
+    return corners[ok], (np.concatenate([e, ce]) if len(ce) else e)
+
+
+def _refine(s: Surface, B, bnd_uv, bnd_xyz, e, inner_uv, constraints, origin, scale, error, passes):
+    """CDT, then check passes: the failing triangles' longest inner sides are
+    split (``_split_failing``) and the CDT redone, ``passes`` times at most.
+    Returns triangles, (u, v), positions (the boundary's from the Seam
+    Graph), per-triangle errors and the CDT's crossing vertices; None when
+    nothing is inside."""
+    seg_a, seg_b = B[e[:, 0]], B[e[:, 1]]
+    nb = len(B)
+    for p in range(passes + 1):
+        verts = np.concatenate([B, _to_plane(inner_uv, origin, scale)])
         tri, all_v = _triangulate(verts, constraints, seg_a, seg_b, len(e))
         n_in = len(verts)
         extra = all_v[n_in:]  # intersections of crossing trim segments
-        crossings = len(extra)
         uv = np.concatenate([bnd_uv, inner_uv, extra / scale + origin])
-        nb = len(B)
         xyz = np.empty((len(uv), 3))
         xyz[:nb] = bnd_xyz
-        xyz[nb:] = surface_points(geometry, uv[nb:, 0], uv[nb:, 1]) if len(uv) > nb else 0
+        xyz[nb:] = surface_points(s, uv[nb:, 0], uv[nb:, 1]) if len(uv) > nb else 0
         if not len(tri):
-            return _empty(error)
-        err_t, worst_uv, inner_side = _triangle_errors(geometry, uv, xyz, tri, nb, e)
+            return None
+        err_t, worst_uv, inner_side = _triangle_errors(s, uv, xyz, tri, nb, e)
         bad = err_t > error
-        if not bad.any() or p == options.refine_passes:
+        if not bad.any() or p == passes:
             break
-        # split the longest inner side of every failing triangle (Rivara-like):
-        # inserting the worst sample alone let Delaunay re-form long slivers
-        tb = tri[bad]
-        T = to_plane(uv)[tb]
-        side = np.linalg.norm(T[:, [1, 2, 0]] - T, axis=2)  # side k: vertex k -> k+1
-        ends_a, ends_b = tb, tb[:, [1, 2, 0]]
-        side = np.where(inner_side[bad] & (ends_a < n_in) & (ends_b < n_in), side, -1.0)
-        k = side.argmax(1)
-        r = np.arange(len(tb))
-        has = side[r, k] > 0
-        sa, sb = ends_a[r, k][has], ends_b[r, k][has]
-        pair, first = np.unique(np.sort(np.column_stack([sa, sb]), axis=1), axis=0, return_index=True)
-        mid = 0.5 * (uv[pair[:, 0]] + uv[pair[:, 1]])
-        lone = worst_uv[bad][~has]
-        new_uv = np.concatenate([mid, lone])
-        base = len(B) + len(inner_uv)
-        new_id = base + np.arange(len(mid))
-        # a split constraint side becomes two constraints through its midpoint
-        cs = np.sort(constraints, axis=1)
-        code = cs[:, 0] * (n_in + 1) + cs[:, 1]
-        pcode = pair[:, 0] * (n_in + 1) + pair[:, 1]
-        hit = np.isin(code, pcode)
-        if hit.any():
-            where = np.searchsorted(pcode, code[hit])  # pcode is sorted (np.unique)
-            m_id = new_id[where]
-            constraints = np.concatenate([cs[~hit], np.column_stack([cs[hit, 0], m_id]),
-                                          np.column_stack([m_id, cs[hit, 1]])])
+        new_uv, constraints = _split_failing(tri[bad], inner_side[bad], worst_uv[bad], _to_plane(uv, origin, scale),
+                                             uv, n_in, constraints)
         inner_uv = np.concatenate([inner_uv, new_uv])
-    # counter-clockwise in (u, v) faces along Su x Sv; a reversed face flips
+    return tri, uv, xyz, err_t, len(extra)
+
+
+def _split_failing(tb, inner_side, worst_uv, T_plane, uv, n_in, constraints):
+    """New (u, v) points for the failing triangles ``tb``: the midpoint of the
+    longest inner side of each (Rivara-like; inserting the worst sample alone
+    let Delaunay re-form long slivers), else its worst sample; a split
+    constraint side becomes two constraints through its midpoint.  New
+    points get ids from ``n_in`` on, midpoints first."""
+    T = T_plane[tb]
+    side = np.linalg.norm(T[:, [1, 2, 0]] - T, axis=2)  # side k: vertex k -> k+1
+    ends_a, ends_b = tb, tb[:, [1, 2, 0]]
+    side = np.where(inner_side & (ends_a < n_in) & (ends_b < n_in), side, -1.0)
+    k = side.argmax(1)
+    r = np.arange(len(tb))
+    has = side[r, k] > 0
+    sa, sb = ends_a[r, k][has], ends_b[r, k][has]
+    pair = np.unique(np.sort(np.column_stack([sa, sb]), axis=1), axis=0)
+    mid = 0.5 * (uv[pair[:, 0]] + uv[pair[:, 1]])
+    new_id = n_in + np.arange(len(mid))
+    cs = np.sort(constraints, axis=1)
+    code = cs[:, 0] * (n_in + 1) + cs[:, 1]
+    pcode = pair[:, 0] * (n_in + 1) + pair[:, 1]
+    hit = np.isin(code, pcode)
+    if hit.any():
+        m_id = new_id[np.searchsorted(pcode, code[hit])]  # pcode is sorted (np.unique)
+        constraints = np.concatenate([cs[~hit], np.column_stack([cs[hit, 0], m_id]),
+                                      np.column_stack([m_id, cs[hit, 1]])])
+    return np.concatenate([mid, worst_uv[~has]]), constraints
+
+
+def _finish(geometry: Surface, texture: Surface, uv, xyz, tri, bnd_id, err_t, error, crossings) -> PatchMesh:
+    """The mesh of the used vertices: triangles counter-clockwise seen from
+    the face's normal side (counter-clockwise in (u, v) faces along Su x Sv;
+    a reversed face flips), exact normals, texture coordinates from the
+    texture NURBS."""
     if geometry.reversed:
         tri = tri[:, ::-1]
     used = np.zeros(len(uv), bool)
@@ -442,7 +493,7 @@ def tessellate(geometry: Surface, texture: Surface, loop_uv: np.ndarray, loop_of
     tri = new_index[tri].astype(np.int32)
     uv, xyz = uv[used], xyz[used]
     seam_point = np.full(len(used), -1, np.int64)
-    seam_point[:nb] = bnd_id
+    seam_point[:len(bnd_id)] = bnd_id
     seam_point = seam_point[used]
     d = np.asarray(geometry.domain)
     uvc = np.column_stack([np.clip(uv[:, 0], d[0], d[1]), np.clip(uv[:, 1], d[2], d[3])])

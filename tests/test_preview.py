@@ -7,14 +7,10 @@ import hashlib
 import json
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-from conftest import SAMPLE_MODELS
-
-NMCOMPILE = [sys.executable, "-m", "nmcompile.cli.main"]
 NMPREVIEW = [sys.executable, "-m", "nmcompile.preview.cli"]
 CLOSED = ("filleted_part.step", "wheel_rim.step")
 
@@ -24,16 +20,9 @@ def run(cmd, *args):
 
 
 @pytest.fixture(scope="session")
-def packs(tmp_path_factory):
-    """The sample models compiled once per session."""
-    out = tmp_path_factory.mktemp("packs")
-    paths = {}
-    for name in CLOSED + ("car_body.step",):
-        dst = out / (Path(name).stem + ".nmpack")
-        res = run(NMCOMPILE, SAMPLE_MODELS / name, "-o", dst, "-q", "-j", "2")
-        assert res.returncode == 0, res.stderr
-        paths[name] = dst
-    return paths
+def packs(compiled):
+    """The sample models compiled once per session (in process: the compile CLI is test_compile's)."""
+    return {name: compiled(name) for name in CLOSED + ("car_body.step",)}
 
 
 @pytest.fixture(scope="session")
@@ -275,3 +264,19 @@ def test_cli_errors(packs, tmp_path):
         assert res.returncode == code, (args, res.returncode, res.stderr)
         assert len(res.stderr.strip().splitlines()) == 1, res.stderr
     assert not (tmp_path / "x.png").exists()
+
+
+def test_cli_refuses_to_write_over_its_input(packs, tmp_path):
+    """-o (or --stats) naming the input pack, however spelled, is refused
+    (exit 73) and the pack is left as it was."""
+    pack = tmp_path / "part.nmpack"
+    pack.write_bytes(packs["filleted_part.step"].read_bytes())
+    before = pack.read_bytes()
+    sub = tmp_path / "sub"
+    sub.mkdir()
+    for args in (("-o", pack), ("-o", sub / ".." / "part.nmpack"), ("-o", tmp_path / "x.png", "--stats", pack)):
+        res = run(NMPREVIEW, pack, *args, "--size", "64x48")
+        assert res.returncode == 73, (args, res.returncode, res.stderr)
+        assert "is the input" in res.stderr and len(res.stderr.strip().splitlines()) == 1, res.stderr
+    assert pack.read_bytes() == before
+    assert not (tmp_path / "x.png").exists() and not list(tmp_path.glob(".*.tmp"))
