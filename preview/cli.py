@@ -110,8 +110,7 @@ def command(model, output, size, camera, eye, target, up, fov, pixel_error, shad
     from .view import Camera, auto_camera, load_path
 
     setup_logging(quiet, verbose)
-    if not (pixel_error > 0):
-        raise OptionsError("preview: --pixel-error must be positive")
+    LodOptions(pixel_error=pixel_error).validate()  # the one check, before the pack is read
     if not output and not compare:
         raise OptionsError("preview: give -o FILE.png (or --compare)")
     if budget_new < 0 or budget_updated < 0:
