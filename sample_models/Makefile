@@ -11,11 +11,13 @@ NMCOMPILE ?= ../.venv/bin/nmcompile
 MODEL     ?= filleted_part.step
 B         := build/$(basename $(MODEL))
 
+# Extra options per stage, as `nmcompile stage NAME` takes them; empty means the
+# defaults declared in the code (`nmcompile options` lists every one).
 READ_OPTS      ?=
-POLYLINE_OPTS  ?= --chord-tol 1e-4x
-SEW_OPTS       ?= --sew-tol 1e-5x
+POLYLINE_OPTS  ?=
+SEW_OPTS       ?=
 SEAMGRAPH_OPTS ?=
-STRETCH_OPTS   ?= --resolution 11.25
+STRETCH_OPTS   ?=
 TEXFIT_OPTS    ?=
 ATLAS_OPTS     ?=
 PACK_OPTS      ?=
