@@ -36,9 +36,13 @@ class _DefaultCompile(click.Group):
     """`nmcompile MODEL -o OUT` means `nmcompile compile MODEL -o OUT`."""
 
     def parse_args(self, ctx, args):
-        rest = [a for a in args if a not in ("-q", "--quiet") and not a.startswith("-v") and a != "--verbose"]
-        if rest and not rest[0].startswith("-") and rest[0] not in self.commands:
-            i = args.index(rest[0])
+        # global flags first (run_guarded hoists them); what follows is a command,
+        # --help / --version, or the arguments of `compile` in any order
+        i = 0
+        while i < len(args) and (args[i] in ("-q", "--quiet", "--verbose") or
+                                 (args[i].startswith("-v") and set(args[i][1:]) == {"v"})):
+            i += 1
+        if i < len(args) and args[i] not in self.commands and args[i] not in ("-h", "--help", "--version"):
             args = args[:i] + ["compile"] + args[i:]
         return super().parse_args(ctx, args)
 

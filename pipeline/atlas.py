@@ -91,6 +91,7 @@ from .sae import angle_deg, normal_table, pad, patch_samples, quantize, read_bac
 from .model import GRID_BYTES, Patches, carried_forward, patch_surface
 from .patchwork import map_patches
 from .stage import Stage, StageData
+from .stretch import uniform_sweeps
 from .texfit import texture_surface
 
 __all__ = ["AtlasOptions", "AtlasResult", "atlas", "pack_rects", "invert_grid", "bake_patch", "bake_patches",
@@ -397,7 +398,7 @@ def atlas_stats(res, P, sweeps, sweeps_u, flat, bytes_nurbs, resolution) -> dict
         "bytes_per_patch_grid": GRID_BYTES,
         "bytes_per_patch_nurbs": float(bytes_nurbs.mean()) if P else 0.0,
         "sweeps_stretch_start": float(sweeps[nf].mean()) if nf.any() else 0.0,
-        "sweeps_uniform_start": float(sweeps_u[nf].mean()) if nf.any() else 0.0,
+        "sweeps_uniform_start": uniform_sweeps(sweeps_u, nf),
         "bake_residual_max_texels": float(res.bake_residual.max()) if P else 0.0,
         "fixed_128_bytes": int(P) * 128 * 128 * 3,
         "atlas_rgb8_bytes": int(res.normals.shape[0] * res.normals.shape[1] * 3),

@@ -92,11 +92,15 @@ class Patches(dict):
         return self._make(i, self._homogeneous(i, texture=True))
 
     def take(self, idx) -> "Patches":
-        """The patches ``idx`` (in that order), CSR arrays sliced and their offsets rebuilt."""
+        """The patches ``idx`` (in that order), CSR arrays sliced and their offsets rebuilt.
+
+        Offsets into other groups (a read group's ``loop_offsets``) are left
+        out: a subset of patches has no loops of its own.
+        """
         idx = np.asarray(idx, dtype=np.int64)
         out = Patches()
         for k, v in self.items():
-            if k in CSR_KEYS.values():
+            if k in CSR_KEYS.values() or k.endswith("_offsets"):
                 continue
             if k in CSR_KEYS:
                 off = self[CSR_KEYS[k]]

@@ -62,6 +62,11 @@ class StageOptions:
 
     stage: ClassVar[str] = "stage"
 
+    def __post_init__(self) -> None:
+        # every value in its one spelling (text from a command line, numbers from Python)
+        for f in option_fields(type(self)):
+            object.__setattr__(self, f.name, type(self).coerce(f.name, getattr(self, f.name)))
+
     def validate(self) -> None:
         """Raise OptionsError (naming the stage and the option) on a bad value."""
         from .scale import parse_length
@@ -99,7 +104,18 @@ class StageOptions:
             raise OptionsError(f"{cls.stage}: no option {name} (it has {', '.join(fields) or 'none'})")
         kind = fields[name].metadata["option"]["kind"]
         if not isinstance(text, str):
+            # one spelling per value, so the API and the command line share cache keys
+            if kind == "float" and isinstance(text, int) and not isinstance(text, bool):
+                return float(text)
+            if kind == "length" and isinstance(text, (int, float)) and not isinstance(text, bool):
+                return repr(float(text))
             return text
+        if kind == "length":
+            t = text.strip().lower()
+            try:  # an absolute length in mm: its float spelling ("5e-2" and "0.05" are one value)
+                return repr(float(t))
+            except ValueError:
+                return t
         try:
             if kind == "bool":
                 t = text.strip().lower()

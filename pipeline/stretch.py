@@ -420,6 +420,14 @@ STRETCH_KEYS = ("grid", "size", "s_max", "flat", "sweeps", "sweeps_uniform", "co
                 "energy_start", "energy_end", "start_blend")
 
 
+def uniform_sweeps(sweeps_uniform: np.ndarray, curved: np.ndarray) -> float | None:
+    """Mean sweeps from the uniform start over the curved patches; None when not run (-1)."""
+    ran = curved & (sweeps_uniform >= 0)
+    if not curved.any():
+        return 0.0
+    return float(sweeps_uniform[ran].mean()) if ran.any() else None
+
+
 def stretch_stats(st: dict) -> dict:
     nf = st["flat"] == 0
     size = st["size"].astype(np.int64)
@@ -428,7 +436,7 @@ def stretch_stats(st: dict) -> dict:
         "flat_patches": int((~nf).sum()),
         "texels": int((size[:, 0] * size[:, 1]).sum()),
         "sweeps_stretch_start": float(st["sweeps"][nf].mean()) if nf.any() else 0.0,
-        "sweeps_uniform_start": float(st["sweeps_uniform"][nf].mean()) if nf.any() else 0.0,
+        "sweeps_uniform_start": uniform_sweeps(st["sweeps_uniform"], nf),
         "not_converged": int((st["converged"] == 0).sum()),
     }
 

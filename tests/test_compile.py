@@ -1,9 +1,17 @@
-"""The one-command compile: outputs, cache, incremental patches, -j, dask, depfiles."""
+"""The one-command compile: outputs, cache, incremental patches, -j, dask, depfiles.
+
+The compile of MODEL that most tests look at is the session's in-process
+build (conftest ``compiled``); the CLI runs as a subprocess only where the
+command line is the subject (exit codes, -q and plain logs, -M, -j, --force,
+--scheduler, the Make pipeline, check / info).  Tests that reuse its work
+folder work on a copy.
+"""
 
 from __future__ import annotations
 
 import hashlib
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -31,17 +39,24 @@ def compile_json(*args):
 
 
 @pytest.fixture(scope="module")
-def built(tmp_path_factory):
-    d = tmp_path_factory.mktemp("compile")
-    out = d / "part.nmpack"
-    rep = compile_json(MODEL, "-o", out, "-M", d / "part.d")
-    return d, out, rep
+def built(compiled):
+    out = compiled(MODEL.name)
+    work = out.parent / ".nmcompile" / out.stem
+    rep = json.loads((work / "build-report.json").read_text())
+    return out, work, rep
+
+
+def copy_work(work: Path, to: Path) -> Path:
+    """A copy of a work folder (artifacts + patch cache): still valid, and the session's stays untouched."""
+    shutil.copytree(work, to)
+    return to
 
 
 def test_compile_writes_a_valid_nmpack(built):
-    d, out, rep = built
-    assert out.is_file() and not list(d.glob(".*.tmp"))
+    out, work, rep = built
+    assert out.is_file() and not list(out.parent.glob(".*.tmp")) and not list(work.glob(".*.tmp"))
     assert all(not s["reused"] for s in rep["stages"].values())
+    assert rep["output_sha256"] == sha(out)
     res = run("check", out)
     assert res.returncode == 0, res.stderr
     info = json.loads(run("info", out, "--json").stdout)
@@ -52,11 +67,22 @@ def test_compile_writes_a_valid_nmpack(built):
     assert info["patches"] == 61 and info["free_edges"] == 0  # a closed solid
     assert set(info["stage_seconds"]) == stages
     assert info["bytes"] == out.stat().st_size
-    assert (d / "part.d").read_text() == f"{out}: {MODEL}\n"
+
+
+def test_quiet_cli_compile_with_jobs_and_depfile(built, tmp_path):
+    """A fresh CLI compile: -q prints nothing at all (OCCT's chatter included),
+    -M writes the depfile, -j 2 gives the bytes of the serial in-process build."""
+    out, _, _ = built
+    q = tmp_path / "part.nmpack"
+    res = run(MODEL, "-o", q, "-M", tmp_path / "part.d", "-j", "2", "-q")
+    assert res.returncode == 0 and res.stdout == "" and res.stderr == "", res.stderr
+    assert (tmp_path / "part.d").read_text() == f"{q}: {MODEL}\n"
+    assert not list(tmp_path.glob(".*.tmp"))
+    assert sha(q) == sha(out)
 
 
 def test_check_thresholds_and_damage(built, tmp_path):
-    d, out, _ = built
+    out, _, _ = built
     res = run("check", out, "--json", "--max-sae", "5", "--max-free-edges", "0")
     rep = json.loads(res.stdout)
     assert res.returncode == 0 and rep["valid"] and rep["problems"] == []
@@ -89,34 +115,36 @@ def test_check_thresholds_and_damage(built, tmp_path):
     assert run("check", bad).returncode == 65
 
 
-def test_cache_force_and_jobs_give_identical_bytes(built, tmp_path):
-    d, out, _ = built
-    again = d / "again.nmpack"
-    # same work folder as `built`: every stage is reused
-    rep = compile_json(MODEL, "-o", again, "--work-dir", d / ".nmcompile" / "part")
-    assert all(s["reused"] for s in rep["stages"].values())
+def test_cache_reuse_gives_identical_bytes(built, tmp_path):
+    from nmcompile.build import build
+
+    out, work, _ = built
+    w = copy_work(work, tmp_path / "work")
+    again = tmp_path / "again.nmpack"
+    res = build(MODEL, again, work_dir=w)  # same work folder: every stage is reused
+    assert all(s.reused for s in res.stages)
     assert sha(again) == sha(out)
-    forced = tmp_path / "forced.nmpack"
-    rep = compile_json(MODEL, "-o", forced, "--work-dir", d / ".nmcompile" / "part", "--force")
-    assert not any(s["reused"] for s in rep["stages"].values())
-    assert sha(forced) == sha(out)
-    par = tmp_path / "j2.nmpack"
-    compile_json(MODEL, "-o", par, "-j", "2")
-    assert sha(par) == sha(out)
 
 
-def test_option_change_rebuilds_only_downstream(built, tmp_path):
-    d, out, first = built
+def test_option_change_rebuilds_only_downstream_and_logs_plain_lines(built, tmp_path):
+    """--resolution (the shortcut of --set stretch.resolution) on a used work
+    folder: upstream stages reused, stretch and below rebuilt; not a terminal:
+    one plain log line per stage, no carriage returns."""
+    out, work, _ = built
+    w = copy_work(work, tmp_path / "work")
     other = tmp_path / "res.nmpack"
-    rep = compile_json(MODEL, "-o", other, "--work-dir", d / ".nmcompile" / "part", "--resolution", "5.625")
+    res = run(MODEL, "-o", other, "--work-dir", w, "--resolution", "22.5", "--json")
+    assert res.returncode == 0, res.stderr
+    rep = json.loads(res.stdout)
     reused = {k: v["reused"] for k, v in rep["stages"].items()}
-    for upstream in ("read", "polyline", "sew", "seamgraph"):
-        if upstream in reused:
-            assert reused[upstream], upstream
-    for downstream in ("stretch", "texfit", "atlas", "pack"):
-        if downstream in reused:
-            assert not reused[downstream], downstream
+    assert reused == {"read": True, "polyline": True, "sew": True, "seamgraph": True,
+                      "stretch": False, "texfit": False, "atlas": False, "pack": False}
     assert sha(other) != sha(out)
+    assert "\r" not in res.stderr
+    lines = res.stderr.splitlines()
+    for name, was in reused.items():
+        assert sum(line.startswith(f"nmcompile: {name}: ") for line in lines) == 1, (name, res.stderr)
+        assert f"nmcompile: {name}: " + ("reused cached artifact" if was else "done in ") in res.stderr, name
 
 
 def _soup_with_one_face_changed(folder: Path, n_faces: int = 24):
@@ -154,53 +182,47 @@ def _soup_with_one_face_changed(folder: Path, n_faces: int = 24):
 
 
 def test_incremental_recompile_recomputes_only_the_changed_patch(tmp_path):
+    from nmcompile.build import build
+
     a, b = _soup_with_one_face_changed(tmp_path)
     work = tmp_path / "work"
-    ra = compile_json(a, "-o", tmp_path / "a.nmpack", "--work-dir", work)
-    rb = compile_json(b, "-o", tmp_path / "b.nmpack", "--work-dir", work)
-    assert ra["patch_reuse"] == {"stretch": 0, "texfit": 0, "atlas-bake": 0}
-    assert rb["patch_reuse"] == {"stretch": 23, "texfit": 23, "atlas-bake": 23}
+    ra = build(a, tmp_path / "a.nmpack", work_dir=work)
+    rb = build(b, tmp_path / "b.nmpack", work_dir=work)
+    assert ra.patch_reuse == {"stretch": 0, "texfit": 0, "atlas-bake": 0}
+    assert rb.patch_reuse == {"stretch": 23, "texfit": 23, "atlas-bake": 23}
     # and the result is what a clean build of b gives
     clean = tmp_path / "clean.nmpack"
-    compile_json(b, "-o", clean, "--work-dir", tmp_path / "clean-work")
+    build(b, clean, work_dir=tmp_path / "clean-work")
     assert sha(clean) == sha(tmp_path / "b.nmpack")
 
 
-def test_dask_cluster_gives_the_same_bytes(built, tmp_path):
+def test_force_on_a_dask_cluster_gives_the_same_bytes(built, tmp_path):
+    """--force on a complete work folder rebuilds every stage, here with the
+    per-patch work sent to a dask cluster: the bytes of the serial build."""
     from distributed import LocalCluster
 
-    d, out, _ = built
+    out, work, _ = built
+    w = copy_work(work, tmp_path / "work")
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
-        res = run(MODEL, "-o", tmp_path / "dask.nmpack", "--scheduler", cluster.scheduler_address, "-q")
-    assert res.returncode == 0, res.stderr
+        rep = compile_json(MODEL, "-o", tmp_path / "dask.nmpack", "--work-dir", w, "--force",
+                           "--scheduler", cluster.scheduler_address)
+    assert not any(s["reused"] for s in rep["stages"].values())
     assert sha(tmp_path / "dask.nmpack") == sha(out)
 
 
 def test_failures_leave_no_output(tmp_path):
+    """(Bad and unknown --set options: tests/test_stage_contract.py, for every option.)"""
     out = tmp_path / "x.nmpack"
     res = run(model_path("broken_header_dme_ansys.stp"), "-o", out)
     assert res.returncode == 65 and "broken_header_dme_ansys.stp" in res.stderr
     assert not out.exists()
     res = run(tmp_path / "missing.step", "-o", out)
     assert res.returncode == 66 and not out.exists()
-    res = run(MODEL, "-o", out, "--set", "stretch.resolution=-1")
-    assert res.returncode == 64 and "stretch" in res.stderr and not out.exists()
-    res = run(MODEL, "-o", out, "--set", "nosuch.x=1")
-    assert res.returncode == 64
-
-
-def test_quiet_and_plain_logs(tmp_path):
-    res = run(MODEL, "-o", tmp_path / "q.nmpack", "-q")
-    assert res.returncode == 0 and res.stdout == "" and res.stderr == ""
-    res = run(MODEL, "-o", tmp_path / "v.nmpack")
-    # not a terminal: one plain line per stage, no carriage returns
-    assert "\r" not in res.stderr and "read: " in res.stderr
 
 
 def test_make_pipeline_rebuilds_only_downstream_of_a_changed_option(tmp_path):
     """sample_models/Makefile: one target per stage; options are prerequisites."""
     import os
-    import shutil
 
     if shutil.which("make") is None:
         pytest.fail("GNU make is needed for the per-stage Make pipeline")
@@ -217,7 +239,7 @@ def test_make_pipeline_rebuilds_only_downstream_of_a_changed_option(tmp_path):
     first = mtimes()
     assert subprocess.run(base, capture_output=True, text=True).returncode == 0
     assert mtimes() == first, "nothing changed: nothing rebuilt"
-    res = subprocess.run(base + ["STRETCH_OPTS=--resolution 5.625"], capture_output=True, text=True)
+    res = subprocess.run(base + ["STRETCH_OPTS=--resolution 22.5"], capture_output=True, text=True)
     assert res.returncode == 0, res.stderr
     after = mtimes()
     assert [s for s in after if after[s] != first[s]] == ["stretch", "texfit", "atlas", "pack"]

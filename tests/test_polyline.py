@@ -28,7 +28,7 @@ def dense_check(r, pl, n_samples=1000):
     e = pl["edges"]
     off = e["point_offsets"]
     tol = float(pl["info"]["chord_tol_mm"][0])
-    worst_a = worst_b = 0.0
+    worst_a = worst_b = 0.0  # the worst squared distances, mm^2
     min_samples = np.inf
     for i in range(m.n_edges):
         if m.edge_degenerate[i]:
@@ -38,25 +38,27 @@ def dense_check(r, pl, n_samples=1000):
         per = int(np.ceil(n_samples / k)) + 1
         s = np.linspace(0.0, 1.0, per + 1)[1:-1] if per > 1 else np.zeros(0)
         ts = (t[:-1, None] + np.diff(t)[:, None] * s[None]).ravel()
-        c = m.edge_curve(i)
-        X = curve_points(c, ts).reshape(k, len(s), 3)
+        X = curve_points(m.edge_curve(i), ts).reshape(k, len(s), 3)
         min_samples = min(min_samples, k * len(s))
         # curve -> polyline: each sample against its own segment (>= distance to the polyline)
-        A, D = P[:-1, None], (P[1:] - P[:-1])[:, None]
-        dd = (D * D).sum(-1)
-        uu = np.clip(((X - A) * D).sum(-1) / np.where(dd > 0, dd, 1), 0, 1)
-        da = np.linalg.norm(X - (A + uu[..., None] * D), axis=-1).max()
+        A, D = P[:-1], P[1:] - P[:-1]
+        dd = np.einsum("kd,kd->k", D, D)
+        W = X - A[:, None]
+        uu = np.clip(np.einsum("ksd,kd->ks", W, D) / np.where(dd > 0, dd, 1)[:, None], 0, 1)
+        R = W - uu[..., None] * D[:, None]
+        worst_a = max(worst_a, float(np.einsum("ksd,ksd->ks", R, R).max()))
         # polyline -> curve (point set): 9 points per segment against the dense
         # curve polyline of the same parameter interval (its own chord error is
         # ~ tol / per^2, negligible)
         Xf = np.concatenate([P[:-1, None], X, P[1:, None]], axis=1)  # (k, per+1, 3)
-        Y = P[:-1, None] + D * np.linspace(0, 1, 9)[None, :, None]  # (k, 9, 3)
-        A2, D2 = Xf[:, None, :-1], (Xf[:, 1:] - Xf[:, :-1])[:, None]  # (k, 1, per, 3)
-        dd2 = (D2 * D2).sum(-1)
-        u2 = np.clip(((Y[:, :, None] - A2) * D2).sum(-1) / np.where(dd2 > 0, dd2, 1), 0, 1)
-        db = np.linalg.norm(Y[:, :, None] - (A2 + u2[..., None] * D2), axis=-1).min(2).max()
-        worst_a, worst_b = max(worst_a, da / tol), max(worst_b, db / tol)
-    return worst_a, worst_b, min_samples
+        Y = A[:, None] + D[:, None] * np.linspace(0, 1, 9)[None, :, None]  # (k, 9, 3)
+        A2, D2 = Xf[:, :-1], Xf[:, 1:] - Xf[:, :-1]  # (k, per, 3)
+        dd2 = np.einsum("kpd,kpd->kp", D2, D2)
+        W2 = Y[:, :, None] - A2[:, None]  # (k, 9, per, 3)
+        u2 = np.clip(np.einsum("kjpd,kpd->kjp", W2, D2) / np.where(dd2 > 0, dd2, 1)[:, None], 0, 1)
+        R2 = W2 - u2[..., None] * D2[:, None]
+        worst_b = max(worst_b, float(np.einsum("kjpd,kjpd->kjp", R2, R2).min(2).max()))
+    return np.sqrt(worst_a) / tol, np.sqrt(worst_b) / tol, min_samples
 
 
 @pytest.mark.parametrize("name", MODELS)
@@ -129,8 +131,7 @@ def test_loops_orientation(read_model):
 
 
 def test_deterministic(read_model):
-    r = read_model("repatch_hpdc_analysissitus.stp")
-    a = polyline(r.groups, PolylineOptions(), r.attrs["extent_mm"])
+    r, a, *_ = stages(read_model, "repatch_hpdc_analysissitus.stp")  # computed once per session already
     b = polyline(r.groups, PolylineOptions(), r.attrs["extent_mm"])
     for g in a:
         for k in a[g]:
