@@ -104,7 +104,6 @@ __all__ = [
     "validate_data",
     "read_artifact",
     "check_artifact",
-    "artifact_summary",
     "is_temp_path",
 ]
 
@@ -892,11 +891,13 @@ class Artifact:
 
 @dataclass
 class _Walk:
+    """What :func:`_walk` found: groups and datasets by path, and the objects that make a
+    file unsafe to read (``unsafe``) or merely invalid (``other``)."""
+
     groups: dict[str, h5py.Group] = field(default_factory=dict)
     datasets: dict[tuple[str, str], h5py.Dataset] = field(default_factory=dict)
     unsafe: list[str] = field(default_factory=list)   # links, VDS, external storage
     other: list[str] = field(default_factory=list)    # odd objects (named types…)
-    links: dict[str, str] = field(default_factory=dict)
 
 
 def _walk(f: h5py.File) -> _Walk:
@@ -921,16 +922,13 @@ def _walk(f: h5py.File) -> _Walk:
             if ltype == h5py.h5l.TYPE_EXTERNAL:
                 fname, target = group.id.links.get_val(raw)
                 desc = f"external link to {fname.decode('utf-8', 'replace')}:{target.decode('utf-8', 'replace')}"
-                out.links[label] = desc
                 out.unsafe.append(f"{label}: {desc} (links to other files are not allowed)")
                 continue
             if ltype == h5py.h5l.TYPE_SOFT:
                 target = group.id.links.get_val(raw).decode("utf-8", "replace")
-                out.links[label] = f"soft link to {target}"
                 out.unsafe.append(f"{label}: soft link to {target!r} (links are not allowed in artifacts)")
                 continue
             if ltype != h5py.h5l.TYPE_HARD:
-                out.links[label] = f"user-defined link (type {ltype})"
                 out.unsafe.append(f"{label}: user-defined link type {ltype} (not allowed)")
                 continue
             obj = h5py.h5o.open(group.id, raw)
@@ -1088,35 +1086,66 @@ def _inspect(path: str | os.PathLike, expected_schema: str | None = None, *,
 
 def _inspect_open(f: h5py.File, result: _Inspection, expected_schema: str | None,
                   keep_data: bool) -> None:
+    """Validate an open file into ``result``: the checks below in order, each
+    stage only when the ones before it left the file worth looking at."""
     problems = result.problems
     walk = _walk(f)
     if walk.unsafe:
         problems.extend(walk.unsafe)
         return  # never read data from a file that could pull in other files
-
     root = {name: f.attrs[name] for name in f.attrs}
+    found = _identify_schema(root, result, expected_schema)
+    if found is None:
+        return
+    doc, allow_extra = found
+    implicit = _implicit_attrs(root, problems)
+    attrs_by_group = _schema_attrs(doc, walk, root, allow_extra, problems)
+    if not allow_extra:
+        problems.extend(_extra_objects(doc, walk))
+    items = _schema_datasets(doc, walk, problems)
+    problems.extend(_check_structure(doc, items, from_file=True))
+    if problems:
+        return
+    arrays = _read_datasets(doc, items, problems)
+    if problems:
+        return
+    problems.extend(_check_offsets(doc, arrays))
+    if problems or not keep_data:
+        return
+    result.artifact = _artifact(result, doc, implicit, attrs_by_group, arrays, walk)
+
+
+def _identify_schema(root: dict, result: _Inspection, expected_schema: str | None
+                     ) -> tuple[dict, bool] | None:
+    """The schema document that @schema/@schema_version name, and whether extra objects are
+    allowed (a newer minor version); None, the problem appended, when the file has no usable
+    one. Sets ``result.schema`` and ``result.version`` as far as they are known."""
+    problems = result.problems
     if "schema" not in root:
         problems.append("missing 'schema' attribute (not an nmcompile artifact)")
-        return
+        return None
     name = _decode_str(root["schema"])
     version = _decode_str(root.get("schema_version"))
     if not isinstance(name, str):
         problems.append("@schema: not a string")
-        return
+        return None
     result.schema = name
     if version is None:
         problems.append("missing 'schema_version' attribute")
-        return
+        return None
     result.version = version = str(version)
     if expected_schema is not None and name != expected_schema:
         problems.append(f"expected schema {expected_schema}, file is {name} {version}")
-        return
+        return None
     doc, allow_extra, problem = _resolve_schema(name, version)
     if problem:
         problems.append(problem)
-        return
+        return None
+    return doc, allow_extra
 
-    # implicit root attributes
+
+def _implicit_attrs(root: dict, problems: list[str]) -> dict[str, Any]:
+    """The decoded @producer (text), @params and @inputs (JSON objects); problems appended."""
     implicit: dict[str, Any] = {}
     for key in ("producer", "params", "inputs"):
         if key not in root:
@@ -1136,8 +1165,18 @@ def _inspect_open(f: h5py.File, result: _Inspection, expected_schema: str | None
                 problems.append(f"@{key}: expected a JSON object")
                 continue
         implicit[key] = value
+    return implicit
 
-    # schema attributes (decoded) and structure
+
+def _implicit_parents(sgroups: Mapping[str, Any]) -> set[str]:
+    """Parent paths of the schema groups ("" included): present without being declared."""
+    return {"/".join(g.split("/")[:i]) for g in sgroups for i in range(len(g.split("/")))}
+
+
+def _schema_attrs(doc: dict, walk: _Walk, root: dict, allow_extra: bool,
+                  problems: list[str]) -> dict[str, dict[str, Any]]:
+    """Every group's stored attributes (declared ones decoded): {group: {name: value}}.
+    Appends missing required groups, then attribute presence/type/extras, then undecodable values."""
     decls = _attr_decls(doc)
     attrs_by_group: dict[str, dict[str, Any]] = {}
     attr_problems: list[str] = []
@@ -1156,50 +1195,62 @@ def _inspect_open(f: h5py.File, result: _Inspection, expected_schema: str | None
                 attr_problems.append(f"{_attr_label(gpath, aname)}: {problem}")
                 undecodable.add(_attr_label(gpath, aname))
             attrs_by_group.setdefault(gpath, {})[aname] = value
-    present_groups = set(walk.groups)
     sgroups = doc.get("groups", {})
     for gname, gdoc in sgroups.items():
-        if gname not in present_groups:
+        if gname not in walk.groups:
             required = any(not d.get("optional", False) for d in gdoc.get("datasets", {}).values()) or \
                 any(not a.get("optional", False) for a in gdoc.get("attributes", {}).values())
             if required:
                 problems.append(f"{gname}: required group missing")
-    missing_groups = {g for g in sgroups if g not in present_groups}
-    implicit_parents = {"/".join(g.split("/")[:i]) for g in sgroups for i in range(len(g.split("/")))}
-    known_paths = set(decls) | implicit_parents
+    missing_groups = {g for g in sgroups if g not in walk.groups}
+    known_paths = set(decls) | _implicit_parents(sgroups)
     attr_check = _check_attrs(doc, {g: a for g, a in attrs_by_group.items() if g in known_paths},
                               allow_extra=allow_extra)
+    # an undecodable value or a missing group is reported once, not again per attribute
     problems.extend(p for p in attr_check
                     if p.split(":", 1)[0] not in undecodable
                     and not any(p.startswith(f"{g}/@") for g in missing_groups))
     problems.extend(attr_problems)
+    return attrs_by_group
 
-    if not allow_extra:
-        for gpath in sorted(present_groups - set(sgroups) - implicit_parents):
-            problems.append(f"{gpath}: group not in schema")
-        for (gpath, dname), dset in sorted(walk.datasets.items()):
-            in_schema = gpath in sgroups and dname in sgroups[gpath].get("datasets", {})
-            # datasets inside an extra group are covered by "group not in schema"
-            if not in_schema and (gpath in sgroups or gpath in implicit_parents):
-                problems.append(f"{_label(gpath, dname)}: dataset not in schema")
-            if len(dset.attrs):
-                problems.append(f"{_label(gpath, dname)}: has attributes not in schema "
-                                f"({', '.join(sorted(dset.attrs))})")
-        problems.extend(walk.other)
 
+def _extra_objects(doc: dict, walk: _Walk) -> list[str]:
+    """Groups, datasets and dataset attributes the schema does not declare, and odd objects."""
+    problems: list[str] = []
+    sgroups = doc.get("groups", {})
+    implicit_parents = _implicit_parents(sgroups)
+    for gpath in sorted(set(walk.groups) - set(sgroups) - implicit_parents):
+        problems.append(f"{gpath}: group not in schema")
+    for (gpath, dname), dset in sorted(walk.datasets.items()):
+        in_schema = gpath in sgroups and dname in sgroups[gpath].get("datasets", {})
+        # datasets inside an extra group are covered by "group not in schema"
+        if not in_schema and (gpath in sgroups or gpath in implicit_parents):
+            problems.append(f"{_label(gpath, dname)}: dataset not in schema")
+        if len(dset.attrs):
+            problems.append(f"{_label(gpath, dname)}: has attributes not in schema "
+                            f"({', '.join(sorted(dset.attrs))})")
+    problems.extend(walk.other)
+    return problems
+
+
+def _schema_datasets(doc: dict, walk: _Walk, problems: list[str]) -> dict[tuple[str, str], h5py.Dataset]:
+    """The file's datasets the schema declares, in schema order; missing required ones appended."""
     items: dict[tuple[str, str], h5py.Dataset] = {}
-    for gname, gdoc in sgroups.items():
+    for gname, gdoc in doc.get("groups", {}).items():
         for dname, ddoc in gdoc.get("datasets", {}).items():
             dset = walk.datasets.get((gname, dname))
             if dset is not None:
                 items[(gname, dname)] = dset
-            elif gname in present_groups and not ddoc.get("optional", False):
+            elif gname in walk.groups and not ddoc.get("optional", False):
                 problems.append(f"{_label(gname, dname)}: required dataset missing")
-    problems.extend(_check_structure(doc, items, from_file=True))
-    if problems:
-        return
+    return items
 
-    # read data (checksums are verified by HDF5 here)
+
+def _read_datasets(doc: dict, items: Mapping[tuple[str, str], h5py.Dataset],
+                   problems: list[str]) -> dict[tuple[str, str], np.ndarray]:
+    """Dataset contents in native byte order (strings as object arrays of str); HDF5
+    verifies the checksums here, and a dataset that fails is appended as corrupted."""
+    sgroups = doc.get("groups", {})
     arrays: dict[tuple[str, str], np.ndarray] = {}
     for (gname, dname), dset in items.items():
         declared = sgroups[gname]["datasets"][dname]["dtype"]
@@ -1215,13 +1266,14 @@ def _inspect_open(f: h5py.File, result: _Inspection, expected_schema: str | None
                             f"(checksum or decompression failed: {_one_line(exc)})")
             continue
         arrays[(gname, dname)] = arr
-    if problems:
-        return
-    problems.extend(_check_offsets(doc, arrays))
-    if problems or not keep_data:
-        return
+    return arrays
 
-    groups_out: dict[str, dict[str, np.ndarray]] = {g: {} for g in sgroups if g in present_groups}
+
+def _artifact(result: _Inspection, doc: dict, implicit: dict, attrs_by_group: dict,
+              arrays: dict, walk: _Walk) -> Artifact:
+    """The validated file as an :class:`Artifact` (declared attributes only)."""
+    decls = _attr_decls(doc)
+    groups_out: dict[str, dict[str, np.ndarray]] = {g: {} for g in doc.get("groups", {}) if g in walk.groups}
     for (gname, dname), arr in arrays.items():
         groups_out[gname][dname] = arr
     flat_attrs = {}
@@ -1229,8 +1281,8 @@ def _inspect_open(f: h5py.File, result: _Inspection, expected_schema: str | None
         for aname, value in values.items():
             if aname in decls.get(gpath, {}):
                 flat_attrs[_label(gpath, aname)] = value
-    result.artifact = Artifact(
-        path=result.path, schema=name, version=version, producer=implicit["producer"],
+    return Artifact(
+        path=result.path, schema=result.schema, version=result.version, producer=implicit["producer"],
         params=implicit["params"], inputs=implicit["inputs"], attrs=flat_attrs, groups=groups_out)
 
 
@@ -1261,85 +1313,3 @@ def check_artifact(path: str | os.PathLike) -> dict:
         schema = version = None
     return {"file": str(path), "valid": not problems, "schema": schema,
             "version": version, "problems": problems}
-
-
-def artifact_summary(path: str | os.PathLike) -> dict:
-    """What ``nmcompile info`` shows, without validating or reading data.
-
-    Returns schema, version, producer, params, inputs, attrs, file size and
-    sha256, ``datasets`` (``{"group/dataset": {"shape", "dtype", "storage",
-    "stored_bytes"}}``) and ``links`` (links found; never followed).  Raises
-    :class:`ArtifactError` when the file cannot be opened as HDF5.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise ArtifactError(path, "no such file")
-    if not h5py.is_hdf5(path):
-        raise ArtifactError(path, "not an HDF5 file")
-    try:
-        f = h5py.File(path, "r")
-    except OSError as exc:
-        raise ArtifactError(path, f"damaged or truncated HDF5 file ({_one_line(exc)})") from None
-    with f:
-        try:
-            walk = _walk(f)
-        except OSError as exc:
-            raise ArtifactError(path, f"damaged HDF5 file ({_one_line(exc)})") from None
-        root = {n: _decode_str(f.attrs[n]) for n in f.attrs}
-
-        def as_json(key: str) -> Any:
-            value = root.get(key)
-            if isinstance(value, str):
-                try:
-                    return json.loads(value)
-                except ValueError:
-                    return value
-            return value
-
-        datasets = {}
-        for (gpath, dname), dset in sorted(walk.datasets.items()):
-            dcpl = dset.id.get_create_plist()
-            filters = [_ALLOWED_FILTERS.get(dcpl.get_filter(i)[0], str(dcpl.get_filter(i)[0]))
-                       for i in range(dcpl.get_nfilters())]
-            storage = "chunked" if dset.chunks else "contiguous"
-            datasets[_label(gpath, dname)] = {
-                "shape": list(dset.shape),
-                "dtype": _dtype_name(dset.dtype),
-                "storage": "+".join([storage] + filters),
-                "stored_bytes": int(dset.id.get_storage_size()),
-            }
-        doc = None
-        if isinstance(root.get("schema"), str) and isinstance(root.get("schema_version"), str):
-            doc = _resolve_schema(root["schema"], root["schema_version"])[0]
-        decls = _attr_decls(doc) if doc else {}
-        attrs = {}
-        for gpath, group in sorted(walk.groups.items()):
-            for aname in sorted(group.attrs):
-                if gpath == "" and aname in IMPLICIT_ATTRIBUTES:
-                    continue
-                value = _decode_str(group.attrs[aname])
-                if isinstance(value, np.generic):
-                    value = value.item()
-                elif isinstance(value, np.ndarray):
-                    value = value.tolist()
-                decl = decls.get(gpath, {}).get(aname)
-                if decl and decl["type"] == "json" and isinstance(value, str):
-                    try:
-                        value = json.loads(value)
-                    except ValueError:
-                        pass
-                attrs[_label(gpath, aname)] = value
-        return {
-            "file": str(path),
-            "schema": root.get("schema"),
-            "version": root.get("schema_version"),
-            "producer": root.get("producer"),
-            "params": as_json("params"),
-            "inputs": as_json("inputs"),
-            "attrs": attrs,
-            "datasets": datasets,
-            "links": dict(walk.links),
-            "unsafe": list(walk.unsafe),
-            "file_size": path.stat().st_size,
-            "sha256": sha256_file(path),
-        }

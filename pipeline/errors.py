@@ -12,7 +12,7 @@ EX_DATAERR = 65  # input data is bad (unreadable model, invalid artifact)
 EX_NOINPUT = 66  # input file missing or unreadable
 EX_SOFTWARE = 70  # internal error (a bug)
 EX_CANTCREAT = 73  # cannot create the output
-EX_IOERR = 74  # I/O error while reading or writing
+EX_IOERR = 74  # I/O error while reading or writing (any OSError: no class of its own)
 
 
 class NmError(Exception):
@@ -43,7 +43,3 @@ class MissingInputError(NmError):
 
 class OutputError(NmError):
     exit_code = EX_CANTCREAT
-
-
-class IOFailure(NmError):
-    exit_code = EX_IOERR

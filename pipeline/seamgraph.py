@@ -3,12 +3,13 @@
 A sequence of simplification steps on the sewn graph (Guthe, Meseth & Klein
 2002), ordered by error, gives every point the error at which it disappears;
 a *cut* at any error e is then a mask over flat arrays, no re-simplification
-(:func:`cut`). Layout: ``schemas/nmcompile.seamgraph-1.0.json``.
+(:func:`nmcompile.seamcut.cut`, re-exported here).
+Layout: ``schemas/nmcompile.seamgraph-1.1.json``.
 
 Example::
 
     from nmcompile.seamgraph import seamgraph, SeamGraphOptions, cut
-    g = seamgraph(sew_groups, SeamGraphOptions())
+    g = seamgraph(sew_groups, SeamGraphOptions(), extent_mm)
     c = cut(g, 0.5)            # every patch's loops at error 0.5 mm
     c["loop_patch"], c["xyz"][c["loop_offsets"][0]:c["loop_offsets"][1]], c["vanished"]
 
@@ -49,6 +50,11 @@ loops (tested on all models).
 A loop with fewer than 3 points left is dropped from the cut (a hole closed);
 a patch vanishes when its outer loop drops or all its outer loop's points
 collapse onto one 3D point; ``patches/vanish_error`` records that error.
+
+Code: :class:`SimplifyState` (the state, from the sew groups) ->
+:func:`initial_queue` (every possible step with its bound) -> :func:`simplify`
+(the pop loop; :func:`apply_remove` / :func:`apply_collapse` change the
+state) -> :func:`seamgraph_groups` (the artifact's arrays).
 
 Contributor notes
 -----------------
@@ -114,8 +120,12 @@ def _seg_dist(X, A, B):
     return np.linalg.norm(X - (A + t[:, None] * d), axis=1)
 
 
-class _State:
-    def __init__(self, g):
+class SimplifyState:
+    """The sewn graph as it is simplified: per chain slot its live neighbours (``prv``/``nxt``) and
+    segment error, per point its error and the graph vertex it moved onto, per patch whether it vanished."""
+
+    def __init__(self, g, collapse: bool = True):
+        self.collapse = collapse  # vertex collapses allowed
         pts = g["points"]
         self.pos = pts["position"]
         self.G = int(pts["graph_vertex"].sum())
@@ -180,6 +190,7 @@ class _State:
         self.running = 0.0
 
     def cur(self, s):
+        """Current position of slot s (its point, or the graph vertex it moved onto)."""
         return self.pos[self.rep[self.slot_point[s]]]
 
     def span(self, a, b):
@@ -188,6 +199,7 @@ class _State:
 
 
 def _loop_rows(g):
+    """(incidence rows in each loop's order, each incidence without its last row; offsets per loop)."""
     inc = g["incidences"]
     lp = g["loops"]
     ioff = inc["uv_offsets"]
@@ -213,133 +225,185 @@ def seamgraph(groups: dict, options: SeamGraphOptions, extent_mm: float) -> dict
     """
     options.validate()
     max_error = resolve_length(options.max_error, extent_mm, "seamgraph", "max_error")
-    st = _State(groups)
-    heap = []
+    st = SimplifyState(groups, options.collapse_vertices)
+    heap = initial_queue(st)
+    steps = simplify(st, heap, max_error)
+    return seamgraph_groups(groups, st, steps)
 
-    def bound_remove(s):
-        a, b = st.prv[s], st.nxt[s]
-        d = _seg_dist(st.pos[st.slot_point[s]][None], st.cur(a), st.cur(b))[0]
-        return max(st.seg_err[a], st.seg_err[s]) + d
 
-    def bound_collapse(c, flip):
-        f, l = int(st.coff[c]), int(st.coff[c + 1] - 1)
-        v, w = st.rep[st.slot_point[f]], st.rep[st.slot_point[l]]
-        if flip:
-            v, w = w, v
-        h = max(st.seg_err[q] if st.first[q] else st.seg_err[st.prv[q]] for q in st.ends[v])
-        return h + float(np.linalg.norm(st.pos[v] - st.pos[w]))
+# --------------------------------------------------------------------------
+# the steps and their priority queue (entries: bound, kind, slot or chain*2+flip, version, exact)
 
-    def push_remove(s):
-        if st.first[s] or st.last[s] or not st.alive[s]:
-            return
-        st.version[s] += 1
-        heapq.heappush(heap, (bound_remove(s), _REMOVE, int(s), int(st.version[s]), 0))
 
-    def push_collapse(c):
-        if not options.collapse_vertices:
-            return
-        f, l = int(st.coff[c]), int(st.coff[c + 1] - 1)
-        st.cversion[c] += 1
-        if st.nxt[f] != l or st.rep[st.slot_point[f]] == st.rep[st.slot_point[l]]:
-            return
-        for flip in (0, 1):
-            heapq.heappush(heap, (bound_collapse(c, flip), _COLLAPSE, int(c) * 2 + flip, int(st.cversion[c]), 0))
+def bound_remove(st: SimplifyState, s: int) -> float:
+    """Upper bound of removing slot s: the worse neighbouring segment error plus s's distance to [a, b]."""
+    a, b = st.prv[s], st.nxt[s]
+    d = _seg_dist(st.pos[st.slot_point[s]][None], st.cur(a), st.cur(b))[0]
+    return max(st.seg_err[a], st.seg_err[s]) + d
 
+
+def bound_collapse(st: SimplifyState, c: int, flip: int) -> float:
+    """Upper bound of collapsing chain c (one segment v-w; flip: w onto v): worst segment at v plus |v - w|."""
+    f, l = int(st.coff[c]), int(st.coff[c + 1] - 1)
+    v, w = st.rep[st.slot_point[f]], st.rep[st.slot_point[l]]
+    if flip:
+        v, w = w, v
+    h = max(st.seg_err[q] if st.first[q] else st.seg_err[st.prv[q]] for q in st.ends[v])
+    return h + float(np.linalg.norm(st.pos[v] - st.pos[w]))
+
+
+def push_remove(st: SimplifyState, heap: list, s: int) -> None:
+    """Queue the removal of interior slot s (a new version: older entries of s go stale)."""
+    if st.first[s] or st.last[s] or not st.alive[s]:
+        return
+    st.version[s] += 1
+    heapq.heappush(heap, (bound_remove(st, s), _REMOVE, int(s), int(st.version[s]), 0))
+
+
+def push_collapse(st: SimplifyState, heap: list, c: int) -> None:
+    """Queue both collapses of chain c when it is one segment between two distinct graph vertices."""
+    if not st.collapse:
+        return
+    f, l = int(st.coff[c]), int(st.coff[c + 1] - 1)
+    st.cversion[c] += 1
+    if st.nxt[f] != l or st.rep[st.slot_point[f]] == st.rep[st.slot_point[l]]:
+        return
+    for flip in (0, 1):
+        heapq.heappush(heap, (bound_collapse(st, c, flip), _COLLAPSE, int(c) * 2 + flip, int(st.cversion[c]), 0))
+
+
+def initial_queue(st: SimplifyState) -> list:
+    """The queue of the unsimplified graph: every interior point's removal, every 1-segment chain's collapse."""
+    heap: list = []
     for s in np.nonzero(~(st.first | st.last))[0]:
-        push_remove(int(s))
+        push_remove(st, heap, int(s))
     for c in range(len(st.coff) - 1):
-        push_collapse(c)
+        push_collapse(st, heap, c)
+    return heap
 
-    ops = 0
+
+def simplify(st: SimplifyState, heap: list, max_error: float) -> int:
+    """Apply queued steps in (nearly) ascending cost up to max_error, updating ``st``; -> steps applied.
+
+    The first step beyond max_error stays queued: a later call with a larger one goes on from here."""
+    steps = 0
     while heap:
-        bound, kind, ident, ver, is_exact = heapq.heappop(heap)
+        entry = heapq.heappop(heap)
+        bound, kind, ident, ver, is_exact = entry
         if bound > max_error:
+            heapq.heappush(heap, entry)
             break
         if kind == _REMOVE:
-            s = ident
-            if ver != st.version[s] or not st.alive[s]:
-                continue
-            if not is_exact:
-                nb = bound_remove(s)
-                if nb > bound:  # stale: a neighbouring segment changed since the push
-                    heapq.heappush(heap, (nb, kind, ident, ver, 0))
-                    continue
-            a, b = int(st.prv[s]), int(st.nxt[s])
-            A, B = st.cur(a), st.cur(b)
-            exact = float(_seg_dist(st.span(a, b), A, B).max())
-            if _requeue(heap, exact, bound, is_exact, kind, ident, ver):
-                continue
-            if not _uv_ok(st, s, a, b):
-                continue
-            st.running = max(st.running, exact)
-            p = st.slot_point[s]
-            st.err[p] = st.running
-            st.alive[s] = False
-            st.nxt[a], st.prv[b] = b, a
-            st.seg_err[a] = exact
-            c = int(st.slot_chain[s])
-            for i in st.chain_incs[c]:
-                st.loop_alive[st.inc_loop[i]] -= 1
-            _check_vanish(st, {int(st.inc_patch[i]) for i in st.chain_incs[c]})
-            push_remove(a)
-            push_remove(b)
-            if st.first[a] and st.last[b]:
-                push_collapse(c)
-            ops += 1
+            steps += _try_remove(st, heap, bound, ident, ver, is_exact)
         else:
-            c, flip = ident // 2, ident % 2
-            if ver != st.cversion[c]:
-                continue
-            f, l = int(st.coff[c]), int(st.coff[c + 1] - 1)
-            v, w = st.rep[st.slot_point[f]], st.rep[st.slot_point[l]]
-            if flip:
-                v, w = w, v
-            if v == w or st.nxt[f] != l:
-                continue
-            if not is_exact:
-                nb = bound_collapse(c, flip)
-                if nb > bound:
-                    heapq.heappush(heap, (nb, kind, ident, ver, 0))
-                    continue
-            W = st.pos[w]
-            exact = 0.0
-            for q in st.ends[v]:
-                if st.first[q]:
-                    a, b = q, int(st.nxt[q])
-                    other = st.cur(b) if st.rep[st.slot_point[b]] != v else W
-                    d = float(_seg_dist(st.span(a, b), W, other).max())
-                    exact = max(exact, d)
-                else:
-                    a, b = int(st.prv[q]), q
-                    other = st.cur(a) if st.rep[st.slot_point[a]] != v else W
-                    d = float(_seg_dist(st.span(a, b), other, W).max())
-                    exact = max(exact, d)
-            if _requeue(heap, exact, bound, is_exact, kind, ident, ver):
-                continue
-            st.running = max(st.running, exact)
-            moved = st.ends.pop(v)
-            st.err[v] = st.running
-            st.parent[v] = w
-            st.rep[st.rep == v] = w
-            st.ends[w].extend(moved)
-            # new segment errors (now that the move is done)
-            touched = set()
-            for q in moved:
-                a, b = (q, int(st.nxt[q])) if st.first[q] else (int(st.prv[q]), q)
-                st.seg_err[a] = float(_seg_dist(st.span(a, b), st.cur(a), st.cur(b)).max())
-                touched.add(int(st.slot_chain[q]))
-            pats = set()
-            for cc in sorted(touched):
-                lo, hi = int(st.coff[cc]), int(st.coff[cc + 1] - 1)
-                if not st.last[st.nxt[lo]]:
-                    push_remove(int(st.nxt[lo]))
-                if not st.first[st.prv[hi]]:
-                    push_remove(int(st.prv[hi]))
-                push_collapse(cc)
-                pats.update(int(st.inc_patch[i]) for i in st.chain_incs[cc])
-            _check_vanish(st, pats)
-            ops += 1
+            steps += _try_collapse(st, heap, bound, ident, ver, is_exact)
+    return steps
 
+
+def _try_remove(st: SimplifyState, heap: list, bound, s, ver, is_exact) -> bool:
+    """Remove slot s if its queue entry is current, its exact cost still leads and the UV loops allow it."""
+    if ver != st.version[s] or not st.alive[s]:
+        return False
+    if not is_exact:
+        nb = bound_remove(st, s)
+        if nb > bound:  # stale: a neighbouring segment changed since the push
+            heapq.heappush(heap, (nb, _REMOVE, s, ver, 0))
+            return False
+    a, b = int(st.prv[s]), int(st.nxt[s])
+    exact = float(_seg_dist(st.span(a, b), st.cur(a), st.cur(b)).max())
+    if _requeue(heap, exact, bound, is_exact, _REMOVE, s, ver):
+        return False
+    if not _uv_ok(st, s, a, b):
+        return False
+    apply_remove(st, heap, s, exact)
+    return True
+
+
+def apply_remove(st: SimplifyState, heap: list, s: int, exact: float) -> None:
+    """Drop slot s from its chain (its neighbours joined at error ``exact``) and queue what that changes."""
+    a, b = int(st.prv[s]), int(st.nxt[s])
+    st.running = max(st.running, exact)
+    st.err[st.slot_point[s]] = st.running
+    st.alive[s] = False
+    st.nxt[a], st.prv[b] = b, a
+    st.seg_err[a] = exact
+    c = int(st.slot_chain[s])
+    for i in st.chain_incs[c]:
+        st.loop_alive[st.inc_loop[i]] -= 1
+    _check_vanish(st, {int(st.inc_patch[i]) for i in st.chain_incs[c]})
+    push_remove(st, heap, a)
+    push_remove(st, heap, b)
+    if st.first[a] and st.last[b]:
+        push_collapse(st, heap, c)
+
+
+def _try_collapse(st: SimplifyState, heap: list, bound, ident, ver, is_exact) -> bool:
+    """Collapse chain ident // 2 (flipped: ident odd) if its queue entry is current and its exact cost leads."""
+    c, flip = ident // 2, ident % 2
+    if ver != st.cversion[c]:
+        return False
+    f, l = int(st.coff[c]), int(st.coff[c + 1] - 1)
+    v, w = st.rep[st.slot_point[f]], st.rep[st.slot_point[l]]
+    if flip:
+        v, w = w, v
+    if v == w or st.nxt[f] != l:
+        return False
+    if not is_exact:
+        nb = bound_collapse(st, c, flip)
+        if nb > bound:
+            heapq.heappush(heap, (nb, _COLLAPSE, ident, ver, 0))
+            return False
+    exact = collapse_cost(st, v, w)
+    if _requeue(heap, exact, bound, is_exact, _COLLAPSE, ident, ver):
+        return False
+    apply_collapse(st, heap, v, w, exact)
+    return True
+
+
+def collapse_cost(st: SimplifyState, v, w) -> float:
+    """Exact cost of moving graph vertex v onto w: the worst original point's distance to its moved segment."""
+    W = st.pos[w]
+    exact = 0.0
+    for q in st.ends[v]:
+        if st.first[q]:
+            a, b = q, int(st.nxt[q])
+            other = st.cur(b) if st.rep[st.slot_point[b]] != v else W
+            exact = max(exact, float(_seg_dist(st.span(a, b), W, other).max()))
+        else:
+            a, b = int(st.prv[q]), q
+            other = st.cur(a) if st.rep[st.slot_point[a]] != v else W
+            exact = max(exact, float(_seg_dist(st.span(a, b), other, W).max()))
+    return exact
+
+
+def apply_collapse(st: SimplifyState, heap: list, v, w, exact: float) -> None:
+    """Move graph vertex v onto w (at error ``exact``), re-measure the segments at v, queue what that changes."""
+    st.running = max(st.running, exact)
+    moved = st.ends.pop(v)
+    st.err[v] = st.running
+    st.parent[v] = w
+    st.rep[st.rep == v] = w
+    st.ends[w].extend(moved)
+    # new segment errors (now that the move is done)
+    touched = set()
+    for q in moved:
+        a, b = (q, int(st.nxt[q])) if st.first[q] else (int(st.prv[q]), q)
+        st.seg_err[a] = float(_seg_dist(st.span(a, b), st.cur(a), st.cur(b)).max())
+        touched.add(int(st.slot_chain[q]))
+    pats = set()
+    for cc in sorted(touched):
+        lo, hi = int(st.coff[cc]), int(st.coff[cc + 1] - 1)
+        if not st.last[st.nxt[lo]]:
+            push_remove(st, heap, int(st.nxt[lo]))
+        if not st.first[st.prv[hi]]:
+            push_remove(st, heap, int(st.prv[hi]))
+        push_collapse(st, heap, cc)
+        pats.update(int(st.inc_patch[i]) for i in st.chain_incs[cc])
+    _check_vanish(st, pats)
+
+
+def seamgraph_groups(groups: dict, st: SimplifyState, steps: int) -> dict:
+    """The seamgraph artifact's groups: the sew groups plus point errors/parents, vanish errors and loop rows."""
     g = groups
     pa = g["patches"]
     return {
@@ -357,7 +421,7 @@ def seamgraph(groups: dict, options: SeamGraphOptions, extent_mm: float) -> dict
                            loop=g["incidences"]["loop"], reversed=g["incidences"]["reversed"],
                            uv=g["incidences"]["uv"], uv_offsets=g["incidences"]["uv_offsets"],
                            gap_mm=g["incidences"]["gap_mm"]),
-        "info": dict(chord_tol_mm=g["info"]["chord_tol_mm"], steps=np.array([ops], np.int64)),
+        "info": dict(chord_tol_mm=g["info"]["chord_tol_mm"], steps=np.array([steps], np.int64)),
     }
 
 
@@ -372,7 +436,7 @@ def _requeue(heap, exact, key, is_exact, kind, ident, ver) -> bool:
     return False
 
 
-def _uv_ok(st: _State, s, a, b) -> bool:
+def _uv_ok(st: SimplifyState, s, a, b) -> bool:
     """No other current UV point of any live patch on the chain inside triangle (a, s, b)."""
     c = int(st.slot_chain[s])
     excl = np.array([st.slot_point[a], st.slot_point[s], st.slot_point[b]])
@@ -409,7 +473,8 @@ def _uv_ok(st: _State, s, a, b) -> bool:
     return True
 
 
-def _check_vanish(st: _State, patches) -> None:
+def _check_vanish(st: SimplifyState, patches) -> None:
+    """Mark the patches whose outer loop is below 3 points or on one 3D point as vanished at the running error."""
     for P in sorted(patches):
         if st.vanished[P]:
             continue

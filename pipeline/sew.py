@@ -4,37 +4,45 @@ Graph vertices (3D), seam edges ("chains": polylines between two graph
 vertices, stored once) and, for every seam edge, its incidences: the
 (patch, loop, direction) that use it, each with the UV polyline on its patch
 at the chain's own points. Loops become ordered lists of incidences.
-Layout: ``schemas/nmcompile.sew-1.0.json``.
+Layout: ``schemas/nmcompile.sew-1.1.json``.
 
 Example::
 
     from nmcompile.sew import sew, SewOptions
-    s = sew(polyline_groups, SewOptions(sew_tol="1e-5x"))
-    s["report"]                       # seam/free/manifold/non-manifold counts
+    s, report = sew(polyline_groups, SewOptions(sew_tol="1e-5x"), extent_mm)
+    report["free_edges"], report["manifold_edges"]   # seam/free/manifold/non-manifold counts
     s["chains"]["point"][s["chains"]["point_offsets"][0]:s["chains"]["point_offsets"][1]]
 
 Algorithm
 ---------
+``sew`` is a sequence of steps (functions of this module, each testable alone):
+
 1. CAD adjacency first: an edge used by two or more uses (or a seam, or a
    pole edge) is one chain, its polyline shared as it is; its uses are the
-   incidences (UV polylines from the polyline stage, same vertices).
+   incidences (UV polylines from the polyline stage, same vertices)
+   (:func:`cad_chains`; :func:`edges_to_sew` picks the edges left to step 2).
 2. Edges with a single use ("free" in the file: IGES soups, one-face-per-shell
    STEP) are sewn geometrically within ``sew_tol``:
    a. their end vertices are clustered (every pair closer than sew_tol is
-      joined, union-find, cluster position = mean);
+      joined, union-find, cluster position = mean) (:func:`cluster_vertices`);
    b. T-junctions: where a cluster lies within sew_tol of the interior of a
       free polyline (not one of its own ends) the polyline is split there
-      (a point is inserted at the projection, its UV linearly interpolated);
+      (a point is inserted at the projection, its UV linearly interpolated)
+      (:func:`t_junctions`, :func:`split_pieces`);
    c. the pieces between clusters are grouped by their (unordered) end
       clusters and matched when each lies within sew_tol + 2 chord_tol of the
-      other (both directions, point to polyline);
+      other (both directions, point to polyline) (:func:`match_pieces`);
    d. matched pieces become one chain: the piece with most points gives the
       shared 3D points, every other side gets UV at those points by projecting
-      them onto its own polyline (monotone along it) and interpolating its UV.
+      them onto its own polyline (monotone along it) and interpolating its UV
+      (:func:`sewn_chains`, :func:`side_on`).
       The distance between the two sides is recorded per incidence
       (``incidences/gap_mm``) and in ``max_gap_closed_mm`` (it includes the
       two samplings' chord difference, up to 2 chord_tol, besides the gap in
       the file).
+3. Loops become their incidences in loop order (:func:`loop_incidences`); the
+   artifact's arrays and the report are assembled from the built
+   :class:`Graph` (:func:`sew_groups`, :func:`sew_report`).
 
 Chain endpoints are graph vertices with the cluster (or CAD vertex) position;
 the polyline's own end points are replaced by them, so every chain meeting at
@@ -55,12 +63,12 @@ Contributor notes
   1.6e-6 mm ours leaves 29/452/2 where OCCT finds 25/451/1 (OCCT also widens
   by the vertex tolerances, up to 2e-3 there).
 * ``mode="topology"`` skips step 2 (free edges stay free); ``"geometric"`` sews
-  every non-degenerate edge geometrically, ignoring the file's adjacency.
+  every non-degenerate edge but seams geometrically, ignoring the file's adjacency.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import ClassVar
 
 import numpy as np
@@ -133,6 +141,337 @@ def _to_polyline(X, P):
     return d[np.arange(n), k], k, t.reshape(n, m)[np.arange(n), k]
 
 
+@dataclass
+class Clusters:
+    """Graph vertices: ``vgid`` the graph vertex of each read vertex, ``gpos`` their positions."""
+
+    vgid: np.ndarray  # (V,) int64, -1 for a vertex no used edge touches
+    gpos: np.ndarray  # (G, 3)
+    max_gap: float    # largest distance between two vertices joined
+
+
+@dataclass
+class Splits:
+    """T-junction splits, sorted by edge then position along it: one point each,
+    at fraction ``frac`` of segment ``seg`` of free edge ``edge``, on graph vertex ``vertex``."""
+
+    edge: np.ndarray    # int64
+    seg: np.ndarray     # int64
+    frac: np.ndarray    # float64
+    vertex: np.ndarray  # int64
+    gap: np.ndarray     # float64: distance from the vertex to the polyline
+
+    def __len__(self):
+        return len(self.edge)
+
+    def of_edge(self, i):
+        """(positions as "segment + fraction", graph vertices) of edge i's splits, in order."""
+        lo, hi = np.searchsorted(self.edge, [i, i + 1])
+        return self.seg[lo:hi] + self.frac[lo:hi], self.vertex[lo:hi]
+
+
+@dataclass
+class Piece:
+    """A free edge's polyline between two consecutive clusters/splits, with every use's UV on it."""
+
+    edge: int
+    X: np.ndarray     # (n, 3)
+    g0: int           # graph vertex at X[0]
+    g1: int           # graph vertex at X[-1]
+    uvs: list         # (n, 2) per use, in ``uses`` order
+    uses: list        # use ids of the edge
+
+
+@dataclass
+class Graph:
+    """Chains and incidences as they are built (chain ends are graph vertices 0..G-1;
+    interior points are numbered after them in the order chains are added)."""
+
+    G: int
+    point: list = field(default_factory=list)       # per chain: its point ids
+    edge: list = field(default_factory=list)        # per chain: the polyline edge it comes from
+    degenerate: list = field(default_factory=list)  # per chain
+    interior: list = field(default_factory=list)    # per chain: its interior positions
+    n_interior: int = 0
+    inc: list = field(default_factory=list)         # (chain, patch, loop, reversed, uv, gap)
+
+    def add_chain(self, g0, g1, Xin, edge_id, degenerate) -> int:
+        """A chain from graph vertex g0 to g1 through the new interior points Xin; -> its id."""
+        k = len(Xin)
+        ids = np.concatenate([[g0], self.G + self.n_interior + np.arange(k), [g1]]).astype(np.int64)
+        self.interior.append(Xin)
+        self.n_interior += k
+        self.point.append(ids)
+        self.edge.append(edge_id)
+        self.degenerate.append(degenerate)
+        return len(self.point) - 1
+
+    def add_incidence(self, chain, patch, loop, rev, uv, gap) -> int:
+        """A side of ``chain`` on a patch's loop, with UV at the chain's points; -> its id."""
+        self.inc.append((chain, patch, loop, rev, uv, gap))
+        return len(self.inc) - 1
+
+
+def edges_to_sew(mode: str, uses_per_edge, degenerate, seam) -> np.ndarray:
+    """Which edges are sewn geometrically (bool per edge) in sewing ``mode``."""
+    if mode == "topology":
+        return np.zeros(len(uses_per_edge), bool)
+    if mode == "geometric":
+        return (uses_per_edge >= 1) & ~degenerate & (seam == 0)
+    return (uses_per_edge == 1) & ~degenerate
+
+
+def cluster_vertices(vpos, edge_vertices, free, used, tol) -> Clusters:
+    """Graph vertices: free-edge vertices closer than tol joined (union-find), each at its members' mean."""
+    V = len(vpos)
+    uf = _UF(V)
+    # only vertices of free edges move
+    fv = np.unique(edge_vertices[free]) if free.any() else np.zeros(0, np.int64)
+    max_gap = 0.0
+    if len(fv) > 1:
+        pairs = cKDTree(vpos[fv]).query_pairs(tol, output_type="ndarray")
+        pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]  # union order fixed: deterministic roots
+        for a, b in pairs:
+            uf.union(int(fv[a]), int(fv[b]))
+        if len(pairs):
+            max_gap = float(np.linalg.norm(vpos[fv[pairs[:, 0]]] - vpos[fv[pairs[:, 1]]], axis=1).max())
+    root = uf.roots()
+    used_v = np.zeros(V, bool)
+    used_v[edge_vertices[used].ravel()] = True
+    croots = np.unique(root[used_v])
+    gid = -np.ones(V, np.int64)
+    gid[croots] = np.arange(len(croots))
+    vgid = gid[root]
+    G = len(croots)
+    gpos = np.zeros((G, 3))
+    cnt = np.zeros(G)
+    np.add.at(gpos, vgid[used_v], vpos[used_v])
+    np.add.at(cnt, vgid[used_v], 1)
+    gpos /= np.maximum(cnt, 1)[:, None]
+    return Clusters(vgid, gpos, max_gap)
+
+
+def t_junctions(points, point_offsets, edge_vertices, free_ids, vgid, gpos, tol) -> Splits:
+    """Where a free edge's graph vertex lies within tol of another free polyline's interior: split it there."""
+    none = Splits(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros(0, np.int64), np.zeros(0))
+    if not len(free_ids):
+        return none
+    eoff = point_offsets
+    fg = np.unique(vgid[edge_vertices[free_ids].ravel()])
+    tree = cKDTree(gpos[fg])
+    seg_e = np.concatenate([np.full(eoff[i + 1] - eoff[i] - 1, i) for i in free_ids])
+    seg_k = np.concatenate([np.arange(eoff[i + 1] - eoff[i] - 1) for i in free_ids])
+    A = points[eoff[seg_e] + seg_k]
+    B = points[eoff[seg_e] + seg_k + 1]
+    # candidates: vertices in the ball around each segment, widened by tol
+    cand = tree.query_ball_point(0.5 * (A + B), 0.5 * np.linalg.norm(B - A, axis=1) + tol)
+    ci = np.array([s for s, c in enumerate(cand) for _ in c], np.int64)
+    cv = np.array([x for c in cand for x in sorted(c)], np.int64)
+    if not len(ci):
+        return none
+    gv = fg[cv]
+    d, t = _point_seg(gpos[gv], A[ci], B[ci])
+    own = vgid[edge_vertices[seg_e[ci]]]
+    keep = (d <= tol) & (gv != own[:, 0]) & (gv != own[:, 1])  # a polyline's own ends split nothing
+    ci, gv, d, t = ci[keep], gv[keep], d[keep], t[keep]
+    # one split per (edge, vertex): the closest segment
+    order = np.lexsort((t, seg_k[ci], d, gv, seg_e[ci]))
+    ci, gv, d, t = ci[order], gv[order], d[order], t[order]
+    first = np.ones(len(ci), bool)
+    first[1:] = (seg_e[ci][1:] != seg_e[ci][:-1]) | (gv[1:] != gv[:-1])
+    ci, gv, d, t = ci[first], gv[first], d[first], t[first]
+    # along each edge by position, then vertex
+    order = np.lexsort((gv, seg_k[ci] + t, seg_e[ci]))
+    ci, gv, d, t = ci[order], gv[order], d[order], t[order]
+    return Splits(seg_e[ci].astype(np.int64), seg_k[ci].astype(np.int64), t, gv, d)
+
+
+def split_pieces(points, point_offsets, edge_vertices, free_ids, edge_uses, use_uv, uv_offsets, vgid,
+                 splits: Splits) -> list[Piece]:
+    """Free polylines cut at their ends and splits into pieces, UV of every use interpolated at the cuts."""
+    pieces = []
+    eoff, uoff = point_offsets, uv_offsets
+    for i in free_ids:
+        P = points[eoff[i]:eoff[i + 1]]
+        j = edge_uses[i]
+        UVs = [use_uv[uoff[jj]:uoff[jj + 1]] for jj in j]
+        # positions along the polyline as "k + fraction"
+        sp_pos, sp_g = splits.of_edge(i)
+        s_pos = [0.0] + [float(x) for x in sp_pos] + [float(len(P) - 1)]
+        s_g = [int(vgid[edge_vertices[i, 0]])] + [int(x) for x in sp_g] + [int(vgid[edge_vertices[i, 1]])]
+        for a in range(len(s_pos) - 1):
+            p0, p1 = s_pos[a], s_pos[a + 1]
+            if p1 - p0 <= 1e-12 and a not in (0, len(s_pos) - 2):
+                continue  # two splits at one place
+            inner = np.arange(int(np.floor(p0)) + 1, int(np.ceil(p1)))
+            inner = inner[(inner > p0 + 1e-9) & (inner < p1 - 1e-9)]
+            pos = np.concatenate([[p0], inner.astype(float), [p1]])
+            kk = np.minimum(np.floor(pos).astype(int), len(P) - 2)
+            ff = pos - kk
+            X = P[kk] * (1 - ff)[:, None] + P[kk + 1] * ff[:, None]
+            uvs = [q[kk] * (1 - ff)[:, None] + q[kk + 1] * ff[:, None] for q in UVs]
+            pieces.append(Piece(int(i), X, s_g[a], s_g[a + 1], uvs, j))
+    return pieces
+
+
+def match_pieces(pieces: list[Piece], match_tol: float) -> np.ndarray:
+    """Seam of each piece (lowest piece id of its group, int64): same ends, each within match_tol of the other."""
+    puf = _UF(len(pieces))
+    by_ends: dict[tuple, list] = {}
+    for pid, pc in enumerate(pieces):
+        by_ends.setdefault((min(pc.g0, pc.g1), max(pc.g0, pc.g1)), []).append(pid)
+    for key in sorted(by_ends):
+        ids = by_ends[key]
+        for ai in range(len(ids)):
+            for bi in range(ai + 1, len(ids)):
+                a, b = pieces[ids[ai]], pieces[ids[bi]]
+                da = _to_polyline(a.X, b.X)[0].max()
+                db = _to_polyline(b.X, a.X)[0].max()
+                if max(da, db) <= match_tol:
+                    puf.union(ids[ai], ids[bi])
+    return puf.roots() if pieces else np.zeros(0, np.int64)
+
+
+def cad_chains(graph: Graph, e: dict, u: dict, free, uses_per_edge, edge_uses, vgid) -> list[list]:
+    """One chain per edge the file's adjacency already shares (its polyline as is); -> incidences of each use."""
+    eoff, uoff = e["point_offsets"], u["uv_offsets"]
+    degen = e["degenerate"].astype(bool)
+    use_incs = [[] for _ in range(len(u["edge"]))]  # incidences of a use, in the use's edge order
+    for i in range(len(free)):
+        if uses_per_edge[i] == 0 or free[i]:
+            continue
+        P = e["points"][eoff[i]:eoff[i + 1]]
+        g0, g1 = int(vgid[e["vertices"][i, 0]]), int(vgid[e["vertices"][i, 1]])
+        c = graph.add_chain(g0, g1, P[1:-1] if not degen[i] else P[:0], i, bool(degen[i]))
+        for j in edge_uses[i]:
+            uv = u["uv"][uoff[j]:uoff[j + 1]]
+            if degen[i]:
+                uv = uv[[0, -1]]  # a pole: its chain has only the two ends
+            use_incs[j].append(graph.add_incidence(c, int(u["patch"][j]), int(u["loop"][j]),
+                                                   int(u["reversed"][j]), uv, 0.0))
+    return use_incs
+
+
+def side_on(R: Piece, pc: Piece) -> tuple[list, bool, float]:
+    """(UV of each of pc's uses at R's points, pc runs the same way as R, gap between the two)."""
+    Xr = R.X
+    same = (pc.g0, pc.g1) == (R.g0, R.g1) if R.g0 != R.g1 else True
+    Y = pc.X if same else pc.X[::-1]
+    if R.g0 == R.g1:  # closed: orient by the first interior point
+        d1 = _to_polyline(Xr[1:2], Y)[0] if len(Xr) > 2 else 0
+        d2 = _to_polyline(Xr[1:2], Y[::-1])[0] if len(Xr) > 2 else 0
+        if np.all(d2 < d1):
+            same, Y = False, Y[::-1]
+    # project R's points onto Y, monotone along it, ends on ends
+    d, k, f = _to_polyline(Xr, Y)
+    s = np.maximum.accumulate(k + f)
+    s[0], s[-1] = 0.0, len(Y) - 1.0
+    kk = np.minimum(np.floor(s).astype(int), len(Y) - 2)
+    ff = s - kk
+    uvs = []
+    for q_uv in pc.uvs:
+        Q = q_uv if same else q_uv[::-1]
+        uvs.append(Q[kk] * (1 - ff)[:, None] + Q[kk + 1] * ff[:, None])
+    gap = float(max(d.max(), _to_polyline(Y, Xr)[0].max()))
+    return uvs, same, gap
+
+
+def sewn_chains(graph: Graph, pieces: list[Piece], seam_of, u: dict, use_incs: list[list]) -> float:
+    """One chain per group of matched pieces (the piece with most points gives the 3D points);
+    fills ``use_incs`` of the free uses; -> the largest gap closed."""
+    max_gap = 0.0
+    members: dict[int, list] = {}
+    for pid in range(len(pieces)):
+        members.setdefault(int(seam_of[pid]), []).append(pid)
+    piece_inc = {}
+    for r in sorted(members):
+        ids = members[r]
+        rep = max(ids, key=lambda q: (len(pieces[q].X), -q))
+        R = pieces[rep]
+        c = graph.add_chain(R.g0, R.g1, R.X[1:-1], R.edge, False)
+        for q in ids:
+            pc = pieces[q]
+            if q == rep:
+                uvs, same, gap = pc.uvs, True, 0.0
+            else:
+                uvs, same, gap = side_on(R, pc)
+                max_gap = max(max_gap, gap)
+            for jj, uvq in zip(pc.uses, uvs):
+                rev = int(u["reversed"][jj]) ^ (0 if same else 1)
+                piece_inc[(q, jj)] = graph.add_incidence(c, int(u["patch"][jj]), int(u["loop"][jj]), rev, uvq, gap)
+    # a free use runs through its edge's pieces in order
+    for q, pc in enumerate(pieces):
+        for jj in pc.uses:
+            use_incs[jj].append(piece_inc[(q, jj)])
+    return max_gap
+
+
+def loop_incidences(use_offsets, use_reversed, use_incs: list[list]) -> list[list]:
+    """Each loop's incidences in loop order (a reversed use runs through its pieces backwards)."""
+    loop_inc = []
+    for l in range(len(use_offsets) - 1):
+        seq = []
+        for j in range(use_offsets[l], use_offsets[l + 1]):
+            ii = use_incs[j]
+            seq.extend(ii[::-1] if use_reversed[j] else ii)
+        loop_inc.append(seq)
+    return loop_inc
+
+
+def sew_groups(groups: dict, graph: Graph, gpos, loop_inc: list[list], tol: float) -> dict:
+    """The sew artifact's groups from the built graph (patches and loops carried over)."""
+    G, inc, ch_pts = graph.G, graph.inc, graph.point
+    C, L = len(ch_pts), len(loop_inc)
+    c_off = np.zeros(C + 1, np.int64)
+    np.cumsum([len(x) for x in ch_pts], out=c_off[1:])
+    points = (np.concatenate([gpos] + [x for x in graph.interior if len(x)]) if (G or graph.n_interior)
+              else np.zeros((0, 3)))
+    inc_chain = np.array([x[0] for x in inc], np.int32)
+    i_off = np.zeros(len(inc) + 1, np.int64)
+    np.cumsum([len(x[4]) for x in inc], out=i_off[1:])
+    inc_uv = np.concatenate([x[4] for x in inc]) if inc else np.zeros((0, 2))
+    l_off = np.zeros(L + 1, np.int64)
+    np.cumsum([len(x) for x in loop_inc], out=l_off[1:])
+    n_inc = np.bincount(inc_chain, minlength=C)
+    pa, lp = groups["patches"], groups["loops"]
+    return {
+        "patches": dict(face_id=pa["face_id"], instance=pa["instance"], reversed=pa["reversed"],
+                        domain=pa["domain"], loop_offsets=pa["loop_offsets"]),
+        "loops": dict(patch=lp["patch"], outer=lp["outer"],
+                      incidence=np.array([x for s in loop_inc for x in s], np.int32), incidence_offsets=l_off),
+        "points": dict(position=points, graph_vertex=(np.arange(len(points)) < G).astype(np.uint8)),
+        "chains": dict(point=np.concatenate(ch_pts) if ch_pts else np.zeros(0, np.int64), point_offsets=c_off,
+                       edge=np.array(graph.edge, np.int32),
+                       degenerate=np.array(graph.degenerate, bool).astype(np.uint8),
+                       incidences=n_inc.astype(np.int32)),
+        "incidences": dict(chain=inc_chain, patch=np.array([x[1] for x in inc], np.int32),
+                           loop=np.array([x[2] for x in inc], np.int32),
+                           reversed=np.array([x[3] for x in inc], np.uint8), uv=inc_uv, uv_offsets=i_off,
+                           gap_mm=np.array([x[5] for x in inc], np.float64)),
+        "info": dict(chord_tol_mm=groups["info"]["chord_tol_mm"], sew_tol_mm=np.array([tol])),
+    }
+
+
+def sew_report(out: dict, max_gap: float, tol: float, sewn: int, splits: int) -> dict:
+    """Seam / free / manifold / non-manifold counts of the sew groups, and what sewing did."""
+    ch = out["chains"]
+    n_inc = ch["incidences"]
+    degen = ch["degenerate"].astype(bool)
+    real = ~degen
+    return dict(
+        seam_edges=int(real.sum()),
+        free_edges=int((real & (n_inc == 1)).sum()),
+        manifold_edges=int((real & (n_inc == 2)).sum()),
+        nonmanifold_edges=int((real & (n_inc > 2)).sum()),
+        degenerate_edges=int(degen.sum()),
+        graph_vertices=int(out["points"]["graph_vertex"].sum()),
+        max_gap_closed_mm=float(max_gap),
+        sew_tol_mm=float(tol),
+        sewn_geometrically=int(sewn),
+        t_junction_splits=int(splits),
+    )
+
+
 def sew(groups: dict, options: SewOptions, extent_mm: float) -> tuple[dict, dict]:
     """Polyline-artifact groups -> (sew-artifact groups, sewing report); see the module docstring.
 
@@ -141,251 +480,28 @@ def sew(groups: dict, options: SewOptions, extent_mm: float) -> tuple[dict, dict
     options.validate()
     tol = resolve_length(options.sew_tol, extent_mm, "sew", "sew_tol")
     chord = float(groups["info"]["chord_tol_mm"][0])
-    e, u, lp = groups["edges"], groups["uses"], groups["loops"]
-    E, U = len(e["vertices"]), len(u["edge"])
-    eoff, uoff = e["point_offsets"], u["uv_offsets"]
-    vpos = groups["vertices"]["position"]
-    V = len(vpos)
-    degen = e["degenerate"].astype(bool)
+    e, u = groups["edges"], groups["uses"]
+    E = len(e["vertices"])
     uses_per_edge = np.bincount(u["edge"], minlength=E)
-    if options.mode == "topology":
-        free = np.zeros(E, bool)
-    elif options.mode == "geometric":
-        free = (uses_per_edge >= 1) & ~degen & (e["seam"] == 0)
-    else:
-        free = (uses_per_edge == 1) & ~degen
-    edge_uses = [[] for _ in range(E)]
-    for j in range(U):
-        edge_uses[int(u["edge"][j])].append(j)
-
-    # ---- vertex clusters (only vertices of free edges move)
-    uf = _UF(V)
-    fv = np.unique(e["vertices"][free]) if free.any() else np.zeros(0, np.int64)
-    max_gap = 0.0
-    if len(fv) > 1:
-        pairs = cKDTree(vpos[fv]).query_pairs(tol, output_type="ndarray")
-        pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
-        for a, b in pairs:
-            uf.union(int(fv[a]), int(fv[b]))
-        if len(pairs):
-            max_gap = float(np.linalg.norm(vpos[fv[pairs[:, 0]]] - vpos[fv[pairs[:, 1]]], axis=1).max())
-    root = uf.roots()
-    used_v = np.zeros(V, bool)
-    used_v[e["vertices"][uses_per_edge > 0].ravel()] = True
-    croots = np.unique(root[used_v])
-    gid = -np.ones(V, np.int64)
-    gid[croots] = np.arange(len(croots))
-    vgid = gid[root]  # graph vertex of each read vertex
-    G = len(croots)
-    gpos = np.zeros((G, 3))
-    cnt = np.zeros(G)
-    ok = used_v
-    np.add.at(gpos, vgid[ok], vpos[ok])
-    np.add.at(cnt, vgid[ok], 1)
-    gpos /= np.maximum(cnt, 1)[:, None]
-
-    # ---- T-junction splits of free polylines
-    splits = [[] for _ in range(E)]  # (segment k, fraction, graph vertex)
+    free = edges_to_sew(options.mode, uses_per_edge, e["degenerate"].astype(bool), e["seam"])
     free_ids = np.nonzero(free)[0]
-    if len(free_ids):
-        fg = np.unique(vgid[e["vertices"][free_ids].ravel()])
-        tree = cKDTree(gpos[fg])
-        seg_e = np.concatenate([np.full(eoff[i + 1] - eoff[i] - 1, i) for i in free_ids])
-        seg_k = np.concatenate([np.arange(eoff[i + 1] - eoff[i] - 1) for i in free_ids])
-        A = e["points"][eoff[seg_e] + seg_k]
-        B = e["points"][eoff[seg_e] + seg_k + 1]
-        mid = 0.5 * (A + B)
-        rad = 0.5 * np.linalg.norm(B - A, axis=1) + tol
-        cand = tree.query_ball_point(mid, rad)
-        ci = np.array([s for s, c in enumerate(cand) for _ in c], np.int64)
-        cv = np.array([x for c in cand for x in sorted(c)], np.int64)
-        if len(ci):
-            gv = fg[cv]
-            d, t = _point_seg(gpos[gv], A[ci], B[ci])
-            own = vgid[e["vertices"][seg_e[ci]]]
-            keep = (d <= tol) & (gv != own[:, 0]) & (gv != own[:, 1])
-            ci, gv, d, t = ci[keep], gv[keep], d[keep], t[keep]
-            # one split per (edge, vertex): the closest segment
-            order = np.lexsort((t, seg_k[ci], d, gv, seg_e[ci]))
-            ci, gv, t = ci[order], gv[order], t[order]
-            first = np.ones(len(ci), bool)
-            first[1:] = (seg_e[ci][1:] != seg_e[ci][:-1]) | (gv[1:] != gv[:-1])
-            for s, g_, tt in zip(ci[first], gv[first], t[first]):
-                splits[int(seg_e[s])].append((int(seg_k[s]), float(tt), int(g_)))
-                max_gap = max(max_gap, float(_point_seg(gpos[g_][None], A[s][None], B[s][None])[0][0]))
+    edge_uses = [[] for _ in range(E)]
+    for j, i in enumerate(u["edge"]):
+        edge_uses[int(i)].append(j)
 
-    # ---- pieces of free edges: (edge, point array, t-param array, end graph vertices, uv per use)
-    pieces = []  # dicts
-    edge_pieces = [[] for _ in range(E)]
-    for i in free_ids:
-        P = e["points"][eoff[i]:eoff[i + 1]]
-        j = edge_uses[i]
-        UVs = [u["uv"][uoff[jj]:uoff[jj + 1]] for jj in j]
-        # positions along the polyline as "k + fraction"
-        sp = sorted(splits[i], key=lambda x: (x[0] + x[1], x[2]))
-        s_pos = [0.0] + [k + f for k, f, _ in sp] + [float(len(P) - 1)]
-        s_g = [int(vgid[e["vertices"][i, 0]])] + [g_ for _, _, g_ in sp] + [int(vgid[e["vertices"][i, 1]])]
-        for a in range(len(s_pos) - 1):
-            p0, p1 = s_pos[a], s_pos[a + 1]
-            if p1 - p0 <= 1e-12 and a not in (0, len(s_pos) - 2):
-                continue
-            inner = np.arange(int(np.floor(p0)) + 1, int(np.ceil(p1)))
-            inner = inner[(inner > p0 + 1e-9) & (inner < p1 - 1e-9)]
-            pos = np.concatenate([[p0], inner.astype(float), [p1]])
-            kk = np.minimum(np.floor(pos).astype(int), len(P) - 2)
-            ff = pos - kk
-            X = P[kk] * (1 - ff)[:, None] + P[kk + 1] * ff[:, None]
-            uvs = [q[kk] * (1 - ff)[:, None] + q[kk + 1] * ff[:, None] for q in UVs]
-            pid = len(pieces)
-            pieces.append(dict(edge=int(i), X=X, g0=s_g[a], g1=s_g[a + 1], uvs=uvs, uses=j))
-            edge_pieces[i].append(pid)
+    cl = cluster_vertices(groups["vertices"]["position"], e["vertices"], free, uses_per_edge > 0, tol)
+    splits = t_junctions(e["points"], e["point_offsets"], e["vertices"], free_ids, cl.vgid, cl.gpos, tol)
+    pieces = split_pieces(e["points"], e["point_offsets"], e["vertices"], free_ids, edge_uses,
+                          u["uv"], u["uv_offsets"], cl.vgid, splits)
+    seam_of = match_pieces(pieces, tol + 2 * chord)
+    graph = Graph(len(cl.gpos))
+    use_incs = cad_chains(graph, e, u, free, uses_per_edge, edge_uses, cl.vgid)
+    sewn_gap = sewn_chains(graph, pieces, seam_of, u, use_incs)
+    loop_inc = loop_incidences(groups["loops"]["use_offsets"], u["reversed"], use_incs)
 
-    # ---- match pieces with the same end vertices
-    NPc = len(pieces)
-    puf = _UF(NPc)
-    gaps = np.zeros(NPc)
-    groups_by_key: dict[tuple, list] = {}
-    for pid, pc in enumerate(pieces):
-        key = (min(pc["g0"], pc["g1"]), max(pc["g0"], pc["g1"]))
-        groups_by_key.setdefault(key, []).append(pid)
-    match_tol = tol + 2 * chord
-    for key in sorted(groups_by_key):
-        ids = groups_by_key[key]
-        for ai in range(len(ids)):
-            for bi in range(ai + 1, len(ids)):
-                a, b = pieces[ids[ai]], pieces[ids[bi]]
-                da = _to_polyline(a["X"], b["X"])[0].max()
-                db = _to_polyline(b["X"], a["X"])[0].max()
-                if max(da, db) <= match_tol:
-                    puf.union(ids[ai], ids[bi])
-    proot = puf.roots() if NPc else np.zeros(0, np.int64)
-
-    # ---- chains
-    ch_pts, ch_edge, ch_degen = [], [], []
-    interior = []  # positions of interior points
-    n_interior = 0
-    inc = []  # (chain, patch, loop, reversed, uv, gap, use)
-    use_incs = [[] for _ in range(U)]  # incidences of a use, in the use's edge order
-
-    def add_chain(g0, g1, Xin, edge_id, dg):
-        nonlocal n_interior
-        k = len(Xin)
-        ids = np.concatenate([[g0], G + n_interior + np.arange(k), [g1]]).astype(np.int64)
-        interior.append(Xin)
-        n_interior += k
-        ch_pts.append(ids)
-        ch_edge.append(edge_id)
-        ch_degen.append(dg)
-        return len(ch_pts) - 1
-
-    for i in range(E):
-        if uses_per_edge[i] == 0 or free[i]:
-            continue
-        P = e["points"][eoff[i]:eoff[i + 1]]
-        g0, g1 = int(vgid[e["vertices"][i, 0]]), int(vgid[e["vertices"][i, 1]])
-        c = add_chain(g0, g1, P[1:-1] if not degen[i] else P[:0], i, bool(degen[i]))
-        for j in edge_uses[i]:
-            uv = u["uv"][uoff[j]:uoff[j + 1]]
-            if degen[i]:
-                uv = uv[[0, -1]]
-            inc.append((c, int(u["patch"][j]), int(u["loop"][j]), int(u["reversed"][j]), uv, 0.0))
-            use_incs[j].append(len(inc) - 1)
-
-    rep_chain = {}
-    members: dict[int, list] = {}
-    for pid in range(NPc):
-        members.setdefault(int(proot[pid]), []).append(pid)
-    piece_inc = {}
-    for r in sorted(members):
-        ids = members[r]
-        rep = max(ids, key=lambda q: (len(pieces[q]["X"]), -q))
-        R = pieces[rep]
-        c = add_chain(R["g0"], R["g1"], R["X"][1:-1], R["edge"], False)
-        rep_chain[r] = c
-        Xr = R["X"]
-        for q in ids:
-            pc = pieces[q]
-            if q == rep:
-                uvs, same, gap = pc["uvs"], True, 0.0
-            else:
-                same = (pc["g0"], pc["g1"]) == (R["g0"], R["g1"]) if R["g0"] != R["g1"] else True
-                Y = pc["X"] if same else pc["X"][::-1]
-                if R["g0"] == R["g1"]:  # closed: orient by the first interior point
-                    d1 = _to_polyline(Xr[1:2], Y)[0] if len(Xr) > 2 else 0
-                    d2 = _to_polyline(Xr[1:2], Y[::-1])[0] if len(Xr) > 2 else 0
-                    if np.all(d2 < d1):
-                        same, Y = False, Y[::-1]
-                d, k, f = _to_polyline(Xr, Y)
-                s = np.maximum.accumulate(k + f)
-                s[0], s[-1] = 0.0, len(Y) - 1.0
-                kk = np.minimum(np.floor(s).astype(int), len(Y) - 2)
-                ff = s - kk
-                uvs = []
-                for q_uv in pc["uvs"]:
-                    Q = q_uv if same else q_uv[::-1]
-                    uvs.append(Q[kk] * (1 - ff)[:, None] + Q[kk + 1] * ff[:, None])
-                gap = float(max(d.max(), _to_polyline(Y, Xr)[0].max()))
-            gaps[q] = gap
-            max_gap = max(max_gap, gap) if q != rep else max_gap
-            for jj, uvq in zip(pc["uses"], uvs):
-                rev = int(u["reversed"][jj]) ^ (0 if same else 1)
-                inc.append((c, int(u["patch"][jj]), int(u["loop"][jj]), rev, uvq, gap))
-                piece_inc[(q, jj)] = len(inc) - 1
-    for i in free_ids:
-        for jj in edge_uses[i]:
-            use_incs[jj] = [piece_inc[(q, jj)] for q in edge_pieces[i]]
-
-    # ---- loops: incidences in loop order
-    L = len(lp["patch"])
-    loop_inc = []
-    for l in range(L):
-        seq = []
-        for j in range(lp["use_offsets"][l], lp["use_offsets"][l + 1]):
-            ii = use_incs[j]
-            seq.extend(ii[::-1] if u["reversed"][j] else ii)
-        loop_inc.append(seq)
-
-    C = len(ch_pts)
-    c_off = np.zeros(C + 1, np.int64)
-    np.cumsum([len(x) for x in ch_pts], out=c_off[1:])
-    points = np.concatenate([gpos] + [x for x in interior if len(x)]) if (G or n_interior) else np.zeros((0, 3))
-    inc_chain = np.array([x[0] for x in inc], np.int32)
-    i_off = np.zeros(len(inc) + 1, np.int64)
-    np.cumsum([len(x[4]) for x in inc], out=i_off[1:])
-    inc_uv = np.concatenate([x[4] for x in inc]) if inc else np.zeros((0, 2))
-    l_off = np.zeros(L + 1, np.int64)
-    np.cumsum([len(x) for x in loop_inc], out=l_off[1:])
-    n_inc = np.bincount(inc_chain, minlength=C)
-    ch_degen = np.array(ch_degen, bool)
-    real = ~ch_degen
-    report = dict(
-        seam_edges=int(real.sum()),
-        free_edges=int((real & (n_inc == 1)).sum()),
-        manifold_edges=int((real & (n_inc == 2)).sum()),
-        nonmanifold_edges=int((real & (n_inc > 2)).sum()),
-        degenerate_edges=int(ch_degen.sum()),
-        graph_vertices=int(G),
-        max_gap_closed_mm=float(max_gap),
-        sew_tol_mm=float(tol),
-        sewn_geometrically=int(len(free_ids)),
-        t_junction_splits=int(sum(len(s) for s in splits)),
-    )
-    pa = groups["patches"]
-    return {
-        "patches": dict(face_id=pa["face_id"], instance=pa["instance"], reversed=pa["reversed"],
-                        domain=pa["domain"], loop_offsets=pa["loop_offsets"]),
-        "loops": dict(patch=lp["patch"], outer=lp["outer"],
-                      incidence=np.array([x for s in loop_inc for x in s], np.int32), incidence_offsets=l_off),
-        "points": dict(position=points, graph_vertex=(np.arange(len(points)) < G).astype(np.uint8)),
-        "chains": dict(point=np.concatenate(ch_pts) if ch_pts else np.zeros(0, np.int64), point_offsets=c_off,
-                       edge=np.array(ch_edge, np.int32), degenerate=ch_degen.astype(np.uint8),
-                       incidences=n_inc.astype(np.int32)),
-        "incidences": dict(chain=inc_chain, patch=np.array([x[1] for x in inc], np.int32),
-                           loop=np.array([x[2] for x in inc], np.int32),
-                           reversed=np.array([x[3] for x in inc], np.uint8), uv=inc_uv, uv_offsets=i_off,
-                           gap_mm=np.array([x[5] for x in inc], np.float64)),
-        "info": dict(chord_tol_mm=groups["info"]["chord_tol_mm"], sew_tol_mm=np.array([tol])),
-    }, report
+    out = sew_groups(groups, graph, cl.gpos, loop_inc, tol)
+    max_gap = max([cl.max_gap, sewn_gap] + [float(x) for x in splits.gap])
+    return out, sew_report(out, max_gap, tol, len(free_ids), len(splits))
 
 
 def summary(groups: dict, attrs: dict) -> dict:

@@ -168,16 +168,23 @@ def test_optional_and_empty_datasets(tmp_path: Path) -> None:
     assert "meta" not in a.attrs
 
 
-def test_summary(art: Path) -> None:
-    s = A.artifact_summary(art)
-    assert (s["schema"], s["version"], s["producer"]) == (SCHEMA, "1.0", A.__version__)
-    assert s["params"] == PARAMS and s["inputs"] == {"model.step": HASH}
-    assert s["datasets"]["patches/poles"]["shape"] == [N_POLES, 4]
-    assert s["datasets"]["patches/poles"]["dtype"] == "float64"
-    assert "gzip" in s["datasets"]["patches/poles"]["storage"]
-    assert s["datasets"]["patches/name"]["dtype"] == "string"
-    assert s["sha256"] == A.sha256_file(art)
-    assert s["attrs"]["meta"] == ATTRS["meta"] and s["attrs"]["patches/count"] == 3
+def test_info(art: Path) -> None:
+    """What `nmcompile info` shows: the read_artifact fields plus the file size."""
+    from click.testing import CliRunner
+
+    from nmcompile.cli.main import cli
+
+    a = A.read_artifact(art)
+    assert (a.schema, a.version, a.producer) == (SCHEMA, "1.0", A.__version__)
+    assert a.params == PARAMS and a.inputs == {"model.step": HASH}
+    assert a["patches/poles"].shape == (N_POLES, 4) and a["patches/poles"].dtype == np.float64
+    assert list(a["patches/name"]) == ["hub", "spoke", "rim \u00e9"]
+    assert a.attrs["meta"] == ATTRS["meta"] and a.attrs["patches/count"] == 3
+    res = CliRunner().invoke(cli, ["info", "--json", str(art)])
+    assert res.exit_code == 0, res.output
+    info = json.loads(res.output)
+    assert (info["schema"], info["version"], info["producer"]) == (SCHEMA, "1.0", A.__version__)
+    assert info["bytes"] == art.stat().st_size
 
 
 # --------------------------------------------------------------------------
