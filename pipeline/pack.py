@@ -45,12 +45,11 @@ import numpy as np
 from .errors import BadInputError
 from .options import StageOptions, option
 from .stage import Stage, StageData
-from .model import patch_surface
+from .model import PATCH_KEYS, Patches, patch_surface
 from .nurbs import Surface, surface_normals_grid
 
-PATCH_KEYS = ("face_id", "instance", "degree_u", "degree_v", "n_poles_u", "n_poles_v", "knots_u",
-              "knots_u_offsets", "knots_v", "knots_v_offsets", "rational", "reversed", "domain", "material",
-              "poles_offsets")
+# the pack keeps the geometry keys but the homogeneous poles: 5D control points and weights replace them
+PACK_PATCH_KEYS = tuple(k for k in PATCH_KEYS if k != "poles")
 SEAMGRAPH_GROUPS = ("patches", "loops", "points", "chains", "incidences")
 
 
@@ -183,7 +182,7 @@ def pack(seam: dict, atlas: dict, options: PackOptions) -> dict:
     if len(ap["face_id"]) != len(sp["face_id"]) or np.any(ap["face_id"] != sp["face_id"]):
         raise BadInputError("pack: the seamgraph and atlas artifacts do not describe the same patches")
     P = len(ap["face_id"])
-    patches = {k: ap[k] for k in PATCH_KEYS}
+    patches = {k: ap[k] for k in PACK_PATCH_KEYS}
     patches["control_points"] = pa["control_points"]
     patches["weights"] = pa["weights"]
     patches["atlas_rect"] = pa["rect"]
@@ -236,16 +235,10 @@ def consistency(groups: dict) -> list[str]:
             problems.append(f"seamgraph/incidences: {int(np.sum(n_uv != n_pts))} seam sides do not follow their chain's points")
         if len(ch["point"]) and ch["point"].max() >= len(sg["points"]["position"]):
             problems.append("seamgraph/chains: point index out of range")
-    cp, off = p["control_points"], p["poles_offsets"]
+    packed = Patches(p)
     bad = []
     for i in range(P):
-        nu, nv = int(p["n_poles_u"][i]), int(p["n_poles_v"][i])
-        w = p["weights"][off[i]:off[i + 1]].astype(np.float64)
-        st = cp[off[i]:off[i + 1], 3:].astype(np.float64)
-        t = Surface(int(p["degree_u"][i]), int(p["degree_v"][i]),
-                    p["knots_u"][p["knots_u_offsets"][i]:p["knots_u_offsets"][i + 1]],
-                    p["knots_v"][p["knots_v_offsets"][i]:p["knots_v_offsets"][i + 1]],
-                    np.column_stack([st * w[:, None], np.zeros_like(w), w]).reshape(nu, nv, 4))
+        t = packed.texture_surface(i)
         d = p["domain"][i]
         tc = surface_points_grid(t, np.linspace(d[0], d[1], 9), np.linspace(d[2], d[3], 9))[..., :2]
         x0, y0, W, H = r[i]
