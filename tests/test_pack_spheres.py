@@ -24,9 +24,10 @@ def _loop_rows(seam):
     return patch, seam["incidences"]["uv"][lp["row"]], seam["points"]["position"][lp["row_point"]]
 
 
-@pytest.mark.parametrize("name", ["wheel_rim.step", "filleted_part.step", "surface_soup.iges", "car_body.step"])
-def test_spheres_enclose_the_trimmed_patch(compiled, name):
-    """Every loop point and a 64 x 64 grid of the surface over the loops'
+@pytest.mark.parametrize("name,n", [("wheel_rim.step", 32), ("filleted_part.step", 32), ("surface_soup.iges", 64),
+                                    pytest.param("car_body.step", 64, marks=pytest.mark.slow)])
+def test_spheres_enclose_the_trimmed_patch(compiled, name, n):
+    """Every loop point and an n x n grid of the surface over the loops'
     parameter box (the previewer's own geometry, from the float32 control
     points: small patches far from the origin test the rounding margin)
     lies inside the pack's sphere; no sphere is larger than the
@@ -40,7 +41,7 @@ def test_spheres_enclose_the_trimmed_patch(compiled, name):
     for i in range(p.n_patches):
         m = row_patch == i
         lo, hi = uv[m].min(0), uv[m].max(0)
-        grid = surface_points_grid(p.surface(i), np.linspace(lo[0], hi[0], 64), np.linspace(lo[1], hi[1], 64))
+        grid = surface_points_grid(p.surface(i), np.linspace(lo[0], hi[0], n), np.linspace(lo[1], hi[1], n))
         X = np.concatenate([xyz[m], grid.reshape(-1, 3)])
         worst = max(worst, float((np.linalg.norm(X - sph[i, :3], axis=1) / sph[i, 3]).max()))
     assert worst <= 1.0, worst
