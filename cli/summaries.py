@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import importlib
+
 
 def summarize(art) -> dict:
     import os
@@ -39,10 +41,17 @@ def _build_times(path) -> dict | None:
 
 
 def _stage_summary(art) -> dict:
+    """The stage's statistics (``Stage.stats``, what the compile report shows),
+    plus the artifact counts its module's ``summary`` adds where it has one."""
+    from nmcompile.stage import PIPELINE, StageData, stage
+
     name = art.schema.split(".", 1)[-1]
-    try:
-        mod = __import__(f"nmcompile.{name}", fromlist=["summary"])
-    except ModuleNotFoundError:
+    if name not in PIPELINE:
         return {}
-    fn = getattr(mod, "summary", None)
-    return fn(art.groups, art.attrs) if fn else {}
+    st = stage(name)
+    data = StageData(art.groups, art.attrs, art.params)
+    out = dict(st.stats(data))
+    counts = getattr(importlib.import_module(f"nmcompile.{name}"), "summary", None)
+    if counts:
+        out.update(counts(art.groups, art.attrs))
+    return out
