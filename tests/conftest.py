@@ -45,6 +45,18 @@ ALL_SHARED = _models(SHARED_MODELS)
 GOOD_SHARED = [m for m in ALL_SHARED if m not in ODD_MODELS]
 SAMPLES = _models(SAMPLE_MODELS)
 
+# Sweeps over every model: the default run takes the sample models and the
+# shared models of every kind (freeform car nose and lens, IGES soups, an
+# assembly, a die-casting repatch, the blade); the five largest mechanical
+# models (0.7-1.9 k faces each, about half of a sweep's time) run with -m slow.
+HEAVY_SHARED = {"laptop_case_framework.stp", "tail_section_asm_analysissitus.stp", "headphone_headband_ploopy.step",
+                "pcb_tutorial_board_ansys.stp", "nist_ctc_02_ap242.stp"}
+
+
+def sweep(models) -> list:
+    """pytest parameters for a sweep over ``models``: the heavy shared ones marked slow."""
+    return [pytest.param(m, marks=pytest.mark.slow) if m in HEAVY_SHARED else m for m in models]
+
 
 def model_path(name: str) -> Path:
     for folder in (SHARED_MODELS, SAMPLE_MODELS):

@@ -42,7 +42,9 @@ NEAR_SING_TOL = 1e-4
 N_PARAMS = 50
 
 # The three odd files have no surfaces to compare (tests/test_read.py covers them).
-from conftest import GOOD_SHARED as ALL_MODELS  # noqa: E402
+from conftest import GOOD_SHARED, sweep  # noqa: E402
+
+ALL_MODELS = sweep(GOOD_SHARED)
 
 # collected maxima, printed at the end with -s
 REPORT: dict[str, float] = {}

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import GOOD_SHARED, SAMPLES
+from conftest import GOOD_SHARED, SAMPLES, sweep
 
 from nmcompile.errors import OptionsError
 from nmcompile.model import ReadModel
@@ -19,7 +19,7 @@ from nmcompile.nurbs import curve_points
 from nmcompile.polyline import PolylineOptions, polyline
 from trimming_helpers import point_polyline_dist, stages
 
-MODELS = GOOD_SHARED + SAMPLES
+MODELS = sweep(GOOD_SHARED + SAMPLES)
 
 
 def dense_check(r, pl, n_samples=1000):
@@ -115,19 +115,19 @@ def test_uv_matches_pcurves(read_model, name):
         assert len(P) == 2 and np.array_equal(P[0], P[1])
 
 
-def test_loops_orientation(read_model):
-    """Outer loops run counter-clockwise in (u,v), inner ones clockwise (all models)."""
-    for name in MODELS:
-        r, pl, *_ = stages(read_model, name)
-        u, lp = pl["uses"], pl["loops"]
-        for L in range(len(lp["patch"])):
-            pts = []
-            for j in range(lp["use_offsets"][L], lp["use_offsets"][L + 1]):
-                q = u["uv"][u["uv_offsets"][j]:u["uv_offsets"][j + 1]]
-                pts.append((q[::-1] if u["reversed"][j] else q)[:-1])
-            P = np.concatenate(pts)
-            area = 0.5 * np.sum(P[:, 0] * np.roll(P[:, 1], -1) - np.roll(P[:, 0], -1) * P[:, 1])
-            assert (area > 0) == bool(lp["outer"][L]), (name, L, area)
+@pytest.mark.parametrize("name", MODELS)
+def test_loops_orientation(read_model, name):
+    """Outer loops run counter-clockwise in (u,v), inner ones clockwise (every model)."""
+    r, pl, *_ = stages(read_model, name)
+    u, lp = pl["uses"], pl["loops"]
+    for L in range(len(lp["patch"])):
+        pts = []
+        for j in range(lp["use_offsets"][L], lp["use_offsets"][L + 1]):
+            q = u["uv"][u["uv_offsets"][j]:u["uv_offsets"][j + 1]]
+            pts.append((q[::-1] if u["reversed"][j] else q)[:-1])
+        P = np.concatenate(pts)
+        area = 0.5 * np.sum(P[:, 0] * np.roll(P[:, 1], -1) - np.roll(P[:, 0], -1) * P[:, 1])
+        assert (area > 0) == bool(lp["outer"][L]), (name, L, area)
 
 
 def test_deterministic(read_model):

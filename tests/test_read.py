@@ -16,7 +16,7 @@ import pytest
 from scipy.spatial import cKDTree
 
 import conftest
-from conftest import ALL_SHARED, GOOD_SHARED, ODD_MODELS, ROOT, SAMPLES, model_path
+from conftest import ALL_SHARED, GOOD_SHARED, ODD_MODELS, ROOT, SAMPLES, model_path, sweep
 from nmcompile import nurbs
 from nmcompile.model import ReadModel
 
@@ -68,7 +68,7 @@ def test_the_model_sets_are_there():
     assert len(SAMPLES) == 5
 
 
-@pytest.mark.parametrize("name", GOOD_SHARED + SAMPLES)
+@pytest.mark.parametrize("name", sweep(GOOD_SHARED + SAMPLES))
 def test_patch_count_matches_occt(name, read_model):
     r = read_model(name)
     n_patches = len(r.groups["patches"]["face_id"])
@@ -99,7 +99,7 @@ def _signed_area(uv):
     return 0.5 * float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
 
 
-@pytest.mark.parametrize("name", GOOD_SHARED + SAMPLES)
+@pytest.mark.parametrize("name", sweep(GOOD_SHARED + SAMPLES))
 def test_loops_close_in_uv_and_3d(name, read_model):
     r = read_model(name)
     m = ReadModel(r.groups)
@@ -159,7 +159,7 @@ def _distance_to_curve(c: nurbs.Curve, rng, pts, n_ref=2000):
     return np.minimum(dist, np.linalg.norm(q[idx] - pts, axis=1))
 
 
-@pytest.mark.parametrize("name", GOOD_SHARED + SAMPLES)
+@pytest.mark.parametrize("name", sweep(GOOD_SHARED + SAMPLES))
 def test_pcurves_on_surface_stay_within_edge_tolerance(name, read_model):
     """S(pcurve(t)) lies within the edge's tolerance of the edge's 3D curve.
 
@@ -201,7 +201,7 @@ def test_pcurves_on_surface_stay_within_edge_tolerance(name, read_model):
         assert r.groups["edges"]["tolerance"][raised].max() < 0.05 * np.linalg.norm(np.subtract(*r.attrs["bbox_mm"]))
 
 
-@pytest.mark.parametrize("name", GOOD_SHARED + SAMPLES)
+@pytest.mark.parametrize("name", sweep(GOOD_SHARED + SAMPLES))
 def test_patches_match_occt_faces(name, read_model):
     """Our evaluation of each patch lies on OCCT's original face, with its normal."""
     from OCP.BRepAdaptor import BRepAdaptor_Surface
@@ -266,7 +266,7 @@ def test_patches_match_occt_faces(name, read_model):
 # ---------------------------------------------------------------- topology, assemblies, materials
 
 
-@pytest.mark.parametrize("name", GOOD_SHARED + SAMPLES)
+@pytest.mark.parametrize("name", sweep(GOOD_SHARED + SAMPLES))
 def test_edge_adjacency_and_flags(name, read_model):
     r = read_model(name)
     m = ReadModel(r.groups)

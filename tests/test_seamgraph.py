@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
-from conftest import GOOD_SHARED, SAMPLES
+from conftest import GOOD_SHARED, SAMPLES, sweep
 
 from nmcompile.model import ReadModel
 from nmcompile.nurbs import curve_points
@@ -21,7 +21,7 @@ from nmcompile.seamgraph import SeamGraphOptions, cut, seamgraph, summary
 from nmcompile.errors import OptionsError
 from trimming_helpers import point_polyline_dist, segments_cross, stages
 
-MODELS = GOOD_SHARED + SAMPLES
+MODELS = sweep(GOOD_SHARED + SAMPLES)
 
 
 def error_levels(sg, n):

@@ -17,13 +17,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import GOOD_SHARED, SAMPLES, model_path
+from conftest import GOOD_SHARED, SAMPLES, sweep, model_path
 
 from nmcompile.errors import OptionsError
 from nmcompile.sew import SewOptions, sew
 from trimming_helpers import stages
 
-MODELS = GOOD_SHARED + SAMPLES
+MODELS = sweep(GOOD_SHARED + SAMPLES)
 CLOSED = ["as1_assembly_pythonocc.stp", "headphone_headband_ploopy.step", "laptop_case_framework.stp",
           "pcb_tutorial_board_ansys.stp", "repatch_hpdc_analysissitus.stp", "tail_section_asm_analysissitus.stp"]
 NMCOMPILE = str(Path(sys.executable).parent / "nmcompile")
