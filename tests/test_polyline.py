@@ -17,7 +17,7 @@ from nmcompile.errors import OptionsError
 from nmcompile.model import ReadModel
 from nmcompile.nurbs import curve_points
 from nmcompile.polyline import PolylineOptions, polyline
-from trimming_helpers import point_polyline_dist, stages
+from trimming_helpers import stages
 
 MODELS = sweep(GOOD_SHARED + SAMPLES)
 
