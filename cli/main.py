@@ -1,8 +1,11 @@
-"""The `nmcompile` command line.
+"""The `nmcompile` command line: argument parsing and printing, nothing else.
 
-    nmcompile stage read MODEL -o OUT.h5      run one stage
+    nmcompile MODEL -o OUT.nmpack [--set STAGE.OPTION=VALUE ...]   every stage (nmcompile.build)
+    nmcompile stage NAME IN... -o OUT.h5 [--option VALUE ...]      one stage, generated from its STAGE
     nmcompile check FILE [--json]             validate any artifact
-    nmcompile info FILE [--json]              schema, version and counts
+    nmcompile info FILE [--json]              schema, version, statistics and counts
+    nmcompile options [--json]                every stage option, default and help
+    nmcompile report MODEL... [--json]        the paper's Table 1
 
 Exit codes (BSD sysexits): 0 success, 64 usage, 65 bad input data, 66 missing
 input, 70 internal error, 73 cannot create output, 74 I/O error. Errors are
@@ -21,15 +24,9 @@ from pathlib import Path
 import click
 
 from nmcompile import __version__
-from nmcompile.errors import EX_DATAERR
-
-from nmcompile.stage import PIPELINE, RunContext, stages
-
 from nmcompile.console import emit_json, run_guarded, setup_logging
-
-log = logging.getLogger("nmcompile")
-
-# The stage commands are generated from the stages' declarations (nmcompile.stage).
+from nmcompile.errors import EX_DATAERR
+from nmcompile.stage import PIPELINE, RunContext, stages
 
 
 class _DefaultCompile(click.Group):
