@@ -69,7 +69,9 @@ def _check(p, r, f, a, dense_patches=6):
     # reach the rectangle's side (texfit's border_error, measured up to 0.026
     # texel on the wheel rim): there the closest point is within that reach
     assert (a.bake_residual <= np.maximum(0.01, 1.05 * f.border_error + 1e-4)).all()
-    assert (a.bake_residual < 0.01).mean() > 0.9          # measured 0.947 (wheel rim) .. 1
+    # most patches well inside 0.01 texel (measured 0.947 of the wheel rim's .. all); on a
+    # 7-patch soup one patch is already 14 %, so the share is taken with one patch of slack
+    assert (a.bake_residual >= 0.01).sum() <= max(1, 0.1 * len(a.bake_residual))
     # dense check: baked texels = exact normal at the inverted (u, v), and
     # t(u, v) = the texel centre, re-evaluated independently
     off = p["poles_offsets"]
