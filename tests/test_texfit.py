@@ -18,10 +18,12 @@ from nmcompile.texfit import TexfitOptions, grid_lookup, texfit, texture_surface
 # to a fraction of a texel where it is not blended towards uniform (the
 # propeller's blades have the most blended fits: 7 of 22 patches)
 FIT_RMS_BOUND = 0.5        # texels, mean RMS over a model's unblended patches
-BORDER_BOUND = 0.05        # texels, t on the domain border vs its side
+BORDER_BOUND = 0.05        # texels at 11.25 deg/texel, t on the domain border vs its side; a texel
+                           # is half as wide at 5.625, so the same fit is twice the texels there
+                           # (wheel rim at 5.625: 0.052)
 
 
-def _check(p, r, f):
+def _check(p, r, f, resolution: float = 11.25):
     P = len(p["degree_u"])
     assert f.tex_poles.dtype == np.float32 and f.tex_poles.shape == (int(p["poles_offsets"][-1]), 2)
     assert np.isfinite(f.tex_poles).all()
@@ -32,7 +34,7 @@ def _check(p, r, f):
     pure = f.blend == 0
     assert pure.mean() > 0.6
     assert float(f.rms_error[pure].mean()) < FIT_RMS_BOUND
-    assert (f.border_error < BORDER_BOUND).all()
+    assert (f.border_error < BORDER_BOUND * max(1.0, 11.25 / resolution)).all()
     # an independent re-evaluation of the stored float32 fit at random points
     rng = np.random.default_rng(0)
     off = p["poles_offsets"]
@@ -118,4 +120,4 @@ def test_options_validated():
 @pytest.mark.parametrize("name", DEFAULT_MODELS + SLOW_MODELS)
 def test_all_models_full(read_model, name, resolution):
     c = run_texfit(read_model, name, resolution, full=True)
-    _check(c["patches"], c["stretch"], c["texfit"])
+    _check(c["patches"], c["stretch"], c["texfit"], resolution)
