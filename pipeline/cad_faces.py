@@ -107,49 +107,42 @@ def _bspline_surface(face):
     return bs.UDegree(), bs.VDegree(), knots_u, knots_v, pw, weights is not None
 
 
-def _bspline_curve3d(curve, first, last):
-    from OCP.Geom import Geom_BSplineCurve, Geom_TrimmedCurve
-    from OCP.GeomConvert import GeomConvert
-
-    bs = curve if isinstance(curve, Geom_BSplineCurve) else None
-    if bs is None:
-        # Lines are infinite: trim before conversion (STACK-NOTES).
-        bs = GeomConvert.CurveToBSplineCurve_s(Geom_TrimmedCurve(curve, first, last))
+def _curve_arrays(bs, dim: int):
+    """(degree, full knot vector, homogeneous poles (n, dim + 1)) of an OCCT
+    B-spline curve in 3D or 2D, made non-periodic first."""
     if bs.IsPeriodic():
         bs = bs.Copy()
         bs.SetNotPeriodic()
     n = bs.NbPoles()
     poles, rational = bs.Poles(), bs.IsRational()
     weights = bs.Weights() if rational else None
-    pw = np.empty((n, 4))
+    pw = np.empty((n, dim + 1))
     for i in range(1, n + 1):
         p = poles.Value(i)
         w = weights.Value(i) if rational else 1.0
-        pw[i - 1] = (p.X() * w, p.Y() * w, p.Z() * w, w)
+        xy = (p.X(), p.Y(), p.Z()) if dim == 3 else (p.X(), p.Y())
+        pw[i - 1] = (*(c * w for c in xy), w)
     ks = bs.KnotSequence()
     return bs.Degree(), np.array([ks.Value(i) for i in range(ks.Lower(), ks.Upper() + 1)]), pw
+
+
+def _bspline_curve3d(curve, first, last):
+    from OCP.Geom import Geom_BSplineCurve, Geom_TrimmedCurve
+    from OCP.GeomConvert import GeomConvert
+
+    if not isinstance(curve, Geom_BSplineCurve):
+        # Lines are infinite: trim before conversion (STACK-NOTES).
+        curve = GeomConvert.CurveToBSplineCurve_s(Geom_TrimmedCurve(curve, first, last))
+    return _curve_arrays(curve, 3)
 
 
 def _bspline_curve2d(curve, first, last):
     from OCP.Geom2d import Geom2d_BSplineCurve, Geom2d_TrimmedCurve
     from OCP.Geom2dConvert import Geom2dConvert
 
-    bs = curve if isinstance(curve, Geom2d_BSplineCurve) else None
-    if bs is None:
-        bs = Geom2dConvert.CurveToBSplineCurve_s(Geom2d_TrimmedCurve(curve, first, last))
-    if bs.IsPeriodic():
-        bs = bs.Copy()
-        bs.SetNotPeriodic()
-    n = bs.NbPoles()
-    poles, rational = bs.Poles(), bs.IsRational()
-    weights = bs.Weights() if rational else None
-    pw = np.empty((n, 3))
-    for i in range(1, n + 1):
-        p = poles.Value(i)
-        w = weights.Value(i) if rational else 1.0
-        pw[i - 1] = (p.X() * w, p.Y() * w, w)
-    ks = bs.KnotSequence()
-    return bs.Degree(), np.array([ks.Value(i) for i in range(ks.Lower(), ks.Upper() + 1)]), pw
+    if not isinstance(curve, Geom2d_BSplineCurve):
+        curve = Geom2dConvert.CurveToBSplineCurve_s(Geom2d_TrimmedCurve(curve, first, last))
+    return _curve_arrays(curve, 2)
 
 
 @dataclass
