@@ -51,7 +51,6 @@ Contributor notes:
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -59,7 +58,7 @@ import numpy as np
 from .atlas import AtlasOptions, AtlasResult, atlas, invert_grid
 from .model import Patches
 from .nurbs import surface_normals
-from .sae import angle_deg, normal_table, pad, patch_samples, quantize, read_back, sample_count
+from .sae import area_rms, normal_table, patch_samples, sample_count, texture_sq
 from .texfit import grid_lookup
 
 __all__ = ["BASELINES", "NAMES", "Baselines", "baselines", "grid_texture", "uniform_texture"]
@@ -132,13 +131,8 @@ def baselines(patches: dict, grid: np.ndarray, size: np.ndarray, tex_poles: np.n
                   "uniform": np.stack([(U - u0) / (u1 - u0) * scale[0], (V - v0) / (v1 - v0) * scale[1]], axis=-1)}
         baked = {"grid": grid_texture(s, d, grid[i], size[i]), "uniform": uniform_texture(s, d, size[i])}
         for b in BASELINES:
-            padded = pad(baked[b], g)
-            for q, tex in (("", padded.astype(np.float16)), ("_quantized", table[quantize(padded)])):
-                ang = angle_deg(exact, read_back(tex, coords[b], g))
-                sq[f"{b}{q}"][i] = np.sum(w * ang ** 2)
-    tot = float(area.sum())
-    patch_sae = {k: np.sqrt(np.divide(v, area, out=np.zeros(P), where=area > 0)) for k, v in sq.items()}
-    sae = {k: (math.sqrt(float(v.sum()) / tot) if tot > 0 else 0.0) for k, v in sq.items()}
+            sq[b][i], sq[f"{b}_quantized"][i] = texture_sq(exact, w, coords[b], baked[b], g, table)
+    patch_sae, sae = area_rms(sq, area)
     for k in ("nurbs", "nurbs_quantized"):       # what ships: measured by the atlas stage
         patch_sae[k], sae[k] = at.patch_sae[k], at.sae[k]
     return Baselines(patch_sae={k: patch_sae[k] for k in NAMES}, patch_area=area,

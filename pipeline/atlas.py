@@ -78,7 +78,6 @@ Contributor notes:
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from typing import ClassVar
 
@@ -87,7 +86,7 @@ import numpy as np
 from .errors import OptionsError
 from .options import StageOptions, option
 from .nurbs import surface_derivs, surface_derivs_grid, surface_normals
-from .sae import angle_deg, normal_table, pad, patch_samples, quantize, read_back, sample_count
+from .sae import area_rms, normal_table, pad, patch_samples, quantize, sample_count, texture_sq
 from .model import GRID_BYTES, Patches, carried_forward, patch_surface
 from .patchwork import map_patches
 from .stage import Stage, StageData
@@ -293,16 +292,6 @@ def bake_patch(s, domain, grid, size, tex, options: AtlasOptions):
     return n_nurbs.reshape(H, W, 3), u.reshape(H, W), v.reshape(H, W), res.reshape(H, W)
 
 
-def sae_sums(exact: np.ndarray, w: np.ndarray, tc: np.ndarray, nurbs: np.ndarray, gutter: int,
-             table: np.ndarray) -> dict:
-    """``sum(w * angle**2)`` of one patch's shipped texture at its SAE samples:
-    ``nurbs`` (H, W, 3) float64 as the atlas stores it (float16, padded) and
-    as the index map decodes it; ``tc`` the samples' texel-centre coordinates."""
-    padded = pad(nurbs, gutter)
-    textures = {"nurbs": padded.astype(np.float16), "nurbs_quantized": table[quantize(padded)]}
-    return {k: float(np.sum(w * angle_deg(exact, read_back(textures[k], tc, gutter)) ** 2)) for k in SAE_NAMES}
-
-
 def bake_patches(geometry: dict, grid: np.ndarray, size: np.ndarray, tex_poles: np.ndarray,
                  options: AtlasOptions = AtlasOptions()) -> list[dict]:
     """Per-patch bakes and their SAE, independent of the other patches (so
@@ -322,9 +311,9 @@ def bake_patches(geometry: dict, grid: np.ndarray, size: np.ndarray, tex_poles: 
         U, V, exact, w = patch_samples(s, d, sample_count(W, H, options.sae_samples, options.sae_max_samples))
         scale = np.array([max(W - 1, 1), max(H - 1, 1)], dtype=np.float64)
         tc = surface_derivs(texture_surface(s, tex), U, V, 0)[0, 0][:, :2] * scale
-        sq = sae_sums(exact, w, tc, nn, options.gutter, table)
+        sq = texture_sq(exact, w, tc, nn, options.gutter, table)
         out.append({"nurbs": nn, "residual": np.float64(res.max()), "sae_area": np.float64(w.sum()),
-                    **{f"sae_sq_{k}": np.float64(v) for k, v in sq.items()}})
+                    **{f"sae_sq_{k}": np.float64(v) for k, v in zip(SAE_NAMES, sq)}})
     return out
 
 
@@ -363,9 +352,7 @@ def atlas(geometry: dict, grid: np.ndarray, size: np.ndarray, tex_poles: np.ndar
     # model-level SAE: area-weighted RMS over all patches, from the per-patch sums
     area = np.array([float(b["sae_area"]) for b in bakes], dtype=np.float64)
     sq = {k: np.array([float(b[f"sae_sq_{k}"]) for b in bakes], dtype=np.float64) for k in SAE_NAMES}
-    patch_sae = {k: np.sqrt(np.divide(v, area, out=np.zeros(P), where=area > 0)) for k, v in sq.items()}
-    tot = float(area.sum())
-    sae = {k: (math.sqrt(float(v.sum()) / tot) if tot > 0 else 0.0) for k, v in sq.items()}
+    patch_sae, sae = area_rms(sq, area)
     texels = float((size[:, 0].astype(np.int64) * size[:, 1]).sum())
     return AtlasResult(normals=normals, index_map=index_map, table=normal_table(), rects=rects, owner=owner,
                        bake_residual=residual, patch_sae=patch_sae, patch_area=area, sae=sae,

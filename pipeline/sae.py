@@ -39,7 +39,8 @@ import numpy as np
 from .nurbs import surface_derivs_grid, surface_normals
 
 __all__ = ["N_AZIMUTH", "N_ELEVATION", "STEP_DEG", "QUANT_BOUND_DEG", "normal_table", "quantize",
-           "bilinear", "angle_deg", "rms", "sample_count", "patch_samples", "pad", "read_back"]
+           "bilinear", "angle_deg", "rms", "sample_count", "patch_samples", "pad", "read_back",
+           "texture_sq", "area_rms"]
 
 N_AZIMUTH = 128
 N_ELEVATION = 64
@@ -142,3 +143,23 @@ def read_back(padded: np.ndarray, tc: np.ndarray, gutter: int) -> np.ndarray:
     x = gutter + np.clip(tc[:, 0], -gutter, W - 1 + gutter - 1e-9)
     y = gutter + np.clip(tc[:, 1], -gutter, H - 1 + gutter - 1e-9)
     return bilinear(padded, x, y)
+
+
+def texture_sq(exact: np.ndarray, w: np.ndarray, tc: np.ndarray, tex: np.ndarray, gutter: int,
+               table: np.ndarray) -> tuple[float, float]:
+    """``sum(w * angle**2)`` of one patch texture (H, W, 3) float64 at its SAE
+    samples (exact normals, weights, texel-centre coordinates ``tc``), read
+    back as the atlas ships it: float16 (hardware filtering) and through the
+    index map's ``table`` (software shading)."""
+    padded = pad(tex, gutter)
+    return tuple(float(np.sum(w * angle_deg(exact, read_back(t, tc, gutter)) ** 2))
+                 for t in (padded.astype(np.float16), table[quantize(padded)]))
+
+
+def area_rms(sq: dict, area: np.ndarray) -> tuple[dict, dict]:
+    """Per-patch sums ``sum(w * angle**2)`` and weights -> ({name: (P,) RMS
+    degrees per patch}, {name: area-weighted RMS of the model})."""
+    tot = float(area.sum())
+    patch = {k: np.sqrt(np.divide(v, area, out=np.zeros(len(area)), where=area > 0)) for k, v in sq.items()}
+    model = {k: (math.sqrt(float(v.sum()) / tot) if tot > 0 else 0.0) for k, v in sq.items()}
+    return patch, model
