@@ -34,7 +34,7 @@ from pathlib import Path
 
 from nmcompile import __version__
 
-from .artifact import check_artifact, read_artifact, write_artifact
+from .artifact import ArtifactError, read_artifact, write_artifact
 from .errors import OptionsError, OutputError
 from .files import atomic_write, sha256_file
 from .stage import PIPELINE, RunContext, StageData, stage
@@ -143,22 +143,24 @@ def build(model: Path, output: Path, options: dict | None = None, *, work_dir: P
     keys: dict[str, str] = {}
     paths: dict[str, Path] = {}
     stats: dict[str, dict] = {}
+    loaded: dict[str, StageData] = {}  # reused artifacts, read once, kept while a later stage needs them
     records: list[StageRecord] = []
-    for name in PIPELINE:
+    for n, name in enumerate(PIPELINE):
         st, opts = stage(name), options[name]
         from_model = st.inputs == ("model",)
         input_keys = [model_key] if from_model else [keys[i] for i in st.inputs]
         key = cache_key(name, opts, input_keys)
         path = work_dir / f"{model.stem}.{name}.{key[:16]}.h5"
         t0 = time.perf_counter()
-        reused = (not force) and path.is_file() and check_artifact(path)["valid"]
+        cached = None if force or not path.is_file() else _valid_artifact(path, name)
+        reused = cached is not None
         if ctx.progress:
             ctx.progress.begin(name, reused)
         if not reused:
             if from_model:
                 inputs, hashes = {"model": model}, {model.name: model_key}
             else:
-                inputs = {i: load_stage(paths[i], i) for i in st.inputs}
+                inputs = {i: loaded[i] if i in loaded else load_stage(paths[i], i) for i in st.inputs}
                 hashes = {paths[i].name: sha256_file(paths[i]) for i in st.inputs}
             # statistics, never timings: the .nmpack must not depend on the run
             ctx.metadata = {"source_sha256": model_key,
@@ -168,7 +170,10 @@ def build(model: Path, output: Path, options: dict | None = None, *, work_dir: P
             write_stage(path, name, data, opts, hashes)
             stats[name] = st.stats(data)
         else:
-            stats[name] = st.stats(load_stage(path, name))
+            stats[name] = st.stats(cached)
+            loaded[name] = cached
+        later = {i for s in PIPELINE[n + 1:] for i in stage(s).inputs}
+        loaded = {k: v for k, v in loaded.items() if k in later}
         dt = time.perf_counter() - t0
         if ctx.progress:
             ctx.progress.end(name, dt, reused)
@@ -181,6 +186,14 @@ def build(model: Path, output: Path, options: dict | None = None, *, work_dir: P
     atomic_write(work_dir / "build-report.json",
                  lambda tmp: tmp.write_text(json.dumps(report, indent=1, sort_keys=True)), durable=False)
     return result
+
+
+def _valid_artifact(path: Path, name: str) -> StageData | None:
+    """The cached artifact of stage ``name`` when it reads back valid (one read), else None."""
+    try:
+        return load_stage(path, name)
+    except ArtifactError:
+        return None
 
 
 def publish(artifact: Path, output: Path) -> None:
