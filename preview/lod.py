@@ -80,6 +80,27 @@ class LodOptions:
         self.tessellate.validate()
 
 
+def tessellate_cut(scene, errors, options: TessellateOptions = TessellateOptions()) -> tuple[dict, dict]:
+    """Every patch with a finite error tessellated against ONE Seam Graph cut
+    at those errors (one error in mm per patch, ``inf`` skips a patch; or one
+    error for all): no camera, no culling, no budget. The mesh of a closed
+    solid welds by position into a closed surface whatever the errors.
+    Returns ({patch: PatchMesh}, the cut)."""
+    options.validate()
+    e = np.broadcast_to(np.asarray(errors, dtype=np.float64), (scene.n_patches,))
+    cu = cut(scene.seam, errors)
+    lp, off = cu["loop_patch"], cu["loop_offsets"]
+    first = np.searchsorted(lp, np.arange(scene.n_patches), side="left")
+    last = np.searchsorted(lp, np.arange(scene.n_patches), side="right")
+    meshes = {}
+    for i in np.nonzero(last > first)[0]:
+        lo, hi = int(off[first[i]]), int(off[last[i]])
+        meshes[int(i)] = tessellate(scene.geometry[i], scene.texture[i], cu["uv"][lo:hi],
+                                    off[first[i]:last[i] + 1] - lo, cu["xyz"][lo:hi], cu["root"][lo:hi],
+                                    float(e[i]), options)
+    return meshes, cu
+
+
 class Lod:
     """LOD state across frames: the triangulation of each patch and its key."""
 

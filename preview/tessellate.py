@@ -485,6 +485,7 @@ def _finish(geometry: Surface, texture: Surface, uv, xyz, tri, bnd_id, err_t, er
     the face's normal side (counter-clockwise in (u, v) faces along Su x Sv;
     a reversed face flips), exact normals, texture coordinates from the
     texture NURBS."""
+    tri = _cancel_folds(tri, bnd_id)
     if geometry.reversed:
         tri = tri[:, ::-1]
     used = np.zeros(len(uv), bool)
@@ -501,6 +502,29 @@ def _finish(geometry: Surface, texture: Surface, uv, xyz, tri, bnd_id, err_t, er
     st = surface_points(texture, uvc[:, 0], uvc[:, 1])[:, :2]
     return PatchMesh(uv=uv, xyz=xyz, normal=normal, st=st, triangles=tri, seam_point=seam_point,
                      error=float(err_t.max()) if len(err_t) else 0.0, target=float(error), crossings=crossings)
+
+
+def _cancel_folds(tri, bnd_id):
+    """Drop pairs of triangles on the same three 3D points with opposite
+    orientation: a fold, where the CDT joined an inner point to both UV ends
+    of a pole around a point between them. Together they cover nothing;
+    welded by position they made an edge with four triangles."""
+    if not len(tri):
+        return tri
+    wid = np.arange(int(tri.max()) + 1, dtype=np.int64)
+    k = min(len(bnd_id), len(wid))
+    b = np.asarray(bnd_id[:k], dtype=np.int64)
+    wid[:k] = np.where(b >= 0, len(wid) + b, wid[:k])  # one id per 3D seam point
+    W = wid[tri]
+    order = np.argsort(W, axis=1, kind="stable")
+    even = ((order[:, 1] - order[:, 0]) % 3) == 1  # a rotation of the sorted order
+    key = np.sort(W, axis=1)
+    distinct = (key[:, 0] != key[:, 1]) & (key[:, 1] != key[:, 2])
+    _, inv, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    inv = inv.ravel()
+    n_even = np.bincount(inv, even & distinct, len(cnt))
+    fold = distinct & (cnt[inv] == 2) & (n_even[inv] == 1)
+    return tri[~fold]
 
 
 def _triangle_errors(s: Surface, uv, xyz, tri, nb, boundary_edges):

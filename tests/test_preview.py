@@ -96,6 +96,69 @@ def test_no_cracks_geometric(scenes, name):
     assert np.all((n >= 2) & (n % 2 == 0)), f"{int(np.sum(n == 1))} of {len(n)} seam edges have one side only"
 
 
+def weld(meshes):
+    """(boundary edges, non-manifold edges, triangles) of the meshes welded by exact position."""
+    X = np.concatenate([m.xyz for m in meshes.values()])
+    base = np.cumsum([0] + [len(m.xyz) for m in meshes.values()])[:-1]
+    T = np.concatenate([m.triangles + b for m, b in zip(meshes.values(), base)])
+    _, vid = np.unique(X, axis=0, return_inverse=True)
+    F = vid.ravel()[T]
+    F = F[(F[:, 0] != F[:, 1]) & (F[:, 1] != F[:, 2]) & (F[:, 2] != F[:, 0])]
+    _, n = np.unique(np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1),
+                     axis=0, return_counts=True)
+    return int((n == 1).sum()), int((n > 2).sum()), len(F)
+
+
+def _mixed_cut_welds(scene, e0, seeds, every_patch_drawn=True):
+    from nmcompile.preview.lod import tessellate_cut
+
+    rows = []
+    for seed in seeds:
+        e = e0 * 10 ** np.random.default_rng(seed).uniform(0, 1, scene.n_patches)
+        meshes, cu = tessellate_cut(scene, e)
+        vanished = set(np.nonzero(cu["vanished"])[0].tolist())
+        empty = {i for i, m in meshes.items() if not len(m.triangles)}
+        missing = set(range(scene.n_patches)) - set(meshes) - vanished
+        assert not missing, (seed, missing)
+        assert not (every_patch_drawn and empty - vanished), (seed, empty - vanished)
+        rows.append(weld(meshes) + (len(cu["untangled"]),))
+    return rows
+
+
+@pytest.mark.parametrize("name", CLOSED)
+def test_mixed_cuts_are_watertight(scenes, name):
+    """20 seeded random errors per patch, spread 10x (log-uniform in
+    [e0, 10 e0], e0 = 1e-3 x the model's size): the closed solid's
+    tessellation welds by exact position with 0 boundary and 0 non-manifold
+    edges, and only patches the Seam Graph has vanished go without
+    triangles. (Before the cut untangled crossing loops and kept patches
+    whose low-error neighbours keep their seams, wheel rim seeds 0, 2, 8 had
+    153-206 boundary edges and patch 15 or 141 empty.)"""
+    from nmcompile.scale import model_extent
+
+    scene = scenes[name]
+    rows = _mixed_cut_welds(scene, 1e-3 * model_extent(scene.attrs["bbox_mm"]), range(20))
+    print(name, "boundary, non-manifold, triangles, untangled:", rows)
+    assert all(b == 0 and nm == 0 for b, nm, _, _ in rows), rows
+
+
+@pytest.mark.parametrize("name", CLOSED)
+def test_coarse_mixed_cuts_have_no_holes(scenes, name):
+    """Errors in [1e-2, 1e-1] x size, where many patches vanish: no boundary
+    edge. Not yet excluded there (counted): non-manifold edges, where vertex
+    collapses pinch a patch's loop through one 3D point twice (wheel rim at
+    1e-2: patch 195 through point 258), and patches with no triangle left
+    that the cut has not vanished, where a closed seam reduced to two points
+    folds a cylinder flat (wheel rim seed 100: patch 3); both need a
+    topology check in the seamgraph stage."""
+    from nmcompile.scale import model_extent
+
+    scene = scenes[name]
+    rows = _mixed_cut_welds(scene, 1e-2 * model_extent(scene.attrs["bbox_mm"]), range(100, 106), False)
+    print(name, "coarse: boundary, non-manifold, triangles, untangled:", rows)
+    assert all(b == 0 for b, _, _, _ in rows), rows
+
+
 @pytest.mark.parametrize("name", CLOSED)
 def test_no_cracks_in_images(scenes, renderer_of, name):
     """From six views of a closed model no back face shows: a crack would show
