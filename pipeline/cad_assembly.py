@@ -5,7 +5,9 @@
 ``Leaf`` records, one per placed part: its located shape, the name path,
 the 3x4 placement, the part colour and the per-face colours (sRGB + alpha).
 It also reports the length unit the file declares (informative: coordinates
-come out in millimetres) and ``model_bbox`` measures the placed model.
+come out in millimetres). The model's size is measured on the converted
+trimmed faces (``scale.trimmed_bbox``), not with ``BRepBndLib`` here: OCCT's
+box follows control points (tail_section: z +-1079 mm, faces +-164 mm).
 
 Separate from the face conversion (``cad_faces``) because this is about the
 document -- assembly structure, names, colours, placements, units -- and
@@ -24,7 +26,7 @@ import numpy as np
 from .errors import BadInputError
 from .occt_console import captured_stdout, occt_reason
 
-__all__ = ["FORMATS", "Leaf", "detect_format", "load_model", "model_bbox"]
+__all__ = ["FORMATS", "Leaf", "detect_format", "load_model"]
 
 log = logging.getLogger("nmcompile.read")
 
@@ -171,9 +173,13 @@ def _xcaf_leaves(doc):
 
 
 def load_model(path: Path, fmt: str):
-    """Read the file; return (placed leaves, the unit the file declares).
+    """Read the file; return (placed leaves, the unit the file declares, its modelling tolerance in mm).
 
-    OCCT's console output goes to the log (``captured_stdout``).
+    The tolerance is what the file says its geometry is accurate to (0.0 when
+    it says nothing): the IGES global section's minimum resolution, or the
+    largest STEP ``UNCERTAINTY_MEASURE_WITH_UNIT`` of its representation
+    contexts (``_declared_tolerance``). OCCT's console output goes to the log
+    (``captured_stdout``).
     """
     from OCP.IFSelect import IFSelect_RetDone
     from OCP.TCollection import TCollection_ExtendedString
@@ -181,7 +187,7 @@ def load_model(path: Path, fmt: str):
     from OCP.UnitsMethods import UnitsMethods_LengthUnit
     from OCP.XCAFDoc import XCAFDoc_DocumentTool
 
-    unit = "unknown"
+    unit, tolerance = "unknown", 0.0
     if fmt == "brep":
         from OCP.BRep import BRep_Builder
         from OCP.BRepTools import BRepTools
@@ -193,7 +199,7 @@ def load_model(path: Path, fmt: str):
         if not ok or shape.IsNull():
             raise BadInputError(f"{path}: not a readable OCCT .brep file {occt_reason(out['text'])}".strip())
         ident = np.hstack([np.eye(3), np.zeros((3, 1))])
-        return [Leaf(path.stem, shape, ident, None, _FaceColors())], "mm (assumed: .brep has no unit)"
+        return [Leaf(path.stem, shape, ident, None, _FaceColors())], "mm (assumed: .brep has no unit)", 0.0
 
     doc = TDocStd_Document(TCollection_ExtendedString("MDTV-XCAF"))
     # Coordinates come out in millimetres whatever the file declares.
@@ -213,6 +219,7 @@ def load_model(path: Path, fmt: str):
         if status == IFSelect_RetDone:
             unit = _declared_unit(reader, fmt)
             transferred = reader.Transfer(doc)
+            tolerance = _declared_tolerance(reader, fmt)
         else:
             transferred = False
     if status != IFSelect_RetDone:
@@ -222,7 +229,7 @@ def load_model(path: Path, fmt: str):
         raise BadInputError(f"{path}: OCCT could not transfer the {fmt.upper()} model: {occt_reason(out['text'])}")
     with captured_stdout():
         leaves = _xcaf_leaves(doc)
-    return leaves, unit
+    return leaves, unit, tolerance
 
 
 def _declared_unit(reader, fmt: str) -> str:
@@ -240,16 +247,35 @@ def _declared_unit(reader, fmt: str) -> str:
         return "unknown"
 
 
+def _declared_tolerance(reader, fmt: str) -> float:
+    """The modelling tolerance the file declares, in mm (0.0: none, or unreadable).
 
-def model_bbox(leaves) -> list:
-    """Axis-aligned box of the model in mm (edge/vertex tolerances included)."""
-    from OCP.Bnd import Bnd_Box
-    from OCP.BRepBndLib import BRepBndLib
+    IGES: the global section's "minimum user-intended resolution" (parameter
+    19) in model units, times the unit's size in mm. Measured: 1e-4 on the
+    bearing soup (whose coordinates are metres declared as mm), 0.0186 mm on
+    the propeller, 1.7e-6 mm on files OCCT wrote. STEP: the largest
+    uncertainty of its representation contexts, times the file's length unit
+    in mm (``StepData_StepModel.LocalLengthUnit``, set by the transfer):
+    1e-6 mm on race_car_nose, 0.0254-0.111 mm over tail_section's four parts.
+    Informative for the sew stage's automatic tolerance, which also looks at
+    the edges' tolerances (a file's declaration alone can be far too small).
+    """
+    try:
+        if fmt == "iges":
+            g = reader.IGESModel().GlobalSection()
+            value = g.Resolution() * g.UnitValue()
+        else:
+            from OCP.StepBasic import StepBasic_UncertaintyMeasureWithUnit
 
-    box = Bnd_Box()
-    for leaf in leaves:
-        BRepBndLib.Add_s(leaf.shape, box, False)
-    if box.IsVoid():
-        return [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]
-    x0, y0, z0, x1, y1, z1 = box.Get()
-    return [[round(x0, 9), round(y0, 9), round(z0, 9)], [round(x1, 9), round(y1, 9), round(z1, 9)]]
+            model = reader.ChangeReader().WS().Model()
+            it = model.Entities()
+            it.SelectType(StepBasic_UncertaintyMeasureWithUnit().DynamicType(), True)
+            found = []
+            while it.More():  # one entity per representation context: a handful
+                found.append(float(it.Value().ValueComponent()))
+                it.Next()
+            value = max(found, default=0.0) * float(model.LocalLengthUnit())
+        return float(value) if np.isfinite(value) and value > 0 else 0.0
+    except Exception as exc:  # informative: a file without it sews with the edges' tolerances
+        log.debug("declared tolerance not found: %s", exc)
+        return 0.0

@@ -7,7 +7,7 @@ Example::
     result.groups["patches"]["degree_u"]     # one entry per patch
     result.skipped                            # [(face_id, instance, reason)]
 
-What it produces (layout: ``schemas/nmcompile.read-1.1.json``):
+What it produces (layout: ``schemas/nmcompile.read-1.2.json``):
 
 - every face of every placed instance becomes a patch: degrees, full knot
   vectors, homogeneous poles (w*x, w*y, w*z, w), the rational flag, the face
@@ -16,7 +16,12 @@ What it produces (layout: ``schemas/nmcompile.read-1.1.json``):
   as a 2D B-spline in the same parameter as the edge's 3D curve;
 - every edge (per placed instance) with its 3D B-spline, range, vertices,
   tolerance, and the patches that use it in the CAD topology;
-- instances (name path, placement), materials (sRGB + alpha, names).
+- instances (name path, placement), materials (sRGB + alpha, names);
+- the model's size: ``bbox_mm`` of its trimmed faces (``scale.trimmed_bbox``,
+  not OCCT's control-point box) and ``extent_mm``, the one length behind
+  every relative option; ``model_tolerance_mm``, the modelling tolerance the
+  file declares (IGES resolution, STEP uncertainty; 0.0 when none), which
+  the sew stage's ``sew_tol="auto"`` takes into account.
 
 The read stage is this module and the four it drives; only they may import
 OCP (Open CASCADE) -- today ``cad_assembly`` and ``cad_faces`` do, lazily.
@@ -46,12 +51,12 @@ from typing import ClassVar
 
 import numpy as np
 
-from .cad_assembly import detect_format, load_model, model_bbox
+from .cad_assembly import detect_format, load_model
 from .cad_faces import Topology, collect_faces
 from .cad_tolerance import honest_tolerances
 from .errors import BadInputError, MissingInputError
 from .options import StageOptions, option
-from .scale import model_extent
+from .scale import model_extent, trimmed_bbox
 from .stage import Stage, StageData
 
 log = logging.getLogger("nmcompile.read")
@@ -83,7 +88,7 @@ def read(path, options: ReadOptions = ReadOptions()) -> ReadResult:
     options.validate()
     path = _model_path(path)
     fmt = detect_format(path, options.format)
-    leaves, unit = load_model(path, fmt)
+    leaves, unit, model_tol = load_model(path, fmt)
 
     topo, materials = Topology(), _Materials()
     patches, skipped = collect_faces(leaves, topo, materials)
@@ -91,9 +96,11 @@ def read(path, options: ReadOptions = ReadOptions()) -> ReadResult:
 
     groups = _assemble(patches, topo, leaves, materials, skipped)
     honest_tolerances(groups)
-    bbox = model_bbox(leaves)
+    # The size from the trimmed faces, not OCCT's box of their control points
+    # (z +-1079 mm against +-164 mm on tail_section: scale.trimmed_bbox).
+    bbox = trimmed_bbox(groups)
     attrs = dict(source_file=path.name, source_format=fmt, source_unit=unit, length_unit="mm", bbox_mm=bbox,
-                 extent_mm=model_extent(bbox))
+                 extent_mm=model_extent(bbox), model_tolerance_mm=model_tol)
     return ReadResult(groups=groups, attrs=attrs, skipped=skipped)
 
 

@@ -11,11 +11,20 @@ Example::
     resolve_length("1e-4x", extent, "polyline", "chord_tol")   # 0.0731 mm
     resolve_length(0.05, extent, "polyline", "chord_tol")      # 0.05 mm
 
-Contributor notes: today the extent is the diagonal of the bounding box
-OCCT reports for the read shapes (``BRepBndLib``). On models whose box
-follows control points far outside the geometry it is too large (the
-geometry issue measures it on the geometry); that change belongs in
-``model_extent`` and in the read stage's call of it, nowhere else.
+Contributor notes: the extent is the diagonal of the box of the trimmed
+faces, ``trimmed_bbox`` of the read stage's arrays (each patch on its trimming
+curves and on a grid inside its loops), measured once by the read stage and
+recorded as ``bbox_mm`` / ``extent_mm``. It used to be OCCT's ``BRepBndLib``
+box, which follows control points: on tail_section z +-1079 mm against
++-164 mm of faces (extent 2391 mm against 827 mm, so every relative
+tolerance was 2.9x too loose); propeller 1905 against 1524 mm, headband 198
+against 175, repatch 176 against 146, wheel rim 760 against 707.
+``BRepBndLib.AddOptimal_s(shape, box, False, False)`` agrees (it bounds each
+face's surface over its UV box, not its trims) but took 3.0-7.4 s on
+tail_section against 1.8 s here; against a fine BRepMesh box ours agrees
+within 0.03 % (tests/test_extent.py). A change of the measure belongs in
+``trimmed_bbox`` / ``model_extent`` and in the read stage's call of them,
+nowhere else.
 """
 
 from __future__ import annotations
@@ -24,7 +33,7 @@ import numpy as np
 
 from .errors import OptionsError
 
-__all__ = ["model_extent", "parse_length", "resolve_length"]
+__all__ = ["model_extent", "parse_length", "resolve_length", "trimmed_bbox"]
 
 
 def model_extent(bbox_mm) -> float:
@@ -52,3 +61,79 @@ def resolve_length(value, extent_mm: float, stage: str, name: str) -> float:
     """A length option in mm: absolute as given, relative times the model's extent."""
     x, rel = parse_length(value, stage, name)
     return x * float(extent_mm) if rel else x
+
+
+def trimmed_bbox(groups: dict, per_span: int = 4, min_grid: int = 17, max_grid: int = 129) -> list:
+    """Axis-aligned box (mm) of the trimmed faces of a read artifact's groups.
+
+    The box of what the faces are, not of their control points: every
+    patch's surface at its trimming curves (each pcurve sampled uniformly and
+    in every knot span of the pcurve and of the edge's 3D curve) and at the
+    points of a parameter grid over its trimmed domain (``per_span`` samples
+    per knot span, ``min_grid`` to ``max_grid`` per direction) that lie inside
+    its trimming loops (even-odd rule, per grid row). An extremum inside a
+    face is missed by at most the surface's sag over one grid step; on the
+    boundary by the pcurve samples' sag. Patches are already placed (the read
+    stage converts located faces), so instances need nothing here. ``[[0]*3,
+    [0]*3]`` when there is no patch.
+    """
+    from .model import ReadModel
+    from .nurbs import curve_points, surface_points, surface_points_grid
+
+    m = ReadModel(groups)
+    lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+    x = 0.5 - 0.5 * np.cos(np.linspace(0.0, np.pi, 33))
+    span_pts = np.linspace(0.0, 1.0, 9)[1:-1]
+    for i in range(m.n_patches):
+        s = m.surface(i)
+        umin, umax, vmin, vmax = (float(c) for c in m.domain(i))
+        loops = []
+        for loop in m.loops_of(i):
+            uvs = []
+            for k in m.uses_of(loop):
+                a, b = m.use_range[k]
+                pc = m.pcurve(k)
+                ed = int(m.use_edge[k])
+                knots = pc.knots if m.edge_degenerate[ed] else np.concatenate([pc.knots, m.edge_curve(ed).knots])
+                kn = np.unique(np.clip(knots, min(a, b), max(a, b)))
+                inner = (kn[:-1, None] + np.diff(kn)[:, None] * span_pts).ravel()
+                t = np.sort(np.concatenate([a + (b - a) * x, inner]))
+                uv = curve_points(pc, t[::-1] if m.use_reversed[k] else t)
+                uvs.append(uv)
+            if uvs:
+                loops.append(np.concatenate(uvs))
+        pts = [surface_points(s, *np.concatenate(loops).T)] if loops else []
+        gu = _grid(s.knots_u, umin, umax, per_span, min_grid, max_grid)
+        gv = _grid(s.knots_v, vmin, vmax, per_span, min_grid, max_grid)
+        inside = _inside_loops(loops, gu, gv) if loops else np.ones((len(gu), len(gv)), bool)
+        if inside.any():
+            pts.append(surface_points_grid(s, gu, gv)[inside])
+        for p in pts:
+            if len(p):
+                lo, hi = np.minimum(lo, p.min(0)), np.maximum(hi, p.max(0))
+    if not np.all(np.isfinite(lo)):
+        return [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]
+    return [[round(float(c), 9) for c in lo], [round(float(c), 9) for c in hi]]
+
+
+def _grid(knots, a: float, b: float, per_span: int, n_min: int, n_max: int) -> np.ndarray:
+    """Grid parameters over [a, b]: ``per_span`` per knot span inside it, clipped to [n_min, n_max]."""
+    spans = max(1, int(np.sum(np.diff(np.unique(np.clip(knots, a, b))) > 0)))
+    return np.linspace(a, b, int(np.clip(per_span * spans + 1, n_min, n_max)))
+
+
+def _inside_loops(loops: list, gu: np.ndarray, gv: np.ndarray) -> np.ndarray:
+    """(len(gu), len(gv)) bool: grid points inside the closed UV polygons ``loops`` (even-odd)."""
+    A = np.concatenate(loops)
+    B = np.concatenate([np.roll(l, -1, axis=0) for l in loops])
+    # crossings of every polygon edge with every grid row v = gv[j] (half-open rule)
+    cross = (A[:, 1, None] <= gv[None]) != (B[:, 1, None] <= gv[None])  # (M, nv)
+    e, j = np.nonzero(cross)
+    dv = B[e, 1] - A[e, 1]
+    uc = A[e, 0] + (gv[j] - A[e, 1]) * (B[e, 0] - A[e, 0]) / dv
+    # one sorted key per crossing: row j, then u (rows kept apart by a stride of 4)
+    w = max(float(gu[-1] - gu[0]), 1e-300)
+    keys = np.sort(4.0 * j + 1.0 + np.clip((uc - gu[0]) / w, -0.5, 1.5))
+    pk = 4.0 * np.arange(len(gv))[None, :] + 1.0 + ((gu - gu[0]) / w)[:, None]  # (nu, nv)
+    before = np.searchsorted(keys, pk) - np.searchsorted(keys, 4.0 * np.arange(len(gv)))[None, :]
+    return (before % 2) == 1

@@ -9,7 +9,7 @@ Layout: ``schemas/nmcompile.seamgraph-1.1.json``.
 Example::
 
     from nmcompile.seamgraph import seamgraph, SeamGraphOptions, cut
-    g = seamgraph(sew_groups, SeamGraphOptions(), extent_mm)
+    g = seamgraph(sew_groups, SeamGraphOptions(), extent_mm, read_groups["patches"])
     c = cut(g, 0.5)            # every patch's loops at error 0.5 mm
     c["loop_patch"], c["xyz"][c["loop_offsets"][0]:c["loop_offsets"][1]], c["vanished"]
 
@@ -33,12 +33,46 @@ whole simplified graph). The priority queue holds a cheap upper bound
 * removal of p between a and b: max(h(a,p), h(p,b)) + dist(p, [a, b]),
 * collapse of v onto w: max(h of the segments at v) + |v - w|,
 
-(h = current error of a segment) and the exact cost is computed only for the
+(h = current error of a segment; an upper bound of the 3D part only, see
+"Surface image of the UV segments") and the exact cost is computed only for the
 step popped; when it exceeds the next key in the queue, the step goes back
 with its exact cost as key (lazy evaluation), so steps are applied in
 nearly ascending exact cost. Errors stored are the running maximum along
 the sequence, so a cut at e is exactly the state after a prefix of the sequence: the state that
 every step's checks were made against.
+
+Surface image of the UV segments
+--------------------------------
+The tessellator puts a patch's triangles on S(u, v) inside the cut's UV
+loops, so a removal must also keep the surface image of the new UV segment
+(a, b) on every incident patch near the trim: the exact cost of a removal is
+the larger of the 3D cost and, over the live incident patches, the largest
+distance FROM the image S((1-t) uv_a + t uv_b) (8 points, t = (k + 1/2)/8)
+TO the original polyline a..b, less the largest gap G = |S(uv) - position|
+of the original points a..b on that patch (the file's and the sewing's own
+offset of that side). That direction is the one a mesh hanging over the trim
+violates (the 3D cost bounds the other one: original to simplified). So at a
+single e every cut UV segment's image is within e + G of the original
+polyline, e + G + chord_tol of the exact curve (sampled: ``test_uv_chords``
+checks it with denser random samples against the exact curves). Where S is
+affine along the segment (affine patch; an iso line in a direction of degree
+1 with equal weights) the image is a straight chord and its cost is that
+chord's 3D cost, without evaluation. Costs are measured at the pop (lazy, as
+the 3D cost), for every stale removal of the popped step's chain together,
+one surface evaluation per patch (and for all first removals of the graph
+in one evaluation per patch), and kept per slot until a neighbour changes
+(``uv_val`` / ``uv_ver`` against the slot's version). The geometry comes from
+the read artifact (the stage's second input): the sewn groups carry no
+surfaces. A vertex collapse moves v in 3D and keeps its UV corner, so the
+images of the UV segments do not change; their cost is kept in ``seg_uv``.
+
+Measured (default options; CPU time, 2 busy cores, before -> after):
+race_car_nose 1.45 -> 2.29 s (1.58x), wheel_rim 6.0 -> 7.4 s (1.22x),
+laptop_case 10.1 -> 14.0 s (1.38x). Cut vertices at 1e-4/1e-3/1e-2 x size:
+race_car_nose 2057/602/148 -> 2080/640/144, laptop_case 20360/8068/2477 ->
+20400/8068/2477, wheel_rim unchanged within 6. Without the UV term the
+surface image of race_car_nose's cut UV segments strays up to 1.73 mm at
+e = 0.145 mm (12x); with it, 0.98 (e + chord_tol) beyond the gap.
 
 UV validity: a removal is refused (until its neighbourhood changes) when, on
 any non-vanished patch using the chain, another current UV point of that
@@ -51,7 +85,7 @@ A loop with fewer than 3 points left is dropped from the cut (a hole closed);
 a patch vanishes when its outer loop drops or all its outer loop's points
 collapse onto one 3D point; ``patches/vanish_error`` records that error.
 
-Code: :class:`SimplifyState` (the state, from the sew groups) ->
+Code: :class:`SimplifyState` (the state, from the sew groups and the read patches) ->
 :func:`initial_queue` (every possible step with its bound) -> :func:`simplify`
 (the pop loop; :func:`apply_remove` / :func:`apply_collapse` change the
 state) -> :func:`seamgraph_groups` (the artifact's arrays).
@@ -89,7 +123,10 @@ from typing import ClassVar
 
 import numpy as np
 
+from .model import Patches
+from .nurbs import surface_points
 from .options import StageOptions, option
+from .polyline import linear_patches
 from .seamcut import cut  # noqa: F401  (the runtime's half of the Seam Graph)
 from .scale import resolve_length
 from .stage import Stage, StageData
@@ -97,6 +134,8 @@ from .stage import Stage, StageData
 __all__ = ["SeamGraphOptions", "seamgraph", "cut", "summary"]
 
 _REMOVE, _COLLAPSE = 0, 1
+UV_SAMPLES = 8  # points of a new UV segment sampled on each curved incident patch
+_T = (np.arange(UV_SAMPLES) + 0.5) / UV_SAMPLES
 
 
 @dataclass(frozen=True)
@@ -120,11 +159,97 @@ def _seg_dist(X, A, B):
     return np.linalg.norm(X - (A + t[:, None] * d), axis=1)
 
 
+def _dist_to_spans(X: np.ndarray, Y: np.ndarray) -> np.ndarray:
+    """Distances (n, k) of points X (n, k, 3) to the polylines Y (n, L, 3) (row by row)."""
+    if Y.shape[1] == 1:
+        return np.linalg.norm(X - Y[:, :1], axis=2)
+    A, D = Y[:, :-1], Y[:, 1:] - Y[:, :-1]  # (n, L-1, 3)
+    dd = np.einsum("nmd,nmd->nm", D, D)
+    W = X[:, :, None] - A[:, None]  # (n, k, L-1, 3)
+    t = np.clip(np.einsum("nkmd,nmd->nkm", W, D) / np.where(dd > 0, dd, 1.0)[:, None], 0.0, 1.0)
+    W -= t[..., None] * D[:, None]
+    return np.sqrt(np.einsum("nkmd,nkmd->nkm", W, W).min(axis=2))
+
+
+def uv_costs(st: "SimplifyState", slots: np.ndarray) -> np.ndarray:
+    """UV part of the exact cost of removing each of ``slots`` (interior and alive) between its
+    current neighbours a, b: on every live incident patch, the largest distance from the surface
+    image of the new UV segment (UV_SAMPLES points) to the original polyline a..b, less the largest
+    gap |S(uv) - position| of the original points a..b on that patch (module docstring, "Surface
+    image of the UV segments"). One surface evaluation per patch for all of them; zeros without
+    patch geometry."""
+    n = len(slots)
+    out = np.zeros(n)
+    if st.geo is None or not n:
+        return out
+    c = st.slot_chain[slots]
+    cnt = st.cinc_off[c + 1] - st.cinc_off[c]
+    k = np.repeat(np.arange(n), cnt)  # one row per (slot, incidence of its chain)
+    i = st.cinc[np.repeat(st.cinc_off[c], cnt) + np.arange(len(k)) - np.repeat(np.cumsum(cnt) - cnt, cnt)]
+    P = st.inc_patch[i]
+    live = ~st.vanished[P]
+    k, i, P = k[live], i[live], P[live]
+    a, b = st.prv[slots][k], st.nxt[slots][k]
+    base = st.ioff[i] - st.coff[c[k]]  # incidence row of slot x: base + x
+    ua, ub = st.uv[base + a], st.uv[base + b]
+    straight = st.affine[P] | ((ua[:, 0] == ub[:, 0]) & st.lin_v[P]) | ((ua[:, 1] == ub[:, 1]) & st.lin_u[P])
+    X = np.empty((len(k), UV_SAMPLES, 3))
+    q = np.flatnonzero(~straight)
+    order = q[np.argsort(P[q], kind="stable")]
+    cuts = np.flatnonzero(np.diff(P[order])) + 1
+    for g in np.split(order, cuts) if len(order) else []:
+        uvs = ua[g, None] + _T[None, :, None] * (ub - ua)[g, None]  # (m, S, 2)
+        X[g] = surface_points(st.surface(int(P[g[0]])), uvs[..., 0].ravel(), uvs[..., 1].ravel()).reshape(len(g), -1, 3)
+    # per span length class (padding stays below 2x): distances to the original polylines a..b
+    L = b - a + 1
+    cls = np.ceil(np.log2(L)).astype(np.int64)
+    d = np.empty(len(k))
+    for lc in np.unique(cls):
+        r = np.flatnonzero(cls == lc)
+        span = np.minimum(a[r, None] + np.arange(int(L[r].max()))[None], b[r, None])  # (m, Lmax) slots
+        Y = st.pos[st.slot_point[span]]
+        G = st.row_gap[base[r, None] + span].max(axis=1)
+        dr = np.empty(len(r))
+        sr = straight[r]
+        if sr.any():
+            # the image is the 3D chord of the images of a and b: within G of the chord of the
+            # original points a, b, whose distance to a..b is at most that of a..b to it
+            Ys = Y[sr]
+            E = Ys[:, -1] - Ys[:, 0]
+            ee = np.einsum("nd,nd->n", E, E)
+            W = Ys - Ys[:, :1]
+            t = np.clip(np.einsum("nld,nd->nl", W, E) / np.where(ee > 0, ee, 1.0)[:, None], 0.0, 1.0)
+            dr[sr] = np.linalg.norm(W - t[..., None] * E[:, None], axis=2).max(axis=1) + G[sr]
+        if (~sr).any():
+            dr[~sr] = _dist_to_spans(X[r[~sr]], Y[~sr]).max(axis=1)
+        d[r] = dr - G
+    np.maximum.at(out, k, d)
+    return out
+
+
+def uv_cost(st: "SimplifyState", s: int) -> float:
+    """uv_costs of slot s, measured together with every other removal on its chain whose
+    measure is out of date (their neighbours changed): one evaluation per patch for all."""
+    if st.geo is None:
+        return 0.0
+    if st.uv_ver[s] == st.version[s]:
+        return float(st.uv_val[s])
+    c = int(st.slot_chain[s])
+    if st.chain_affine[c] and st.rep[st.slot_point[st.prv[s]]] == st.slot_point[st.prv[s]] \
+            and st.rep[st.slot_point[st.nxt[s]]] == st.slot_point[st.nxt[s]]:
+        return 0.0  # affine images of unmoved ends: within the 3D cost (see uv_costs)
+    q = np.arange(int(st.coff[c]) + 1, int(st.coff[c + 1]) - 1)
+    q = q[st.alive[q] & (st.uv_ver[q] != st.version[q])]
+    st.uv_val[q] = uv_costs(st, q)
+    st.uv_ver[q] = st.version[q]
+    return float(st.uv_val[s])
+
+
 class SimplifyState:
     """The sewn graph as it is simplified: per chain slot its live neighbours (``prv``/``nxt``) and
     segment error, per point its error and the graph vertex it moved onto, per patch whether it vanished."""
 
-    def __init__(self, g, collapse: bool = True):
+    def __init__(self, g, collapse: bool = True, patches: dict | None = None):
         self.collapse = collapse  # vertex collapses allowed
         pts = g["points"]
         self.pos = pts["position"]
@@ -161,6 +286,9 @@ class SimplifyState:
         self.chain_incs = [[] for _ in range(C)]
         for i, c in enumerate(self.inc_chain):
             self.chain_incs[int(c)].append(i)
+        self.cinc = np.argsort(self.inc_chain, kind="stable")  # incidences by chain (CSR)
+        self.cinc_off = np.zeros(C + 1, np.int64)
+        np.cumsum(np.bincount(self.inc_chain, minlength=C), out=self.cinc_off[1:])
         # rows: one per (incidence, chain slot)
         I = len(self.inc_chain)
         nrow = np.diff(self.ioff)
@@ -188,6 +316,34 @@ class SimplifyState:
         self.loop_rows, self.loop_roff = rows, roff
         self.loop_alive = np.diff(roff).astype(np.int64)
         self.running = 0.0
+        self.seg_uv = np.zeros(S)  # the UV part of seg_err (surface image of the segment's UV chords)
+        self.queued_uv: dict = {}  # UV part of the removals re-queued with their exact cost
+        self.uv_val = np.zeros(S)  # UV part of the cost of removing the slot, measured at version uv_ver
+        self.uv_ver = np.full(S, -1, np.int64)
+        self.geo = None if patches is None else Patches.of(patches)
+        if self.geo is not None:
+            self._surfaces: dict = {}
+            self.affine, self.lin_u, self.lin_v = linear_patches(self.geo)
+            self.row_gap = self._row_gaps()
+            # chains all of whose patches are affine maps of (u, v)
+            self.chain_affine = np.ones(C, bool)
+            np.logical_and.at(self.chain_affine, self.inc_chain, self.affine[self.inc_patch])
+
+    def surface(self, P: int):
+        if P not in self._surfaces:
+            self._surfaces[P] = self.geo.surface(P)
+        return self._surfaces[P]
+
+    def _row_gaps(self) -> np.ndarray:
+        """Per incidence row: |S(uv) - position| of its original point (the file's and the sewing's gap
+        between a patch's surface image and the seam it shares), one evaluation per patch."""
+        gap = np.zeros(len(self.row_inc))
+        for P in range(len(self.poff) - 1):
+            rows = self.prow[self.poff[P]:self.poff[P + 1]]
+            if len(rows):
+                X = surface_points(self.surface(P), self.uv[rows, 0], self.uv[rows, 1])
+                gap[rows] = np.linalg.norm(X - self.pos[self.row_point[rows]], axis=1)
+        return gap
 
     def cur(self, s):
         """Current position of slot s (its point, or the graph vertex it moved onto)."""
@@ -218,14 +374,17 @@ def _loop_rows(g):
     return rows.astype(np.int64), roff
 
 
-def seamgraph(groups: dict, options: SeamGraphOptions, extent_mm: float) -> dict:
+def seamgraph(groups: dict, options: SeamGraphOptions, extent_mm: float, patches: dict | None = None) -> dict:
     """Sew-artifact groups -> seamgraph-artifact groups (see the module docstring).
 
     ``extent_mm`` (the read stage's measure of the model) scales a relative ``max_error``.
+    ``patches``: the read artifact's ``patches`` group (the surfaces, same patch indices); with it
+    the cost of a removal includes the surface image of the new UV segments (the stage always
+    passes it; without it the cost is the 3D distance alone).
     """
     options.validate()
     max_error = resolve_length(options.max_error, extent_mm, "seamgraph", "max_error")
-    st = SimplifyState(groups, options.collapse_vertices)
+    st = SimplifyState(groups, options.collapse_vertices, patches)
     heap = initial_queue(st)
     steps = simplify(st, heap, max_error)
     return seamgraph_groups(groups, st, steps)
@@ -279,6 +438,10 @@ def initial_queue(st: SimplifyState) -> list:
         push_remove(st, heap, int(s))
     for c in range(len(st.coff) - 1):
         push_collapse(st, heap, c)
+    if st.geo is not None:  # the UV part of every first removal, in one evaluation per patch
+        q = np.flatnonzero(~(st.first | st.last))
+        st.uv_val[q] = uv_costs(st, q)
+        st.uv_ver[q] = st.version[q]
     return heap
 
 
@@ -310,23 +473,31 @@ def _try_remove(st: SimplifyState, heap: list, bound, s, ver, is_exact) -> bool:
             heapq.heappush(heap, (nb, _REMOVE, s, ver, 0))
             return False
     a, b = int(st.prv[s]), int(st.nxt[s])
-    exact = float(_seg_dist(st.span(a, b), st.cur(a), st.cur(b)).max())
+    if is_exact:  # measured when it was queued; nothing around s changed since (same version)
+        exact, uvc = bound, st.queued_uv.pop((s, ver), 0.0)
+    else:
+        exact = float(_seg_dist(st.span(a, b), st.cur(a), st.cur(b)).max())
+        uvc = uv_cost(st, s)
+        exact = max(exact, uvc)
     if _requeue(heap, exact, bound, is_exact, _REMOVE, s, ver):
+        st.queued_uv[(s, ver)] = uvc
         return False
     if not _uv_ok(st, s, a, b):
         return False
-    apply_remove(st, heap, s, exact)
+    apply_remove(st, heap, s, exact, uvc)
     return True
 
 
-def apply_remove(st: SimplifyState, heap: list, s: int, exact: float) -> None:
-    """Drop slot s from its chain (its neighbours joined at error ``exact``) and queue what that changes."""
+def apply_remove(st: SimplifyState, heap: list, s: int, exact: float, uv: float = 0.0) -> None:
+    """Drop slot s from its chain (its neighbours joined at error ``exact``, of which ``uv`` from
+    the surface image of the new UV segments) and queue what that changes."""
     a, b = int(st.prv[s]), int(st.nxt[s])
     st.running = max(st.running, exact)
     st.err[st.slot_point[s]] = st.running
     st.alive[s] = False
     st.nxt[a], st.prv[b] = b, a
     st.seg_err[a] = exact
+    st.seg_uv[a] = uv
     c = int(st.slot_chain[s])
     for i in st.chain_incs[c]:
         st.loop_alive[st.inc_loop[i]] -= 1
@@ -388,7 +559,8 @@ def apply_collapse(st: SimplifyState, heap: list, v, w, exact: float) -> None:
     touched = set()
     for q in moved:
         a, b = (q, int(st.nxt[q])) if st.first[q] else (int(st.prv[q]), q)
-        st.seg_err[a] = float(_seg_dist(st.span(a, b), st.cur(a), st.cur(b)).max())
+        # the UV segments do not change (v keeps its UV corner): their surface image's cost stays
+        st.seg_err[a] = max(float(_seg_dist(st.span(a, b), st.cur(a), st.cur(b)).max()), st.seg_uv[a])
         touched.add(int(st.slot_chain[q]))
     pats = set()
     for cc in sorted(touched):
@@ -515,9 +687,9 @@ def summary(groups: dict, attrs: dict) -> dict:
 
 
 def run(inputs: dict, options: SeamGraphOptions, ctx=None) -> StageData:
-    """The multiresolution Seam Graph of the sew stage's result."""
+    """The multiresolution Seam Graph of the sew stage's result (surfaces from the read stage's)."""
     sw = inputs["sew"]
-    groups = seamgraph(sw.groups, options, sw.attrs["extent_mm"])
+    groups = seamgraph(sw.groups, options, sw.attrs["extent_mm"], inputs["read"].groups["patches"])
     err = groups["points"]["error"]
     fin = err[np.isfinite(err)]
     attrs = dict(source_file=sw.attrs.get("source_file", ""), bbox_mm=sw.attrs["bbox_mm"],
@@ -532,5 +704,5 @@ def stats(data: StageData) -> dict:
     return {k: data.attrs[k] for k in ("chord_tol_mm", "max_error_mm", "min_error_mm", "steps")}
 
 
-STAGE = Stage(name="seamgraph", schema="nmcompile.seamgraph", inputs=("sew",), options=SeamGraphOptions, run=run,
+STAGE = Stage(name="seamgraph", schema="nmcompile.seamgraph", inputs=("sew", "read"), options=SeamGraphOptions, run=run,
               stats=stats, help="Multiresolution Seam Graph: point errors for crack-free cuts at any error.")

@@ -4,7 +4,7 @@ Graph vertices (3D), seam edges ("chains": polylines between two graph
 vertices, stored once) and, for every seam edge, its incidences: the
 (patch, loop, direction) that use it, each with the UV polyline on its patch
 at the chain's own points. Loops become ordered lists of incidences.
-Layout: ``schemas/nmcompile.sew-1.1.json``.
+Layout: ``schemas/nmcompile.sew-1.2.json``.
 
 Example::
 
@@ -22,16 +22,25 @@ Algorithm
    incidences (UV polylines from the polyline stage, same vertices)
    (:func:`cad_chains`; :func:`edges_to_sew` picks the edges left to step 2).
 2. Edges with a single use ("free" in the file: IGES soups, one-face-per-shell
-   STEP) are sewn geometrically within ``sew_tol``:
+   STEP) are sewn geometrically within ``sew_tol`` (default ``"auto"``: from
+   the model, :func:`sewing_tolerance`; reported as ``sew_tol_mm`` and
+   ``sew_tol_source``):
    a. their end vertices are clustered (every pair closer than sew_tol is
-      joined, union-find, cluster position = mean) (:func:`cluster_vertices`);
-   b. T-junctions: where a cluster lies within sew_tol of the interior of a
-      free polyline (not one of its own ends) the polyline is split there
-      (a point is inserted at the projection, its UV linearly interpolated)
-      (:func:`t_junctions`, :func:`split_pieces`);
+      joined, union-find, cluster position = mean); a vertex also stands for
+      its edges' curve ends, which can lie up to the vertex's tolerance from
+      it (:func:`cluster_vertices`);
+   b. T-junctions: where a cluster lies within sew_tol + the polyline's own
+      bound (``edges/bound``: the vertex is on its exact curve, the polyline
+      up to that far from it) of the interior of a free polyline (not one of
+      its own ends, and farther than sew_tol from both of its ends) the
+      polyline is split there (a point is inserted at the projection, its UV
+      linearly interpolated) (:func:`t_junctions`, :func:`split_pieces`);
    c. the pieces between clusters are grouped by their (unordered) end
-      clusters and matched when each lies within sew_tol + 2 chord_tol of the
-      other (both directions, point to polyline) (:func:`match_pieces`);
+      clusters; candidates lie within sew_tol + both polylines' bounds of each
+      other (both directions, point to polyline); the closest candidate pairs
+      are sewn first, each piece once, and a piece left over joins a seam
+      only if it is a candidate of every side already there (a real
+      non-manifold edge) (:func:`match_pieces`);
    d. matched pieces become one chain: the piece with most points gives the
       shared 3D points, every other side gets UV at those points by projecting
       them onto its own polyline (monotone along it) and interpolating its UV
@@ -55,19 +64,54 @@ Contributor notes
   deterministic.
 * Merging the two sides' vertices into a union would keep both samplings but
   doubles the points for nothing: both are within chord_tol of the same curve.
-* Default sew_tol 1e-5x: with it, free / manifold / non-manifold counts
-  equal OCCT's BRepBuilderAPI_Sewing (non-manifold mode, same tolerance) on
-  propeller_shaft (0/48/0), race_car_nose (23/316/3), sunglasses_lens
-  (6/15/0) and the sample surface_soup (43/8/0). The bearing soup (metres
-  declared as mm, bbox 0.16) needs 1e-5 mm (25/450/0 both); at the default
-  1.6e-6 mm ours leaves 29/452/2 where OCCT finds 25/451/1 (OCCT also widens
-  by the vertex tolerances, up to 2e-3 there).
+* Measured against OCCT's BRepBuilderAPI_Sewing (tests/test_sew_occt.py),
+  free/manifold/non-manifold edges, OCCT in non-manifold mode (its
+  manifold-mode free count in brackets), default chord_tol 1e-4x:
+
+  ============== ======== ============== ============= ============
+  soup           sew_tol  OCCT           ours before   ours now
+  ============== ======== ============== ============= ============
+  bearing        1e-5x    25/451/1 (25)  29/452/2      25/450/0
+  bearing        1e-4x    25/450/0 (25)  25/450/0      25/450/0
+  bearing        auto     25/450/0 (25)  25/451/0      25/451/0
+  propeller      1e-5x    0/48/0 (0)     0/48/0        0/48/0
+  propeller      auto     0/48/0 (0)     0/48/0        0/48/0
+  propeller      1e-3x    0/48/0 (0)     0/38/5        0/48/0
+  race_car_nose  1e-5x    23/316/3 (26)  23/316/3      20/320/3
+  race_car_nose  1e-4x    28/310/8 (23)  21/308/9      21/320/3
+  race_car_nose  1e-3x    47/288/22 (23) 20/256/25     20/321/4
+  surface_soup   all      43/8/0 (43)    43/8/0        43/8/0
+  ============== ======== ============== ============= ============
+
+  (auto: bearing 1.6e-4 mm = 1e-3x, from its vertices' tolerances, capped;
+  propeller 0.032 mm from its vertices' tolerances (IGES resolution
+  0.0186 mm); race car and soup 1e-5x, their files declaring 1e-6 mm and
+  1.7e-6 mm.) What made ours worse: (1) vertices clustered by the file's
+  vertex positions only, while on the bearing 20 of 1,882 curve ends lie
+  beyond 1e-5x from their vertex (OCCT treats vertices as balls of their
+  tolerance); (2) every candidate pair within tol + 2 chord_tol was united,
+  so at large tolerances two distinct curves near a third made one spurious
+  non-manifold seam (the propeller's 5 at 1e-3x); (3) T-junctions were
+  looked for within sew_tol of the polyline, which is up to chord_tol away
+  from the curve the vertex lies on (a held-out impeller at 0.01 mm has
+  chord_tol ~0.03 mm); (4) a T-junction split near a polyline's end cut a
+  sliver piece (4 non-manifold seams of zero-length pieces on the race car
+  once (3) was fixed).
+* ``sew_tol="auto"``: the held-out 277-surface impeller kept 2,267 free edges
+  at the former default 1e-5x, while OCCT at 0.01 mm leaves 33: soups need
+  the model's own tolerance. Files' declarations alone are unreliable (1e-6
+  mm on race_car_nose, 1.7e-6 mm on files OCCT wrote); OCCT's IGES healing
+  raises vertex tolerances to the gaps it closed, hence the 90th percentile
+  of the free edges' vertex tolerances; 1e-5x stays the floor and 1e-3x caps
+  it. The file's declared tolerance reaches ``run`` only through the
+  polyline artifact's ``model_tolerance_mm`` attribute (absent: 0.0).
 * ``mode="topology"`` skips step 2 (free edges stay free); ``"geometric"`` sews
   every non-degenerate edge but seams geometrically, ignoring the file's adjacency.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import ClassVar
 
@@ -88,10 +132,47 @@ class SewOptions(StageOptions):
     """Options of the sew stage (each field: default, help, bounds)."""
 
     stage: ClassVar[str] = "sew"
-    sew_tol: str = option("1e-5x", "Modelling tolerance for geometric sewing: mm, or a multiple of the model's "
-                          "extent (default 1e-5x: 0.015 mm on a 1.5 m car nose).", kind="length")
+    sew_tol: str = option("auto", "Modelling tolerance for geometric sewing: auto (from the model: the file's "
+                          "declared tolerance, its vertices' tolerances, at least 1e-5x and at most 1e-3x of its "
+                          "extent), mm, or a multiple of the model's extent like 1e-5x.", kind="length")
     mode: str = option("auto", "auto: CAD adjacency, then geometric sewing of the remaining free edges; "
                        "topology: adjacency only; geometric: geometry only.", choices=MODES)
+
+    def validate(self) -> None:
+        # "auto" is the one sew_tol that is not a length: check the rest as usual
+        StageOptions.validate(self if not _is_auto(self.sew_tol) else dataclasses.replace(self, sew_tol="1x"))
+
+
+def _is_auto(value) -> bool:
+    return isinstance(value, str) and value.strip().lower() == "auto"
+
+
+# sew_tol="auto": the largest of what the model says about itself, within [AUTO_MIN, AUTO_MAX] x extent
+AUTO_MIN, AUTO_MAX, AUTO_VERTEX_QUANTILE = 1e-5, 1e-3, 90.0
+
+
+def sewing_tolerance(value, extent_mm: float, model_tolerance_mm: float, vertex_tol) -> tuple[float, str]:
+    """(sew_tol in mm, where it came from) for the option value ``value``.
+
+    A number or ``"Nx"`` is the tolerance (``"option"``). ``"auto"`` takes the
+    largest of: the file's declared modelling tolerance (read attribute
+    ``model_tolerance_mm``: IGES resolution, STEP uncertainty), the
+    ``AUTO_VERTEX_QUANTILE`` percentile of the tolerances of the vertices
+    of the edges to sew (OCCT's healing raises them to the gaps it closed
+    inside each face; the read stage to the measured pcurve deviations),
+    and ``AUTO_MIN`` x extent; then at most ``AUTO_MAX`` x extent.
+    """
+    if not _is_auto(value):
+        return resolve_length(value, extent_mm, "sew", "sew_tol"), "option"
+    vt = np.asarray(vertex_tol, np.float64)
+    cands = [(AUTO_MIN * extent_mm, f"{AUTO_MIN:g}x extent (the least auto takes)"),
+             (float(model_tolerance_mm or 0.0), "the file's declared tolerance"),
+             (float(np.percentile(vt, AUTO_VERTEX_QUANTILE)) if len(vt) else 0.0,
+              f"the {AUTO_VERTEX_QUANTILE:g}th percentile of the free edges' vertex tolerances")]
+    tol, why = max(cands, key=lambda c: c[0])
+    if tol > AUTO_MAX * extent_mm:
+        tol, why = AUTO_MAX * extent_mm, f"{why}, capped at {AUTO_MAX:g}x extent"
+    return float(tol), f"auto: {why}"
 
 
 class _UF:
@@ -221,20 +302,35 @@ def edges_to_sew(mode: str, uses_per_edge, degenerate, seam) -> np.ndarray:
     return (uses_per_edge == 1) & ~degenerate
 
 
-def cluster_vertices(vpos, edge_vertices, free, used, tol) -> Clusters:
-    """Graph vertices: free-edge vertices closer than tol joined (union-find), each at its members' mean."""
+def cluster_vertices(vpos, edge_vertices, free, used, tol, ends=None) -> Clusters:
+    """Graph vertices: free-edge vertices closer than tol joined (union-find), each at its members' mean.
+
+    ``ends`` (E, 2, 3), when given, are the edges' own end points (their
+    polylines' first and last points, on the exact curves): a file's vertex
+    can sit off the curve ends it joins by up to its tolerance (measured: up
+    to 2.9e-5x extent on the bearing soup, 20 of 1,882 ends beyond 1e-5x),
+    so two vertices are also joined when an end of an edge of one lies
+    within tol of the other or of an end of an edge of the other (OCCT
+    treats a vertex as the ball of its tolerance for the same reason).
+    """
     V = len(vpos)
     uf = _UF(V)
     # only vertices of free edges move
     fv = np.unique(edge_vertices[free]) if free.any() else np.zeros(0, np.int64)
     max_gap = 0.0
-    if len(fv) > 1:
-        pairs = cKDTree(vpos[fv]).query_pairs(tol, output_type="ndarray")
+    node_pos, node_v = vpos[fv], fv
+    if ends is not None and free.any():
+        fe = np.nonzero(free)[0]
+        node_pos = np.concatenate([node_pos, ends[fe].reshape(-1, 3)])
+        node_v = np.concatenate([node_v, edge_vertices[fe].reshape(-1)])
+    if len(node_pos) > 1:
+        pairs = cKDTree(node_pos).query_pairs(tol, output_type="ndarray")
+        pairs = pairs[node_v[pairs[:, 0]] != node_v[pairs[:, 1]]]
         pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]  # union order fixed: deterministic roots
         for a, b in pairs:
-            uf.union(int(fv[a]), int(fv[b]))
+            uf.union(int(node_v[a]), int(node_v[b]))
         if len(pairs):
-            max_gap = float(np.linalg.norm(vpos[fv[pairs[:, 0]]] - vpos[fv[pairs[:, 1]]], axis=1).max())
+            max_gap = float(np.linalg.norm(node_pos[pairs[:, 0]] - node_pos[pairs[:, 1]], axis=1).max())
     root = uf.roots()
     used_v = np.zeros(V, bool)
     used_v[edge_vertices[used].ravel()] = True
@@ -251,8 +347,14 @@ def cluster_vertices(vpos, edge_vertices, free, used, tol) -> Clusters:
     return Clusters(vgid, gpos, max_gap)
 
 
-def t_junctions(points, point_offsets, edge_vertices, free_ids, vgid, gpos, tol) -> Splits:
-    """Where a free edge's graph vertex lies within tol of another free polyline's interior: split it there."""
+def t_junctions(points, point_offsets, edge_vertices, free_ids, vgid, gpos, tol, bound=0.0) -> Splits:
+    """Where a free edge's graph vertex lies within tol of another free edge's interior: split it there.
+
+    The vertex lies on its own exact curve; the polyline it is compared with
+    deviates from its curve by up to ``bound`` (per edge, or one number): a
+    vertex within ``tol`` of the curve is within ``tol + bound`` of the
+    polyline, which is what is tested.
+    """
     none = Splits(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros(0, np.int64), np.zeros(0))
     if not len(free_ids):
         return none
@@ -264,7 +366,8 @@ def t_junctions(points, point_offsets, edge_vertices, free_ids, vgid, gpos, tol)
     A = points[eoff[seg_e] + seg_k]
     B = points[eoff[seg_e] + seg_k + 1]
     # candidates: vertices in the ball around each segment, widened by tol
-    cand = tree.query_ball_point(0.5 * (A + B), 0.5 * np.linalg.norm(B - A, axis=1) + tol)
+    reach = tol + np.broadcast_to(np.asarray(bound, np.float64), (len(point_offsets) - 1,))[seg_e]
+    cand = tree.query_ball_point(0.5 * (A + B), 0.5 * np.linalg.norm(B - A, axis=1) + reach)
     ci = np.array([s for s, c in enumerate(cand) for _ in c], np.int64)
     cv = np.array([x for c in cand for x in sorted(c)], np.int64)
     if not len(ci):
@@ -272,7 +375,12 @@ def t_junctions(points, point_offsets, edge_vertices, free_ids, vgid, gpos, tol)
     gv = fg[cv]
     d, t = _point_seg(gpos[gv], A[ci], B[ci])
     own = vgid[edge_vertices[seg_e[ci]]]
-    keep = (d <= tol) & (gv != own[:, 0]) & (gv != own[:, 1])  # a polyline's own ends split nothing
+    keep = (d <= reach[ci]) & (gv != own[:, 0]) & (gv != own[:, 1])  # a polyline's own ends split nothing
+    # a split lands inside: farther than tol from both ends of the polyline (a vertex that projects
+    # onto an end is beyond it, or a vertex the clustering left apart: a piece there would be a sliver)
+    X = A[ci] + t[:, None] * (B[ci] - A[ci])
+    first, last = points[eoff[seg_e[ci]]], points[eoff[seg_e[ci] + 1] - 1]
+    keep &= (np.linalg.norm(X - first, axis=1) > tol) & (np.linalg.norm(X - last, axis=1) > tol)
     ci, gv, d, t = ci[keep], gv[keep], d[keep], t[keep]
     # one split per (edge, vertex): the closest segment
     order = np.lexsort((t, seg_k[ci], d, gv, seg_e[ci]))
@@ -314,22 +422,62 @@ def split_pieces(points, point_offsets, edge_vertices, free_ids, edge_uses, use_
     return pieces
 
 
-def match_pieces(pieces: list[Piece], match_tol: float) -> np.ndarray:
-    """Seam of each piece (lowest piece id of its group, int64): same ends, each within match_tol of the other."""
-    puf = _UF(len(pieces))
+def piece_distance(a: Piece, b: Piece) -> float:
+    """Two-sided distance of two pieces: the larger of each one's points to the other's polyline."""
+    return float(max(_to_polyline(a.X, b.X)[0].max(), _to_polyline(b.X, a.X)[0].max()))
+
+
+def match_pieces(pieces: list[Piece], tol: float, bound=0.0) -> np.ndarray:
+    """Seam of each piece (lowest piece id of its group, int64).
+
+    Candidates share their (unordered) end graph vertices and lie within
+    ``tol + bound[a] + bound[b]`` of each other both ways (``bound``: each
+    edge's polyline-to-curve bound, or one number; two polylines of curves
+    ``tol`` apart are that far apart at most). Among candidates the closest
+    pairs are sewn first, each piece once (like OCCT, which pairs every
+    section with its best partner); a piece left over joins the seam whose
+    every member is a candidate of it (a real non-manifold edge: three faces
+    on one curve), the closest such seam. So two distinct curves that are
+    both within tolerance of a third (a thin strip, a narrow slot) pair with
+    their true partners instead of making one spurious non-manifold seam.
+    """
+    n = len(pieces)
+    if not n:
+        return np.zeros(0, np.int64)
+    bnd = np.broadcast_to(np.asarray(bound, np.float64), (max(pc.edge for pc in pieces) + 1,))
+    seam = np.arange(n, dtype=np.int64)
     by_ends: dict[tuple, list] = {}
     for pid, pc in enumerate(pieces):
         by_ends.setdefault((min(pc.g0, pc.g1), max(pc.g0, pc.g1)), []).append(pid)
     for key in sorted(by_ends):
         ids = by_ends[key]
+        if len(ids) < 2:
+            continue
+        cand = {}
         for ai in range(len(ids)):
             for bi in range(ai + 1, len(ids)):
-                a, b = pieces[ids[ai]], pieces[ids[bi]]
-                da = _to_polyline(a.X, b.X)[0].max()
-                db = _to_polyline(b.X, a.X)[0].max()
-                if max(da, db) <= match_tol:
-                    puf.union(ids[ai], ids[bi])
-    return puf.roots() if pieces else np.zeros(0, np.int64)
+                a, b = ids[ai], ids[bi]
+                d = piece_distance(pieces[a], pieces[b])
+                if d <= tol + bnd[pieces[a].edge] + bnd[pieces[b].edge]:
+                    cand[(a, b)] = d
+        members: dict[int, list] = {}
+        for (a, b), d in sorted(cand.items(), key=lambda kv: (kv[1], kv[0])):
+            if a not in members and b not in members:
+                members[a] = members[b] = [a, b]
+        for c in ids:
+            if c in members:
+                continue
+            best = None
+            for m in {id(v): v for v in members.values()}.values():
+                ds = [cand.get((min(c, x), max(c, x))) for x in m]
+                if all(x is not None for x in ds) and (best is None or max(ds) < best[0]):
+                    best = (max(ds), m)
+            if best is not None:
+                best[1].append(c)
+                members[c] = best[1]
+        for m in {id(v): v for v in members.values()}.values():
+            seam[m] = min(m)
+    return seam
 
 
 def cad_chains(graph: Graph, e: dict, u: dict, free, uses_per_edge, edge_uses, vgid) -> list[list]:
@@ -376,9 +524,10 @@ def side_on(R: Piece, pc: Piece) -> tuple[list, bool, float]:
     return uvs, same, gap
 
 
-def sewn_chains(graph: Graph, pieces: list[Piece], seam_of, u: dict, use_incs: list[list]) -> float:
+def sewn_chains(graph: Graph, pieces: list[Piece], seam_of, u: dict, use_incs: list[list], gpos=None) -> float:
     """One chain per group of matched pieces (the piece with most points gives the 3D points);
-    fills ``use_incs`` of the free uses; -> the largest gap closed."""
+    fills ``use_incs`` of the free uses; -> the largest gap closed. Every side's gap includes
+    how far the chain's ends (graph vertices at ``gpos``, cluster means) are from its own ends."""
     max_gap = 0.0
     members: dict[int, list] = {}
     for pid in range(len(pieces)):
@@ -395,7 +544,10 @@ def sewn_chains(graph: Graph, pieces: list[Piece], seam_of, u: dict, use_incs: l
                 uvs, same, gap = pc.uvs, True, 0.0
             else:
                 uvs, same, gap = side_on(R, pc)
-                max_gap = max(max_gap, gap)
+            if gpos is not None:
+                ends = (pc.X[0], pc.X[-1]) if same else (pc.X[-1], pc.X[0])
+                gap = max(gap, float(np.linalg.norm(ends[0] - gpos[R.g0])), float(np.linalg.norm(ends[1] - gpos[R.g1])))
+            max_gap = max(max_gap, gap)
             for jj, uvq in zip(pc.uses, uvs):
                 rev = int(u["reversed"][jj]) ^ (0 if same else 1)
                 piece_inc[(q, jj)] = graph.add_incidence(c, int(u["patch"][jj]), int(u["loop"][jj]), rev, uvq, gap)
@@ -472,42 +624,54 @@ def sew_report(out: dict, max_gap: float, tol: float, sewn: int, splits: int) ->
     )
 
 
-def sew(groups: dict, options: SewOptions, extent_mm: float) -> tuple[dict, dict]:
+def sew(groups: dict, options: SewOptions, extent_mm: float, model_tolerance_mm: float = 0.0) -> tuple[dict, dict]:
     """Polyline-artifact groups -> (sew-artifact groups, sewing report); see the module docstring.
 
-    ``extent_mm`` (the read stage's measure of the model) scales a relative ``sew_tol``.
+    ``extent_mm`` (the read stage's measure of the model) scales a relative
+    ``sew_tol``; ``model_tolerance_mm`` (the read stage's
+    ``model_tolerance_mm``, 0.0 if unknown) is one input of ``sew_tol="auto"``
+    (:func:`sewing_tolerance`).
     """
     options.validate()
-    tol = resolve_length(options.sew_tol, extent_mm, "sew", "sew_tol")
     chord = float(groups["info"]["chord_tol_mm"][0])
     e, u = groups["edges"], groups["uses"]
     E = len(e["vertices"])
     uses_per_edge = np.bincount(u["edge"], minlength=E)
     free = edges_to_sew(options.mode, uses_per_edge, e["degenerate"].astype(bool), e["seam"])
     free_ids = np.nonzero(free)[0]
+    vtol = groups["vertices"].get("tolerance", np.zeros(len(groups["vertices"]["position"])))
+    tol, tol_source = sewing_tolerance(options.sew_tol, extent_mm, model_tolerance_mm,
+                                       vtol[np.unique(e["vertices"][free_ids])] if len(free_ids) else [])
+    # each polyline's own deviation from its curve (the polyline stage's proven bound), else chord_tol
+    bound = np.asarray(e["bound"], np.float64) if "bound" in e else chord
     edge_uses = [[] for _ in range(E)]
     for j, i in enumerate(u["edge"]):
         edge_uses[int(i)].append(j)
 
-    cl = cluster_vertices(groups["vertices"]["position"], e["vertices"], free, uses_per_edge > 0, tol)
-    splits = t_junctions(e["points"], e["point_offsets"], e["vertices"], free_ids, cl.vgid, cl.gpos, tol)
+    off = e["point_offsets"]
+    ends = np.stack([e["points"][off[:-1]], e["points"][off[1:] - 1]], axis=1) if E else np.zeros((0, 2, 3))
+    cl = cluster_vertices(groups["vertices"]["position"], e["vertices"], free, uses_per_edge > 0, tol, ends)
+    splits = t_junctions(e["points"], e["point_offsets"], e["vertices"], free_ids, cl.vgid, cl.gpos, tol, bound)
     pieces = split_pieces(e["points"], e["point_offsets"], e["vertices"], free_ids, edge_uses,
                           u["uv"], u["uv_offsets"], cl.vgid, splits)
-    seam_of = match_pieces(pieces, tol + 2 * chord)
+    seam_of = match_pieces(pieces, tol, bound)
     graph = Graph(len(cl.gpos))
     use_incs = cad_chains(graph, e, u, free, uses_per_edge, edge_uses, cl.vgid)
-    sewn_gap = sewn_chains(graph, pieces, seam_of, u, use_incs)
+    sewn_gap = sewn_chains(graph, pieces, seam_of, u, use_incs, cl.gpos)
     loop_inc = loop_incidences(groups["loops"]["use_offsets"], u["reversed"], use_incs)
 
     out = sew_groups(groups, graph, cl.gpos, loop_inc, tol)
     max_gap = max([cl.max_gap, sewn_gap] + [float(x) for x in splits.gap])
-    return out, sew_report(out, max_gap, tol, len(free_ids), len(splits))
+    rep = sew_report(out, max_gap, tol, len(free_ids), len(splits))
+    rep["sew_tol_source"] = tol_source
+    return out, rep
 
 
 def summary(groups: dict, attrs: dict) -> dict:
     """The sewing report, for ``nmcompile info``."""
     rep = {k: attrs[k] for k in ("seam_edges", "free_edges", "manifold_edges", "nonmanifold_edges",
-                                 "degenerate_edges", "graph_vertices", "max_gap_closed_mm", "sew_tol_mm")
+                                 "degenerate_edges", "graph_vertices", "max_gap_closed_mm", "sew_tol_mm",
+                                 "sew_tol_source")
            if k in attrs}
     rep["points"] = int(len(groups["points"]["position"]))
     rep["patches"] = int(len(groups["patches"]["face_id"]))
@@ -518,13 +682,15 @@ def summary(groups: dict, attrs: dict) -> dict:
 # the stage
 
 REPORT_KEYS = ("seam_edges", "free_edges", "manifold_edges", "nonmanifold_edges", "degenerate_edges",
-               "graph_vertices", "max_gap_closed_mm", "sew_tol_mm", "sewn_geometrically", "t_junction_splits")
+               "graph_vertices", "max_gap_closed_mm", "sew_tol_mm", "sew_tol_source", "sewn_geometrically",
+               "t_junction_splits")
 
 
 def run(inputs: dict, options: SewOptions, ctx=None) -> StageData:
     """Sew the polyline stage's result; the attrs carry the sewing report."""
     pl = inputs["polyline"]
-    groups, report = sew(pl.groups, options, pl.attrs["extent_mm"])
+    # model_tolerance_mm reaches the sew stage when the polyline artifact carries it (read 1.2 has it)
+    groups, report = sew(pl.groups, options, pl.attrs["extent_mm"], float(pl.attrs.get("model_tolerance_mm", 0.0)))
     attrs = dict(report, source_file=pl.attrs.get("source_file", ""), bbox_mm=pl.attrs["bbox_mm"],
                  extent_mm=pl.attrs["extent_mm"], chord_tol_mm=float(pl.attrs["chord_tol_mm"]))
     return StageData(groups, attrs)

@@ -5,6 +5,17 @@
         [--shading vertex|normalmap|lut|envmap|isophotes|reflection-lines] [--env FILE.exr]
     nmpreview car.nmpack --path orbit.json -o frames/%04d.png --stats stats.csv
     nmpreview car.nmpack --compare --json
+    nmpreview car.nmpack --mesh-out frame.ply [camera options as above] [-o frame.png]
+    nmpreview car.nmpack --patch-errors errors.json --mesh-out cut.ply [-o cut.png]
+
+--mesh-out writes the triangles of the frame as binary PLY (``preview.meshio``:
+float64 positions, per-face ``patch``); no PNG is needed, and with -o the same
+frame is rendered too (one LOD state for both files). With --patch-errors
+(a JSON list, one error in mm per patch, null = skip the patch) the meshes
+are the cut at those errors instead of the camera's: every patch with an
+error is tessellated, none is culled; -o then renders those meshes from the
+camera. Neither combines with --path (one frame), --patch-errors not with
+--stats.
 
 Exit codes are nmcompile's: 64 usage, 65 bad input, 66 missing input,
 70 no OpenGL context, 73 output not creatable, 74 I/O.
@@ -23,7 +34,7 @@ import click
 import numpy as np
 
 from nmcompile.console import check_output, emit_json, refuse_overwrite, require_input, run_guarded, setup_logging
-from nmcompile.errors import OptionsError, OutputError
+from nmcompile.errors import BadInputError, OptionsError, OutputError
 from nmcompile.files import atomic_write
 
 log = logging.getLogger("nmcompile.preview")
@@ -63,6 +74,43 @@ def _write_text(path, text: str) -> None:
     atomic_write(path, lambda tmp: tmp.write_text(text))
 
 
+def read_patch_errors(path, n_patches: int) -> np.ndarray:
+    """The --patch-errors file: a JSON list of one error (mm, > 0) per patch,
+    null or Infinity to skip a patch; (P,) float64 with inf for skipped ones.
+    Anything else is a one-line BadInputError (exit 65) naming the file."""
+    try:
+        data = json.loads(Path(path).read_text(encoding="utf-8"))
+    except UnicodeDecodeError:
+        raise BadInputError(f"{path}: --patch-errors is not a UTF-8 JSON file") from None
+    except json.JSONDecodeError as exc:
+        raise BadInputError(f"{path}: --patch-errors is not valid JSON: {exc.msg} at line {exc.lineno} "
+                            f"column {exc.colno}") from None
+    if not isinstance(data, list):
+        raise BadInputError(f"{path}: --patch-errors must be a JSON list of errors in mm, one per patch, "
+                            f"not a {type(data).__name__}")
+    if len(data) != n_patches:
+        raise BadInputError(f"{path}: --patch-errors has {len(data)} errors, the model has {n_patches} patches")
+    bad = [k for k, x in enumerate(data)
+           if not (x is None or (isinstance(x, (int, float)) and not isinstance(x, bool)))]
+    if bad:
+        raise BadInputError(f"{path}: --patch-errors entry {bad[0]} is {json.dumps(data[bad[0]])}: "
+                            "expected a number of mm or null")
+    e = np.array([np.inf if x is None else float(x) for x in data], dtype=np.float64)
+    wrong = np.nonzero(~(e > 0))[0]  # NaN, zero, negative
+    if len(wrong):
+        raise BadInputError(f"{path}: --patch-errors entry {int(wrong[0])} is {data[int(wrong[0])]}: "
+                            "errors must be > 0 mm (null skips a patch)")
+    return e
+
+
+def _write_mesh(path, meshes, comments) -> tuple[int, int]:
+    from .meshio import concatenate, write_ply
+
+    xyz, tri, patch = concatenate(meshes)
+    write_ply(path, xyz, tri, patch, comments)
+    return len(xyz), len(tri)
+
+
 def _frame_path(pattern: str, k: int) -> Path:
     if "%" in pattern:
         try:
@@ -78,6 +126,10 @@ def _frame_path(pattern: str, k: int) -> Path:
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
 @click.argument("model", type=click.Path(dir_okay=False))
 @click.option("-o", "--output", help="PNG to write; with --path a pattern (frames/%04d.png) or a folder.")
+@click.option("--mesh-out", type=click.Path(dir_okay=False),
+              help="Write the frame's triangles (or the --patch-errors cut's) as binary PLY; -o is then optional.")
+@click.option("--patch-errors", type=click.Path(dir_okay=False),
+              help="JSON list of one error (mm) per patch, null to skip: mesh (and -o render) that cut, no culling.")
 @click.option("--size", default="1024x768", show_default=True, help="Image size WIDTHxHEIGHT.")
 @click.option("--camera", type=click.Choice(["auto"]), default="auto", show_default=True,
               help="auto frames the whole model (unless --eye is given).")
@@ -101,8 +153,8 @@ def _frame_path(pattern: str, k: int) -> Path:
 @click.option("--json", "as_json", is_flag=True, help="Print the result as JSON.")
 @click.option("-q", "--quiet", is_flag=True, help="Errors only.")
 @click.option("-v", "--verbose", count=True, help="More detail.")
-def command(model, output, size, camera, eye, target, up, fov, pixel_error, shading, env, path_file, budget_new,
-            budget_updated, stats_file, compare, as_json, quiet, verbose):
+def command(model, output, mesh_out, patch_errors, size, camera, eye, target, up, fov, pixel_error, shading, env,
+            path_file, budget_new, budget_updated, stats_file, compare, as_json, quiet, verbose):
     """Render MODEL.nmpack with view-dependent LOD and normal maps."""
     from .lod import Lod, LodOptions
     from .render import Renderer, load_environment
@@ -111,8 +163,16 @@ def command(model, output, size, camera, eye, target, up, fov, pixel_error, shad
 
     setup_logging(quiet, verbose)
     LodOptions(pixel_error=pixel_error).validate()  # the one check, before the pack is read
-    if not output and not compare:
-        raise OptionsError("preview: give -o FILE.png (or --compare)")
+    if not output and not compare and not mesh_out:
+        raise OptionsError("preview: give -o FILE.png, --mesh-out FILE.ply (or --compare)")
+    if patch_errors and not (output or mesh_out):
+        raise OptionsError("preview: --patch-errors needs --mesh-out FILE.ply or -o FILE.png")
+    if path_file and (mesh_out or patch_errors):
+        raise OptionsError("preview: --mesh-out and --patch-errors write one frame; they do not combine with --path")
+    if patch_errors and stats_file:
+        raise OptionsError("preview: --stats has no frame statistics to write with --patch-errors")
+    if output and mesh_out and Path(output).resolve() == Path(mesh_out).resolve():
+        raise OptionsError("preview: -o and --mesh-out name the same file")
     if budget_new < 0 or budget_updated < 0:
         raise OptionsError("preview: budgets must be >= 0 triangles")
     w, h = _size(size)
@@ -121,12 +181,18 @@ def command(model, output, size, camera, eye, target, up, fov, pixel_error, shad
         require_input(env)
     if path_file:
         require_input(path_file)
-    inputs = [Path(x) for x in (model, env, path_file) if x]  # an output over one would destroy it (exit 73)
+    if patch_errors:
+        require_input(patch_errors)
+    # an output over an input would destroy it (exit 73)
+    inputs = [Path(x) for x in (model, env, path_file, patch_errors) if x]
     if output and not path_file:
         refuse_overwrite(check_output(output), inputs)
     if stats_file:
         refuse_overwrite(check_output(stats_file), inputs)
+    if mesh_out:
+        refuse_overwrite(check_output(mesh_out), inputs)
     scene = load_scene(model)
+    errors = read_patch_errors(patch_errors, scene.n_patches) if patch_errors else None
     environment = load_environment(env) if env else None
     centre, radius = scene.bounds
     if eye:
@@ -137,8 +203,9 @@ def command(model, output, size, camera, eye, target, up, fov, pixel_error, shad
     else:
         cam = auto_camera(scene.bounds, (w, h), fov, up=_vec3(up, "up"))
         cam.validate()
-    renderer = Renderer(scene, environment)
+    renderer = Renderer(scene, environment) if (output or compare) else None  # --mesh-out alone needs no OpenGL
     mapped = shading != "vertex"
+    source = f"source {Path(model).name} patches {scene.n_patches}"
     if compare:
         from .compare import compare as run_compare
 
@@ -150,8 +217,27 @@ def command(model, output, size, camera, eye, target, up, fov, pixel_error, shad
                 click.echo(f"{k}: mean {res[k]['mean_deg']:.3f} deg, p95 {res[k]['p95_deg']:.3f} deg "
                            f"over {res[k]['pixels']} pixels")
             click.echo(f"triangles: {res['triangles']} (reference {res['reference_triangles']})")
-        if not output:
+        if not output and not mesh_out:
             return
+    if errors is not None:
+        from .lod import tessellate_cut
+
+        t = time.perf_counter()
+        meshes = tessellate_cut(scene, errors)[0]
+        ms = (time.perf_counter() - t) * 1e3
+        n_vert, n_tri = _write_mesh(mesh_out, meshes, ["nmpreview --patch-errors cut", source]) if mesh_out else (
+            sum(len(m.xyz) for m in meshes.values()), sum(len(m.triangles) for m in meshes.values()))
+        if output:
+            write_png(output, renderer.render(meshes, cam, shading))
+        ratio = [m.error / m.target for m in meshes.values() if len(m.triangles)]
+        res = dict(patches=scene.n_patches, tessellated=len(meshes),
+                   empty=sorted(i for i, m in meshes.items() if not len(m.triangles)), triangles=n_tri,
+                   vertices=n_vert, max_error_ratio=float(max(ratio)) if ratio else 0.0, ms_tessellate=ms)
+        log.info("cut: %d patches tessellated, %d triangles, %d without triangles", len(meshes), n_tri,
+                 len(res["empty"]))
+        if as_json:
+            emit_json(res)
+        return
     if path_file:
         cams = load_path(path_file, scene.bounds, (w, h), fov)
         paths = [_frame_path(output, k) for k in range(len(cams))] if output else []
@@ -169,11 +255,14 @@ def command(model, output, size, camera, eye, target, up, fov, pixel_error, shad
     rows = []
     for k, c in enumerate(cams):
         meshes, stats = lod.frame(c)
+        if mesh_out:
+            _write_mesh(mesh_out, meshes, ["nmpreview frame", source, f"pixel_error {pixel_error!r} shading {shading}",
+                                           "eye %r %r %r target %r %r %r fov %r size %dx%d" % (
+                                               *map(float, c.eye), *map(float, c.target), float(c.fov_deg), w, h)])
         t = time.perf_counter()
-        img = renderer.render(meshes, c, shading)
-        stats["ms_render"] = (time.perf_counter() - t) * 1e3
         if paths:
-            write_png(paths[k], img)
+            write_png(paths[k], renderer.render(meshes, c, shading))
+        stats["ms_render"] = (time.perf_counter() - t) * 1e3
         rows.append({f: stats[f] for f in STAT_FIELDS})
         log.info("frame %d: %d patches, %d triangles, max error %.2f px", k, stats["visible"], stats["triangles"],
                  stats["max_error_px"])

@@ -99,6 +99,7 @@ class PatchMesh:
     error: float  # measured largest distance, mm
     target: float  # the error asked for, mm
     crossings: int = 0  # vertices the CDT added where trim segments crossed
+    folds: int = 0  # triangle pairs dropped as folds (see ``_cancel_folds``)
 
 
 def _span_cuts(knots, lo, hi, n_max):
@@ -485,7 +486,9 @@ def _finish(geometry: Surface, texture: Surface, uv, xyz, tri, bnd_id, err_t, er
     the face's normal side (counter-clockwise in (u, v) faces along Su x Sv;
     a reversed face flips), exact normals, texture coordinates from the
     texture NURBS."""
+    n_tri = len(tri)
     tri = _cancel_folds(tri, bnd_id)
+    folds = (n_tri - len(tri)) // 2
     if geometry.reversed:
         tri = tri[:, ::-1]
     used = np.zeros(len(uv), bool)
@@ -501,14 +504,19 @@ def _finish(geometry: Surface, texture: Surface, uv, xyz, tri, bnd_id, err_t, er
     normal = surface_normals(geometry, uvc[:, 0], uvc[:, 1])
     st = surface_points(texture, uvc[:, 0], uvc[:, 1])[:, :2]
     return PatchMesh(uv=uv, xyz=xyz, normal=normal, st=st, triangles=tri, seam_point=seam_point,
-                     error=float(err_t.max()) if len(err_t) else 0.0, target=float(error), crossings=crossings)
+                     error=float(err_t.max()) if len(err_t) else 0.0, target=float(error), crossings=crossings,
+                     folds=folds)
 
 
 def _cancel_folds(tri, bnd_id):
     """Drop pairs of triangles on the same three 3D points with opposite
     orientation: a fold, where the CDT joined an inner point to both UV ends
-    of a pole around a point between them. Together they cover nothing;
-    welded by position they made an edge with four triangles."""
+    of a pole around a point between them, or where a closed seam is down to
+    two points and no inner point is needed at this error (a cylinder wall
+    whose circles are diameters folds flat: every triangle has its mirror
+    and the patch draws nothing, its surface within the error of the doubled
+    seams). Together they cover nothing; welded by position they made edges
+    with four triangles."""
     if not len(tri):
         return tri
     wid = np.arange(int(tri.max()) + 1, dtype=np.int64)

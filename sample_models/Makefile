@@ -36,8 +36,8 @@ $(B).polyline.h5: $(B).read.h5 $(B).polyline.opts
 	$(NMCOMPILE) -q stage polyline $< -o $@ $(POLYLINE_OPTS)
 $(B).sew.h5: $(B).polyline.h5 $(B).sew.opts
 	$(NMCOMPILE) -q stage sew $< -o $@ $(SEW_OPTS)
-$(B).seamgraph.h5: $(B).sew.h5 $(B).seamgraph.opts
-	$(NMCOMPILE) -q stage seamgraph $< -o $@ $(SEAMGRAPH_OPTS)
+$(B).seamgraph.h5: $(B).sew.h5 $(B).read.h5 $(B).seamgraph.opts
+	$(NMCOMPILE) -q stage seamgraph $(B).sew.h5 $(B).read.h5 -o $@ $(SEAMGRAPH_OPTS)
 $(B).stretch.h5: $(B).read.h5 $(B).stretch.opts
 	$(NMCOMPILE) -q stage stretch $< -o $@ $(STRETCH_OPTS)
 $(B).texfit.h5: $(B).stretch.h5 $(B).texfit.opts

@@ -109,7 +109,7 @@ def weld(meshes):
     return int((n == 1).sum()), int((n > 2).sum()), len(F)
 
 
-def _mixed_cut_welds(scene, e0, seeds, every_patch_drawn=True):
+def _mixed_cut_welds(scene, e0, seeds):
     from nmcompile.preview.lod import tessellate_cut
 
     rows = []
@@ -117,10 +117,12 @@ def _mixed_cut_welds(scene, e0, seeds, every_patch_drawn=True):
         e = e0 * 10 ** np.random.default_rng(seed).uniform(0, 1, scene.n_patches)
         meshes, cu = tessellate_cut(scene, e)
         vanished = set(np.nonzero(cu["vanished"])[0].tolist())
-        empty = {i for i, m in meshes.items() if not len(m.triangles)}
+        # a patch folded flat (every triangle with its mirror: closed seams down
+        # to two points and its surface within its error of them) draws nothing
+        empty = {i for i, m in meshes.items() if not len(m.triangles) and not m.folds}
         missing = set(range(scene.n_patches)) - set(meshes) - vanished
         assert not missing, (seed, missing)
-        assert not (every_patch_drawn and empty - vanished), (seed, empty - vanished)
+        assert not empty - vanished, (seed, empty - vanished)
         rows.append(weld(meshes) + (len(cu["untangled"]),))
     return rows
 
@@ -145,16 +147,16 @@ def test_mixed_cuts_are_watertight(scenes, name):
 @pytest.mark.parametrize("name", CLOSED)
 def test_coarse_mixed_cuts_have_no_holes(scenes, name):
     """Errors in [1e-2, 1e-1] x size, where many patches vanish: no boundary
-    edge. Not yet excluded there (counted): non-manifold edges, where vertex
-    collapses pinch a patch's loop through one 3D point twice (wheel rim at
-    1e-2: patch 195 through point 258), and patches with no triangle left
-    that the cut has not vanished, where a closed seam reduced to two points
-    folds a cylinder flat (wheel rim seed 100: patch 3); both need a
-    topology check in the seamgraph stage."""
+    edge, and every patch drawn unless vanished or folded flat (wheel rim seed
+    100: patch 3, a cylinder wall whose circles are down to diameters). Not
+    yet excluded there (counted): non-manifold edges, where vertex collapses
+    pinch a patch's loop through one 3D point twice (wheel rim at 1e-2:
+    patch 195 through point 258), which needs a topology check in the
+    seamgraph stage."""
     from nmcompile.scale import model_extent
 
     scene = scenes[name]
-    rows = _mixed_cut_welds(scene, 1e-2 * model_extent(scene.attrs["bbox_mm"]), range(100, 106), False)
+    rows = _mixed_cut_welds(scene, 1e-2 * model_extent(scene.attrs["bbox_mm"]), range(100, 106))
     print(name, "coarse: boundary, non-manifold, triangles, untangled:", rows)
     assert all(b == 0 for b, _, _, _ in rows), rows
 

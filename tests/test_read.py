@@ -38,6 +38,10 @@ MANIFEST_DIAG = {
     "nist_ctc_02_ap242.stp": 1167.1,
     "laptop_case_framework.stp": 329.2,
 }
+# ... where that box is the box of the faces too (no control point outside them)
+TIGHT_OCCT_BOX = {"pcb_tutorial_board_ansys.stp", "bearing_surfaces_occt.iges", "as1_assembly_pythonocc.stp",
+                  "nist_ctc_02_ap242.stp", "laptop_case_framework.stp", "race_car_nose_ansys.stp",
+                  "sunglasses_lens_pythonocc.igs"}
 
 
 def occt_face_count(path: Path) -> int:
@@ -80,9 +84,26 @@ def test_patch_count_matches_occt(name, read_model):
 
 @pytest.mark.parametrize("name", sorted(MANIFEST_DIAG))
 def test_bbox_in_mm_matches_manifest(name, read_model):
-    lo, hi = np.array(read_model(name).attrs["bbox_mm"])
+    """Units and placements: the box of the trimmed faces (tests/test_extent.py checks it against a
+    fine BRepMesh) is at most OCCT's control-point box of the MANIFEST, and equal to it on the models
+    whose control points do not stick out of their faces."""
+    r = read_model(name)
+    lo, hi = np.array(r.attrs["bbox_mm"])
     diag = float(np.linalg.norm(hi - lo))
-    assert diag == pytest.approx(MANIFEST_DIAG[name], rel=5e-3)  # MANIFEST rounds to 4 digits
+    assert diag == pytest.approx(r.attrs["extent_mm"], rel=1e-12)
+    assert diag <= MANIFEST_DIAG[name] * (1 + 5e-3)  # MANIFEST rounds to 4 digits
+    if name in TIGHT_OCCT_BOX:
+        assert diag == pytest.approx(MANIFEST_DIAG[name], rel=5e-3)
+    else:  # measured: tail_section 827 of 2391 mm, propeller 1524 of 1905, headband 175 of 198
+        assert diag >= 0.3 * MANIFEST_DIAG[name]
+
+
+def test_model_tolerance_recorded(read_model):
+    """The tolerance the file declares: IGES global section resolution, STEP uncertainty (mm)."""
+    assert read_model("propeller_shaft_bladex.iges").attrs["model_tolerance_mm"] == pytest.approx(0.0185542)
+    assert read_model("bearing_surfaces_occt.iges").attrs["model_tolerance_mm"] == pytest.approx(1e-4)
+    assert read_model("race_car_nose_ansys.stp").attrs["model_tolerance_mm"] == pytest.approx(1e-6)
+    assert read_model("as1_assembly_pythonocc.stp").attrs["model_tolerance_mm"] == pytest.approx(1e-5)
 
 
 # ---------------------------------------------------------------- loops

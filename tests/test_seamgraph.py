@@ -165,7 +165,7 @@ def test_cuts_exhaustive(read_model, name):
 @pytest.mark.parametrize("name", ["repatch_hpdc_analysissitus.stp"])
 def test_deterministic_and_summary(read_model, name):
     r, pl, sw, report, sg = stages(read_model, name)
-    again = seamgraph(sw, SeamGraphOptions(), r.attrs["extent_mm"])
+    again = seamgraph(sw, SeamGraphOptions(), r.attrs["extent_mm"], r.groups["patches"])
     for gname, g in sg.items():
         for k, v in g.items():
             assert np.array_equal(np.asarray(v), np.asarray(again[gname][k])), (gname, k)

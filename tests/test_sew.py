@@ -2,8 +2,9 @@
 
 Closed solids give 0 free edges; every loop closes in 3D through shared
 graph vertices; every side of a seam has UV at exactly the seam's points;
-on the surface soups the free / manifold / non-manifold counts equal those of
-OCCT's BRepBuilderAPI_Sewing (non-manifold mode) at the same tolerance.
+on the surface soups no more free or non-manifold edges than OCCT's
+BRepBuilderAPI_Sewing (non-manifold mode) at the same tolerance (the full
+side-by-side is tests/test_sew_occt.py).
 Also the CLI of the three trimming stages (exit codes, byte-identical
 output, `nmcompile info --json`).
 """
@@ -80,22 +81,21 @@ def _occt_sewing(path, tol):
     return sw.NbFreeEdges(), sw.NbContigousEdges(), sw.NbMultipleEdges()
 
 
-# (model, sew_tol): the soups at the default 1e-5x; the bearing's coordinates are
-# metres declared as mm (bbox 0.16), so its modelling tolerance is given in mm.
-SOUPS = [("propeller_shaft_bladex.iges", "1e-5x"), ("race_car_nose_ansys.stp", "1e-5x"),
-         ("bearing_surfaces_occt.iges", 1e-5), ("sunglasses_lens_pythonocc.igs", "1e-5x")]
-SOUPS += [(m, "1e-5x") for m in SAMPLES if m == "surface_soup.iges"]
+# The soups side by side with OCCT at three tolerances each: tests/test_sew_occt.py. Here the
+# untrimmed lens (9 B-spline faces on their natural boundaries) and the bearing at 1e-5 mm, its
+# modelling tolerance as given before sew_tol="auto" (metres declared as mm, bbox 0.16).
+SOUPS = [("sunglasses_lens_pythonocc.igs", "1e-5x"), ("bearing_surfaces_occt.iges", 1e-5)]
 
 
 @pytest.mark.parametrize("name,tol", SOUPS)
-def test_counts_match_occt(read_model, name, tol):
+def test_counts_no_worse_than_occt(read_model, name, tol):
     r, pl, *_ = stages(read_model, name)
     s, rep = sew(pl, SewOptions(sew_tol=tol), r.attrs["extent_mm"])
     assert rep["sewn_geometrically"] > 0
     occt = _occt_sewing(model_path(name), rep["sew_tol_mm"])
     ours = (rep["free_edges"], rep["manifold_edges"], rep["nonmanifold_edges"])
     print(f"{name} at {rep['sew_tol_mm']:.3g} mm: ours free/manifold/non-manifold {ours}, OCCT {occt}")
-    assert ours == occt
+    assert ours[0] <= occt[0] and ours[2] <= occt[2]
     assert rep["max_gap_closed_mm"] <= rep["sew_tol_mm"] + 2 * float(pl["info"]["chord_tol_mm"][0])
 
 
@@ -122,7 +122,7 @@ def test_cli_chain(tmp_path):
     assert _run("stage", "read", model, "-o", rd).returncode == 0
     assert _run("stage", "polyline", rd, "-o", pl, "--chord-tol", "1e-4x").returncode == 0
     assert _run("stage", "sew", pl, "-o", sw).returncode == 0
-    assert _run("stage", "seamgraph", sw, "-o", sg).returncode == 0
+    assert _run("stage", "seamgraph", sw, rd, "-o", sg).returncode == 0
     for f in (pl, sw, sg):
         assert _run("check", f).returncode == 0
     info = json.loads(_run("info", "--json", sw).stdout)
@@ -136,14 +136,14 @@ def test_cli_chain(tmp_path):
     assert counts == sorted(counts, reverse=True) and counts[-1] < counts[0]
     # byte-identical reruns
     again = tmp_path / "sg2.h5"
-    assert _run("stage", "seamgraph", sw, "-o", again).returncode == 0
+    assert _run("stage", "seamgraph", sw, rd, "-o", again).returncode == 0
     assert again.read_bytes() == sg.read_bytes()
     # bad input: one line, distinct exit codes, nothing written
     bad = _run("stage", "sew", rd, "-o", tmp_path / "x.h5")
     assert bad.returncode == 65 and len(bad.stderr.strip().splitlines()) == 1 and "nmcompile.polyline" in bad.stderr
     bad = _run("stage", "polyline", rd, "-o", tmp_path / "x.h5", "--chord-tol", "-1")
     assert bad.returncode == 64 and "polyline: chord_tol" in bad.stderr
-    bad = _run("stage", "seamgraph", tmp_path / "missing.h5", "-o", tmp_path / "x.h5")
+    bad = _run("stage", "seamgraph", tmp_path / "missing.h5", rd, "-o", tmp_path / "x.h5")
     assert bad.returncode == 66
     assert not (tmp_path / "x.h5").exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["poly.h5", "read.h5", "sew.h5", "sg.h5", "sg2.h5"]

@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from nmcompile.sew import (Graph, Piece, SewOptions, Splits, cad_chains, cluster_vertices, edges_to_sew,
-                           loop_incidences, match_pieces, sew, side_on, split_pieces, t_junctions)
+                           loop_incidences, match_pieces, sew, sewing_tolerance, side_on, split_pieces,
+                           t_junctions)
 
 TOL = 1e-3
 
@@ -219,3 +220,91 @@ def test_sew_modes_on_the_t_junction(mode):
 def test_splits_empty():
     s = Splits(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros(0, np.int64), np.zeros(0))
     assert len(s) == 0 and len(s.of_edge(0)[0]) == 0
+
+
+# ---------------------------------------------------------------- what OCCT does and we did not
+
+
+def test_cluster_vertices_by_the_curve_ends():
+    # two soup edges whose curves meet at x=1, but edge 0's vertex sits 5 tol off its curve's end
+    # (a file's vertex is only within its own tolerance of the curve): the ends decide
+    vpos = np.array([(0, 0, 0), (1 + 5 * TOL, 0, 0), (1, 0, 0), (2, 0, 0)], float)
+    ev = np.array([[0, 1], [2, 3]])
+    ends = np.array([[(0, 0, 0), (1, 0, 0)], [(1, 0, 0), (2, 0, 0)]], float)
+    free = np.ones(2, bool)
+    assert cluster_vertices(vpos, ev, free, free, TOL).vgid[1] != cluster_vertices(vpos, ev, free, free, TOL).vgid[2]
+    cl = cluster_vertices(vpos, ev, free, free, TOL, ends)
+    assert cl.vgid[1] == cl.vgid[2] and len(cl.gpos) == 3
+
+
+def test_t_junction_on_a_coarse_polyline_of_a_curved_edge():
+    # the partner's vertex lies on the exact arc (radius 1) at 45 deg; the arc's polyline has one
+    # chord from 0 to 90 deg, 0.29 away from it there: within tol + the polyline's bound, not tol
+    r2 = np.sqrt(0.5)
+    P = np.array([(1, 0, 0), (0, 1, 0), (r2, r2, 0), (2, 2, 0)], float)
+    off, ev = np.array([0, 2, 4]), np.array([[0, 1], [2, 3]])
+    vgid, gpos = np.arange(4), P.copy()
+    bound = np.array([1 - r2, 0.0])  # the chord's sag
+    assert len(t_junctions(P, off, ev, np.arange(2), vgid, gpos, TOL)) == 0
+    s = t_junctions(P, off, ev, np.arange(2), vgid, gpos, TOL, bound)
+    assert len(s) == 1 and (int(s.edge[0]), int(s.vertex[0])) == (0, 2)
+    np.testing.assert_allclose(s.frac[0], 0.5)
+
+
+def test_t_junction_never_cuts_a_sliver_at_a_polyline_end():
+    # a vertex 1.5 tol beyond the end of a polyline (not clustered with it) projects onto that end
+    P = np.array([(0, 0, 0), (1, 0, 0), (1 + 1.5 * TOL, 0, 0), (2, 1, 0)], float)
+    off, ev = np.array([0, 2, 4]), np.array([[0, 1], [2, 3]])
+    s = t_junctions(P, off, ev, np.arange(2), np.arange(4), P.copy(), TOL, np.array([2 * TOL, 0.0]))
+    assert len(s) == 0
+
+
+def test_match_pieces_pairs_the_closest_first():
+    # a thin strip: two coincident pairs of sides, the pairs 0.6 tol apart, all on the same two ends.
+    # Every piece is within tol of every other: one union made one 4-sided non-manifold seam; OCCT
+    # (and now ours) sews the coincident pairs.
+    a = _piece([(0, 0, 0), (0.5, 0, 0), (1, 0, 0)], 0, 1)
+    b = _piece([(1, 0, 0), (0.5, 0, 0), (0, 0, 0)], 1, 0)
+    c = _piece([(0, 0, 0), (0.5, 0.6 * TOL, 0), (1, 0, 0)], 0, 1)
+    d = _piece([(1, 0, 0), (0.5, 0.6 * TOL, 0), (0, 0, 0)], 1, 0)
+    assert match_pieces([a, c, b, d], TOL).tolist() == [0, 1, 0, 1]
+    # three sides on one curve (a real non-manifold edge) stay one seam
+    assert match_pieces([a, b, _piece(a.X, 0, 1)], TOL).tolist() == [0, 0, 0]
+    # the per-edge polyline bounds widen the test (pieces of edges 0 and 1 here)
+    far = Piece(1, np.array([(0, 0, 0), (0.5, 3 * TOL, 0), (1, 0, 0)]), 0, 1, [np.zeros((3, 2))], [1])
+    assert match_pieces([a, far], TOL).tolist() == [0, 1]
+    assert match_pieces([a, far], TOL, np.array([0.0, 2.5 * TOL])).tolist() == [0, 0]
+
+
+def test_sewing_tolerance_auto():
+    # an explicit value is the value
+    assert sewing_tolerance("1e-5x", 1000.0, 0.5, [1.0]) == (pytest.approx(0.01), "option")
+    assert sewing_tolerance("0.02", 1000.0, 0.5, [1.0]) == (0.02, "option")
+    # auto: the largest of 1e-5x, the file's tolerance, the vertices' tolerances (90th percentile) ...
+    tol, why = sewing_tolerance("auto", 1000.0, 0.0, [])
+    assert tol == pytest.approx(0.01) and why.startswith("auto: 1e-05x")
+    tol, why = sewing_tolerance("auto", 1000.0, 0.05, np.full(10, 1e-6))
+    assert tol == 0.05 and "declared" in why
+    tol, why = sewing_tolerance("AUTO", 1000.0, 0.05, np.r_[np.full(95, 0.2), np.zeros(5)])
+    assert tol == pytest.approx(0.2) and "vertex" in why
+    # ... and at most 1e-3x
+    tol, why = sewing_tolerance("auto", 1000.0, 7.0, [])
+    assert tol == pytest.approx(1.0) and "capped" in why
+
+
+def test_sew_options_auto():
+    assert SewOptions().sew_tol == "auto"
+    SewOptions().validate()
+    SewOptions(sew_tol=" Auto ").validate()
+    assert SewOptions(sew_tol=0.01).sew_tol == "0.01" and SewOptions.coerce("sew_tol", "1e-5x") == "1e-5x"
+    from nmcompile.errors import OptionsError
+
+    with pytest.raises(OptionsError, match="^sew: sew_tol"):
+        SewOptions(sew_tol="automatic").validate()
+    with pytest.raises(OptionsError, match="^sew: mode"):
+        SewOptions(mode="magic").validate()
+    # the report says where the tolerance came from
+    out, rep = sew(polyline_groups(T_EDGES, T_PATCHES), SewOptions(), 2.0, model_tolerance_mm=TOL)
+    assert rep["sew_tol_mm"] == TOL and rep["sew_tol_source"] == "auto: the file's declared tolerance"
+    assert rep["t_junction_splits"] == 1 and rep["manifold_edges"] == 2
+

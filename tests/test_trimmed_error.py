@@ -1,0 +1,163 @@
+"""The tessellation against the *trimmed* OCCT face, measured by an independent oracle.
+
+Every patch of a compiled model is tessellated at one error e (1e-3 and
+1e-4 x the model's size, the pack's extent) against the Seam Graph cut at
+e (``preview.lod.tessellate_cut``); every triangle is sampled (centroid,
+edge midpoints and seeded uniform barycentric points) and each sample's distance to the
+trimmed OCCT face of its patch is measured with OCP (``occt_oracle``:
+projection, trim classification, exact distance when outside).
+
+The bound asserted, per sample, is the one the design states:
+
+* e for a triangle with no Seam Graph vertex (the check pass's target,
+  ``preview.tessellate``);
+* e + chord_tol (+ the sewing gap of the patch's seams, 0 on CAD-adjacent
+  sides) for a triangle with a seam vertex: the cut's chords are within e
+  of the sewn polylines (``seamgraph``), which are within chord_tol of the
+  exact edge curves (``polyline``).
+
+Each case prints max and p99 distance / e (seam and interior triangles
+apart) and the worst patches; ``-s`` shows them.  Failing cases at the time
+of writing are ``xfail(strict=False)`` with their measured numbers.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import model_path
+from occt_oracle import TrimmedFaces, sample_triangles
+
+from nmcompile.preview.lod import tessellate_cut
+
+_faces: dict = {}
+
+
+def faces_of(name) -> TrimmedFaces:
+    if name not in _faces:
+        _faces[name] = TrimmedFaces(model_path(name))
+    return _faces[name]
+
+
+def extent_of(attrs) -> float:
+    """The model's size as the pack records it (extent_mm, else the diagonal of bbox_mm)."""
+    from nmcompile.scale import model_extent
+
+    return float(attrs["extent_mm"]) if "extent_mm" in attrs else model_extent(attrs["bbox_mm"])
+
+
+def measure(scene, faces: TrimmedFaces, rel: float, per_triangle: int, subset: float = 1.0, seed: int = 0) -> dict:
+    """Tessellate at e = rel x size (only a seeded ``subset`` share of the
+    patches when < 1: the cut of a single error is the same for the rest)
+    and measure every triangle with the oracle."""
+    P = scene.n_patches
+    e = rel * extent_of(scene.attrs)
+    errors = np.full(P, e)
+    if subset < 1:
+        errors[np.random.default_rng(seed + 1).random(P) >= subset] = np.inf
+    meshes = tessellate_cut(scene, errors)[0]
+    chord = float(scene.attrs["chord_tol_mm"])
+    inc = scene.seam["incidences"]
+    gap = np.zeros(P)
+    np.maximum.at(gap, inc["patch"], inc["gap_mm"])
+    rng = np.random.default_rng(seed)
+    ratio, over, seam_of, per_patch = [], [], [], []
+    fid, inst = scene.patches["face_id"], scene.patches["instance"]
+    for i in sorted(meshes):
+        m = meshes[i]
+        if not len(m.triangles):
+            continue
+        pts, uv, tri_of = sample_triangles(m.xyz, m.triangles, per_triangle, rng, m.uv)
+        d, _ = faces.distances(int(fid[i]), pts, uv, instance=int(inst[i]))
+        seam = (m.seam_point[m.triangles] >= 0).any(1)[tri_of]
+        bound = e + np.where(seam, chord + gap[i], 0.0)
+        ratio.append(d / e)
+        over.append(d / bound)
+        seam_of.append(seam)
+        per_patch.append((i, float((d / e).max()), float((d / bound).max()), m.error / e))
+    r, o, s = np.concatenate(ratio), np.concatenate(over), np.concatenate(seam_of)
+    worst = sorted(per_patch, key=lambda x: -x[2])[:5]
+    return dict(e=e, chord=chord, points=len(r), triangles=sum(len(m.triangles) for m in meshes.values()),
+                max=float(r.max()), p99=float(np.quantile(r, 0.99)),
+                max_interior=float(r[~s].max()) if (~s).any() else 0.0,
+                max_seam=float(r[s].max()) if s.any() else 0.0, over_bound=float(o.max()),
+                seam_bound=(e + chord) / e, worst=[(p, round(a, 3), round(b, 3), round(c, 3)) for p, a, b, c in worst])
+
+
+def _xfail(reason):
+    return pytest.mark.xfail(strict=False, reason=reason)
+
+
+CASES = [
+    pytest.param("wheel_rim.step", 1e-3, 2, 1.0, id="wheel_rim-1e-3"),
+    pytest.param("wheel_rim.step", 1e-4, 2, 0.12, id="wheel_rim-1e-4-subset"),
+    pytest.param("wheel_rim.step", 1e-4, 1, 1.0, id="wheel_rim-1e-4", marks=pytest.mark.slow),
+    # was 3.26e (patch 6) before the polyline and seamgraph bounded the surface image of UV chords
+    pytest.param("race_car_nose_ansys.stp", 1e-3, 1, 1.0, id="race_car_nose-1e-3"),
+    pytest.param("race_car_nose_ansys.stp", 1e-4, 1, 1.0, id="race_car_nose-1e-4", marks=[pytest.mark.slow, _xfail(
+        "issue 11: patch 6 at 12.2e (check pass 9.7e), patch 135 at 2.3e, measured at HEAD 9f4e50f")]),
+    pytest.param("tail_section_asm_analysissitus.stp", 1e-3, 1, 1.0, id="tail_section-1e-3",
+                 marks=[pytest.mark.slow, _xfail("issue 11 reported 2.4e; measured 0.96e at HEAD 9f4e50f, where the "
+                                                 "size is OCCT's control-point box (2,391 mm, 2.9x the geometry)")]),
+    pytest.param("tail_section_asm_analysissitus.stp", 1e-4, 1, 1.0, id="tail_section-1e-4",
+                 marks=[pytest.mark.slow, _xfail("issue 11: patches 6, 8, 59, 335 at 6.9e (check pass 5.4e), measured "
+                                                 "at HEAD 9f4e50f (size 2,391 mm)")]),
+]
+
+
+@pytest.mark.parametrize("name, rel, per_triangle, subset", CASES)
+def test_triangles_within_bound_of_trimmed_face(compiled, name, rel, per_triangle, subset):
+    from nmcompile.preview.scene import load_scene
+
+    scene = load_scene(compiled(name))
+    r = measure(scene, faces_of(name), rel, per_triangle, subset)
+    print(f"\n{name} at {rel:g}x (e = {r['e']:.4g} mm, chord_tol {r['chord']:.4g} mm, subset {subset}): "
+          f"{r['triangles']} triangles, {r['points']} samples: max {r['max']:.3f}e (interior {r['max_interior']:.3f}e, "
+          f"seam triangles {r['max_seam']:.3f}e, seam bound {r['seam_bound']:.2f}e), p99 {r['p99']:.3f}e, "
+          f"worst / bound {r['over_bound']:.3f}; worst patches (patch, max/e, max/bound, check pass/e) {r['worst']}")
+    assert r["over_bound"] <= 1.0 + 1e-9, r["worst"]
+
+
+def test_oracle_against_known_distances():
+    """The oracle itself, on wheel_rim faces: points moved off the face along
+    its normal by a known distance (0-0.5 mm, less than any radius of
+    curvature there) measure that distance; points in the plane of a planar
+    face but far outside its trim measure their distance to the trimmed face
+    (>= 2 face radii), not 0 (the untrimmed plane)."""
+    from OCP.BRepClass import BRepClass_FaceClassifier
+    from OCP.BRepGProp import BRepGProp_Face
+    from OCP.BRepTools import BRepTools
+    from OCP.gp import gp_Pnt, gp_Pnt2d, gp_Vec
+    from OCP.TopAbs import TopAbs_IN
+
+    faces = faces_of("wheel_rim.step")
+    rng = np.random.default_rng(5)
+
+    def on_face(face_id, n):
+        f = faces.face(face_id)
+        u0, u1, v0, v1 = BRepTools.UVBounds_s(f)
+        uv = np.column_stack([rng.uniform(u0, u1, 20 * n), rng.uniform(v0, v1, 20 * n)])
+        inside = [BRepClass_FaceClassifier(f, gp_Pnt2d(*q), 1e-7).State() == TopAbs_IN for q in uv.tolist()]
+        gp = BRepGProp_Face(f)
+        pts, nrm = [], []
+        for u, v in uv[np.array(inside)][:n].tolist():
+            p, w = gp_Pnt(), gp_Vec()
+            gp.Normal(u, v, p, w)  # oriented as the face
+            w.Normalize()
+            pts.append([p.X(), p.Y(), p.Z()])
+            nrm.append([w.X(), w.Y(), w.Z()])
+        return np.array(pts), np.array(nrm)
+
+    for face_id in (0, 1, 2, 3, 18):  # plane, torus, cone, cylinder, surface of revolution
+        p, n = on_face(face_id, 40)
+        h = rng.uniform(0.0, 0.5, len(p))
+        d, c = faces.distances(face_id, p + h[:, None] * n)
+        assert len(d) >= 20 and np.allclose(d, h, atol=1e-7), (face_id, np.abs(d - h).max())
+    p, n = on_face(15, 40)  # a plane
+    c = p.mean(0)
+    r = float(np.linalg.norm(p - c, axis=1).max())
+    t = np.cross(n[0], [1.0, 0.0, 0.0] if abs(n[0][0]) < 0.9 else [0.0, 1.0, 0.0])
+    t /= np.linalg.norm(t)
+    far = c + np.array([3.0, -3.0, 5.0])[:, None] * (r + 100.0) * t  # in the plane, outside the trim
+    d, counts = faces.distances(15, far)
+    assert counts["OUT"] == 3 and np.all(d >= 2 * (r + 100.0))
