@@ -2,11 +2,12 @@
 
 Inputs: the seamgraph artifact (the multiresolution trims) and the atlas
 artifact (patches with 5D control points, the baked normal atlas, the index
-map and the 8192-normal table). Output groups (``schemas/nmcompile.pack-1.0.json``):
+map and the 8192-normal table). Output groups (``schemas/nmcompile.pack-1.1.json``):
 
 - ``patches``: degrees, knots (float64), 5D control points (x, y, z, s, t)
   and weights (float32), orientation, domain, material, instance, atlas
-  rectangle, and for culling a bounding sphere and a normal cone;
+  rectangle, and for culling a bounding sphere and a normal cone; whether
+  the patch is drawn two-sided (``two_sided``);
 - ``seamgraph/*``: the Seam Graph hierarchy exactly as the seamgraph stage
   wrote it (a cut at any error is ``nmcompile.seamgraph.cut``);
 - ``atlas``: float16 normals, uint16 index map, the normal table;
@@ -15,6 +16,15 @@ map and the 8192-normal table). Output groups (``schemas/nmcompile.pack-1.0.json
 Example::
 
     groups = pack(seam.groups, atlas.groups, PackOptions())
+
+Orientation: the sew stage's orientation step (``nmcompile.sew``, step 4)
+may turn patches of soups and one-face shells; ``patches/reversed`` comes
+from the Seam Graph, which carries it, not from the atlas branch (read ->
+stretch -> texfit -> atlas, which keeps the file's). Where they differ the
+normal cone is taken with the corrected sign and the patch's atlas texels
+(gutter included, by the atlas's owner map) are negated and their index-map
+entries re-quantized (:func:`orientation`, :func:`flip_atlas`); the
+stretch, texture fit and SAE do not depend on the sign.
 
 Contributor notes:
 
@@ -174,6 +184,46 @@ def normal_cone(s: Surface, domain, n: int) -> np.ndarray:
     return np.array([*axis, min(np.pi, ang + max(du, dv) + 1e-7)])
 
 
+def orientation(seam: dict, geometry: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(flip (P,) bool, reversed (P,) uint8, two_sided (P,) uint8) of the patches.
+
+    ``reversed`` is the Seam Graph's (the sew stage's orientation step, which
+    turned soups and one-face shells consistently outward); ``flip`` where it
+    differs from the geometry's (the atlas branch reads the file's, so its
+    normals are baked with the file's sign). ``two_sided`` is the sew
+    stage's ``patches/two_sided`` when the Seam Graph carries it, else
+    derived from its seams (:func:`nmcompile.sew.orient_patches` without
+    surfaces: ambiguous patches and open components).
+    """
+    from .sew import orient_patches
+
+    sp = seam["patches"]
+    rev = np.asarray(sp["reversed"], bool)
+    flip = rev != np.asarray(geometry["reversed"], bool)
+    if "two_sided" in sp:
+        two = np.asarray(sp["two_sided"], bool)
+    else:
+        two = orient_patches(seam).two_sided
+    return flip, rev.astype(np.uint8), two.astype(np.uint8)
+
+
+def flip_atlas(at: dict, owner, flip: np.ndarray) -> dict:
+    """The atlas with the normals of flipped patches negated (texels by ``owner``, gutters included)
+    and their index-map entries re-quantized; unchanged when nothing flipped."""
+    if not flip.any():
+        return at
+    if owner is None:
+        raise BadInputError("pack: patches changed orientation but the atlas artifact has no owner map")
+    from .sae import quantize
+
+    texels = (owner >= 0) & flip[np.clip(owner, 0, None)]
+    normals = at["normals"].copy()
+    normals[texels] = -normals[texels]
+    index_map = at["index_map"].copy()
+    index_map[texels] = quantize(normals[texels].astype(np.float64))
+    return dict(at, normals=normals, index_map=index_map)
+
+
 def pack(seam: dict, atlas: dict, options: PackOptions) -> dict:
     """Combine the seamgraph and atlas groups into the .nmpack groups."""
     options.validate()
@@ -183,15 +233,19 @@ def pack(seam: dict, atlas: dict, options: PackOptions) -> dict:
         raise BadInputError("pack: the seamgraph and atlas artifacts do not describe the same patches")
     P = len(ap["face_id"])
     patches = {k: ap[k] for k in PACK_PATCH_KEYS}
+    # the sew stage's orientation wins: the atlas branch carries the file's
+    flip, patches["reversed"], patches["two_sided"] = orientation(seam, ap)
+    geo = Patches(ap, reversed=patches["reversed"])
     patches["control_points"] = pa["control_points"]
     patches["weights"] = pa["weights"]
     patches["atlas_rect"] = pa["rect"]
     patches["bounding_sphere"] = bounding_spheres(ap, seam)
-    patches["normal_cone"] = (np.array([normal_cone(patch_surface(ap, i), ap["domain"][i], options.cone_samples)
+    patches["normal_cone"] = (np.array([normal_cone(geo.surface(i), ap["domain"][i], options.cone_samples)
                                         for i in range(P)]) if P else np.zeros((0, 4)))
     patches["sae_deg"] = pa["sae_nurbs"]
     groups = {"patches": patches, "materials": dict(atlas["materials"]), "instances": dict(atlas["instances"]),
-              "atlas": {k: atlas["atlas"][k] for k in ("normals", "index_map", "table")}}
+              "atlas": flip_atlas({k: atlas["atlas"][k] for k in ("normals", "index_map", "table")},
+                                  atlas["atlas"].get("owner"), flip)}
     for g in SEAMGRAPH_GROUPS:
         groups[f"seamgraph/{g}"] = dict(seam[g])
     return groups

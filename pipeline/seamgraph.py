@@ -4,7 +4,7 @@ A sequence of simplification steps on the sewn graph (Guthe, Meseth & Klein
 2002), ordered by error, gives every point the error at which it disappears;
 a *cut* at any error e is then a mask over flat arrays, no re-simplification
 (:func:`nmcompile.seamcut.cut`, re-exported here).
-Layout: ``schemas/nmcompile.seamgraph-1.1.json``.
+Layout: ``schemas/nmcompile.seamgraph-1.2.json``.
 
 Example::
 
@@ -580,6 +580,7 @@ def seamgraph_groups(groups: dict, st: SimplifyState, steps: int) -> dict:
     pa = g["patches"]
     return {
         "patches": dict(face_id=pa["face_id"], instance=pa["instance"], reversed=pa["reversed"],
+                        flipped=pa["flipped"], two_sided=pa["two_sided"],
                         domain=pa["domain"], loop_offsets=pa["loop_offsets"], vanish_error=st.vanish_err),
         "loops": dict(patch=g["loops"]["patch"], outer=g["loops"]["outer"],
                       row=st.loop_rows, row_offsets=st.loop_roff,

@@ -4,7 +4,7 @@ Graph vertices (3D), seam edges ("chains": polylines between two graph
 vertices, stored once) and, for every seam edge, its incidences: the
 (patch, loop, direction) that use it, each with the UV polyline on its patch
 at the chain's own points. Loops become ordered lists of incidences.
-Layout: ``schemas/nmcompile.sew-1.2.json``.
+Layout: ``schemas/nmcompile.sew-1.3.json``.
 
 Example::
 
@@ -52,6 +52,30 @@ Algorithm
 3. Loops become their incidences in loop order (:func:`loop_incidences`); the
    artifact's arrays and the report are assembled from the built
    :class:`Graph` (:func:`sew_groups`, :func:`sew_report`).
+4. Orientation (:func:`orient_patches`, recorded by :func:`apply_orientation`):
+   soups and one-face-per-shell files come with each face oriented on its
+   own. Seen from its outward side a patch lies to the left of its loops
+   (outer loops CCW in UV, ``patches/reversed``: outward is -(Su x Sv)), so
+   two patches on a manifold seam (a non-degenerate chain with exactly two
+   incidences) agree when they run it in opposite directions
+   (:func:`seam_signs`; 0 disagreements on every CAD solid of the dev set).
+   Over the manifold seams each connected component gets one orientation,
+   propagated along a spanning tree from its lowest patch (the flips are
+   the XOR along the tree path), then inverted as a whole if that keeps
+   more patches as the file has them (a tie keeps the lowest patch's).
+   Patches on a seam the tree cannot satisfy (a non-orientable cycle), on
+   a non-manifold seam, or with a periodic seam that runs one way twice
+   are ``ambiguous``. A closed component (no free or non-manifold seam,
+   nothing ambiguous) with any geometrically sewn or disagreeing seam is
+   turned outward: its signed volume (:func:`cone_volumes`, by Green's
+   theorem over the UV loops, needs the read artifact's surfaces) must be
+   positive; a component whose seams all come from the file's adjacency
+   and agree is the file's own shell and keeps its orientation (closed
+   solids: 0 flips). ``patches/reversed`` then holds the corrected
+   orientation, ``patches/flipped`` what changed and ``patches/two_sided``
+   the patches whose back can be seen: ambiguous ones, those of open
+   components and of closed ones whose volume is too small to tell
+   (below :data:`VOLUME_REL_MIN` of the cones' absolute sum).
 
 Chain endpoints are graph vertices with the cluster (or CAD vertex) position;
 the polyline's own end points are replaced by them, so every chain meeting at
@@ -116,6 +140,8 @@ from dataclasses import dataclass, field
 from typing import ClassVar
 
 import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import breadth_first_order, connected_components
 from scipy.spatial import cKDTree
 
 from .options import StageOptions, option
@@ -505,10 +531,14 @@ def side_on(R: Piece, pc: Piece) -> tuple[list, bool, float]:
     Xr = R.X
     same = (pc.g0, pc.g1) == (R.g0, R.g1) if R.g0 != R.g1 else True
     Y = pc.X if same else pc.X[::-1]
-    if R.g0 == R.g1:  # closed: orient by the first interior point
-        d1 = _to_polyline(Xr[1:2], Y)[0] if len(Xr) > 2 else 0
-        d2 = _to_polyline(Xr[1:2], Y[::-1])[0] if len(Xr) > 2 else 0
-        if np.all(d2 < d1):
+    if R.g0 == R.g1 and len(Xr) > 3:
+        # closed: both ends on one vertex, so the direction is the one along which R's interior points
+        # project in rising order (a point's distance to a polyline does not depend on its direction)
+        def rising(Z):
+            _, k, f = _to_polyline(Xr[1:-1], Z)
+            return int(np.sum(np.diff(k + f) > 0))
+
+        if rising(Y[::-1]) > rising(Y):
             same, Y = False, Y[::-1]
     # project R's points onto Y, monotone along it, ends on ends
     d, k, f = _to_polyline(Xr, Y)
@@ -604,6 +634,278 @@ def sew_groups(groups: dict, graph: Graph, gpos, loop_inc: list[list], tol: floa
     }
 
 
+# --------------------------------------------------------------------------
+# orientation (step 4)
+
+
+@dataclass
+class Orientation:
+    """What :func:`orient_patches` decided, per patch and for the report."""
+
+    flip: np.ndarray          # (P,) bool: the patch's outward normal is the other side of the file's
+    ambiguous: np.ndarray     # (P,) bool: its seams disagree whatever it does (or a non-manifold seam)
+    two_sided: np.ndarray     # (P,) bool: ambiguous, or in an open component (its back can be seen)
+    component: np.ndarray     # (P,) int64: patches joined by manifold seams
+    closed: np.ndarray        # (K,) bool per component: no free / non-manifold seam, nothing ambiguous
+    volume: np.ndarray        # (K,) signed volume after the flips, mm^3 (nan: not measured)
+    violations_before: int    # manifold seams between non-ambiguous patches run the same way, file's orientation
+    violations_after: int     # the same with the flips
+
+
+def seam_signs(inc_chain, inc_patch, inc_reversed, patch_reversed) -> np.ndarray:
+    """(I,) +1 / -1: the direction in which each incidence's loop runs its chain, seen from the patch's
+    outward side.
+
+    Loops are counter-clockwise in UV for the outer loop (inner loops
+    clockwise): seen from the ``Su x Sv`` side the region lies to the left
+    of its loops. An incidence runs its chain forward (``reversed`` 0) or
+    backward; a reversed patch (outward normal ``-(Su x Sv)``) sees it the
+    other way round. Two patches on a manifold seam are oriented
+    consistently (one surface, one outward side) exactly when their signs
+    differ: each lies to the left of its own direction of travel.
+    """
+    inc_patch = np.asarray(inc_patch, np.int64)
+    return ((1 - 2 * np.asarray(inc_reversed, np.int64)) *
+            (1 - 2 * np.asarray(patch_reversed, np.int64)[inc_patch]))
+
+
+def manifold_seams(degenerate, inc_chain, inc_patch):
+    """Manifold seams (non-degenerate chains with exactly two incidences): (chain ids, (M, 2) incidence ids),
+    and the free and non-manifold chain masks."""
+    C = len(degenerate)
+    inc_chain = np.asarray(inc_chain, np.int64)
+    n = np.bincount(inc_chain, minlength=C)
+    real = ~np.asarray(degenerate, bool)
+    man = real & (n == 2)
+    order = np.argsort(inc_chain, kind="stable")
+    start = np.zeros(C + 1, np.int64)
+    np.cumsum(n, out=start[1:])
+    ids = np.nonzero(man)[0]
+    pair = np.stack([order[start[ids]], order[start[ids] + 1]], axis=1) if len(ids) else np.zeros((0, 2), np.int64)
+    return ids, pair, real & (n == 1), real & (n > 2)
+
+
+def orientation_violations(groups: dict, reversed_=None, exclude=None) -> int:
+    """Manifold seams whose two patches run it the same way (inconsistent orientation).
+
+    ``groups``: sew (or seamgraph) groups; ``reversed_`` the patches'
+    orientation to check (default: ``patches/reversed``); seams touching a
+    patch of ``exclude`` (bool per patch) are not counted.
+    """
+    inc, ch = groups["incidences"], groups["chains"]
+    rev = groups["patches"]["reversed"] if reversed_ is None else reversed_
+    _, pair, _, _ = manifold_seams(ch["degenerate"], inc["chain"], inc["patch"])
+    s = seam_signs(inc["chain"], inc["patch"], inc["reversed"], rev)
+    bad = s[pair[:, 0]] == s[pair[:, 1]]
+    if exclude is not None and len(pair):
+        ex = np.asarray(exclude, bool)
+        bad &= ~(ex[inc["patch"][pair[:, 0]]] | ex[inc["patch"][pair[:, 1]]])
+    return int(bad.sum())
+
+
+def _gauss(n: int, m: int):
+    """Composite Gauss-Legendre on [0, 1]: m pieces of n nodes (nodes, weights)."""
+    x, w = np.polynomial.legendre.leggauss(n)
+    x = 0.5 * (x + 1.0)
+    k = np.arange(m)[:, None]
+    return ((k + x[None]) / m).ravel(), np.tile(0.5 * w / m, m)
+
+
+def loop_rings(groups: dict, max_points: int = 400) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every loop's UV polygon in loop order (its incidences' UV, a reversed incidence backwards):
+    (UV points, CSR offsets per loop, patch of each loop). Loops of more than ``max_points``
+    points are subsampled evenly (their first point kept)."""
+    lp, inc = groups["loops"], groups["incidences"]
+    li, loff = lp["incidence"].astype(np.int64), lp["incidence_offsets"]
+    uo = inc["uv_offsets"]
+    n = np.diff(uo)[li]
+    rev = inc["reversed"][li].astype(bool)
+    # the UV row of every point of every loop entry, a reversed incidence read backwards
+    base = np.repeat(uo[li], n)
+    k = np.arange(int(n.sum())) - np.repeat(np.cumsum(n) - n, n)
+    k = np.where(np.repeat(rev, n), np.repeat(n - 1, n) - k, k)
+    row = base + k
+    entry_loop = np.repeat(np.arange(len(loff) - 1), np.diff(loff))
+    point_loop = np.repeat(entry_loop, n)
+    cnt = np.bincount(point_loop, minlength=len(loff) - 1)
+    off = np.zeros(len(cnt) + 1, np.int64)
+    np.cumsum(cnt, out=off[1:])
+    step = np.maximum(1, -(-cnt // max_points))
+    pos = np.arange(len(row)) - off[point_loop]
+    keep = (pos % step[point_loop]) == 0
+    row, point_loop = row[keep], point_loop[keep]
+    cnt = np.bincount(point_loop, minlength=len(loff) - 1)
+    off = np.zeros(len(cnt) + 1, np.int64)
+    np.cumsum(cnt, out=off[1:])
+    return inc["uv"][row], off, lp["patch"].astype(np.int64)
+
+
+def cone_volumes(groups: dict, surfaces: dict, reversed_, centre, nodes: int = 6, pieces: int = 4) -> np.ndarray:
+    """(P,) signed volume of the cone from ``centre[p]`` over each trimmed patch, outward as ``reversed_`` says.
+
+    (1/3) of the flux of (x - c) through the patch: the integral over the
+    trimmed UV region R of f = (1/3) (S - c) . (Su x Sv), negated for a
+    reversed patch. By Green's theorem it is the loop integral of F dv with
+    F(u, v) the integral of f from the domain's u_min to u (composite Gauss,
+    ``pieces`` x ``nodes`` points per loop point), so no point-in-loop test
+    and no triangulation are needed; poles (zero-length in 3D, a segment of
+    constant v in UV) contribute nothing, periodic seams cancel. Over a
+    closed shell the cones' sum is its volume, whatever the centres (one per
+    component); positive when it is oriented outward.
+    """
+    from .model import Patches
+    from .nurbs import surface_derivs
+
+    uv, off, loop_patch = loop_rings(groups)
+    P = len(reversed_)
+    out = np.zeros(P)
+    geo = Patches(surfaces)
+    t, w = _gauss(nodes, pieces)
+    pt_loop = np.repeat(np.arange(len(off) - 1), np.diff(off))
+    pt_patch = loop_patch[pt_loop]
+    order = np.argsort(pt_patch, kind="stable")
+    bounds = np.searchsorted(pt_patch[order], np.arange(P + 1))
+    for p in range(P):
+        rows = order[bounds[p]:bounds[p + 1]]
+        if not len(rows):
+            continue
+        s = geo.surface(p)
+        d0, d1, e0, e1 = s.domain
+        q = np.column_stack([np.clip(uv[rows, 0], d0, d1), np.clip(uv[rows, 1], e0, e1)])
+        u0 = float(q[:, 0].min())
+        su = u0 + (q[:, 0:1] - u0) * t[None]          # (n, k) integration points along u
+        sv = np.repeat(q[:, 1:2], len(t), axis=1)
+        D = surface_derivs(s, su.ravel(), sv.ravel(), 1)
+        f = np.einsum("ij,ij->i", D[0, 0] - centre[p], np.cross(D[1, 0], D[0, 1])) / 3.0
+        F = (f.reshape(su.shape) * w[None]).sum(1) * (q[:, 0] - u0)
+        # trapezoid rule around each closed loop
+        lo = pt_loop[rows]
+        nxt = np.arange(len(rows)) + 1
+        last = np.r_[lo[1:] != lo[:-1], True]
+        first_of = np.searchsorted(lo, lo, side="left")
+        nxt = np.where(last, first_of, nxt)
+        out[p] = 0.5 * np.sum((F + F[nxt]) * (q[nxt, 1] - q[:, 1]))
+    return np.where(np.asarray(reversed_, bool), -out, out)
+
+
+def orient_patches(groups: dict, sewn=None, surfaces: dict | None = None) -> Orientation:
+    """Consistent outward orientation of the sewn patches (step 4); see the module docstring.
+
+    ``groups``: the sew groups (``patches/reversed`` the file's
+    orientation); ``sewn`` (C,) bool: the chains sewn by geometry (None: all);
+    ``surfaces``: the read artifact's ``patches`` group, to measure the
+    volume of closed components (None: closed components keep the
+    orientation of most of their patches, as open ones do).
+    """
+    pa, inc, ch = groups["patches"], groups["incidences"], groups["chains"]
+    P = len(pa["face_id"])
+    rev0 = np.asarray(pa["reversed"], bool)
+    C = len(ch["degenerate"])
+    sewn = np.ones(C, bool) if sewn is None else np.asarray(sewn, bool)
+    ids, pair, free, nonman = manifold_seams(ch["degenerate"], inc["chain"], inc["patch"])
+    ip = np.asarray(inc["patch"], np.int64)
+    s = seam_signs(inc["chain"], ip, inc["reversed"], rev0)
+    a, b = ip[pair[:, 0]], ip[pair[:, 1]]
+    need = s[pair[:, 0]] == s[pair[:, 1]]          # True: exactly one of a, b must flip
+    ambiguous = np.zeros(P, bool)
+    ambiguous[ip[nonman[inc["chain"]]]] = True      # three or more sheets on one seam: no one outward side
+    self_edge = a == b                              # a periodic seam of one patch
+    ambiguous[a[self_edge & need]] = True           # it would have to flip against itself
+    a, b, need, eid = a[~self_edge], b[~self_edge], need[~self_edge], ids[~self_edge]
+    # components over manifold seams; a spanning tree from each component's lowest patch (a virtual
+    # root P joins them), the flips propagated along it by pointer jumping (XOR of the tree path)
+    g = coo_matrix((np.ones(len(a)), (a, b)), shape=(P, P)).tocsr()
+    K, comp = connected_components(g, directed=False) if P else (0, np.zeros(0, np.int64))
+    comp = comp.astype(np.int64)
+    lowest = np.full(K, P, np.int64)
+    np.minimum.at(lowest, comp, np.arange(P))
+    ra = np.concatenate([a, np.full(K, P)])
+    rb = np.concatenate([b, lowest])
+    tree = coo_matrix((np.ones(len(ra)), (ra, rb)), shape=(P + 1, P + 1)).tocsr()
+    _, pred = breadth_first_order(tree, P, directed=False, return_predecessors=True)
+    pred = pred[:P].astype(np.int64)
+    key = np.minimum(a, b) * (P + 1) + np.maximum(a, b)
+    ko = np.argsort(key, kind="stable")
+    ks, ns = key[ko], need[ko]
+    node = np.arange(P)
+    is_root = pred == P
+    tk = np.minimum(node, pred) * (P + 1) + np.maximum(node, pred)
+    hit = np.clip(np.searchsorted(ks, tk), 0, max(len(ks) - 1, 0))
+    par = np.where(is_root, False, ns[hit] if len(ks) else False)
+    anc = np.where(is_root, node, pred)
+    flip = par.copy()
+    while np.any(anc != anc[anc]):
+        flip = flip ^ flip[anc]
+        anc = anc[anc]
+    # seams the tree could not satisfy: their patches are ambiguous (a non-orientable cycle)
+    viol = (flip[a] ^ flip[b]) != need
+    ambiguous[a[viol]] = True
+    ambiguous[b[viol]] = True
+    # a component keeps most of its patches as the file has them (a tie keeps its lowest patch)
+    size = np.bincount(comp, minlength=K)
+    nflip = np.bincount(comp, weights=flip.astype(np.float64), minlength=K)
+    flip ^= (2 * nflip > size)[comp]
+    # closed components face outward: positive volume (a component whose seams all come from the file's
+    # adjacency and agree is the file's own shell: its orientation stands)
+    bad_c = np.zeros(K, bool)
+    np.logical_or.at(bad_c, comp[ip[(free | nonman)[inc["chain"]]]], True)
+    np.logical_or.at(bad_c, comp[ambiguous], True)
+    closed = ~bad_c
+    trusted = np.ones(K, bool)
+    np.logical_and.at(trusted, comp[a], ~(need | sewn[eid]))
+    volume = np.full(K, np.nan)
+    undecided = np.zeros(K, bool)
+    todo = closed & ~trusted
+    if surfaces is not None and todo.any():
+        rev = rev0 ^ flip
+        pts = groups["points"]["position"]
+        # centre of each component: mean of its chains' points (small moments: small cancellation)
+        n_uv = np.diff(inc["uv_offsets"])
+        cp = np.repeat(ip, n_uv)
+        k = np.arange(int(n_uv.sum())) - np.repeat(inc["uv_offsets"][:-1], n_uv)
+        chain_pts = ch["point"][np.repeat(ch["point_offsets"][np.asarray(inc["chain"], np.int64)], n_uv) + k]
+        centre_c = np.zeros((K, 3))
+        cnt = np.bincount(comp[cp], minlength=K).astype(np.float64)
+        np.add.at(centre_c, comp[cp], pts[chain_pts])
+        centre_c /= np.maximum(cnt, 1)[:, None]
+        want = todo[comp]
+        cv = cone_volumes(groups, surfaces, rev, centre_c[comp])
+        volume[todo] = np.bincount(comp[want], weights=cv[want], minlength=K)[todo]
+        scale = np.bincount(comp[want], weights=np.abs(cv[want]), minlength=K)
+        undecided = todo & ~(np.abs(np.nan_to_num(volume)) > VOLUME_REL_MIN * scale)
+        outward = todo & ~undecided & (np.nan_to_num(volume) < 0)
+        flip ^= outward[comp]
+        volume[outward] = -volume[outward]
+    two_sided = ambiguous | (~closed | undecided)[comp]
+    rev1 = rev0 ^ flip
+    return Orientation(flip=flip, ambiguous=ambiguous, two_sided=two_sided, component=comp, closed=closed,
+                       volume=volume,
+                       violations_before=orientation_violations(groups, rev0, ambiguous),
+                       violations_after=orientation_violations(groups, rev1, ambiguous))
+
+
+# a closed component's volume is trusted when above this share of the sum of its cones' absolute volumes
+VOLUME_REL_MIN = 1e-3
+
+
+def apply_orientation(out: dict, ori: Orientation) -> None:
+    """The sew groups' patches take the orientation: ``reversed`` flipped where ``flip``, with
+    ``flipped`` and ``two_sided`` recorded beside it."""
+    pa = out["patches"]
+    pa["reversed"] = (np.asarray(pa["reversed"], bool) ^ ori.flip).astype(np.uint8)
+    pa["flipped"] = ori.flip.astype(np.uint8)
+    pa["two_sided"] = ori.two_sided.astype(np.uint8)
+
+
+def orientation_report(ori: Orientation) -> dict:
+    """The orientation step's counts for the sewing report."""
+    return dict(flipped_patches=int(ori.flip.sum()), ambiguous_patches=int(ori.ambiguous.sum()),
+                two_sided_patches=int(ori.two_sided.sum()), shell_components=int(len(ori.closed)),
+                closed_components=int(ori.closed.sum()),
+                orientation_violations_before=int(ori.violations_before),
+                orientation_violations_after=int(ori.violations_after))
+
+
 def sew_report(out: dict, max_gap: float, tol: float, sewn: int, splits: int) -> dict:
     """Seam / free / manifold / non-manifold counts of the sew groups, and what sewing did."""
     ch = out["chains"]
@@ -624,13 +926,16 @@ def sew_report(out: dict, max_gap: float, tol: float, sewn: int, splits: int) ->
     )
 
 
-def sew(groups: dict, options: SewOptions, extent_mm: float, model_tolerance_mm: float = 0.0) -> tuple[dict, dict]:
+def sew(groups: dict, options: SewOptions, extent_mm: float, model_tolerance_mm: float = 0.0,
+        surfaces: dict | None = None) -> tuple[dict, dict]:
     """Polyline-artifact groups -> (sew-artifact groups, sewing report); see the module docstring.
 
     ``extent_mm`` (the read stage's measure of the model) scales a relative
     ``sew_tol``; ``model_tolerance_mm`` (the read stage's
     ``model_tolerance_mm``, 0.0 if unknown) is one input of ``sew_tol="auto"``
-    (:func:`sewing_tolerance`).
+    (:func:`sewing_tolerance`); ``surfaces`` (the read artifact's
+    ``patches`` group) lets the orientation step turn closed sewn
+    components outward (:func:`orient_patches`; the stage always passes it).
     """
     options.validate()
     chord = float(groups["info"]["chord_tol_mm"][0])
@@ -661,8 +966,11 @@ def sew(groups: dict, options: SewOptions, extent_mm: float, model_tolerance_mm:
     loop_inc = loop_incidences(groups["loops"]["use_offsets"], u["reversed"], use_incs)
 
     out = sew_groups(groups, graph, cl.gpos, loop_inc, tol)
+    ori = orient_patches(out, free[out["chains"]["edge"]] if len(out["chains"]["edge"]) else None, surfaces)
+    apply_orientation(out, ori)
     max_gap = max([cl.max_gap, sewn_gap] + [float(x) for x in splits.gap])
     rep = sew_report(out, max_gap, tol, len(free_ids), len(splits))
+    rep.update(orientation_report(ori))
     rep["sew_tol_source"] = tol_source
     return out, rep
 
@@ -671,7 +979,8 @@ def summary(groups: dict, attrs: dict) -> dict:
     """The sewing report, for ``nmcompile info``."""
     rep = {k: attrs[k] for k in ("seam_edges", "free_edges", "manifold_edges", "nonmanifold_edges",
                                  "degenerate_edges", "graph_vertices", "max_gap_closed_mm", "sew_tol_mm",
-                                 "sew_tol_source")
+                                 "sew_tol_source", "flipped_patches", "ambiguous_patches", "two_sided_patches",
+                                 "orientation_violations_before", "orientation_violations_after")
            if k in attrs}
     rep["points"] = int(len(groups["points"]["position"]))
     rep["patches"] = int(len(groups["patches"]["face_id"]))
@@ -683,14 +992,17 @@ def summary(groups: dict, attrs: dict) -> dict:
 
 REPORT_KEYS = ("seam_edges", "free_edges", "manifold_edges", "nonmanifold_edges", "degenerate_edges",
                "graph_vertices", "max_gap_closed_mm", "sew_tol_mm", "sew_tol_source", "sewn_geometrically",
-               "t_junction_splits")
+               "t_junction_splits", "flipped_patches", "ambiguous_patches", "two_sided_patches", "shell_components",
+               "closed_components", "orientation_violations_before", "orientation_violations_after")
 
 
 def run(inputs: dict, options: SewOptions, ctx=None) -> StageData:
-    """Sew the polyline stage's result; the attrs carry the sewing report."""
+    """Sew the polyline stage's result (surfaces for the orientation from the read stage's);
+    the attrs carry the sewing report."""
     pl = inputs["polyline"]
     # model_tolerance_mm reaches the sew stage when the polyline artifact carries it (read 1.2 has it)
-    groups, report = sew(pl.groups, options, pl.attrs["extent_mm"], float(pl.attrs.get("model_tolerance_mm", 0.0)))
+    groups, report = sew(pl.groups, options, pl.attrs["extent_mm"], float(pl.attrs.get("model_tolerance_mm", 0.0)),
+                         inputs["read"].groups["patches"])
     attrs = dict(report, source_file=pl.attrs.get("source_file", ""), bbox_mm=pl.attrs["bbox_mm"],
                  extent_mm=pl.attrs["extent_mm"], chord_tol_mm=float(pl.attrs["chord_tol_mm"]))
     return StageData(groups, attrs)
@@ -701,5 +1013,5 @@ def stats(data: StageData) -> dict:
     return {k: data.attrs[k] for k in sorted(REPORT_KEYS + ("chord_tol_mm",))}
 
 
-STAGE = Stage(name="sew", schema="nmcompile.sew", inputs=("polyline",), options=SewOptions, run=run, stats=stats,
-              help="Join the polylines of adjacent patches into one non-manifold graph.")
+STAGE = Stage(name="sew", schema="nmcompile.sew", inputs=("polyline", "read"), options=SewOptions, run=run, stats=stats,
+              help="Join the polylines of adjacent patches into one non-manifold graph; orient the patches consistently.")

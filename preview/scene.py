@@ -83,8 +83,16 @@ class Scene:
 
     @cached_property
     def two_sided(self) -> np.ndarray:
-        """(P,) bool: the patch belongs to a shell with free seams, so its back
-        can be seen and back-face culling would open a hole."""
+        """(P,) bool: the patch's back can be seen, so it is shaded two-sided
+        and back-face culling would open a hole.
+
+        A pack of schema 1.1 says so itself (``patches/two_sided``: the sew
+        stage's orientation step marks patches of ambiguous orientation and
+        of open shells, after turning soups consistently outward). A 1.0
+        pack, whose soups keep the file's per-face orientation, falls back
+        to: the patch belongs to a shell with free seams."""
+        if "two_sided" in self.patches:
+            return np.asarray(self.patches["two_sided"], bool)
         P = self.n_patches
         inc, ch = self.seam["incidences"], self.seam["chains"]
         n_side = np.bincount(inc["chain"], minlength=len(ch["degenerate"]))

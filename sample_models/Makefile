@@ -34,8 +34,8 @@ $(B).read.h5: $(MODEL) $(B).read.opts
 	$(NMCOMPILE) -q stage read $< -o $@ $(READ_OPTS)
 $(B).polyline.h5: $(B).read.h5 $(B).polyline.opts
 	$(NMCOMPILE) -q stage polyline $< -o $@ $(POLYLINE_OPTS)
-$(B).sew.h5: $(B).polyline.h5 $(B).sew.opts
-	$(NMCOMPILE) -q stage sew $< -o $@ $(SEW_OPTS)
+$(B).sew.h5: $(B).polyline.h5 $(B).read.h5 $(B).sew.opts
+	$(NMCOMPILE) -q stage sew $(B).polyline.h5 $(B).read.h5 -o $@ $(SEW_OPTS)
 $(B).seamgraph.h5: $(B).sew.h5 $(B).read.h5 $(B).seamgraph.opts
 	$(NMCOMPILE) -q stage seamgraph $(B).sew.h5 $(B).read.h5 -o $@ $(SEAMGRAPH_OPTS)
 $(B).stretch.h5: $(B).read.h5 $(B).stretch.opts

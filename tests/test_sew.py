@@ -121,7 +121,7 @@ def test_cli_chain(tmp_path):
     rd, pl, sw, sg = (tmp_path / f"{x}.h5" for x in ("read", "poly", "sew", "sg"))
     assert _run("stage", "read", model, "-o", rd).returncode == 0
     assert _run("stage", "polyline", rd, "-o", pl, "--chord-tol", "1e-4x").returncode == 0
-    assert _run("stage", "sew", pl, "-o", sw).returncode == 0
+    assert _run("stage", "sew", pl, rd, "-o", sw).returncode == 0
     assert _run("stage", "seamgraph", sw, rd, "-o", sg).returncode == 0
     for f in (pl, sw, sg):
         assert _run("check", f).returncode == 0
@@ -139,7 +139,7 @@ def test_cli_chain(tmp_path):
     assert _run("stage", "seamgraph", sw, rd, "-o", again).returncode == 0
     assert again.read_bytes() == sg.read_bytes()
     # bad input: one line, distinct exit codes, nothing written
-    bad = _run("stage", "sew", rd, "-o", tmp_path / "x.h5")
+    bad = _run("stage", "sew", rd, rd, "-o", tmp_path / "x.h5")
     assert bad.returncode == 65 and len(bad.stderr.strip().splitlines()) == 1 and "nmcompile.polyline" in bad.stderr
     bad = _run("stage", "polyline", rd, "-o", tmp_path / "x.h5", "--chord-tol", "-1")
     assert bad.returncode == 64 and "polyline: chord_tol" in bad.stderr

@@ -308,3 +308,55 @@ def test_sew_options_auto():
     assert rep["sew_tol_mm"] == TOL and rep["sew_tol_source"] == "auto: the file's declared tolerance"
     assert rep["t_junction_splits"] == 1 and rep["manifold_edges"] == 2
 
+
+
+# --------------------------------------------------------------------------
+# orientation (step 4) on hand-made seam graphs
+
+
+def seam_graph(patch_reversed, chains):
+    """Sew groups of patches joined by chains: each chain a list of (patch, incidence reversed)."""
+    inc = [(c, p, r) for c, sides in enumerate(chains) for p, r in sides]
+    n = len(chains)
+    return {"patches": {"face_id": np.arange(len(patch_reversed), dtype=np.int32),
+                        "reversed": np.asarray(patch_reversed, np.uint8)},
+            "chains": {"degenerate": np.zeros(n, np.uint8), "point": np.zeros(2 * n, np.int64),
+                       "point_offsets": 2 * np.arange(n + 1)},
+            "incidences": {"chain": np.array([c for c, _, _ in inc], np.int32),
+                           "patch": np.array([p for _, p, _ in inc], np.int32),
+                           "reversed": np.array([r for _, _, r in inc], np.uint8),
+                           "uv_offsets": 2 * np.arange(len(inc) + 1)}}
+
+
+def test_orientation_sign_rule_and_majority():
+    from nmcompile.sew import orient_patches, orientation_violations
+
+    # opposite directions on one seam: consistent; a reversed patch sees its loop the other way
+    assert orientation_violations(seam_graph([0, 0], [[(0, 0), (1, 1)]])) == 0
+    assert orientation_violations(seam_graph([0, 1], [[(0, 0), (1, 0)]])) == 0
+    g = seam_graph([0, 0], [[(0, 0), (1, 0)], [(0, 1)], [(1, 1)]])
+    assert orientation_violations(g) == 1
+    o = orient_patches(g)
+    assert o.flip.tolist() == [False, True]  # a tie keeps the lowest patch
+    assert orientation_violations(g, g["patches"]["reversed"] ^ o.flip) == 0
+    assert o.two_sided.all() and not o.ambiguous.any()  # free seams: open
+    # a strip 0-1-2 where 1 disagrees with both: only 1 turns
+    o = orient_patches(seam_graph([0, 0, 0], [[(0, 0), (1, 0)], [(1, 1), (2, 1)]]))
+    assert o.flip.tolist() == [False, True, False]
+
+
+def test_orientation_ambiguous_and_trusted():
+    from nmcompile.sew import orient_patches
+
+    # a ring of three patches whose seams ask for an odd number of flips (a Moebius band)
+    ring = [[(0, 0), (1, 0)], [(1, 1), (2, 0)], [(2, 1), (0, 0)]]
+    o = orient_patches(seam_graph([0, 0, 0], ring))
+    assert o.ambiguous.any() and o.two_sided[o.ambiguous].all()
+    # three sheets on one seam: ambiguous
+    o = orient_patches(seam_graph([0, 0, 0], [[(0, 0), (1, 1), (2, 0)]]))
+    assert o.ambiguous.all() and not o.flip.any()
+    # a closed, consistent shell of the file's own adjacency is trusted (no surfaces needed)
+    tet = [[(0, 0), (1, 1)], [(0, 0), (2, 1)], [(0, 0), (3, 1)], [(1, 0), (2, 1)], [(1, 0), (3, 1)],
+           [(2, 0), (3, 1)]]
+    o = orient_patches(seam_graph([0, 0, 0, 0], tet), sewn=np.zeros(6, bool))
+    assert not o.flip.any() and o.closed.all() and not o.two_sided.any() and np.isnan(o.volume).all()

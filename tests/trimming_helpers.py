@@ -17,7 +17,7 @@ def stages(read_model, name):
 
         r = read_model(name)
         pl = polyline(r.groups, PolylineOptions(), r.attrs["extent_mm"])
-        sw, report = sew(pl, SewOptions(), r.attrs["extent_mm"], r.attrs["model_tolerance_mm"])
+        sw, report = sew(pl, SewOptions(), r.attrs["extent_mm"], r.attrs["model_tolerance_mm"], r.groups["patches"])
         sg = seamgraph(sw, SeamGraphOptions(), r.attrs["extent_mm"], r.groups["patches"])
         _cache[name] = (r, pl, sw, report, sg)
     return _cache[name]
