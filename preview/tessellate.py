@@ -4,7 +4,9 @@
    cell is sampled on a (k+1)^2 grid and compared with its two triangles
    (split along the (u0, v0)-(u1, v1) diagonal); a cell whose largest
    distance exceeds the error is split along the u or v line through that
-   sample (across its longer side in 3D), until the bound holds.  All cells
+   sample (across the direction whose iso-lines sag most from their chords;
+   where neither sags, across its longer side in 3D), until the bound
+   holds.  All cells
    of one depth are evaluated in one vectorized call.
 2. The corners of the leaf cells that lie inside the trim region, and the
    loop points of the current Seam Graph cut, go into a constrained Delaunay
@@ -30,6 +32,15 @@ Example::
 
 Contributor notes:
 
+* Split direction: across the longer 3D side made fillet cylinders split
+  along their straight axis, which does not reduce the error (filleted part
+  face 46, a quarter cylinder of radius 1.5 mm and 42 mm long: 364 triangles
+  against BRepMesh's 10). Across the larger iso-line sag, at equal measured
+  error against the trimmed OCCT face (``bench/bench_lod.py``, one run):
+  ours / BRepMesh triangles at 1e-2x and 1e-3x went from 0.60 / 1.59 to
+  0.60 / 0.68 on the wheel rim, 0.76 / 3.96 to 0.66 / 1.23 on the filleted
+  part and 0.69 / 1.07 to 0.69 / 0.75 on the race car nose; measured maxima
+  stayed within e (0.96-1.00e).
 * CDT library: ``pythoncdt`` (MPL-2.0, exact predicates, accepts numpy
   buffers) over Shewchuk's ``triangle`` (whose licence forbids commercial
   use, which our users are) and over a Delaunay-then-recover-edges scheme on
@@ -152,7 +163,17 @@ def _kd_cells(s: Surface, box, error, o: TessellateOptions):
         len_v = np.linalg.norm(S_c[:, k] - S_c[:, 0], axis=1) + np.linalg.norm(S_c[:, -1] - S_c[:, k * (k + 1)], axis=1)
         fa = np.clip(A[w], 0.25, 0.75)
         fb = np.clip(B[w], 0.25, 0.75)
-        along_u = len_u >= len_v  # split across the longer side: a u line
+        # split where the surface bends: across the direction whose iso-lines
+        # sag most from their chords (a cylinder: across its circles, not its
+        # straight axis, however long); where neither sags (a twist), across
+        # the longer side in 3D
+        G = S_c.reshape(len(c), k + 1, k + 1, 3)  # [cell, i along u, j along v]
+        t = f[None, :, None, None]
+        sag_u = np.linalg.norm(G - ((1 - t) * G[:, :1] + t * G[:, -1:]), axis=3).max((1, 2))
+        sag_v = np.linalg.norm(G - ((1 - t.transpose(0, 2, 1, 3)) * G[:, :, :1] + t.transpose(0, 2, 1, 3) * G[:, :, -1:]),
+                               axis=3).max((1, 2))
+        bends = np.maximum(sag_u, sag_v) > 0.25 * d.max(1)[split]
+        along_u = np.where(bends, sag_u >= sag_v, len_u >= len_v)  # True: a u line
         along_u = np.where(c[:, 1] - c[:, 0] <= min_du, False, np.where(c[:, 3] - c[:, 2] <= min_dv, True, along_u))
         us = c[:, 0] + fa * (c[:, 1] - c[:, 0])
         vs = c[:, 2] + fb * (c[:, 3] - c[:, 2])
