@@ -103,6 +103,10 @@ def trimmed_bbox(groups: dict, per_span: int = 4, min_grid: int = 17, max_grid: 
             if uvs:
                 loops.append(np.concatenate(uvs))
         pts = [surface_points(s, *np.concatenate(loops).T)] if loops else []
+        if loops and s.Pw.shape[:2] == (2, 2) and not s.rational:
+            # one bilinear piece (a plane): every coordinate is extreme on the boundary
+            lo, hi = np.minimum(lo, pts[0].min(0)), np.maximum(hi, pts[0].max(0))
+            continue
         gu = _grid(s.knots_u, umin, umax, per_span, min_grid, max_grid)
         gv = _grid(s.knots_v, vmin, vmax, per_span, min_grid, max_grid)
         inside = _inside_loops(loops, gu, gv) if loops else np.ones((len(gu), len(gv)), bool)
