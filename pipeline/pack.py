@@ -187,24 +187,16 @@ def normal_cone(s: Surface, domain, n: int) -> np.ndarray:
 def orientation(seam: dict, geometry: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(flip (P,) bool, reversed (P,) uint8, two_sided (P,) uint8) of the patches.
 
-    ``reversed`` is the Seam Graph's (the sew stage's orientation step, which
-    turned soups and one-face shells consistently outward); ``flip`` where it
+    ``reversed`` and ``two_sided`` are the Seam Graph's (the sew stage's
+    orientation step, which turned soups and one-face shells consistently
+    outward, carried by the seamgraph stage); ``flip`` where ``reversed``
     differs from the geometry's (the atlas branch reads the file's, so its
-    normals are baked with the file's sign). ``two_sided`` is the sew
-    stage's ``patches/two_sided`` when the Seam Graph carries it, else
-    derived from its seams (:func:`nmcompile.sew.orient_patches` without
-    surfaces: ambiguous patches and open components).
+    normals are baked with the file's sign).
     """
-    from .sew import orient_patches
-
     sp = seam["patches"]
     rev = np.asarray(sp["reversed"], bool)
     flip = rev != np.asarray(geometry["reversed"], bool)
-    if "two_sided" in sp:
-        two = np.asarray(sp["two_sided"], bool)
-    else:
-        two = orient_patches(seam).two_sided
-    return flip, rev.astype(np.uint8), two.astype(np.uint8)
+    return flip, rev.astype(np.uint8), np.asarray(sp["two_sided"], np.uint8)
 
 
 def flip_atlas(at: dict, owner, flip: np.ndarray) -> dict:
