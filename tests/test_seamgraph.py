@@ -12,14 +12,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from scipy.spatial import cKDTree
 from conftest import GOOD_SHARED, SAMPLES, sweep
 
-from nmcompile.model import ReadModel
-from nmcompile.nurbs import curve_points
 from nmcompile.seamgraph import SeamGraphOptions, cut, seamgraph, summary
 from nmcompile.errors import OptionsError
-from trimming_helpers import point_polyline_dist, segments_cross, stages
+from trimming_helpers import check_cut as shared_check_cut
+from trimming_helpers import edge_samples, stages, uv_crossings
 
 MODELS = sweep(GOOD_SHARED + SAMPLES)
 
@@ -32,105 +30,11 @@ def error_levels(sg, n):
     return lv
 
 
-def edge_samples(r, pl, per_seg):
-    """Exact 3D curve samples per edge: per_seg samples in every polyline segment."""
-    m = ReadModel(r.groups)
-    e = pl["edges"]
-    off = e["point_offsets"]
-    out = {}
-    s = np.linspace(0.0, 1.0, per_seg + 1)[:-1]
-    for i in range(m.n_edges):
-        t = e["params"][off[i]:off[i + 1]]
-        if m.edge_degenerate[i]:
-            out[i] = e["points"][off[i]:off[i] + 1]
-            continue
-        ts = np.concatenate([(t[:-1, None] + np.diff(t)[:, None] * s[None]).ravel(), t[-1:]])
-        out[i] = curve_points(m.edge_curve(i), ts)
-    return out
-
-
-def near_segments_dist(S, Xc, k=8):
-    A, D = Xc[:-1], Xc[1:] - Xc[:-1]
-    k = min(k, len(A))
-    _, idx = cKDTree(A + 0.5 * D).query(S, k=k)
-    idx = idx.reshape(len(S), k)
-    a, d = A[idx], D[idx]
-    dd = np.einsum("nkd,nkd->nk", d, d)
-    t = np.clip(np.einsum("nkd,nkd->nk", S[:, None] - a, d) / np.where(dd > 0, dd, 1.0), 0, 1)
-    return np.linalg.norm(S[:, None] - (a + t[..., None] * d), axis=2).min(1)
-
-
 def check_cut(r, pl, sw, sg, e, samples, data_bad=frozenset()):
     """(problems, vertex count, worst Hausdorff ratio, patches whose UV loops
-    are not simple) of the cut at e; patches in ``data_bad`` (not simple in
-    the file itself, at the unsimplified level) are only collected."""
-    probs = []
-    c = cut(sg, e)
-    chord = float(pl["info"]["chord_tol_mm"][0])
-    inc = sg["incidences"]
-    gap_of_loop = np.zeros(len(sg["loops"]["patch"]))
-    np.maximum.at(gap_of_loop, inc["loop"], inc["gap_mm"])
-    u = pl["uses"]
-    uoff = pl["loops"]["use_offsets"]
-    off = c["loop_offsets"]
-    scale = float(np.abs(sg["points"]["position"]).max()) + 1.0
-    worst = 0.0
-    bad_patches = set()
-    by_patch: dict[int, list] = {}
-    for k, L in enumerate(c["loop_id"]):
-        X = c["xyz"][off[k]:off[k + 1]]
-        Xc = np.concatenate([X, X[:1]])
-        S = np.concatenate([samples[int(u["edge"][j])] for j in range(uoff[L], uoff[L + 1])])
-        allowed0 = e + chord + gap_of_loop[L]
-        # distance to the segments with the 8 nearest midpoints is an upper bound;
-        # the exact distance to the whole cut polyline where that is not enough
-        ub = near_segments_dist(S, Xc)
-        hard = ub > allowed0
-        if hard.any():
-            ub[hard] = point_polyline_dist(S[hard], Xc)
-        d = ub.max()
-        allowed = e + chord + gap_of_loop[L] + 1e-9 * scale
-        worst = max(worst, d / (e + chord + gap_of_loop[L]))
-        if d > allowed:
-            probs.append(f"loop {L}: Hausdorff {d:.6g} > e + chord_tol {allowed:.6g}")
-        by_patch.setdefault(int(c["loop_patch"][k]), []).append(k)
-    # UV: per patch, all segments of its loops; only neighbours in a loop may touch
-    for P, ks in by_patch.items():
-        segs, ids, nxt_of = [], [], []
-        base = 0
-        for k in ks:
-            Q = c["uv"][off[k]:off[k + 1]]
-            # consecutive repeats (tiny or pole edges) are zero-length segments: skip them
-            Q = Q[np.any(Q != np.roll(Q, 1, axis=0), axis=1)] if len(Q) > 1 else Q
-            n = len(Q)
-            segs.append(np.stack([Q, np.roll(Q, -1, axis=0)], 1))
-            idx = base + np.arange(n)
-            ids.append(idx)
-            nxt_of.append(np.roll(idx, -1))
-            base += n
-        S = np.concatenate(segs)
-        nxt = np.concatenate(nxt_of)
-        pr = segments_cross(S)
-        adj = (nxt[pr[:, 0]] == pr[:, 1]) | (nxt[pr[:, 1]] == pr[:, 0])
-        bad = pr[~adj]
-        if len(bad):
-            bad_patches.add(P)
-        if len(bad) and P not in data_bad:
-            probs.append(f"patch {P}: {len(bad)} crossing UV segment pairs, e.g. {bad[0].tolist()}")
-    # watertight: every side of a chain has the same interior vertices
-    seqs: dict[int, list] = {}
-    ic = c["incidence"]
-    order = np.argsort(ic, kind="stable")
-    ids, starts = np.unique(ic[order], return_index=True)
-    ends = np.append(starts[1:], len(order))
-    for i, a, b in zip(ids, starts, ends):
-        roots = c["root"][order[a:b]]
-        interior = roots[::-1][:-1] if inc["reversed"][i] else roots[1:]
-        seqs.setdefault(int(inc["chain"][i]), []).append(interior.tolist())
-    for ch, ss in seqs.items():
-        if any(s != ss[0] for s in ss[1:]):
-            probs.append(f"chain {ch}: sides differ")
-    return probs, c["vertices"], worst, bad_patches
+    are not simple) of the cut at e (``trimming_helpers.check_cut``)."""
+    probs, worst, c = shared_check_cut(pl, sg, e, samples, data_bad)
+    return probs, c["vertices"], worst, set(uv_crossings(c))
 
 
 @pytest.mark.parametrize("name", MODELS)

@@ -18,12 +18,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from scipy.spatial import cKDTree
 
 from nmcompile.model import ReadModel
 from nmcompile.nurbs import curve_points, surface_points
-from nmcompile.seamgraph import SeamGraphOptions, cut, seamgraph
-from trimming_helpers import point_polyline_dist, stages
+from nmcompile.seamgraph import cut
+from trimming_helpers import near_segments_dist, point_polyline_dist, stages
 
 MODELS = ["wheel_rim.step", "race_car_nose_ansys.stp"]
 N_S = 24  # random samples per UV chord
@@ -72,32 +71,9 @@ def test_polyline_uv_chords_on_curve(read_model, name):
     print(f"{name}: worst S(UV chord) excess {worst:.4f} x chord_tol, {pl['info']['uv_points'][0]} points added")
 
 
-_sg: dict = {}
-
-
-def _seamgraph(read_model, name):
-    if name not in _sg:
-        r, pl, sw, *_ = stages(read_model, name)
-        _sg[name] = seamgraph(sw, SeamGraphOptions(), r.attrs["extent_mm"], r.groups["patches"])
-    return _sg[name]
-
-
-def _near_dist(S, P, k=16):
-    """Upper bound of the distance of S to the polyline P: the segments with the k nearest midpoints."""
-    A, D = P[:-1], P[1:] - P[:-1]
-    k = min(k, len(A))
-    _, idx = cKDTree(A + 0.5 * D).query(S, k=k)
-    idx = idx.reshape(len(S), k)
-    a, d = A[idx], D[idx]
-    dd = np.einsum("nkd,nkd->nk", d, d)
-    t = np.clip(np.einsum("nkd,nkd->nk", S[:, None] - a, d) / np.where(dd > 0, dd, 1.0), 0, 1)
-    return np.linalg.norm(S[:, None] - (a + t[..., None] * d), axis=2).min(1)
-
-
 @pytest.mark.parametrize("name", MODELS)
 def test_seamgraph_cut_uv_segments_on_trim(read_model, name):
-    r, pl, sw, _, _ = stages(read_model, name)
-    sg = _seamgraph(read_model, name)
+    r, pl, sw, _, sg = stages(read_model, name)
     m = ReadModel(r.groups)
     tol = float(pl["info"]["chord_tol_mm"][0])
     ext = float(r.attrs["extent_mm"])
@@ -128,7 +104,7 @@ def test_seamgraph_cut_uv_segments_on_trim(read_model, name):
             UV = A[:, None] + (B - A)[:, None] * s[..., None]
             X = surface_points(surf[P], UV[..., 0].ravel(), UV[..., 1].ravel())
             Pl = np.concatenate([orig, orig[:1]])
-            d = _near_dist(X, Pl)
+            d = near_segments_dist(X, Pl, k=16)
             allowed = err + tol + gap
             hard = d > allowed
             if hard.any():
