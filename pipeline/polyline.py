@@ -608,8 +608,7 @@ def run(inputs: dict, options: PolylineOptions, ctx=None) -> StageData:
     attrs = dict(source_file=rd.attrs.get("source_file", ""), bbox_mm=rd.attrs["bbox_mm"],
                  extent_mm=rd.attrs["extent_mm"], chord_tol_mm=float(groups["info"]["chord_tol_mm"][0]),
                  uv_chord_max_mm=float(groups["info"]["uv_chord_max_mm"][0]),
-                 uv_points=int(groups["info"]["uv_points"][0]),
-                 model_tolerance_mm=float(rd.attrs.get("model_tolerance_mm", 0.0)))
+                 uv_points=int(groups["info"]["uv_points"][0]))
     return StageData(groups, attrs)
 
 

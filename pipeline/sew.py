@@ -127,8 +127,8 @@ Contributor notes
   mm on race_car_nose, 1.7e-6 mm on files OCCT wrote); OCCT's IGES healing
   raises vertex tolerances to the gaps it closed, hence the 90th percentile
   of the free edges' vertex tolerances; 1e-5x stays the floor and 1e-3x caps
-  it. The file's declared tolerance reaches ``run`` only through the
-  polyline artifact's ``model_tolerance_mm`` attribute (absent: 0.0).
+  it. The file's declared tolerance is the read artifact's
+  ``model_tolerance_mm`` (the stage's second input).
 * ``mode="topology"`` skips step 2 (free edges stay free); ``"geometric"`` sews
   every non-degenerate edge but seams geometrically, ignoring the file's adjacency.
 """
@@ -740,7 +740,8 @@ def loop_rings(groups: dict, max_points: int = 400) -> tuple[np.ndarray, np.ndar
     return inc["uv"][row], off, lp["patch"].astype(np.int64)
 
 
-def cone_volumes(groups: dict, surfaces: dict, reversed_, centre, nodes: int = 6, pieces: int = 4) -> np.ndarray:
+def cone_volumes(groups: dict, surfaces: dict, reversed_, centre, nodes: int = 6, pieces: int = 4,
+                 which=None) -> np.ndarray:
     """(P,) signed volume of the cone from ``centre[p]`` over each trimmed patch, outward as ``reversed_`` says.
 
     (1/3) of the flux of (x - c) through the patch: the integral over the
@@ -765,7 +766,7 @@ def cone_volumes(groups: dict, surfaces: dict, reversed_, centre, nodes: int = 6
     pt_patch = loop_patch[pt_loop]
     order = np.argsort(pt_patch, kind="stable")
     bounds = np.searchsorted(pt_patch[order], np.arange(P + 1))
-    for p in range(P):
+    for p in (range(P) if which is None else np.nonzero(which)[0]):  # ``which``: only those patches (others 0)
         rows = order[bounds[p]:bounds[p + 1]]
         if not len(rows):
             continue
@@ -869,7 +870,7 @@ def orient_patches(groups: dict, sewn=None, surfaces: dict | None = None) -> Ori
         np.add.at(centre_c, comp[cp], pts[chain_pts])
         centre_c /= np.maximum(cnt, 1)[:, None]
         want = todo[comp]
-        cv = cone_volumes(groups, surfaces, rev, centre_c[comp])
+        cv = cone_volumes(groups, surfaces, rev, centre_c[comp], which=want)
         volume[todo] = np.bincount(comp[want], weights=cv[want], minlength=K)[todo]
         scale = np.bincount(comp[want], weights=np.abs(cv[want]), minlength=K)
         undecided = todo & ~(np.abs(np.nan_to_num(volume)) > VOLUME_REL_MIN * scale)
@@ -1000,9 +1001,9 @@ def run(inputs: dict, options: SewOptions, ctx=None) -> StageData:
     """Sew the polyline stage's result (surfaces for the orientation from the read stage's);
     the attrs carry the sewing report."""
     pl = inputs["polyline"]
-    # model_tolerance_mm reaches the sew stage when the polyline artifact carries it (read 1.2 has it)
-    groups, report = sew(pl.groups, options, pl.attrs["extent_mm"], float(pl.attrs.get("model_tolerance_mm", 0.0)),
-                         inputs["read"].groups["patches"])
+    rd = inputs["read"]
+    groups, report = sew(pl.groups, options, pl.attrs["extent_mm"], float(rd.attrs["model_tolerance_mm"]),
+                         rd.groups["patches"])
     attrs = dict(report, source_file=pl.attrs.get("source_file", ""), bbox_mm=pl.attrs["bbox_mm"],
                  extent_mm=pl.attrs["extent_mm"], chord_tol_mm=float(pl.attrs["chord_tol_mm"]))
     return StageData(groups, attrs)
