@@ -176,8 +176,8 @@ def compile_cmd(model, output, work_dir, force, jobs, scheduler, depfile, strict
 
         try:
             client = Client(scheduler, timeout=30)
-        except OSError as exc:
-            raise click.UsageError(f"--scheduler {scheduler}: cannot connect ({exc})") from None
+        except (OSError, ValueError, TypeError) as exc:  # unreachable, or not an address at all
+            raise click.UsageError(f"--scheduler {scheduler}: cannot connect ({' '.join(str(exc).split())})") from None
     try:
         result = build(src, out, options, work_dir=Path(work_dir) if work_dir else None, force=force, ctx=runctx)
     finally:

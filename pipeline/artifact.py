@@ -14,6 +14,10 @@ Root attributes, always present (not listed in the schema document):
 ``producer``        nmcompile version that wrote the file
 ``params``          stage options as canonical JSON (sorted keys)
 ``inputs``          canonical JSON ``{input name: sha256 hex}``
+``content_sha256``  sha256 of everything above and below in canonical form
+                    (``content_digest``): an edited value is caught on read
+                    even when the edit kept the schema and the HDF5
+                    checksums valid (files of 0.2.0 and older lack it)
 
 plus the root attributes the schema lists (types ``string``, ``int64``,
 ``float64`` and ``json``; ``json`` values are stored as canonical JSON
@@ -78,6 +82,7 @@ Why the writer looks the way it does
 from __future__ import annotations
 
 import copy
+import hashlib
 import json
 import os
 import re
@@ -117,7 +122,7 @@ NUMERIC_DTYPES = (
 DATASET_DTYPES = NUMERIC_DTYPES + ("string",)
 ATTRIBUTE_TYPES = ("string", "int64", "float64", "json")
 #: Root attributes every artifact carries, not listed in schema documents.
-IMPLICIT_ATTRIBUTES = ("inputs", "params", "producer", "schema", "schema_version")
+IMPLICIT_ATTRIBUTES = ("content_sha256", "inputs", "params", "producer", "schema", "schema_version")
 
 LIBVER = ("v110", "v110")          # pinned on-disk format (stable bytes)
 COMPRESS_MIN_BYTES = 1024          # compress numeric datasets larger than this
@@ -200,6 +205,31 @@ def canonical_json(value: Any) -> str:
     """Deterministic JSON text: sorted keys, compact, strict (no NaN)."""
     return json.dumps(value, sort_keys=True, separators=(",", ":"), ensure_ascii=False,
                       allow_nan=False, default=_json_default)
+
+
+def content_digest(doc: dict, params: Mapping[str, Any], inputs: Mapping[str, str],
+                   attrs_by_group: Mapping[str, Mapping[str, Any]],
+                   arrays: Mapping[tuple[str, str], np.ndarray]) -> str:
+    """sha256 of an artifact's content in canonical form: the same for the
+    data handed to the writer and for what the reader gets back (numbers as
+    little-endian bytes of the declared dtype, text as UTF-8, attributes as
+    their decoded values), so it does not depend on HDF5's byte layout."""
+    decls = _attr_decls(doc)
+    attrs = {_attr_label(g, n): v for g, vals in attrs_by_group.items() for n, v in vals.items()
+             if n in decls.get(g, {})}
+    h = hashlib.sha256(json.dumps(
+        {"schema": doc["schema"], "version": _norm_version(doc["version"]), "params": dict(params),
+         "inputs": dict(inputs), "attrs": attrs},
+        sort_keys=True, separators=(",", ":"), ensure_ascii=False, default=_json_default).encode())
+    sgroups = doc.get("groups", {})
+    for (g, d) in sorted(arrays):
+        arr, declared = arrays[(g, d)], sgroups[g]["datasets"][d]["dtype"]
+        h.update(f"\n{g}/{d}|{declared}|{list(arr.shape)}|".encode())
+        if declared == "string":  # NUL cannot occur in a stored string (_coerce refuses it)
+            h.update("\x00".join(arr.reshape(-1).tolist()).encode("utf-8"))
+        else:
+            h.update(np.ascontiguousarray(arr, dtype=np.dtype(declared).newbyteorder("<")).tobytes())
+    return h.hexdigest()
 
 
 def _parse_version(version: str) -> tuple[int, int]:
@@ -810,7 +840,12 @@ def write_artifact(path: str | os.PathLike, schema: str,
         raise ArtifactError.from_problems(path, problems)
 
     decls = _attr_decls(doc)
+    # the digest of what a reader will get back: attributes as they decode
+    decoded = {g: {n: _decode_attr(decls[g][n]["type"], _encode_attr(decls[g][n]["type"], v)[0])[0]
+                   for n, v in vals.items()} for g, vals in attrs_by_group.items()}
+    digest = content_digest(doc, json.loads(params_json), inputs_clean, decoded, arrays)
     root_attrs = {
+        "content_sha256": _text_attr(digest),
         "schema": _text_attr(doc["schema"]),
         "schema_version": _text_attr(_norm_version(doc["version"])),
         "producer": _text_attr(str(__version__)),
@@ -827,7 +862,11 @@ def write_artifact(path: str | os.PathLike, schema: str,
         all_groups.update("/".join(parts[: i + 1]) for i in range(len(parts)))
 
     def write(tmp: Path) -> None:
-        with h5py.File(tmp, "w", libver=LIBVER, track_order=False) as f:
+        # Built in memory, then written with plain file I/O: a full disk is
+        # then one OSError, where HDF5 writing to the disk itself printed
+        # tracebacks from its destructors and then crashed (SIGSEGV).
+        with h5py.File(tmp.name, "w", driver="core", backing_store=False, libver=LIBVER,
+                       track_order=False) as f:
             _write_attrs(f, root_attrs)
             handles: dict[str, h5py.Group] = {"": f["/"]}
             for gname in sorted(all_groups, key=lambda g: g.split("/")):
@@ -843,6 +882,9 @@ def write_artifact(path: str | os.PathLike, schema: str,
                     if (gname, dname) in arrays:
                         _write_dataset(g, dname, arrays[(gname, dname)], datasets[dname]["dtype"])
             f.flush()
+            image = f.id.get_file_image()
+        with open(tmp, "wb") as out:
+            out.write(image)
 
     atomic_write(path, write)
 
@@ -869,6 +911,9 @@ class Artifact:
     inputs: dict
     attrs: dict = field(default_factory=dict)
     groups: dict = field(default_factory=dict)
+    #: the verified content digest; None for a file without one (written by
+    #: nmcompile 0.2.0 or older, or a newer minor version this build cannot hash)
+    content_sha256: str | None = None
 
     def __getitem__(self, key: str) -> np.ndarray:
         group, name = _split_key(key)
@@ -1110,9 +1155,28 @@ def _inspect_open(f: h5py.File, result: _Inspection, expected_schema: str | None
     if problems:
         return
     problems.extend(_check_offsets(doc, arrays))
+    if problems:
+        return
+    digest = _verified_digest(root, doc, allow_extra, implicit, attrs_by_group, arrays, problems)
     if problems or not keep_data:
         return
     result.artifact = _artifact(result, doc, implicit, attrs_by_group, arrays, walk)
+    result.artifact.content_sha256 = digest
+
+
+def _verified_digest(root: dict, doc: dict, allow_extra: bool, implicit: dict, attrs_by_group: dict,
+                     arrays: dict, problems: list[str]) -> str | None:
+    """The file's @content_sha256 once the content is hashed and matches it
+    (a mismatch is appended to ``problems``); None when it has none, or when
+    it follows a newer minor schema whose extra objects this build cannot hash."""
+    if "content_sha256" not in root or allow_extra:
+        return None
+    recorded = _decode_str(root["content_sha256"])
+    actual = content_digest(doc, implicit["params"], implicit["inputs"], attrs_by_group, arrays)
+    if recorded != actual:
+        problems.append("content does not match its @content_sha256 (edited or damaged after it was written)")
+        return None
+    return actual
 
 
 def _identify_schema(root: dict, result: _Inspection, expected_schema: str | None

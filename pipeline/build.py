@@ -12,9 +12,13 @@ Example::
 Each stage artifact lives in the work folder under a name that carries its
 cache key: sha256 of (stage, producer version, stage options, the keys of its
 inputs; for the read stage the sha256 of the model file). Same key, same
-bytes (every artifact is deterministic), so an artifact whose key matches and
-that validates is reused; ``force`` rebuilds. Timestamps play no part, so a
-copied or touched work folder stays valid and an edited model never is.
+bytes (every artifact is deterministic), so an artifact whose key matches is
+reused, but only once it proves to be that key's artifact: it validates, its
+content matches its recorded ``content_sha256``, and its recorded options and
+input hashes are this build's (an artifact of another model copied over the
+name, or one edited in place, is recomputed with one log line, never
+published). ``force`` rebuilds. Timestamps play no part, so a copied or
+touched work folder stays valid and an edited model never is.
 
 The driver knows no stage by name: it walks ``stage.PIPELINE`` and calls
 each declared ``Stage.run``. Before every stage it fills ``ctx.metadata``
@@ -24,6 +28,7 @@ far; the pack stage records them in the ``.nmpack``.
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import logging
@@ -35,7 +40,7 @@ from pathlib import Path
 from nmcompile import __version__
 
 from .artifact import ArtifactError, read_artifact, write_artifact
-from .errors import OptionsError, OutputError
+from .errors import NmError, OptionsError, OutputError
 from .files import atomic_write, sha256_file
 from .stage import PIPELINE, RunContext, StageData, stage
 
@@ -108,10 +113,12 @@ class BuildResult:
     stages: list[StageRecord]
     dependencies: list[Path]
     patch_reuse: dict = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)  # about the model (Stage.warnings), one line each
 
     def report(self) -> dict:
         return {
             "patch_reuse": self.patch_reuse,
+            "warnings": self.warnings,
             "output": str(self.output),
             "stages": {s.name: {"seconds": round(s.seconds, 3), "reused": s.reused, "artifact": str(s.path)}
                        for s in self.stages},
@@ -145,6 +152,8 @@ def build(model: Path, output: Path, options: dict | None = None, *, work_dir: P
     stats: dict[str, dict] = {}
     loaded: dict[str, StageData] = {}  # reused artifacts, read once, kept while a later stage needs them
     records: list[StageRecord] = []
+    digests: dict[str, str] = {}  # stage -> sha256 of its artifact file (what downstream records)
+    warnings: list[str] = []
     for n, name in enumerate(PIPELINE):
         st, opts = stage(name), options[name]
         from_model = st.inputs == ("model",)
@@ -152,21 +161,32 @@ def build(model: Path, output: Path, options: dict | None = None, *, work_dir: P
         key = cache_key(name, opts, input_keys)
         path = work_dir / f"{model.stem}.{name}.{key[:16]}.h5"
         t0 = time.perf_counter()
-        cached = None if force or not path.is_file() else _valid_artifact(path, name)
+        if from_model:
+            hashes = {model.name: model_key}
+        else:
+            for i in st.inputs:
+                if i not in digests:
+                    digests[i] = sha256_file(paths[i])
+            hashes = {paths[i].name: digests[i] for i in st.inputs}
+        cached = None if force or not path.is_file() else _trusted_artifact(path, name, opts, hashes)
         reused = cached is not None
         if ctx.progress:
             ctx.progress.begin(name, reused)
         if not reused:
             if from_model:
-                inputs, hashes = {"model": model}, {model.name: model_key}
+                inputs = {"model": model}
             else:
                 inputs = {i: loaded[i] if i in loaded else load_stage(paths[i], i) for i in st.inputs}
-                hashes = {paths[i].name: sha256_file(paths[i]) for i in st.inputs}
             # statistics, never timings: the .nmpack must not depend on the run
             ctx.metadata = {"source_sha256": model_key,
                             "options": {r.name: options[r.name].as_dict() for r in records},
                             "stages": {r.name: stats[r.name] for r in records}}
-            data = st.run(inputs, opts, ctx)
+            try:
+                data = st.run(inputs, opts, ctx)
+            except NmError as exc:  # every error names the model it is about
+                if model.name not in str(exc):
+                    raise type(exc)(f"{model}: {exc}") from None
+                raise
             write_stage(path, name, data, opts, hashes)
             stats[name] = st.stats(data)
         else:
@@ -179,8 +199,13 @@ def build(model: Path, output: Path, options: dict | None = None, *, work_dir: P
             ctx.progress.end(name, dt, reused)
         keys[name], paths[name] = key, path
         records.append(StageRecord(name, key, path, reused, dt))
+        if st.warnings:
+            warnings.extend(f"{model}: {w}" for w in st.warnings(stats[name]))
     publish(paths[PIPELINE[-1]], output)
-    result = BuildResult(output=output, stages=records, dependencies=[model], patch_reuse=dict(ctx.patch_reuse))
+    result = BuildResult(output=output, stages=records, dependencies=[model], patch_reuse=dict(ctx.patch_reuse),
+                         warnings=warnings)
+    for w in warnings:
+        log.warning("warning: %s", w)
     # Timings live beside the artifacts, not in them (byte-identical outputs).
     report = dict(result.report(), output_sha256=sha256_file(output))
     atomic_write(work_dir / "build-report.json",
@@ -188,12 +213,31 @@ def build(model: Path, output: Path, options: dict | None = None, *, work_dir: P
     return result
 
 
-def _valid_artifact(path: Path, name: str) -> StageData | None:
-    """The cached artifact of stage ``name`` when it reads back valid (one read), else None."""
+def _trusted_artifact(path: Path, name: str, opts, hashes: dict) -> StageData | None:
+    """The cached artifact of stage ``name`` when it is provably the one this
+    build would write (one read), else None, said in one log line.
+
+    Proof: it validates, its content matches its own ``content_sha256``, and
+    it records this build's options and input hashes. File names are not
+    compared (a model copied under another name is the same input).
+    """
     try:
-        return load_stage(path, name)
-    except ArtifactError:
-        return None
+        art = read_artifact(path, schema=stage(name).schema)
+    except ArtifactError as exc:
+        why = exc.problem
+    except OSError as exc:
+        why = f"unreadable ({exc.strerror or exc})"
+    else:
+        if art.content_sha256 is None:
+            why = "it has no content hash (written by an older nmcompile)"
+        elif json.loads(options_json(opts)) != art.params:
+            why = "it was made with other options"
+        elif sorted(art.inputs.values()) != sorted(hashes.values()):
+            why = "it was made from other inputs"
+        else:
+            return StageData(art.groups, art.attrs, art.params)
+    log.info("%s: cached %s artifact not used (%s); recomputing", path, name, why)
+    return None
 
 
 def publish(artifact: Path, output: Path) -> None:
@@ -201,6 +245,8 @@ def publish(artifact: Path, output: Path) -> None:
     try:
         atomic_write(output, lambda tmp: shutil.copyfile(artifact, tmp))
     except OSError as exc:
+        if exc.errno in (errno.ENOSPC, errno.EFBIG, errno.EDQUOT, errno.EIO):
+            raise  # an I/O error (74), not a path we cannot create
         raise OutputError(f"{output}: cannot create output ({exc.strerror})") from None
 
 

@@ -13,10 +13,12 @@ import json
 import logging
 import os
 import sys
+import warnings
 from pathlib import Path
 
 import click
 
+from nmcompile.files import temp_path
 from nmcompile.errors import EX_DATAERR, EX_IOERR, EX_SOFTWARE, MissingInputError, NmError, OutputError
 
 log = logging.getLogger("nmcompile")
@@ -34,6 +36,13 @@ def setup_logging(quiet: bool, verbose: int) -> None:
     # OCCT's own messages are DEBUG in nmcompile.read; show them only at -vv.
     logging.getLogger("nmcompile.read").setLevel(logging.DEBUG if verbose >= 2 else max(level, logging.INFO))
     root.propagate = False
+    # numpy's RuntimeWarnings (0/0 in a degenerate patch, ...) are not for a
+    # farm's log: one DEBUG line each (shown with -v), never raw stderr text
+    warnings.showwarning = _warning_to_log
+
+
+def _warning_to_log(message, category, filename, lineno, file=None, line=None):
+    log.debug("%s: %s (%s:%d)", category.__name__, message, Path(filename).name, lineno)
 
 
 def emit_json(obj) -> None:
@@ -63,12 +72,19 @@ def check_output(path) -> Path:
     """Fail early (exit 73) when the output cannot be created."""
     p = Path(path)
     parent = p.parent if str(p.parent) else Path(".")
+    if parent.exists() and not parent.is_dir():
+        raise OutputError(f"{p}: cannot create output: {parent} is a file, not a folder")
     if not parent.is_dir():
         raise OutputError(f"{p}: cannot create output: folder {parent} does not exist")
-    if not os.access(parent, os.W_OK):
-        raise OutputError(f"{p}: cannot create output: folder {parent} is not writable")
     if p.is_dir():
         raise OutputError(f"{p}: cannot create output: it is a folder")
+    # os.access says yes for root on /proc or a read-only mount: create a file to know
+    probe = temp_path(p)
+    try:
+        probe.open("xb").close()
+        probe.unlink()
+    except OSError as exc:
+        raise OutputError(f"{p}: cannot create output in {parent} ({exc.strerror or exc})") from None
     return p
 
 
@@ -118,8 +134,10 @@ def run_guarded(command, argv, prog: str) -> None:
         command.main(args=argv, prog_name=prog, standalone_mode=False)
     except click.exceptions.Exit as exc:
         sys.exit(exc.exit_code)
-    except click.ClickException as exc:
-        exc.show()
+    except click.ClickException as exc:  # one line, like every other error (click's own takes three)
+        where = getattr(getattr(exc, "ctx", None), "command_path", None) or prog
+        hint = f" (try '{where} --help')" if isinstance(exc, click.UsageError) else ""
+        click.echo(f"{prog}: error: {' '.join(exc.format_message().split())}{hint}", err=True)
         sys.exit(exc.exit_code if exc.exit_code != 2 else 64)
     except click.exceptions.Abort:
         click.echo(f"{prog}: interrupted", err=True)

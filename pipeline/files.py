@@ -49,11 +49,14 @@ def atomic_write(path, write: Callable[[Path], object], *, durable: bool = True)
             finally:
                 os.close(fd)
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         try:
             os.unlink(tmp)
-        except FileNotFoundError:
+        except OSError:
             pass
+        if isinstance(exc, OSError) and exc.errno is not None:
+            # name the target, not our temporary file (a full disk: "out.nmpack: No space left")
+            raise OSError(exc.errno, exc.strerror, str(path)) from None
         raise
     if durable:
         try:  # make the rename itself durable

@@ -11,7 +11,9 @@ twice:
 - incremental: each patch's result is stored under the sha256 of that
   patch's inputs and the stage options (`patch-cache/<stage>/` in the work
   folder), so recompiling an edited model recomputes only the patches whose
-  geometry changed.
+  geometry changed. An entry is used only when it carries its own key and
+  the sha256 of its arrays and both match (``_load``); a damaged, edited or
+  misplaced entry is recomputed and overwritten, never trusted, never fatal.
 
 Tests check that all of this gives byte-identical artifacts.
 """
@@ -21,6 +23,10 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import os
+import threading
+import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -76,14 +82,14 @@ def map_patches(stage: str, fn, patches: dict, extra: dict, opts, ctx, split, me
     cache = Path(work) / "patch-cache" / stage if work else None
     per_patch: list = [None] * P
     if cache and not getattr(ctx, "force", False):
+        rejected = 0
         for i, k in enumerate(keys):
             f = cache / f"{k}.npz"
             if f.is_file():
-                try:
-                    with np.load(f) as z:
-                        per_patch[i] = {n: z[n] for n in z.files}
-                except Exception:  # a damaged entry (bad zip, truncated): recompute it
-                    per_patch[i] = None
+                per_patch[i] = _load(f, k)
+                rejected += per_patch[i] is None
+        if rejected:
+            log.info("%s: %d patch-cache entries damaged or not theirs; recomputed", stage, rejected)
     todo = np.array([i for i in range(P) if per_patch[i] is None], dtype=np.int64)
     if len(todo):
         chunks = [todo[j:j + CHUNK] for j in range(0, len(todo), CHUNK)]
@@ -91,7 +97,8 @@ def map_patches(stage: str, fn, patches: dict, extra: dict, opts, ctx, split, me
         if parallel is not None and len(chunks) > 1:
             from joblib import delayed
 
-            results = _run_parallel(parallel, [delayed(fn)(p, e, opts) for p, e in args], ctx)
+            driver = os.getpid()
+            results = _run_parallel(parallel, [delayed(_in_worker)(driver, fn, p, e, opts) for p, e in args], ctx)
         else:
             results = [fn(p, e, opts) for p, e in args]
         for c, (psub, _), r in zip(chunks, args, results):
@@ -106,6 +113,33 @@ def map_patches(stage: str, fn, patches: dict, extra: dict, opts, ctx, split, me
     return merge(per_patch)
 
 
+_watchdog: threading.Thread | None = None
+
+
+def _in_worker(driver: int, fn, patches, extra, opts):
+    """``fn`` in a worker process that exits as soon as the driver is gone.
+
+    loky keeps its workers (and its resource tracker) alive for a minute or
+    more after the driver is SIGKILLed; a farm that kills a job must not
+    collect orphans. A daemon thread per worker polls the parent pid (the
+    worker is reparented when the driver dies). prctl(PR_SET_PDEATHSIG) was
+    not used: it fires when the *thread* that forked exits, and loky may
+    spawn from a helper thread.
+    """
+    global _watchdog
+    if os.getpid() != driver and _watchdog is None and os.getppid() == driver:
+        def watch():
+            while os.getppid() == driver:
+                time.sleep(0.2)
+            os._exit(1)
+
+        _watchdog = threading.Thread(target=watch, name="nmcompile-driver-watch", daemon=True)
+        _watchdog.start()
+        # a worker's stderr is the job's: warnings would land there raw
+        warnings.simplefilter("ignore")
+    return fn(patches, extra, opts)
+
+
 def _run_parallel(parallel, tasks, ctx):
     if ctx.scheduler:
         import joblib
@@ -115,14 +149,37 @@ def _run_parallel(parallel, tasks, ctx):
     return parallel(tasks)
 
 
+def _entry_digest(key: str, d: dict) -> str:
+    h = hashlib.sha256(key.encode())
+    for n in sorted(d):
+        a = np.ascontiguousarray(d[n])
+        h.update(f"|{n}|{a.dtype.str}|{a.shape}|".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
 def _store(path: Path, d: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
+    key = path.stem
 
     def write(tmp):
         with open(tmp, "wb") as f:
-            np.savez(f, **d)
+            np.savez(f, __key__=np.array(key), __sha256__=np.array(_entry_digest(key, d)), **d)
 
     atomic_write(path, write, durable=False)
+
+
+def _load(path: Path, key: str) -> dict | None:
+    """The entry's arrays when it is intact and is the entry of ``key``, else None."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            d = {n: z[n] for n in z.files}
+    except Exception:  # bad zip, truncated, not an npz at all
+        return None
+    recorded_key, recorded_sha = d.pop("__key__", None), d.pop("__sha256__", None)
+    if recorded_key is None or recorded_sha is None or str(recorded_key) != key:
+        return None
+    return d if str(recorded_sha) == _entry_digest(key, d) else None
 
 
 def _asdict(opts) -> dict:

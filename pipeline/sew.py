@@ -1014,5 +1014,23 @@ def stats(data: StageData) -> dict:
     return {k: data.attrs[k] for k in sorted(REPORT_KEYS + ("chord_tol_mm",))}
 
 
+def warnings(st: dict) -> list[str]:
+    """What a user should hear about the model's topology (issue 13, class 10):
+    an open surface, seams where more than two patches meet, patches whose
+    orientation had to be flipped or could not be decided."""
+    out = []
+    if st.get("free_edges"):
+        opened = st.get("shell_components", 0) - st.get("closed_components", 0)
+        out.append(f"{st['free_edges']} free seam edges: {opened} of {st.get('shell_components', 0)} shells are open")
+    if st.get("nonmanifold_edges"):
+        out.append(f"{st['nonmanifold_edges']} non-manifold seam edges (more than two patches meet)")
+    if st.get("flipped_patches"):
+        out.append(f"{st['flipped_patches']} patches flipped to agree with their neighbours")
+    if st.get("ambiguous_patches"):
+        out.append(f"{st['ambiguous_patches']} patches of ambiguous orientation, shaded two-sided")
+    return out
+
+
 STAGE = Stage(name="sew", schema="nmcompile.sew", inputs=("polyline", "read"), options=SewOptions, run=run, stats=stats,
+              warnings=warnings,
               help="Join the polylines of adjacent patches into one non-manifold graph; orient the patches consistently.")

@@ -52,6 +52,9 @@ class Stage:
     run: Callable                    # run(inputs: dict, options, ctx) -> StageData
     stats: Callable                  # stats(StageData) -> dict (JSON-able)
     help: str = ""
+    # warnings(stats) -> one-line warnings about the model the statistics
+    # reveal (open shells, non-manifold seams...): logged and in the report
+    warnings: Callable | None = None
 
 
 @dataclass
@@ -65,6 +68,10 @@ class RunContext:
     work_dir: Path | None = None     # the patch cache lives here (set by build)
     patch_reuse: dict = field(default_factory=dict)  # stage -> patches taken from the patch cache
     force: bool = False              # recompute every patch too (the cache is still refreshed)
+    # The read stage runs OCCT in a supervised child process (read_guard):
+    # None = the default limits, scaled by the model file's size.
+    read_timeout_s: float | None = None
+    read_memory_mb: float | None = None
 
     def parallel(self):
         """A joblib.Parallel for per-patch work (None: run in process).

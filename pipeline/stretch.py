@@ -87,6 +87,7 @@ from typing import ClassVar
 
 import numpy as np
 
+from .errors import OptionsError
 from .model import Patches, carried_forward, patch_surface
 from .options import StageOptions, option
 from .patchwork import map_patches
@@ -121,6 +122,9 @@ class StretchOptions(StageOptions):
     flat_deg: float = option(0.01, "A patch whose S_umax and S_vmax are both below this (degrees) is flat: "
                              "2x2 texels, uniform parametrization.", ge=0)
     max_texels: int = option(512, "Cap on the texture width/height, texels.", ge=2, le=1000)
+    max_total_texels: int = option(1 << 20, "Refuse (exit 64) a resolution that needs more texels than this in all: "
+                                   "the atlas bake grows with them (about 0.2 ms per texel today; 0.001 deg asked "
+                                   "2.7 M texels of the 61-patch filleted part and 24 M of the wheel rim).", ge=4)
     uniform_start: bool = option(True, "Also minimize from the uniform grid to count its sweeps (for the "
                                  "report; the result does not depend on it).")
 
@@ -459,6 +463,11 @@ def run(inputs: dict, options: StretchOptions, ctx=None) -> StageData:
     rd = inputs["read"]
     geo = Patches.of(rd.groups["patches"])
     st = map_patches("stretch", _stretch_chunk, geo, {}, options, ctx, _split, _merge)
+    texels = int(st["size"].astype(np.int64).prod(axis=1).sum())
+    if texels > options.max_total_texels:  # before texfit and the atlas, whose work grows with texels
+        raise OptionsError(f"stretch: --resolution {options.resolution:g} deg needs {texels:,} texels, more than "
+                           f"stretch.max_total_texels {options.max_total_texels:,} (use a coarser resolution or "
+                           f"--set stretch.max_total_texels=N)")
     groups = dict(carried_forward(rd.groups), patches=geo, stretch=st)
     return StageData(groups, {"resolution_deg": float(options.resolution), "stats": stretch_stats(st)})
 

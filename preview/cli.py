@@ -34,7 +34,7 @@ import click
 import numpy as np
 
 from nmcompile.console import check_output, emit_json, refuse_overwrite, require_input, run_guarded, setup_logging
-from nmcompile.errors import BadInputError, OptionsError, OutputError
+from nmcompile.errors import BadInputError, OptionsError
 from nmcompile.files import atomic_write
 
 log = logging.getLogger("nmcompile.preview")
@@ -241,9 +241,8 @@ def command(model, output, mesh_out, patch_errors, size, camera, eye, target, up
     if path_file:
         cams = load_path(path_file, scene.bounds, (w, h), fov)
         paths = [_frame_path(output, k) for k in range(len(cams))] if output else []
-        for p in paths[:1]:
-            if p.parent and not p.parent.is_dir():
-                raise OutputError(f"{p}: cannot create output: folder {p.parent} does not exist")
+        for p in paths[:1]:  # before the first frame: a missing or read-only folder fails now, not after it
+            check_output(p)
         for p in paths:
             refuse_overwrite(p, inputs)
         lod = Lod(scene, LodOptions(pixel_error=pixel_error, normal_mapped=mapped, budget_new=budget_new,

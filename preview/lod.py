@@ -44,11 +44,17 @@ from .tessellate import PatchMesh, TessellateOptions, tessellate
 from .view import Camera, view_errors
 
 
+MIN_PIXEL_ERROR = 0.01
+MAX_PIXEL_ERROR = 1e4
+
+
 @dataclass(frozen=True)
 class LodOptions:
     """Options of the LOD.
 
-    pixel_error: screen-space tolerance, pixels (the paper's 0.67).
+    pixel_error: screen-space tolerance, pixels (the paper's 0.67), at least
+        MIN_PIXEL_ERROR: far below a pixel nothing changes on screen while
+        the triangles grow as 1/pixel_error (1e-9 grew to 10.7 GB).
     normal_mapped: shading reads normals from the normal map, so the visible
         error is the geometric error times sin(alpha).
     budget_new / budget_updated: triangles per frame for patches entering
@@ -68,8 +74,9 @@ class LodOptions:
     tessellate: TessellateOptions = field(default_factory=TessellateOptions)
 
     def validate(self) -> None:
-        if not (self.pixel_error > 0):
-            raise OptionsError("preview: pixel_error must be positive")
+        if not (MIN_PIXEL_ERROR <= self.pixel_error <= MAX_PIXEL_ERROR):
+            raise OptionsError(f"preview: --pixel-error {self.pixel_error!r} must be between {MIN_PIXEL_ERROR} "
+                               f"and {MAX_PIXEL_ERROR} pixels")
         for b in (self.budget_new, self.budget_updated):
             if b is not None and b < 0:
                 raise OptionsError("preview: budgets must be >= 0 triangles")
@@ -155,7 +162,9 @@ class Lod:
         o = self.o
         vt = view_errors(cam, s.spheres, s.cones, s.two_sided, o.pixel_error, o.normal_mapped, o.min_sin)
         visible = vt.visible
-        desired = vt.error
+        # no finer than the Seam Graph's own chords: the seams cannot follow,
+        # and a close-up would otherwise ask a patch for ~0 mm (unbounded triangles)
+        desired = np.maximum(vt.error, float(s.attrs.get("chord_tol_mm", 0.0)))
         t1 = time.perf_counter()
         first_frame = self.frame_index == 0
         had = np.array([i in self.meshes for i in range(s.n_patches)], bool)

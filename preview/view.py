@@ -53,7 +53,8 @@ class Camera:
         if not (8 <= self.width <= 8192 and 8 <= self.height <= 8192):
             raise OptionsError("preview: --size must be between 8x8 and 8192x8192")
         f = np.asarray(self.target, float) - np.asarray(self.eye, float)
-        if np.linalg.norm(f) == 0:
+        scale = max(1.0, float(np.abs(self.eye).max()), float(np.abs(self.target).max()))
+        if not np.linalg.norm(f) > 1e-9 * scale:  # round-off of an interpolated path counts as the same point
             raise OptionsError("preview: the eye and the target are the same point")
         if np.linalg.norm(np.cross(f, np.asarray(self.up, float))) < 1e-9 * np.linalg.norm(f):
             raise OptionsError("preview: the up vector is parallel to the view direction")
@@ -159,6 +160,9 @@ def view_errors(cam: Camera, spheres, cones, two_sided, pixel_error: float,
                      frustum_culled=int((~inside).sum()), backface_culled=int((inside & back).sum()))
 
 
+MAX_PATH_FRAMES = 100_000  # ~28 min at 60 fps; a million frames is a typo, not a flight
+
+
 def load_path(path, bounds, size, fov_deg) -> list[Camera]:
     """Cameras of a path file.
 
@@ -166,15 +170,28 @@ def load_path(path, bounds, size, fov_deg) -> list[Camera]:
     keyframes are spread evenly over ``frames`` frames and interpolated
     linearly; with ``relative`` the coordinates are in model radii from the
     model's centre (so one path fits any model).
+
+    Every interpolated camera is checked (finite, eye away from target, up
+    not along the view, fov in range): a bad one is a BadInputError naming
+    the file and the frame, never a blank frame.
     """
     try:
-        with open(path) as f:
+        with open(path, encoding="utf-8") as f:
             doc = json.load(f)
+        if not isinstance(doc, dict) or not isinstance(doc.get("keyframes"), list):
+            raise ValueError("expected an object with a list of keyframes")
         keys = doc["keyframes"]
-        frames = int(doc.get("frames", len(keys)))
+        frames = doc.get("frames", len(keys))
+        if isinstance(frames, bool) or not isinstance(frames, (int, float)) or not np.isfinite(frames) \
+                or frames != int(frames):
+            raise ValueError(f"frames must be a whole number, got {json.dumps(frames)}")
+        frames = int(frames)
         relative = bool(doc.get("relative", False))
         if len(keys) < 1 or frames < 1:
             raise ValueError("needs at least one keyframe and one frame")
+        if frames > MAX_PATH_FRAMES or len(keys) > MAX_PATH_FRAMES:
+            raise ValueError(f"{max(frames, len(keys)):,} frames or keyframes, more than the {MAX_PATH_FRAMES:,} "
+                             "a path may have")
         centre, radius = bounds
         E, T, Up, Fov = [], [], [], []
         for k in keys:
@@ -190,9 +207,17 @@ def load_path(path, bounds, size, fov_deg) -> list[Camera]:
             Fov.append(float(k.get("fov", fov_deg)))
     except FileNotFoundError:
         raise BadInputError(f"{path}: no such camera path file") from None
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise BadInputError(f"{path}: not a camera path ({exc})") from None
+    except RecursionError:
+        raise BadInputError(f"{path}: not a camera path (JSON nested too deeply)") from None
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
+        raise BadInputError(f"{path}: not a camera path ({' '.join(str(exc).split())})") from None
     E, T, Up, Fov = map(np.asarray, (E, T, Up, Fov))
+    bad = ~np.isfinite(np.concatenate([E, T, Up.reshape(len(keys), -1), Fov[:, None]], axis=1)).all(axis=1) \
+        if Up.ndim == 2 and Up.shape[1] == 3 else None
+    if bad is None:
+        raise BadInputError(f"{path}: not a camera path (up needs three numbers)")
+    if bad.any():
+        raise BadInputError(f"{path}: keyframe {int(np.argmax(bad))}: eye, target, up and fov must be finite numbers")
     pos = np.linspace(0, len(keys) - 1, frames) if frames > 1 else np.zeros(1)
     i0 = np.minimum(np.floor(pos).astype(int), len(keys) - 1)
     i1 = np.minimum(i0 + 1, len(keys) - 1)
@@ -202,5 +227,11 @@ def load_path(path, bounds, size, fov_deg) -> list[Camera]:
         lerp = lambda X: (1 - a[j]) * X[i0[j]] + a[j] * X[i1[j]]  # noqa: E731
         fov = float((1 - a[j, 0]) * Fov[i0[j]] + a[j, 0] * Fov[i1[j]])
         cam = Camera(tuple(lerp(E)), tuple(lerp(T)), tuple(lerp(Up)), fov, int(size[0]), int(size[1]))
+        if not np.isfinite(np.concatenate([cam.eye, cam.target, cam.up, [cam.fov_deg]])).all():
+            raise BadInputError(f"{path}: frame {j}: eye, target, up and fov must be finite numbers")
+        try:
+            cam.validate()
+        except OptionsError as exc:
+            raise BadInputError(f"{path}: frame {j}: {str(exc).removeprefix('preview: ')}") from None
         cams.append(cam.with_depth_range(*bounds))
     return cams
