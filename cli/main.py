@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import importlib
 import json
+import math
 import logging
 import sys
 from pathlib import Path
@@ -25,7 +26,7 @@ import click
 
 from nmcompile import __version__
 from nmcompile.console import emit_json, run_guarded, setup_logging
-from nmcompile.errors import EX_DATAERR
+from nmcompile.errors import EX_DATAERR, NmError
 from nmcompile.stage import PIPELINE, RunContext, stages
 
 
@@ -101,7 +102,13 @@ def _stage_command(st) -> click.Command:
             inputs = {"model": srcs["model"]}
         else:
             inputs = {i: load_stage(p, i) for i, p in srcs.items()}
-        data = run_stage(st.name, inputs, opts)
+        try:
+            data = run_stage(st.name, inputs, opts)
+        except NmError as exc:  # every error names the file it is about
+            first = next(iter(srcs.values()))
+            if first.name not in str(exc):
+                raise type(exc)(f"{first}: {exc}") from None
+            raise
         write_stage(out, st.name, data, opts, {p.name: sha256_file(p) for p in srcs.values()})
         if export_dir is not None:
             from .images import export_atlas_images
@@ -207,28 +214,88 @@ def _text(v) -> str:
     return str(v).lower() if isinstance(v, bool) else str(v)
 
 
+class _Limit(click.ParamType):
+    """A threshold: a finite number >= 0 (``nan`` would silently disable the check)."""
+
+    name = "number"
+
+    def __init__(self, integer: bool):
+        self.integer = integer
+
+    def convert(self, value, param, ctx):
+        try:
+            x = int(value) if self.integer else float(value)
+        except (TypeError, ValueError):
+            self.fail(f"{value!r} is not {'a whole number' if self.integer else 'a number'}", param, ctx)
+        if not math.isfinite(x) or x < 0:
+            self.fail(f"{value!r} must be a finite number >= 0", param, ctx)
+        return x
+
+
+def _sewn(stat):
+    """A sewing statistic from the .nmpack's `stages` metadata (None when the pack lacks it)."""
+    return lambda summary, stages: (stages.get("sew") or {}).get(stat)
+
+
+# (option, what it bounds, value(pack summary, pack `stages` metadata))
+THRESHOLDS = (
+    ("max_sae", "SAE (degrees)", lambda summary, stages: summary["sae_deg"]["nurbs"]),
+    ("max_free_edges", "free seam edges", lambda summary, stages: summary["free_edges"]),
+    ("max_nonmanifold_edges", "non-manifold seam edges", _sewn("nonmanifold_edges")),
+    ("max_flipped_patches", "patches flipped to agree with their neighbours", _sewn("flipped_patches")),
+    ("max_ambiguous_patches", "patches of ambiguous orientation (two-sided)", _sewn("ambiguous_patches")),
+)
+
+
 @cli.command()
 @click.argument("file", type=click.Path(dir_okay=False))
 @click.option("--json", "as_json", is_flag=True, help="Print the report as JSON.")
-@click.option("--max-sae", type=float, default=None, help=".nmpack: fail when the SAE (degrees) exceeds this.")
-@click.option("--max-free-edges", type=int, default=None, help=".nmpack: fail when more seam edges are free.")
-def check(file, as_json, max_sae, max_free_edges):
-    """Validate an artifact against schemas/ and, for a .nmpack, its consistency
-    and thresholds. Exit 0 when everything holds, 65 when anything fails."""
+@click.option("--max-sae", type=_Limit(False), default=None, help=".nmpack: fail when the SAE (degrees) exceeds this.")
+@click.option("--max-free-edges", type=_Limit(True), default=None, help=".nmpack: fail when more seam edges are free.")
+@click.option("--max-nonmanifold-edges", type=_Limit(True), default=None,
+              help=".nmpack: fail when more seam edges join three or more patches.")
+@click.option("--max-flipped-patches", type=_Limit(True), default=None,
+              help=".nmpack: fail when more patches had to be flipped to agree with their neighbours.")
+@click.option("--max-ambiguous-patches", type=_Limit(True), default=None,
+              help=".nmpack: fail when more patches have an undecidable orientation (shaded two-sided).")
+def check(file, as_json, **limits):
+    """Validate an artifact against schemas/ and, for a .nmpack, its numbers
+    (nmcompile.pack_numbers), consistency and thresholds. Exit 0 when everything
+    holds, 65 when anything fails."""
     from nmcompile.artifact import check_artifact, read_artifact
 
     report = check_artifact(file)
     if report["valid"] and report.get("schema") == "nmcompile.pack":
-        from nmcompile.pack import consistency, summary
+        from nmcompile.pack import summary
+        from nmcompile.pack_numbers import pack_problems
 
         art = read_artifact(file)
-        report["problems"].extend(consistency(art.groups))
-        s = summary(art.groups, art.attrs)
-        report["sae_deg"], report["free_edges"] = s["sae_deg"]["nurbs"], s["free_edges"]
-        if max_sae is not None and s["sae_deg"]["nurbs"] > max_sae:
-            report["problems"].append(f"SAE {s['sae_deg']['nurbs']:.3f} deg > --max-sae {max_sae}")
-        if max_free_edges is not None and s["free_edges"] > max_free_edges:
-            report["problems"].append(f"{s['free_edges']} free edges > --max-free-edges {max_free_edges}")
+        # the numbers first: consistency and the summary evaluate patches and walk indices
+        # that only hold once they pass
+        report["problems"].extend(pack_problems(art.groups, art.attrs))
+        if not report["problems"]:
+            s = summary(art.groups, art.attrs)
+            report["sae_deg"], report["free_edges"] = s["sae_deg"]["nurbs"], s["free_edges"]
+            stages = art.attrs.get("stages") or {}
+            for name, what, measured in THRESHOLDS:
+                limit = limits[name]
+                if limit is None:
+                    continue
+                flag = "--" + name.replace("_", "-")
+                value = measured(s, stages)
+                if value is None:
+                    report["problems"].append(f"{flag}: this pack does not record its {what}")
+                elif value > limit:
+                    shown = f"{value:.3f}" if isinstance(value, float) else value
+                    report["problems"].append(f"{shown} {what} > {flag} {limit}")
+        report["valid"] = not report["problems"]
+    elif report["valid"]:
+        # a stage artifact: the numbers of any patch group carrying NURBS geometry (read ... atlas)
+        from nmcompile.pack_numbers import GEOMETRY_KEYS, patch_problems
+
+        for gname, group in read_artifact(file).groups.items():
+            if all(k in group for k in GEOMETRY_KEYS) and ("poles" in group or "weights" in group):
+                report["problems"].extend(patch_problems(group, gname))
         report["valid"] = not report["problems"]
     if as_json:
         emit_json(report)
@@ -254,6 +321,13 @@ def info(file, as_json):
     from .summaries import summarize
 
     art = read_artifact(file)
+    if art.schema == "nmcompile.pack":  # the summary walks indices that hold only once the numbers do
+        from nmcompile.artifact import ArtifactError
+        from nmcompile.pack_numbers import numeric_problems
+
+        problems = numeric_problems(art.groups, art.attrs)
+        if problems:
+            raise ArtifactError.from_problems(file, problems)
     out = {"file": file, "schema": art.schema, "version": art.version, "producer": art.producer}
     out.update(summarize(art))
     if as_json:

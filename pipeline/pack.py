@@ -57,6 +57,9 @@ from .options import StageOptions, option
 from .stage import Stage, StageData
 from .model import PATCH_KEYS, Patches, patch_surface
 from .nurbs import Surface, surface_normals_grid
+# consistency() lives with the numeric checks, which the previewer runs on load without
+# importing a stage module; it stays importable from here
+from .pack_numbers import consistency  # noqa: F401
 
 # the pack keeps the geometry keys but the homogeneous poles: 5D control points and weights replace them
 PACK_PATCH_KEYS = tuple(k for k in PATCH_KEYS if k != "poles")
@@ -241,60 +244,6 @@ def pack(seam: dict, atlas: dict, options: PackOptions) -> dict:
     for g in SEAMGRAPH_GROUPS:
         groups[f"seamgraph/{g}"] = dict(seam[g])
     return groups
-
-
-def consistency(groups: dict) -> list[str]:
-    """Problems beyond the schema: indices in range, texture inside its rectangle.
-
-    The texture surface of each patch is evaluated on a 9x9 grid of its domain
-    and must stay inside its atlas rectangle plus the gutter (bilinear reads
-    never leave the patch's texels).
-    """
-    from .nurbs import surface_points_grid
-
-    p, problems = groups["patches"], []
-    P = len(p["face_id"])
-    M = len(groups["materials"]["name"])
-    AH, AW = groups["atlas"]["normals"].shape[:2]
-    if P and (p["material"].min() < 0 or p["material"].max() >= M):
-        problems.append(f"patches/material: index out of range 0..{M - 1}")
-    r = p["atlas_rect"].astype(np.int64)
-    if P and (np.any(r[:, :2] < 0) or np.any(r[:, 0] + r[:, 2] > AW) or np.any(r[:, 1] + r[:, 3] > AH)):
-        problems.append("patches/atlas_rect: a rectangle lies outside the atlas")
-    idx = groups["atlas"]["index_map"]
-    if idx.size and int(idx.max()) >= len(groups["atlas"]["table"]):
-        problems.append("atlas/index_map: index beyond the normal table")
-    sg = {g: groups[f"seamgraph/{g}"] for g in SEAMGRAPH_GROUPS}
-    if P and p["instance"].max() >= len(groups["instances"]["name"]):
-        problems.append("patches/instance: index beyond instances/name")
-    if len(sg["patches"]["face_id"]) != P:
-        problems.append("seamgraph/patches: not the same patches as patches/")
-    inc, ch = sg["incidences"], sg["chains"]
-    if len(inc["chain"]) and (inc["chain"].max() >= len(ch["degenerate"]) or inc["patch"].max() >= P):
-        problems.append("seamgraph/incidences: chain or patch index out of range")
-    else:
-        # watertight by construction: every side of a seam walks the chain's own
-        # points, one UV vertex per chain point, so neighbours share vertices
-        n_uv = np.diff(inc["uv_offsets"])
-        n_pts = np.diff(ch["point_offsets"])[inc["chain"]]
-        if np.any(n_uv != n_pts):
-            problems.append(f"seamgraph/incidences: {int(np.sum(n_uv != n_pts))} seam sides do not follow their chain's points")
-        if len(ch["point"]) and ch["point"].max() >= len(sg["points"]["position"]):
-            problems.append("seamgraph/chains: point index out of range")
-    packed = Patches(p)
-    bad = []
-    for i in range(P):
-        t = packed.texture_surface(i)
-        d = p["domain"][i]
-        tc = surface_points_grid(t, np.linspace(d[0], d[1], 9), np.linspace(d[2], d[3], 9))[..., :2]
-        x0, y0, W, H = r[i]
-        scale = np.array([max(W - 1, 1), max(H - 1, 1)])
-        xy = tc.reshape(-1, 2) * scale
-        if np.any(xy < -1 - 1e-3) or np.any(xy > np.array([W, H]) + 1e-3):  # the 1-texel gutter
-            bad.append(i)
-    if bad:
-        problems.append(f"patches/control_points: texture coordinates leave the atlas rectangle of patches {bad[:10]}")
-    return problems
 
 
 # --------------------------------------------------------------------------

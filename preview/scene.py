@@ -1,17 +1,19 @@
 """The previewer's runtime view of an ``.nmpack``: patches as 5D NURBS, the Seam Graph, the atlas.
 
 The runtime side of the ``.nmpack`` (this module, ``lod``, ``tessellate``,
-``view``) imports the artifact layer, the NURBS evaluator, ``model.Patches``
-and the Seam Graph cut (``nmcompile.seamcut``), and nothing of the
-compiler's stages or CLI (``tests/test_preview_runtime.py`` checks it).
-The previewer reads nothing but the ``.nmpack`` (through the artifact
-layer, so a damaged or foreign file is refused with the same one-line
-errors as ``nmcompile check``).  Every patch becomes two ``nurbs.Surface``
-objects with the same knots and weights (``Patches.surface`` /
-``texture_surface``): ``geometry`` (x, y, z) and ``texture`` (s, t), so a
-vertex's position and texture coordinates come from the same basis
-functions.  Culling and LOD distances use the pack's bounding spheres
-(``patches/bounding_sphere``, which enclose the trimmed patch).
+``view``) imports the artifact layer, the NURBS evaluator, ``model.Patches``,
+the pack's value checks (``nmcompile.pack_numbers``) and the Seam Graph cut
+(``nmcompile.seamcut``), and nothing of the compiler's stages or CLI
+(``tests/test_preview_runtime.py`` checks it). The previewer reads nothing
+but the ``.nmpack`` (through the artifact layer and ``pack_problems``, so a
+damaged or foreign file, bad numbers included, is refused with the same
+one-line errors as ``nmcompile check``, before any work).  Every patch
+becomes two ``nurbs.Surface`` objects with the same knots and weights
+(``Patches.surface`` / ``texture_surface``): ``geometry`` (x, y, z) and
+``texture`` (s, t), so a vertex's position and texture coordinates come
+from the same basis functions.  Culling and LOD distances use the pack's
+bounding spheres (``patches/bounding_sphere``, which enclose the trimmed
+patch).
 
 Example::
 
@@ -28,9 +30,10 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from nmcompile.artifact import read_artifact
+from nmcompile.artifact import ArtifactError, read_artifact
 from nmcompile.model import Patches
 from nmcompile.nurbs import Surface
+from nmcompile.pack_numbers import pack_problems
 
 SEAM_GROUPS = ("patches", "loops", "points", "chains", "incidences")
 
@@ -111,8 +114,13 @@ class Scene:
 
 
 def load_scene(path) -> Scene:
-    """Read and validate an ``.nmpack`` (raises ``ArtifactError`` on any problem)."""
+    """Read and validate an ``.nmpack`` (raises ``ArtifactError`` on any problem): its
+    schema, then its numbers and consistency (``nmcompile.pack_numbers.pack_problems``,
+    what ``nmcompile check`` runs), before any per-patch work."""
     art = read_artifact(path, schema="nmcompile.pack")
+    problems = pack_problems(art.groups, art.attrs)
+    if problems:
+        raise ArtifactError.from_problems(path, problems)
     g = art.groups
     mat = g["patches"]["material"]
     rgba = g["materials"]["rgba"]

@@ -194,3 +194,12 @@ def test_topology_warnings_in_the_log_and_the_report(compiled, tmp_path):
     closed = compiled(MODEL.name)
     report = json.loads((closed.parent / ".nmcompile" / closed.stem / "build-report.json").read_text())
     assert report["warnings"] == []
+    # check takes thresholds for the same statistics; a NaN threshold is refused, not ignored
+    limits = ["--max-free-edges", "0", "--max-nonmanifold-edges", "0", "--max-flipped-patches", "0",
+              "--max-ambiguous-patches", "0"]
+    res = run(NMCOMPILE, "check", closed, *limits)
+    assert res.returncode == 0, res.stderr
+    res = run(NMCOMPILE, "check", soup, *limits)
+    assert res.returncode == 65 and "free seam edges > --max-free-edges 0" in res.stderr, res.stderr
+    assert all(line.startswith(f"{soup}: ") for line in res.stderr.strip().splitlines())
+    one_line_error(run(NMCOMPILE, "check", closed, "--max-sae", "nan"), 64, "--max-sae")
