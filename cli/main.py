@@ -62,6 +62,15 @@ def stage():
     """Run one stage: nmcompile stage NAME IN... -o OUT.h5"""
 
 
+def _read_limits() -> list[click.Option]:
+    """The limits of the supervised OCCT child (nmcompile.read_guard); not stage options:
+    they change whether a read finishes, never what it produces."""
+    return [click.Option(["--read-timeout"], type=click.FloatRange(min=1), default=None, metavar="SECONDS",
+                         help="Kill OCCT's read past this (default: 120 s + 60 s per MB of the model)."),
+            click.Option(["--read-memory"], type=click.FloatRange(min=64), default=None, metavar="MB",
+                         help="Kill OCCT's read past this resident size (default: 2 GiB + 1 GiB per MB).")]
+
+
 def _stage_command(st) -> click.Command:
     """`nmcompile stage NAME`: its inputs, -o, and one option per field of its options dataclass."""
     from nmcompile.options import option_fields
@@ -86,8 +95,10 @@ def _stage_command(st) -> click.Command:
     if st.name == "atlas":
         params.append(click.Option(["--export-dir"], type=click.Path(file_okay=False), default=None,
                                    help="Also write the atlas as OpenEXR (half) and 8-bit PNG here."))
+    if st.name == "read":
+        params.extend(_read_limits())
 
-    def callback(output, export_dir=None, **kw):
+    def callback(output, export_dir=None, read_timeout=None, read_memory=None, **kw):
         from nmcompile.build import load_stage, run_stage, write_stage
         from nmcompile.files import sha256_file
 
@@ -103,7 +114,7 @@ def _stage_command(st) -> click.Command:
         else:
             inputs = {i: load_stage(p, i) for i, p in srcs.items()}
         try:
-            data = run_stage(st.name, inputs, opts)
+            data = run_stage(st.name, inputs, opts, RunContext(read_timeout_s=read_timeout, read_memory_mb=read_memory))
         except NmError as exc:  # every error names the file it is about
             first = next(iter(srcs.values()))
             if first.name not in str(exc):
@@ -154,7 +165,7 @@ def _parse_sets(sets) -> dict:
               help="Any stage option (nmcompile stage NAME --help lists them).")
 @click.option("--json", "as_json", is_flag=True, help="Print the final report as JSON.")
 def compile_cmd(model, output, work_dir, force, jobs, scheduler, depfile, strict, chord_tol, sew_tol,
-                resolution, sets, as_json):
+                resolution, sets, as_json, read_timeout, read_memory):
     """Compile MODEL (STEP/IGES/BREP) into OUTPUT.nmpack, reusing cached stages."""
     from nmcompile.build import build, resolve_options, write_depfile
 
@@ -176,7 +187,8 @@ def compile_cmd(model, output, work_dir, force, jobs, scheduler, depfile, strict
     if depfile:
         refuse_overwrite(check_output(depfile), [src])
     quiet = logging.getLogger("nmcompile").level >= logging.ERROR
-    runctx = RunContext(jobs=jobs, scheduler=scheduler, progress=Progress(list(PIPELINE), quiet=quiet))
+    runctx = RunContext(jobs=jobs, scheduler=scheduler, progress=Progress(list(PIPELINE), quiet=quiet),
+                        read_timeout_s=read_timeout, read_memory_mb=read_memory)
     client = None
     if scheduler:
         from distributed import Client
@@ -194,6 +206,9 @@ def compile_cmd(model, output, work_dir, force, jobs, scheduler, depfile, strict
         write_depfile(Path(depfile), out, result.dependencies)
     if as_json:
         emit_json(result.report())
+
+
+compile_cmd.params.extend(_read_limits())
 
 
 @cli.command("options")

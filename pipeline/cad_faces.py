@@ -22,6 +22,10 @@ Notes:
   stored order of the wire.
 - Periodic knot vectors are made non-periodic on a copy (exact, but
   unclamped): the evaluator supports unclamped knots.
+- Only finite geometry becomes a patch, edge or vertex: a number that is not
+  finite or beyond ``NUMBER_LIMIT`` (OCCT's stand-in for infinity is 2e100:
+  an unbounded plane's natural limits) skips the face with the reason, so no
+  NaN reaches the artifact and the model's size comes from real faces only.
 """
 
 from __future__ import annotations
@@ -33,17 +37,30 @@ import numpy as np
 
 from .occt_console import captured_stdout
 
-__all__ = ["Topology", "Use", "collect_faces", "convert_face"]
+__all__ = ["NUMBER_LIMIT", "Topology", "Use", "collect_faces", "convert_face"]
+
+NUMBER_LIMIT = 1e10  # mm, and parameter units; the file's text is held to the same (cad_assembly)
 
 
-def collect_faces(leaves: list, topo: Topology, material: Callable) -> tuple[list[dict], list[tuple]]:
+def _finite(what: str, *arrays) -> None:
+    """Raise ValueError unless every number is finite and within NUMBER_LIMIT."""
+    for a in arrays:
+        a = np.asarray(a, dtype=np.float64)
+        if a.size and not (np.isfinite(a).all() and np.abs(a).max() <= NUMBER_LIMIT):
+            raise ValueError(f"{what} has non-finite or out-of-range numbers (beyond {NUMBER_LIMIT:g})")
+
+
+def collect_faces(leaves: list, topo: Topology, material: Callable, reject: Callable | None = None
+                  ) -> tuple[list[dict], list[tuple]]:
     """Every distinct face of the placed ``leaves``: (patches, skipped).
 
     A patch is a dict (face_id, instance, surface, loops, domain, tolerance,
     reversed, material, surface_type); ``material(rgba or None)`` gives its
-    material index. A face that cannot become a patch is listed in
-    ``skipped`` as (face_id, instance, reason). Face ids count distinct
-    located faces in traversal order, skipped ones included.
+    material index. A face that cannot become a patch -- or for which
+    ``reject(face)`` gives a reason (built from broken file entities:
+    ``cad_assembly.FaceFaults``) -- is listed in ``skipped`` as (face_id,
+    instance, reason). Face ids count distinct located faces in traversal
+    order, skipped ones included.
     """
     from OCP.BRep import BRep_Tool
     from OCP.TopAbs import TopAbs_FACE, TopAbs_REVERSED
@@ -63,6 +80,10 @@ def collect_faces(leaves: list, topo: Topology, material: Callable) -> tuple[lis
                 if face_map.FindIndex(face):
                     continue
                 face_id = face_map.Add(face) - 1
+                why = reject(face) if reject else None
+                if why:
+                    skipped.append((face_id, inst, why))
+                    continue
                 stype = _surface_type(face)
                 if BRep_Tool.Surface_s(face) is None or stype == "OtherSurface":
                     skipped.append((face_id, inst, "no surface (tessellated-only face)"))
@@ -198,9 +219,11 @@ class Topology:
 
         idx = self.vertex_map.FindIndex(v)
         if idx == 0:
-            idx = self.vertex_map.Add(v)
             p = BRep_Tool.Pnt_s(v)
-            self.vertices.append(((p.X(), p.Y(), p.Z()), BRep_Tool.Tolerance_s(v)))
+            rec = ((p.X(), p.Y(), p.Z()), BRep_Tool.Tolerance_s(v))
+            _finite("a vertex", rec[0], rec[1])  # checked before it enters the table
+            idx = self.vertex_map.Add(v)
+            self.vertices.append(rec)
         return idx - 1
 
     def edge(self, orig_edge, conv_edge) -> int:
@@ -213,7 +236,6 @@ class Topology:
         idx = self.edge_map.FindIndex(orig_edge)
         if idx:
             return idx - 1
-        idx = self.edge_map.Add(orig_edge) - 1
         fwd = TopoDS.Edge_s(orig_edge.Oriented(TopAbs_FORWARD))
         v0 = self.vertex(TopExp.FirstVertex_s(fwd))
         v1 = self.vertex(TopExp.LastVertex_s(fwd))
@@ -227,9 +249,11 @@ class Topology:
         else:
             curve = BRep_Tool.Curve_s(ce, 0.0, 0.0)
             deg, knots, pw = _bspline_curve3d(curve, first, last)
+        tol = BRep_Tool.Tolerance_s(orig_edge)
+        _finite("an edge curve", knots, pw, (first, last, tol))  # before it enters the table
+        idx = self.edge_map.Add(orig_edge) - 1
         self.edges.append(dict(degree=deg, knots=knots, pw=pw, range=(first, last), vertices=(v0, v1),
-                               tolerance=BRep_Tool.Tolerance_s(orig_edge), degenerate=degenerate,
-                               seam=False, faces=set()))
+                               tolerance=tol, degenerate=degenerate, seam=False, faces=set()))
         return idx
 
 
@@ -264,6 +288,9 @@ def convert_face(face, topo: Topology):
         exp.Next()
     surface = _bspline_surface(nface)
     umin, umax, vmin, vmax = BRepTools.UVBounds_s(nface)
+    _finite("the surface", surface[2], surface[3], surface[4], (umin, umax, vmin, vmax))
+    if surface[5] and not (surface[4][..., 3] > 0).all():
+        raise ValueError("the surface has a zero or negative weight")
 
     outer = BRepTools.OuterWire_s(nface)
     loops = []
@@ -283,6 +310,7 @@ def convert_face(face, topo: Topology):
             if c2d is None:
                 raise ValueError(f"edge {eid} has no pcurve on the face")
             deg, knots, pw = _bspline_curve2d(c2d, first, last)
+            _finite(f"the pcurve of edge {eid}", knots, pw, (first, last))
             rev = ne.Orientation() == TopAbs_REVERSED
             seam = BRep_Tool.IsClosed_s(ne, nface)
             use = Use(eid, rev, seam, topo.edges[eid]["degenerate"], (first, last), deg, knots, pw)
@@ -299,7 +327,9 @@ def convert_face(face, topo: Topology):
     if not loops:
         raise ValueError("face has no trimming loop")
     loops.sort(key=lambda l: not l[0])  # outer loop first, stable otherwise
-    return surface, loops, (umin, umax, vmin, vmax), BRep_Tool.Tolerance_s(nface)
+    tol = BRep_Tool.Tolerance_s(nface)
+    _finite("the face tolerance", tol)
+    return surface, loops, (umin, umax, vmin, vmax), tol
 
 
 def _already_bspline(face) -> bool:

@@ -23,13 +23,16 @@ What it produces (layout: ``schemas/nmcompile.read-1.2.json``):
   file declares (IGES resolution, STEP uncertainty; 0.0 when none), which
   the sew stage's ``sew_tol="auto"`` takes into account.
 
-The read stage is this module and the four it drives; only they may import
+The read stage is this module and the five it drives; only they may import
 OCP (Open CASCADE) -- today ``cad_assembly`` and ``cad_faces`` do, lazily.
 Everything after this stage works on the arrays it returns, through
 ``nmcompile.nurbs``. The modules:
 
-- ``cad_assembly``: the file into placed parts (XCAF names, colours,
-  placements, declared unit);
+- ``read_guard``: the stage runs ``read()`` in a supervised child process,
+  so that an OCCT crash, hang or runaway is a one-line error (exit 65);
+- ``cad_assembly``: the file's text checked (truncated, inconsistent or
+  non-finite input refused), then the file into placed parts (XCAF names,
+  colours, placements, declared unit), every face entity accounted for;
 - ``cad_faces``: each face to a B-spline patch with trimming loops, and the
   shared edge / vertex topology;
 - ``cad_tolerance``: edge and vertex tolerances raised to the measured
@@ -62,6 +65,7 @@ from .stage import Stage, StageData
 log = logging.getLogger("nmcompile.read")
 
 DEFAULT_MATERIAL = ("default", (0.8, 0.8, 0.8, 1.0))
+_WARN_MAX = 20  # skipped faces warned about one by one; a count for the rest
 
 
 @dataclass(frozen=True)
@@ -88,14 +92,17 @@ def read(path, options: ReadOptions = ReadOptions()) -> ReadResult:
     options.validate()
     path = _model_path(path)
     fmt = detect_format(path, options.format)
-    leaves, unit, model_tol = load_model(path, fmt)
+    leaves, unit, model_tol, faults = load_model(path, fmt)
 
     topo, materials = Topology(), _Materials()
-    patches, skipped = collect_faces(leaves, topo, materials)
+    patches, skipped = collect_faces(leaves, topo, materials, faults.reason)
+    # Face entities of the file that never became a face: no face id, no instance.
+    skipped += [(-1, -1, reason) for reason in faults.missing]
     _report_skipped(path, leaves, patches, skipped, options.strict)
 
     groups = _assemble(patches, topo, leaves, materials, skipped)
     honest_tolerances(groups)
+    _require_finite(path, groups)
     # The size from the trimmed faces, not OCCT's box of their control points
     # (z +-1079 mm against +-164 mm on tail_section: scale.trimmed_bbox).
     bbox = trimmed_bbox(groups)
@@ -118,15 +125,35 @@ def _model_path(path) -> Path:
 
 def _report_skipped(path: Path, leaves, patches: list, skipped: list, strict: bool) -> None:
     """Warn about each skipped face; raise when strict, or when no face is usable."""
-    for face_id, inst, reason in skipped:
-        log.warning("%s: face %d (instance %s) skipped: %s", path, face_id, leaves[inst].name_path, reason)
+    for face_id, inst, reason in skipped[:_WARN_MAX]:
+        log.warning("%s: %s skipped: %s", path, *_face_name(face_id, inst, reason, leaves))
+    if len(skipped) > _WARN_MAX:  # the artifact's skipped group lists them all
+        log.warning("%s: %d more faces skipped", path, len(skipped) - _WARN_MAX)
     if strict and skipped:
-        f, i, r = skipped[0]
-        raise BadInputError(f"{path}: face {f} cannot become a patch ({r}); {len(skipped)} such faces (--strict)")
+        name, why = _face_name(*skipped[0], None)
+        raise BadInputError(f"{path}: {name} cannot become a patch ({why}); {len(skipped)} such faces (--strict)")
     if not patches:
-        what = (f"none of its {len(skipped)} faces could be converted (face {skipped[0][0]}: {skipped[0][2]})"
-                if skipped else "it has no faces (wireframe or empty model)")
+        what = "it has no faces (wireframe or empty model)"
+        if skipped:
+            name, why = _face_name(*skipped[0], None)
+            what = f"none of its {len(skipped)} faces could be converted ({name}: {why})"
         raise BadInputError(f"{path}: no usable face: {what}")
+
+
+def _face_name(face_id: int, inst: int, reason: str, leaves) -> tuple[str, str]:
+    """(how to name the face, why it was skipped) for messages."""
+    if face_id < 0:  # a face entity of the file that never became a face: its reason starts with its id
+        label, _, why = reason.partition(": ")
+        return f"face {label}", why
+    return f"face {face_id}" + (f" (instance {leaves[inst].name_path})" if leaves else ""), reason
+
+
+def _require_finite(path: Path, groups: dict) -> None:
+    """No NaN or infinity may enter the artifact (each face was checked; this is the last guard)."""
+    for g, datasets in groups.items():
+        for name, a in datasets.items():
+            if isinstance(a, np.ndarray) and a.dtype.kind == "f" and not np.isfinite(a).all():
+                raise BadInputError(f"{path}: the converted model has non-finite numbers in {g}/{name}")
 
 
 class _Materials:
@@ -279,8 +306,17 @@ def summary(groups: dict, attrs: dict) -> dict:
 
 
 def run(inputs: dict, options: ReadOptions, ctx=None) -> ReadResult:
-    """The read stage on ``inputs["model"]`` (a model file path)."""
-    return read(inputs["model"], options)
+    """The read stage on ``inputs["model"]`` (a model file path).
+
+    ``read`` runs in a supervised child process (``read_guard``): an OCCT
+    crash, hang or runaway becomes a one-line error (exit 65) instead of
+    taking the driver down. Limits: ``ctx.read_timeout_s`` and
+    ``ctx.read_memory_mb`` (None: scaled by the file's size).
+    """
+    from .read_guard import guarded_read
+
+    return guarded_read(inputs["model"], options, timeout_s=getattr(ctx, "read_timeout_s", None),
+                        memory_mb=getattr(ctx, "read_memory_mb", None))
 
 
 def stats(data: StageData) -> dict:

@@ -26,7 +26,7 @@ from nmcompile.artifact import check_artifact, read_artifact
 
 NMCOMPILE = [sys.executable, "-m", "nmcompile.cli.main"]
 MODEL = SAMPLE_MODELS / "filleted_part.step"
-OTHER = "car_body.step"  # compiled by test_preview too
+OTHER = "surface_soup.iges"  # small: a second compile costs seconds
 
 
 def sha(p: Path) -> str:

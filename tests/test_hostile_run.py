@@ -69,22 +69,30 @@ def warm_copy(built, to: Path, drop=()) -> tuple[Path, Path]:
     return to / out.name, dst
 
 
-def test_a_full_disk_is_one_line_exit_74_and_leaves_nothing(tmp_path):
-    """RLIMIT_FSIZE makes every write past 100 KiB fail (EFBIG) as ENOSPC would,
+def test_a_full_disk_is_one_line_exit_74_and_leaves_nothing(built, tmp_path):
+    """RLIMIT_FSIZE makes every write past 100 (16) KiB fail (EFBIG) as ENOSPC would,
     without a real full file system. HDF5 writing to disk printed tracebacks
-    from its destructors and then crashed (SIGSEGV); it now builds in memory."""
+    from its destructors and then crashed (SIGSEGV); it now builds in memory.
+    The compile fails at its first big write (the read's result, handed back
+    through the temporary folder); a stage on an artifact at its HDF5 output."""
     model = tmp_path / MODEL.name
     shutil.copy(MODEL, model)
     before = sha(model)
 
-    def limit():
-        resource.setrlimit(resource.RLIMIT_FSIZE, (100 * 1024, 100 * 1024))
+    def limit(kib=100):
+        resource.setrlimit(resource.RLIMIT_FSIZE, (kib * 1024, kib * 1024))
 
     res = run(NMCOMPILE, model, "-o", tmp_path / "m.nmpack", "-q", preexec_fn=limit)
-    line = one_line_error(res, 74, "File too large", ".h5")
+    one_line_error(res, 74, "no room in the temporary folder")
+    assert len(res.stderr.strip().splitlines()) == 1
+    _, work = built
+    (read_art,) = work.glob("*.read.*.h5")
+    out = tmp_path / "polyline.h5"
+    res = run(NMCOMPILE, "stage", "polyline", read_art, "-o", out, "-q", preexec_fn=lambda: limit(16))
+    line = one_line_error(res, 74, f"{out}: File too large")
     assert ".tmp" not in line  # the target is named, not our temporary file
     assert len(res.stderr.strip().splitlines()) == 1
-    assert not (tmp_path / "m.nmpack").exists() and not leftovers(tmp_path)
+    assert not (tmp_path / "m.nmpack").exists() and not out.exists() and not leftovers(tmp_path)
     assert sha(model) == before
 
 

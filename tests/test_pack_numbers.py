@@ -143,7 +143,7 @@ SUBPROCESS_CASES = ("pole_nan", "knots_reversed", "loop_row_out_of_range", "pare
 
 @pytest.fixture(scope="module")
 def pack(compiled):
-    return compiled("wheel_rim.step")
+    return compiled("filleted_part.step")  # compiled by other tests of the session too
 
 
 @pytest.fixture(scope="module")
