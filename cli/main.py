@@ -185,7 +185,7 @@ def compile_cmd(model, output, work_dir, force, jobs, scheduler, depfile, strict
     out = check_output(output)
     refuse_overwrite(out, [src])
     if depfile:
-        refuse_overwrite(check_output(depfile), [src])
+        refuse_overwrite(check_output(depfile), [src], [out])
     quiet = logging.getLogger("nmcompile").level >= logging.ERROR
     runctx = RunContext(jobs=jobs, scheduler=scheduler, progress=Progress(list(PIPELINE), quiet=quiet),
                         read_timeout_s=read_timeout, read_memory_mb=read_memory)

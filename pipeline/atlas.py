@@ -108,10 +108,10 @@ class AtlasOptions(StageOptions):
     width: int = option(1024, "Atlas width, texels.", ge=8, le=65536)
     gutter: int = option(1, "Replicated border texels around every patch (>= 1, which bilinear filtering needs).",
                          ge=1, le=16)
-    newton_iters: int = option(12, "Newton steps on t per texel.", ge=0)
+    newton_iters: int = option(12, "Newton steps on t per texel.", ge=0, le=100)
     newton_tol: float = option(1e-6, "Stop when |t(u, v) - texel centre| is below this, texels.", gt=0)
-    sae_samples: int = option(32, "Least SAE samples per direction and patch.", ge=2)
-    sae_max_samples: int = option(256, "Cap on the SAE samples per direction.", ge="@sae_samples")
+    sae_samples: int = option(32, "Least SAE samples per direction and patch.", ge=2, le=1024)
+    sae_max_samples: int = option(256, "Cap on the SAE samples per direction.", ge="@sae_samples", le=4096)
     packing: str = option("skyline", "Rectangle packing: skyline or shelf.", choices=("skyline", "shelf"))
 
 

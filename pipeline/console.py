@@ -88,15 +88,16 @@ def check_output(path) -> Path:
     return p
 
 
-def refuse_overwrite(output: Path, inputs: list[Path]) -> None:
-    """An output path that names one of the inputs would destroy it: refuse (exit 73)."""
-    for src in inputs:
+def refuse_overwrite(output: Path, inputs: list[Path], outputs: list[Path] = ()) -> None:
+    """An output path that names one of the inputs, or another output of the
+    same command, would destroy it: refuse (exit 73)."""
+    for src, what in [(p, "the input") for p in inputs] + [(p, "also the output") for p in outputs]:
         try:
             same = output.exists() and os.path.samefile(output, src)
         except OSError:
             same = False
         if same or output.resolve() == Path(src).resolve():
-            raise OutputError(f"{output}: is the input {src}; choose another output path")
+            raise OutputError(f"{output}: is {what} {src}; choose another path")
 
 
 def log_stage(name: str, sources: str, stats: dict, out: Path) -> None:

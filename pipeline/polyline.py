@@ -109,7 +109,7 @@ from math import comb
 
 import numpy as np
 
-from .errors import BadInputError
+from .errors import BadInputError, OptionsError
 from .options import StageOptions, option
 from .scale import resolve_length
 from .stage import Stage, StageData
@@ -252,6 +252,7 @@ def _refine_3d(B, rng, own, tol, scale):
 
 UV_SAMPLES = 8  # intervals of a UV chord sampled on the surface (its 7 inner points and both ends)
 CURVE_SAMPLES = 16  # the exact curve of a piece as a polyline of this many segments (measure of distance)
+MIN_CHORD_TOL = 1e-6  # x extent: 100x finer than the default, 10x its points
 UV_ACCEPT = 0.97  # accept an excess <= UV_ACCEPT * chord_tol (the sampling misses <= 1.6% of a bulge)
 UV_ROUNDS = 16  # bisection rounds of the UV criterion at most
 _ROWS = 4096  # rows per chunk of the distance computation
@@ -474,6 +475,9 @@ def polyline(groups: dict, options: PolylineOptions, extent_mm: float) -> dict:
     options.validate()
     m = ReadModel(groups)
     tol = resolve_length(options.chord_tol, extent_mm, "polyline", "chord_tol")
+    if not tol >= MIN_CHORD_TOL * extent_mm:  # points grow as 1/sqrt(tol), and every later stage with them
+        raise OptionsError(f"polyline: chord_tol {options.chord_tol} ({tol:.3g} mm) is finer than "
+                           f"{MIN_CHORD_TOL:g}x the model's extent ({MIN_CHORD_TOL * extent_mm:.3g} mm)")
     E = m.n_edges
     e = groups["edges"]
     vpos = groups["vertices"]["position"]

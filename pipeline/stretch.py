@@ -111,9 +111,9 @@ class StretchOptions(StageOptions):
     stage: ClassVar[str] = "stretch"
     resolution: float = option(11.25, "Degrees of normal change per texel (the paper also uses 5.625).", gt=0)
     substeps: int = option(8, "Normal samples per grid edge for the arclength S (measured against 64: "
-                           "S_umax within 0.9 % at 8, 0.3 % at 16, for half the time of 16).", ge=1)
+                           "S_umax within 0.9 % at 8, 0.3 % at 16, for half the time of 16).", ge=1, le=256)
     tolerance: float = option(0.1, "Convergence: stop when no vertex moved more than this, texels.", gt=0)
-    max_sweeps: int = option(2000, "Hard cap on sweeps (reached = not converged, recorded).", ge=1)
+    max_sweeps: int = option(2000, "Hard cap on sweeps (reached = not converged, recorded).", ge=1, le=100_000)
     relax: float = option(1.0, "Over-relaxation w of the local step, 0 < w < 2 (1: the paper's plain local "
                           "minimization).", gt=0, lt=2)
     method: str = option("gauss-seidel", "gauss-seidel (multicolour) or jacobi (measured only).",

@@ -81,15 +81,15 @@ class TexfitOptions(StageOptions):
 
     stage: ClassVar[str] = "texfit"
     min_samples: int = option(33, "Uniform fit samples per direction (two per grid cell plus the end), merged "
-                              "with p+2 samples in every knot span.", ge=2)
-    max_samples: int = option(4097, "Cap on the fit samples per direction.", ge="@min_samples")
+                              "with p+2 samples in every knot span.", ge=2, le=4097)
+    max_samples: int = option(4097, "Cap on the fit samples per direction.", ge="@min_samples", le=16385)
     border_weight: float = option(100.0, "Least-squares weight of the samples on the domain border "
                                   "(1 = unweighted).", gt=0)
     regularization: float = option(1e-6, "Weight of a second-difference smoothing of the control points, "
                                    "relative to the data term: keeps control points of basis functions that "
                                    "barely reach into the domain bounded.", ge=0, lt=1)
     check_samples: int = option(65, "Samples per direction for the reported fit error and orientation check.",
-                                ge=2)
+                                ge=2, le=1025)
 
 
 @dataclass

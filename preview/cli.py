@@ -188,9 +188,9 @@ def command(model, output, mesh_out, patch_errors, size, camera, eye, target, up
     if output and not path_file:
         refuse_overwrite(check_output(output), inputs)
     if stats_file:
-        refuse_overwrite(check_output(stats_file), inputs)
+        refuse_overwrite(check_output(stats_file), inputs, [Path(output)] if output else [])
     if mesh_out:
-        refuse_overwrite(check_output(mesh_out), inputs)
+        refuse_overwrite(check_output(mesh_out), inputs, [Path(x) for x in (output, stats_file) if x])
     scene = load_scene(model)
     errors = read_patch_errors(patch_errors, scene.n_patches) if patch_errors else None
     environment = load_environment(env) if env else None

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import hashlib
 import random
+import resource
 import subprocess
 import sys
 from pathlib import Path
@@ -27,6 +28,7 @@ from nmcompile.artifact import check_artifact
 NMCOMPILE = [sys.executable, "-m", "nmcompile.cli.main"]
 NMPREVIEW = [sys.executable, "-m", "nmcompile.preview.cli"]
 MODEL = SAMPLE_MODELS / "filleted_part.step"
+MAX_RSS_KB = 3 << 20  # 3 GiB
 
 
 def sha(p: Path) -> str:
@@ -56,6 +58,8 @@ def assert_contract(res, allowed=(0, 65), *, intact=None, out: Path | None = Non
     line naming the file; other commands end with exactly one error line."""
     assert res.returncode in allowed, (res.returncode, res.stderr[-1500:])
     assert "Traceback" not in res.stderr and "internal error" not in res.stderr, res.stderr[-1500:]
+    # memory bounded: the largest child (and grandchild: the read's OCCT process) so far
+    assert resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss < MAX_RSS_KB
     if res.returncode != 0:
         if report is not None:
             lines = res.stderr.strip().splitlines()

@@ -161,12 +161,15 @@ def test_a_resolution_whose_texels_would_explode_is_refused(built, tmp_path):
     (["-o", "x.nmpack", "--bogus"], 64, "No such option '--bogus'"),
     (["-o", "x.nmpack", "--scheduler", "notaurl"], 64, "--scheduler notaurl: cannot connect"),
     (["-o", "x.nmpack", "--set", "stretch.resolution=-1"], 64, "stretch"),
+    (["-o", "x.nmpack", "--set", "texfit.min_samples=100000"], 64, "texfit: min_samples must be <= 4097"),
+    (["-o", "x.nmpack", "--chord-tol", "1e-9x", "-q"], 64, "polyline: chord_tol 1e-9x"),
+    (["-o", "x.nmpack", "-M", "x.nmpack"], 73, "is also the output x.nmpack"),
 ])
 def test_command_line_misuse_is_one_line(tmp_path, args, code, needle):
     res = run(NMCOMPILE, MODEL, *args, cwd=tmp_path, timeout=120)
     one_line_error(res, code, needle)
     assert len(res.stderr.strip().splitlines()) == 1, res.stderr
-    assert not list(tmp_path.iterdir())
+    assert not (tmp_path / "x.nmpack").exists() and not leftovers(tmp_path)  # a work folder may hold the read
 
 
 def test_preview_refuses_explosive_options_and_bad_paths(built, tmp_path):
