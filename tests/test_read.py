@@ -82,7 +82,7 @@ def test_patch_count_matches_occt(name, read_model):
     assert sorted(ids.tolist()) == list(range(len(ids)))
 
 
-@pytest.mark.parametrize("name", sorted(MANIFEST_DIAG))
+@pytest.mark.parametrize("name", sweep(sorted(MANIFEST_DIAG)))  # the heavy five under -m slow
 def test_bbox_in_mm_matches_manifest(name, read_model):
     """Units and placements: the box of the trimmed faces (tests/test_extent.py checks it against a
     fine BRepMesh) is at most OCCT's control-point box of the MANIFEST, and equal to it on the models

@@ -236,7 +236,7 @@ def test_resolve_options_rejects_and_coerces():
     with pytest.raises(OptionsError, match="^atlas: width must be >= 8"):
         resolve_options({"atlas": {"width": "3"}})
     with pytest.raises(OptionsError, match="^texfit: max_samples must be >= min_samples"):
-        resolve_options({"texfit": {"min_samples": "5000"}})
+        resolve_options({"texfit": {"min_samples": "100", "max_samples": "50"}})
 
 
 def test_stage_command_and_resolve_options_write_the_same_artifact(read_model, tmp_path):
