@@ -58,7 +58,7 @@ def collect_faces(leaves: list, topo: Topology, material: Callable, reject: Call
     reversed, material, surface_type); ``material(rgba or None)`` gives its
     material index. A face that cannot become a patch -- or for which
     ``reject(face)`` gives a reason (built from broken file entities:
-    ``cad_assembly.FaceFaults``) -- is listed in ``skipped`` as (face_id,
+    ``cad_faults.FaceFaults``) -- is listed in ``skipped`` as (face_id,
     instance, reason). Face ids count distinct located faces in traversal
     order, skipped ones included.
     """

@@ -23,16 +23,20 @@ What it produces (layout: ``schemas/nmcompile.read-1.2.json``):
   file declares (IGES resolution, STEP uncertainty; 0.0 when none), which
   the sew stage's ``sew_tol="auto"`` takes into account.
 
-The read stage is this module and the five it drives; only they may import
-OCP (Open CASCADE) -- today ``cad_assembly`` and ``cad_faces`` do, lazily.
+The read stage is this module and the seven it drives; only they may import
+OCP (Open CASCADE) -- today ``cad_assembly``, ``cad_faults`` and
+``cad_faces`` do, lazily.
 Everything after this stage works on the arrays it returns, through
 ``nmcompile.nurbs``. The modules:
 
 - ``read_guard``: the stage runs ``read()`` in a supervised child process,
   so that an OCCT crash, hang or runaway is a one-line error (exit 65);
-- ``cad_assembly``: the file's text checked (truncated, inconsistent or
-  non-finite input refused), then the file into placed parts (XCAF names,
-  colours, placements, declared unit), every face entity accounted for;
+- ``cad_scan``: the file's text checked before OCCT reads it (truncated,
+  inconsistent or non-finite input refused, naming the entity);
+- ``cad_assembly``: the file into placed parts (XCAF names, colours,
+  placements, declared unit);
+- ``cad_faults``: every face entity of the file accounted for (a lost face
+  is a listed skip with its entity id and reason);
 - ``cad_faces``: each face to a B-spline patch with trimming loops, and the
   shared edge / vertex topology;
 - ``cad_tolerance``: edge and vertex tolerances raised to the measured

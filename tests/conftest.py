@@ -100,17 +100,30 @@ def compiled(tmp_path_factory):
     ``build.resolve_options`` takes them: ``compiled("wheel_rim.step",
     stretch={"resolution": "5.625"})``. The work folder (stage artifacts,
     patch cache) is ``path.parent / ".nmcompile" / path.stem``.
+
+    Under pytest-xdist the packs live in one folder for all workers, built
+    under a file lock: the second worker to ask reuses the first's cached
+    stages (the build cache is keyed by content) instead of compiling the
+    model again, which was a minute of every `make test` on 2 cores.
     """
+    import fcntl
+    import hashlib
+
     from nmcompile.build import build
 
-    root = tmp_path_factory.mktemp("packs")
+    shared = os.environ.get("PYTEST_XDIST_WORKER") is not None
+    root = tmp_path_factory.getbasetemp().parent / "packs-shared" if shared else tmp_path_factory.mktemp("packs")
+    root.mkdir(exist_ok=True)
 
     def get(name: str, **options) -> Path:
         key = (name, repr(sorted((k, sorted(v.items())) for k, v in options.items())))
         if key not in _packs:
-            out = root / f"{Path(name).stem}-{len(_packs)}" / f"{Path(name).stem}.nmpack"
-            out.parent.mkdir()
-            build(model_path(name), out, options)
+            tag = hashlib.sha256(repr(key).encode()).hexdigest()[:12]
+            out = root / f"{Path(name).stem}-{tag}" / f"{Path(name).stem}.nmpack"
+            out.parent.mkdir(exist_ok=True)
+            with open(out.parent / ".lock", "w") as lock:
+                fcntl.flock(lock, fcntl.LOCK_EX)  # one build at a time; a later one reuses every stage
+                build(model_path(name), out, options)
             _packs[key] = out
         return _packs[key]
 

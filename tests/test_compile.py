@@ -55,7 +55,8 @@ def copy_work(work: Path, to: Path) -> Path:
 def test_compile_writes_a_valid_nmpack(built):
     out, work, rep = built
     assert out.is_file() and not list(out.parent.glob(".*.tmp")) and not list(work.glob(".*.tmp"))
-    assert all(not s["reused"] for s in rep["stages"].values())
+    # (reused or not: under xdist another worker may have built this model first, conftest.compiled)
+    assert all(Path(s["artifact"]).is_file() for s in rep["stages"].values()) and len(rep["stages"]) == 8
     assert rep["output_sha256"] == sha(out)
     res = run("check", out)
     assert res.returncode == 0, res.stderr

@@ -140,7 +140,8 @@ REFUSED = sorted(n for n, (_, _, e) in MUTANTS.items() if e == "refuse")
 
 @pytest.mark.parametrize("name", REFUSED)
 def test_scan_refuses_truncated_and_non_finite(name, tmp_path):
-    from nmcompile.cad_assembly import detect_format, scan_file
+    from nmcompile.cad_assembly import detect_format
+    from nmcompile.cad_scan import scan_file
     from nmcompile.errors import BadInputError
 
     p = mutant(name, tmp_path)
@@ -155,7 +156,8 @@ def test_scan_refuses_truncated_and_non_finite(name, tmp_path):
 
 
 def test_scan_accepts_every_sample_and_is_fast():
-    from nmcompile.cad_assembly import detect_format, scan_file
+    from nmcompile.cad_assembly import detect_format
+    from nmcompile.cad_scan import scan_file
 
     for p in sorted(SAMPLE_MODELS.glob("*.*")):
         if p.suffix in (".step", ".iges"):
@@ -165,7 +167,7 @@ def test_scan_accepts_every_sample_and_is_fast():
 
 
 def test_odd_numbers_are_found_only_where_they_are():
-    from nmcompile.cad_assembly import _odd_number
+    from nmcompile.cad_scan import _odd_number
 
     assert _odd_number(b"#1=X((1.,0.12345678901234,-2.5E+03),#12345678901,.INF.,INFORMATION(1.E10))") is None
     for text, token in ((b"(1.,12345678901.5)", "12345678901.5"), (b"(1.,-5.E+10)", "-5.E+10"),
@@ -195,14 +197,15 @@ def test_every_lost_face_is_accounted_for(name, tmp_path):
 def test_sound_models_report_nothing(monkeypatch):
     """The tracing path itself (forced by a fake OCCT warning) finds every face of the samples."""
     import nmcompile.cad_assembly as ca
+    import nmcompile.cad_faults as cf
 
-    real = ca._check_messages
+    real = cf._check_messages
 
     def with_a_lost_face(check_list):
         fails, warnings = real(check_list)
         return fails, {**warnings, 10 ** 9: ["a Face from Shell not mapped to TopoDS"]}
 
-    monkeypatch.setattr(ca, "_check_messages", with_a_lost_face)
+    monkeypatch.setattr(cf, "_check_messages", with_a_lost_face)
     for name in (WR, "wheel_rim.iges", SS):
         p = SAMPLE_MODELS / name
         leaves, _, _, faults = ca.load_model(p, ca.detect_format(p, "auto"))

@@ -190,7 +190,7 @@ def test_no_cracks_in_images(scenes, renderer_of, name):
 def test_triangles_fall_as_pixel_error_grows(scenes):
     from nmcompile.preview.lod import Lod, LodOptions
 
-    scene = scenes["car_body.step"]
+    scene = scenes["wheel_rim.step"]
     cam = _views(scene, 1)[0]
     counts = []
     for px in (0.25, 0.5, 1, 2, 4, 8):
@@ -304,7 +304,7 @@ def test_cli_path_writes_frames_and_stats(packs, tmp_path):
 
 
 def test_cli_compare_json(packs):
-    res = run(NMPREVIEW, packs["car_body.step"], "--compare", "--json", "--size", "320x240")
+    res = run(NMPREVIEW, packs["filleted_part.step"], "--compare", "--json", "--size", "320x240")
     assert res.returncode == 0, res.stderr
     out = json.loads(res.stdout)
     for k in ("vertex", "normalmap"):
