@@ -53,9 +53,9 @@ HEAVY_SHARED = {"laptop_case_framework.stp", "tail_section_asm_analysissitus.stp
                 "pcb_tutorial_board_ansys.stp", "nist_ctc_02_ap242.stp"}
 
 
-def sweep(models) -> list:
-    """pytest parameters for a sweep over ``models``: the heavy shared ones marked slow."""
-    return [pytest.param(m, marks=pytest.mark.slow) if m in HEAVY_SHARED else m for m in models]
+def sweep(models, slow=()) -> list:
+    """pytest parameters for a sweep over ``models``: the heavy shared ones (and ``slow``) marked slow."""
+    return [pytest.param(m, marks=pytest.mark.slow) if m in HEAVY_SHARED or m in slow else m for m in models]
 
 
 def model_path(name: str) -> Path:

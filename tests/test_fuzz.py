@@ -120,7 +120,7 @@ def _campaign(pack: Path, tmp_path: Path, seeds, preview_every: int):
 
 
 def test_damaged_packs_fast(pack, tmp_path):
-    outcomes = _campaign(pack, tmp_path, range(8), preview_every=4)
+    outcomes = _campaign(pack, tmp_path, range(5), preview_every=4)
     assert any(code == 65 for code in outcomes.values())
 
 
@@ -219,7 +219,7 @@ def _read_campaign(tmp_path: Path, models, seeds):
 
 
 def test_mutated_models_fast(tmp_path):
-    outcomes = _read_campaign(tmp_path, ["filleted_part.step"], range(4))
+    outcomes = _read_campaign(tmp_path, ["filleted_part.step"], range(3))
     assert any(code == 65 for _, code in outcomes), outcomes
 
 

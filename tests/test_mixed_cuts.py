@@ -45,7 +45,7 @@ def _crossing(c, n):
     return crossing_patches(c, n)
 
 
-@pytest.mark.parametrize("name", MODELS)
+@pytest.mark.parametrize("name", sweep(GOOD_SHARED + SAMPLES, slow=("car_body.step",)))
 def test_mixed_cuts_keep_bounds_and_simple_loops(read_model, name):
     r, pl, sw, report, sg = stages(read_model, name)
     samples = edge_samples(r, pl, 4)

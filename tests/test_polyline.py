@@ -20,6 +20,9 @@ from nmcompile.polyline import PolylineOptions, polyline
 from trimming_helpers import stages
 
 MODELS = sweep(GOOD_SHARED + SAMPLES)
+# the densest check: the default run keeps one model of every kind (the soup, the freeform nose, the samples)
+DENSE = sweep(GOOD_SHARED + SAMPLES, slow=("repatch_hpdc_analysissitus.stp", "propeller_shaft_bladex.iges",
+                                          "as1_assembly_pythonocc.stp"))
 
 
 def dense_check(r, pl, n_samples=1000):
@@ -61,7 +64,7 @@ def dense_check(r, pl, n_samples=1000):
     return np.sqrt(worst_a) / tol, np.sqrt(worst_b) / tol, min_samples
 
 
-@pytest.mark.parametrize("name", MODELS)
+@pytest.mark.parametrize("name", DENSE)
 def test_chord_bound_dense(read_model, name):
     r, pl, *_ = stages(read_model, name)
     tol = float(pl["info"]["chord_tol_mm"][0])

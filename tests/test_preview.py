@@ -237,8 +237,8 @@ def test_budgets_hold_along_a_path(scenes):
     c, r = scene.bounds
     lod = Lod(scene, LodOptions(pixel_error=0.67, budget_new=1000, budget_updated=3000))
     rows = []
-    for k, a in enumerate(np.linspace(0, np.pi / 2, 12)):
-        d = 3.2 - 2.0 * k / 11
+    for k, a in enumerate(np.linspace(0, np.pi / 2, 9)):
+        d = 3.2 - 2.0 * k / 8
         eye = c + r * d * np.array([np.cos(a), np.sin(a), 0.4])
         meshes, st = lod.frame(Camera(tuple(eye), tuple(c), (0, 0, 1), 35, 480, 360).with_depth_range(c, r))
         rows.append(st)

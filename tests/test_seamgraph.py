@@ -37,7 +37,7 @@ def check_cut(r, pl, sw, sg, e, samples, data_bad=frozenset()):
     return probs, c["vertices"], worst, set(uv_crossings(c))
 
 
-@pytest.mark.parametrize("name", MODELS)
+@pytest.mark.parametrize("name", sweep(GOOD_SHARED + SAMPLES, slow=("car_body.step", "wheel_rim.iges")))
 def test_cuts(read_model, name):
     r, pl, sw, report, sg = stages(read_model, name)
     samples = edge_samples(r, pl, 4)

@@ -93,7 +93,7 @@ CASES = [
     pytest.param("wheel_rim.step", 1e-4, 2, 0.12, id="wheel_rim-1e-4-subset"),
     pytest.param("wheel_rim.step", 1e-4, 1, 1.0, id="wheel_rim-1e-4", marks=pytest.mark.slow),
     # was 3.26e (patch 6) before the polyline and seamgraph bounded the surface image of UV chords
-    pytest.param("race_car_nose_ansys.stp", 1e-3, 1, 1.0, id="race_car_nose-1e-3"),
+    pytest.param("race_car_nose_ansys.stp", 1e-3, 1, 1.0, id="race_car_nose-1e-3", marks=pytest.mark.slow),
     pytest.param("race_car_nose_ansys.stp", 1e-4, 1, 1.0, id="race_car_nose-1e-4", marks=[pytest.mark.slow, _xfail(
         "issue 11: patch 6 at 12.2e (check pass 9.7e), patch 135 at 2.3e, measured at HEAD 9f4e50f")]),
     pytest.param("tail_section_asm_analysissitus.stp", 1e-3, 1, 1.0, id="tail_section-1e-3",
