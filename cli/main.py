@@ -26,7 +26,7 @@ import click
 
 from nmcompile import __version__
 from nmcompile.console import emit_json, run_guarded, setup_logging
-from nmcompile.errors import EX_DATAERR, NmError
+from nmcompile.errors import EX_DATAERR, naming
 from nmcompile.stage import PIPELINE, RunContext, stages
 
 
@@ -113,13 +113,8 @@ def _stage_command(st) -> click.Command:
             inputs = {"model": srcs["model"]}
         else:
             inputs = {i: load_stage(p, i) for i, p in srcs.items()}
-        try:
+        with naming(next(iter(srcs.values()))):  # every error names the file it is about
             data = run_stage(st.name, inputs, opts, RunContext(read_timeout_s=read_timeout, read_memory_mb=read_memory))
-        except NmError as exc:  # every error names the file it is about
-            first = next(iter(srcs.values()))
-            if first.name not in str(exc):
-                raise type(exc)(f"{first}: {exc}") from None
-            raise
         write_stage(out, st.name, data, opts, {p.name: sha256_file(p) for p in srcs.values()})
         if export_dir is not None:
             from .images import export_atlas_images

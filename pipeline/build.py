@@ -40,7 +40,7 @@ from pathlib import Path
 from nmcompile import __version__
 
 from .artifact import ArtifactError, read_artifact, write_artifact
-from .errors import NmError, OptionsError, OutputError
+from .errors import OptionsError, OutputError, naming
 from .files import atomic_write, sha256_file
 from .stage import PIPELINE, RunContext, StageData, stage
 
@@ -181,12 +181,8 @@ def build(model: Path, output: Path, options: dict | None = None, *, work_dir: P
             ctx.metadata = {"source_sha256": model_key,
                             "options": {r.name: options[r.name].as_dict() for r in records},
                             "stages": {r.name: stats[r.name] for r in records}}
-            try:
+            with naming(model):  # every error names the model it is about
                 data = st.run(inputs, opts, ctx)
-            except NmError as exc:  # every error names the model it is about
-                if model.name not in str(exc):
-                    raise type(exc)(f"{model}: {exc}") from None
-                raise
             write_stage(path, name, data, opts, hashes)
             stats[name] = st.stats(data)
         else:

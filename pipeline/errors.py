@@ -6,6 +6,9 @@ the class to the exit code and never shows a traceback for these.
 
 from __future__ import annotations
 
+import contextlib
+from pathlib import Path
+
 EX_OK = 0
 EX_USAGE = 64  # bad command line or stage options
 EX_DATAERR = 65  # input data is bad (unreadable model, invalid artifact)
@@ -43,3 +46,14 @@ class MissingInputError(NmError):
 
 class OutputError(NmError):
     exit_code = EX_CANTCREAT
+
+
+@contextlib.contextmanager
+def naming(path):
+    """Every NmError raised inside names ``path``: prefixed with it, same class, when it does not."""
+    try:
+        yield
+    except NmError as exc:
+        if Path(path).name not in str(exc):
+            raise type(exc)(f"{path}: {exc}") from None
+        raise

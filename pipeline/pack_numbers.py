@@ -157,6 +157,17 @@ def _owner(offsets: np.ndarray) -> np.ndarray:
     return np.repeat(np.arange(len(offsets) - 1), np.diff(offsets))
 
 
+def _counts_match(problems: list, label: str, ok: np.ndarray, have: np.ndarray, want: np.ndarray, what: str,
+                  unit: str = "") -> np.ndarray:
+    """``ok`` less the patches whose per-patch count ``have`` is not ``want`` (reported once)."""
+    wrong = ok & (have != want)
+    if wrong.any():
+        i = int(np.argmax(wrong))
+        problems.append(f"{label}: {_count(int(wrong.sum()), 'patch', 'patches')} {what} "
+                        f"(first at patch {i}: {int(have[i])}{unit}, expected {int(want[i])})")
+    return ok & ~wrong
+
+
 def _knot_checks(p: dict, d: str, ok: np.ndarray, problems: list, group: str) -> np.ndarray:
     """Knot count and order of direction ``d`` ('u' or 'v'): (P,) bool, the patches whose knots
     hold (finite too); patches not ``ok`` already are left out."""
@@ -164,13 +175,8 @@ def _knot_checks(p: dict, d: str, ok: np.ndarray, problems: list, group: str) ->
     deg, n = np.asarray(p[f"degree_{d}"], np.int64), np.asarray(p[f"n_poles_{d}"], np.int64)
     have = np.diff(off)
     want = n + deg + 1
-    wrong = ok & (have != want)
-    if wrong.any():
-        i = int(np.argmax(wrong))
-        problems.append(f"{group}/knots_{d}: {_count(int(wrong.sum()), 'patch', 'patches')} whose knot count is not "
-                        f"n_poles_{d} + degree_{d} + 1 (first at patch {i}: {int(have[i])} knots, "
-                        f"expected {int(want[i])})")
-    ok = ok & ~wrong
+    ok = _counts_match(problems, f"{group}/knots_{d}", ok, have, want,
+                       f"whose knot count is not n_poles_{d} + degree_{d} + 1", " knots")
     # non-decreasing within each patch: steps between two patches' vectors do not count
     step = np.diff(knots) < 0
     if step.size:
@@ -216,13 +222,8 @@ def _patch_checks(p: dict, problems: list, others: dict, group: str = "patches")
         ok &= ~bad & ~few
     have = np.diff(np.asarray(p["poles_offsets"], np.int64))
     want = np.asarray(p["n_poles_u"], np.int64) * np.asarray(p["n_poles_v"], np.int64)
-    wrong = ok & (have != want)
-    if wrong.any():
-        i = int(np.argmax(wrong))
-        problems.append(f"{group}/poles_offsets: {_count(int(wrong.sum()), 'patch', 'patches')} whose control point "
-                        f"count is not n_poles_u * n_poles_v (first at patch {i}: {int(have[i])}, "
-                        f"expected {int(want[i])})")
-    ok &= ~wrong
+    ok = _counts_match(problems, f"{group}/poles_offsets", ok, have, want,
+                       "whose control point count is not n_poles_u * n_poles_v")
     if "weights" in p:
         w, label, what = np.asarray(p["weights"]), f"{group}/weights", "not > 0"
     else:
