@@ -212,10 +212,9 @@ def load_path(path, bounds, size, fov_deg) -> list[Camera]:
     except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
         raise BadInputError(f"{path}: not a camera path ({' '.join(str(exc).split())})") from None
     E, T, Up, Fov = map(np.asarray, (E, T, Up, Fov))
-    bad = ~np.isfinite(np.concatenate([E, T, Up.reshape(len(keys), -1), Fov[:, None]], axis=1)).all(axis=1) \
-        if Up.ndim == 2 and Up.shape[1] == 3 else None
-    if bad is None:
+    if Up.ndim != 2 or Up.shape[1] != 3:
         raise BadInputError(f"{path}: not a camera path (up needs three numbers)")
+    bad = ~np.isfinite(np.concatenate([E, T, Up, Fov[:, None]], axis=1)).all(axis=1)
     if bad.any():
         raise BadInputError(f"{path}: keyframe {int(np.argmax(bad))}: eye, target, up and fov must be finite numbers")
     pos = np.linspace(0, len(keys) - 1, frames) if frames > 1 else np.zeros(1)
