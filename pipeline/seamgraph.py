@@ -81,6 +81,19 @@ this is equivalent to the new segment crossing nothing and no loop ending up
 on the other side. So every cut at a single e has simple, non-crossing UV
 loops (tested on all models).
 
+Topology: a step is also refused (``_doubles_ok``, ``_contacts_ok``) when the
+loops drawn afterwards would run along one 3D segment more often than any
+seam there has sides (a circle down to a diameter, run by both its patches),
+or when a vertex collapse brings two patches that share no seam into
+contact at two points apart from segments both run (the two faces of a
+plate thinner than the error, meeting at a slot's corners). Either would
+give a welded edge with four triangles; with them every single-error cut
+of a closed solid welds into a closed 2-manifold (wheel rim at 1e-2, 2e-2
+and 5e-2 x size: 1, 1 and 3 non-manifold edges before, 0 after; patches
+vanished at those errors: 50/100/164 before, 43/78/147 after, triangles
++0.1 % at 1e-2). The checks run only where a new segment lands on an
+existing one or the collapse joins patches that were apart.
+
 A loop with fewer than 3 points left is dropped from the cut (a hole closed);
 a patch vanishes when its outer loop drops or all its outer loop's points
 collapse onto one 3D point; ``patches/vanish_error`` records that error.
@@ -316,6 +329,15 @@ class SimplifyState:
         self.loop_rows, self.loop_roff = rows, roff
         self.loop_alive = np.diff(roff).astype(np.int64)
         self.running = 0.0
+        self.refused: dict = {}  # graph vertex -> chains whose collapse would double a segment there
+        self.segs: dict = {}  # 3D segment (sorted point pair) -> first slots of the live segments on it
+        self.adjacent = [set() for _ in range(len(g["patches"]["face_id"]))]  # patches sharing a chain
+        for c in range(C):
+            ps = {int(self.inc_patch[i]) for i in self.chain_incs[c]}
+            for P in ps:
+                self.adjacent[P] |= ps
+        for a in np.flatnonzero(self.nxt >= 0):
+            _key_add(self, int(a))
         self.seg_uv = np.zeros(S)  # the UV part of seg_err (surface image of the segment's UV chords)
         self.queued_uv: dict = {}  # UV part of the removals re-queued with their exact cost
         self.uv_val = np.zeros(S)  # UV part of the cost of removing the slot, measured at version uv_ver
@@ -482,7 +504,7 @@ def _try_remove(st: SimplifyState, heap: list, bound, s, ver, is_exact) -> bool:
     if _requeue(heap, exact, bound, is_exact, _REMOVE, s, ver):
         st.queued_uv[(s, ver)] = uvc
         return False
-    if not _uv_ok(st, s, a, b):
+    if not _uv_ok(st, s, a, b) or not _doubles_ok(st, [(_seg_key(st, a, b), [a])], gone_slot=s):
         return False
     apply_remove(st, heap, s, exact, uvc)
     return True
@@ -494,8 +516,11 @@ def apply_remove(st: SimplifyState, heap: list, s: int, exact: float, uv: float 
     a, b = int(st.prv[s]), int(st.nxt[s])
     st.running = max(st.running, exact)
     st.err[st.slot_point[s]] = st.running
+    _key_drop(st, a)
+    _key_drop(st, s)
     st.alive[s] = False
     st.nxt[a], st.prv[b] = b, a
+    _key_add(st, a)
     st.seg_err[a] = exact
     st.seg_uv[a] = uv
     c = int(st.slot_chain[s])
@@ -505,6 +530,16 @@ def apply_remove(st: SimplifyState, heap: list, s: int, exact: float, uv: float 
     push_remove(st, heap, a)
     push_remove(st, heap, b)
     if st.first[a] and st.last[b]:
+        push_collapse(st, heap, c)
+    _retry_refused(st, heap, (st.rep[st.slot_point[st.coff[c]]], st.rep[st.slot_point[st.coff[c + 1] - 1]]))
+
+
+def _retry_refused(st: SimplifyState, heap: list, vertices) -> None:
+    """Queue again the collapses that ``_collapse_doubles_ok`` refused at these graph vertices: the loops there changed."""
+    again = set()
+    for x in vertices:
+        again |= st.refused.pop(int(x), set())
+    for c in sorted(again):
         push_collapse(st, heap, c)
 
 
@@ -524,11 +559,141 @@ def _try_collapse(st: SimplifyState, heap: list, bound, ident, ver, is_exact) ->
         if nb > bound:
             heapq.heappush(heap, (nb, _COLLAPSE, ident, ver, 0))
             return False
+    if not _collapse_doubles_ok(st, v, w):  # queued again when a step changes a chain at v or w
+        st.refused.setdefault(int(v), set()).add(c)
+        st.refused.setdefault(int(w), set()).add(c)
+        return False
     exact = collapse_cost(st, v, w)
     if _requeue(heap, exact, bound, is_exact, _COLLAPSE, ident, ver):
         return False
     apply_collapse(st, heap, v, w, exact)
     return True
+
+
+def _seg_key(st: SimplifyState, a: int, b: int) -> tuple:
+    """The 3D segment of slots a, b: the sorted pair of their current points."""
+    x, y = int(st.rep[st.slot_point[a]]), int(st.rep[st.slot_point[b]])
+    return (x, y) if x <= y else (y, x)
+
+
+def _segments_at(st: SimplifyState, ends) -> list:
+    """The live segments (first slot) at these chain ends."""
+    return [q if st.first[q] else int(st.prv[q]) for q in ends]
+
+
+def _key_drop(st: SimplifyState, a: int) -> None:
+    k = _seg_key(st, a, int(st.nxt[a]))
+    if k[0] != k[1]:
+        st.segs[k].discard(a)
+
+
+def _key_add(st: SimplifyState, a: int) -> None:
+    k = _seg_key(st, a, int(st.nxt[a]))
+    if k[0] != k[1]:
+        st.segs.setdefault(k, set()).add(a)
+
+
+def _traversals(st: SimplifyState, slots, gone_slot: int = -1, rep=None) -> int:
+    """How many times the loops that are drawn after a step run along the
+    segments starting at ``slots``: one per incidence of their chain, on a
+    patch not vanished, where both the loop and its patch's outer loop keep
+    3 distinct 3D points (with fewer, every triangle on the loop's points
+    is degenerate or a fold). The step: slot ``gone_slot`` removed, or
+    points mapped by ``rep`` (a collapse)."""
+    n = 0
+    for a in slots:
+        for i in st.chain_incs[int(st.slot_chain[a])]:
+            P, lp = int(st.inc_patch[i]), int(st.inc_loop[i])
+            if st.vanished[P] or _loop_points(st, lp, gone_slot, rep) < 3:
+                continue
+            outer = int(st.patch_loff[P])
+            if outer != lp and st.loop_outer[outer] and _loop_points(st, outer, gone_slot, rep) < 3:
+                continue
+            n += 1
+    return n
+
+
+def _loop_points(st: SimplifyState, lp: int, gone_slot: int, rep) -> int:
+    """Distinct 3D points of loop lp after the step."""
+    rows = st.loop_rows[st.loop_roff[lp]:st.loop_roff[lp + 1]]
+    rows = rows[st.alive[st.row_slot[rows]] & (st.row_slot[rows] != gone_slot)]
+    return len(np.unique((st.rep if rep is None else rep)[st.row_point[rows]]))
+
+
+def _doubles_ok(st: SimplifyState, new_segments, gone_slot: int = -1, rep=None) -> bool:
+    """The step makes no 3D segment non-manifold: where a new segment
+    (a key, the slots that will start it) lands on a segment that is already
+    there, the loops tessellated afterwards may run along it at most twice
+    in all (or no more often than one side alone did before: a seam of three
+    patches stays). Without this a circle down to two points is a diameter
+    run twice by both its patches, and welded it has four triangles (wheel
+    rim at 1e-2 x size: patches 195 and 198 along points 258-259)."""
+    for k, slots in new_segments:
+        there = [a for a in st.segs.get(k, ()) if a not in slots]
+        if not there:
+            continue
+        after = _traversals(st, there + list(slots), gone_slot, rep)
+        if after > max(2, _traversals(st, there), _traversals(st, slots)):
+            return False
+    return True
+
+
+def _collapse_doubles_ok(st: SimplifyState, v, w) -> bool:
+    """``_doubles_ok`` for moving graph vertex v onto w."""
+    rep = st.rep.copy()
+    rep[rep == v] = w
+    keys: dict = {}
+    for a in _segments_at(st, st.ends[v]):
+        x, y = int(rep[st.slot_point[a]]), int(rep[st.slot_point[st.nxt[a]]])
+        if x != y:
+            keys.setdefault((min(x, y), max(x, y)), []).append(a)
+    return _doubles_ok(st, list(keys.items()), rep=rep) and _contacts_ok(st, v, w, rep)
+
+
+def _contacts_ok(st: SimplifyState, v, w, rep) -> bool:
+    """Two patches that share no seam may come to touch, after the collapse,
+    only along segments both their loops run (a vanished fillet's two sides
+    meeting) or at one point: at two points apart from such segments both
+    may triangulate the chord between them, and welded it has four
+    triangles (wheel rim at 5e-2 x size, where the allowed error passes the
+    rim's 24 mm thickness: the top and bottom faces of a slot met at the
+    slot's corners, and both drew the chord between two corners)."""
+    near = []
+    for x in (v, w):
+        ps = set()
+        for q in st.ends[x]:
+            for i in st.chain_incs[int(st.slot_chain[q])]:
+                if not st.vanished[st.inc_patch[i]]:
+                    ps.add(int(st.inc_patch[i]))
+        near.append(ps)
+    pairs = [(a, b) for a in sorted(near[0] - near[1]) for b in sorted(near[1] - near[0])
+             if b not in st.adjacent[a]]
+    if not pairs:
+        return True
+    touch = {P: _patch_touch(st, P, rep) for P in {x for pr in pairs for x in pr}}
+    for a, b in pairs:
+        shared = touch[a][0] & touch[b][0]
+        if len(shared) < 2:
+            continue
+        on_seam = {x for k in touch[a][1] & touch[b][1] for x in k}
+        if shared - on_seam:
+            return False
+    return True
+
+
+def _patch_touch(st: SimplifyState, P: int, rep):
+    """Patch P's live 3D points and 3D segments (sorted pairs) under ``rep``."""
+    pts, segs = set(), set()
+    for lp in range(int(st.patch_loff[P]), int(st.patch_loff[P + 1])):
+        rows = st.loop_rows[st.loop_roff[lp]:st.loop_roff[lp + 1]]
+        r = rep[st.row_point[rows[st.alive[st.row_slot[rows]]]]]
+        if len(r) < 3:
+            continue
+        pts.update(r.tolist())
+        nx = np.roll(r, -1)
+        k = r != nx
+        segs.update(zip(np.minimum(r, nx)[k].tolist(), np.maximum(r, nx)[k].tolist()))
+    return pts, segs
 
 
 def collapse_cost(st: SimplifyState, v, w) -> float:
@@ -551,9 +716,13 @@ def apply_collapse(st: SimplifyState, heap: list, v, w, exact: float) -> None:
     """Move graph vertex v onto w (at error ``exact``), re-measure the segments at v, queue what that changes."""
     st.running = max(st.running, exact)
     moved = st.ends.pop(v)
+    for a in _segments_at(st, moved):
+        _key_drop(st, a)
     st.err[v] = st.running
     st.parent[v] = w
     st.rep[st.rep == v] = w
+    for a in _segments_at(st, moved):
+        _key_add(st, a)
     st.ends[w].extend(moved)
     # new segment errors (now that the move is done)
     touched = set()
@@ -572,6 +741,7 @@ def apply_collapse(st: SimplifyState, heap: list, v, w, exact: float) -> None:
         push_collapse(st, heap, cc)
         pats.update(int(st.inc_patch[i]) for i in st.chain_incs[cc])
     _check_vanish(st, pats)
+    _retry_refused(st, heap, (v, w))
 
 
 def seamgraph_groups(groups: dict, st: SimplifyState, steps: int) -> dict:

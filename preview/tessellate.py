@@ -575,7 +575,7 @@ def _triangle_errors(s: Surface, uv, xyz, tri, nb, boundary_edges):
     lin = np.einsum("kj,mjd->mkd", W, Xt)
     S = surface_points(s, suv[..., 0].ravel(), suv[..., 1].ravel()).reshape(m, len(W), 3)
     d = np.linalg.norm(S - lin, axis=2)
-    d[:, 4:] = np.where(inner_edge, d[:, 4:], 0.0)
+    d[:, len(bary):] = np.where(inner_edge, d[:, len(bary):], 0.0)
     w = d.argmax(1)
     return d[np.arange(m), w], suv[np.arange(m), w], inner_edge
 

@@ -120,10 +120,11 @@ def test_uniform_cut_ply_is_watertight_and_deterministic(pack, scene, tmp_path):
     assert c["boundary"] == 0 and c["non_manifold"] == 0 and c["inconsistent"] == 0
 
 
-@pytest.mark.xfail(strict=False, reason="issue 11: uniform 1e-2 x size on wheel_rim, patches 195 and 198 each use "
-                   "one welded edge twice (1 non-manifold edge, 2 same-direction uses): a vertex collapse pinches "
-                   "a loop through one point twice (measured at 9f4e50f and after the mixed-cut fix)")
 def test_uniform_coarse_cut_is_watertight(scene):
+    """1e-2 x size on the wheel rim: before the seamgraph stage refused steps
+    that double a 3D segment, patches 195 and 198 each ran one welded edge
+    twice (a circle down to a diameter: 1 non-manifold edge, 2 same-direction
+    uses)."""
     e = np.full(scene.n_patches, 1e-2 * extent_of(scene.attrs))
     xyz, tri, patch = concatenate(tessellate_cut(scene, e)[0])
     c = welded_counts(xyz, tri)

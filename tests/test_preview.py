@@ -145,20 +145,27 @@ def test_mixed_cuts_are_watertight(scenes, name):
 
 
 @pytest.mark.parametrize("name", CLOSED)
-def test_coarse_mixed_cuts_have_no_holes(scenes, name):
-    """Errors in [1e-2, 1e-1] x size, where many patches vanish: no boundary
-    edge, and every patch drawn unless vanished or folded flat (wheel rim seed
-    100: patch 3, a cylinder wall whose circles are down to diameters). Not
-    yet excluded there (counted): non-manifold edges, where vertex collapses
-    pinch a patch's loop through one 3D point twice (wheel rim at 1e-2:
-    patch 195 through point 258), which needs a topology check in the
-    seamgraph stage."""
+def test_coarse_cuts_are_watertight(scenes, name):
+    """Errors in [1e-2, 1e-1] x size, where many patches vanish, and one
+    error for all at 1e-2, 2e-2 and 5e-2 x size: 0 boundary and 0
+    non-manifold edges, and every patch drawn unless vanished or folded flat
+    (wheel rim seed 100: patch 3, a cylinder wall whose circles are down to
+    diameters). Before the seamgraph stage refused steps that double a 3D
+    segment or bring two faces into contact off a seam, and the mixed cut
+    refined patches running a segment more often than it has sides, wheel
+    rim had 1, 1 and 3 non-manifold edges at those single errors (a circle
+    down to a diameter run by both its patches; the slot faces of the rim's
+    top and bottom meeting at their corners) and 2-10 in the mixed cuts."""
+    from nmcompile.preview.lod import tessellate_cut
     from nmcompile.scale import model_extent
 
     scene = scenes[name]
-    rows = _mixed_cut_welds(scene, 1e-2 * model_extent(scene.attrs["bbox_mm"]), range(100, 106))
-    print(name, "coarse: boundary, non-manifold, triangles, untangled:", rows)
-    assert all(b == 0 for b, _, _, _ in rows), rows
+    size = model_extent(scene.attrs["bbox_mm"])
+    rows = _mixed_cut_welds(scene, 1e-2 * size, range(100, 106))
+    uniform = [weld(tessellate_cut(scene, r * size)[0]) for r in (1e-2, 2e-2, 5e-2)]
+    print(name, "coarse: boundary, non-manifold, triangles, untangled:", rows, "uniform:", uniform)
+    assert all(b == 0 and nm == 0 for b, nm, _, _ in rows), rows
+    assert all(b == 0 and nm == 0 for b, nm, _ in uniform), uniform
 
 
 @pytest.mark.parametrize("name", CLOSED)
