@@ -71,8 +71,14 @@ __all__ = ["DOMAIN_TOL", "GEOMETRY_KEYS", "MAX_DEGREE", "consistency", "numeric_
 #: Highest degree accepted (OCCT's ``Geom_BSplineSurface::MaxDegree()``).
 MAX_DEGREE = 25
 #: A domain may leave its knot span by this fraction of the span's magnitude
-#: (OCCT's trimmed bounds differ from the knots by ~1e-11 relative).
+#: (OCCT's trimmed bounds differ from the knots by ~1e-11 relative) plus
+#: DOMAIN_SLACK of its width: the domain is the box of the trim loops, and
+#: pcurves may overshoot the surface's span within the edge tolerance
+#: (repatch_hpdc face 62: 3.0e-7 past a v span 0.139 wide, 2.2e-6 of it).
+#: The evaluators clamp to the span; what these bounds refuse is a domain
+#: that has nothing to do with its surface.
 DOMAIN_TOL = 1e-6
+DOMAIN_SLACK = 1e-3
 
 # float datasets whose documented values include +inf ("never"); NaN and negatives are not
 _INF_ALLOWED = {("seamgraph/patches", "vanish_error"), ("seamgraph/points", "error")}
@@ -240,7 +246,7 @@ def _patch_checks(p: dict, problems: list, others: dict, group: str = "patches")
         empty = ~(hi > lo)
         _flag(problems, f"{group}/knots_{d}", np.isin(np.arange(P), idx[empty]),
               f"with an empty span (knot degree_{d} == knot n_poles_{d})", unit=("patch", "patches"))
-        spans.append((lo, hi, DOMAIN_TOL * np.maximum(np.maximum(np.abs(lo), np.abs(hi)), hi - lo)))
+        spans.append((lo, hi, DOMAIN_TOL * np.maximum(np.abs(lo), np.abs(hi)) + DOMAIN_SLACK * (hi - lo)))
         ok[idx[empty]] = False
     keep = ok[idx]  # a domain is held against the spans of patches whose knots all passed
     for label, dom in {f"{group}/domain": domain, **others}.items():

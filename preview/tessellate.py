@@ -3,7 +3,7 @@
 1. A kd-tree over the parameter rectangle of the patch's trim loops: every
    cell is sampled on a (k+1)^2 grid and compared with its two triangles
    (split along the (u0, v0)-(u1, v1) diagonal); a cell whose largest
-   distance exceeds the error is split along the u or v line through that
+   distance (``_deviation``) exceeds the error is split along the u or v line through that
    sample (across the direction whose iso-lines sag most from their chords;
    where neither sags, across its longer side in 3D), until the bound
    holds.  All cells
@@ -50,8 +50,21 @@ Contributor notes:
   is square.  Scaling by the mean 3D speeds instead made Delaunay connect
   the long thin cells of ruled surfaces (wheel rim, 1e-4 x) across columns:
   the check pass then needed 9+ passes and still left 1.5x the error.
-* Distances are parametric (surface point against the triangle point with
-  the same barycentric parameters): an upper bound of the true distance.
+* Distance estimate. The surface point against the mesh point with the
+  same barycentric parameters, measured along the surface normal there (at
+  least 0.3 of the whole gap: ``_deviation``). The whole gap (the old
+  estimate, an upper bound of the true distance) counts how far the
+  parametrization slides along the surface, which is no error of the mesh:
+  on unevenly parametrized B-splines it refined 2-8x past the error. At
+  equal measured maximum error against the trimmed OCCT face (all <= 1.0e;
+  ours before -> after, triangles): race car nose 1e-2x 1,815 -> 451,
+  1e-3x 6,576 -> 3,184; sunglasses lens 1e-3x 2,111 -> 653; filleted
+  part 1e-3x 1,368 -> 1,120; wheel rim 1e-3x 10,390 -> 9,708. Normal
+  share alone (0.0) was measured at 1.25e on the race car nose; 0.5 gave
+  10-25 % more triangles than 0.3. The kd-tree's start grid went from 8 x
+  8 knot-aligned cells to 2 x 2 at the same time (the lens's untrimmed
+  B-splines had 128 triangles each at any error: 924 at 1e-2x against
+  BRepMesh's 120; now 78-126).
 """
 
 from __future__ import annotations
@@ -62,8 +75,10 @@ import numpy as np
 import pythoncdt as cdt
 
 from nmcompile.errors import OptionsError
-from nmcompile.nurbs import Surface, surface_normals, surface_points
+from nmcompile.nurbs import Surface, surface_derivs, surface_normals, surface_points
 
+# the least share of the parametric gap counted as error (see ``_deviation``)
+_TANGENTIAL_SHARE = 0.3
 # barycentric sample points of the check pass: centroid and three inner points
 _BARY = np.array([[1 / 3, 1 / 3, 1 / 3], [0.6, 0.2, 0.2], [0.2, 0.6, 0.2], [0.2, 0.2, 0.6]])
 
@@ -77,13 +92,15 @@ class TessellateOptions:
     max_depth: deepest kd-tree split (a cell is at least 2^-max_depth of the
         loops' parameter box).
     start_cells: the kd-tree starts from up to this many cells per direction,
-        aligned with knot spans, so a sample grid cannot step over a span.
+        cut at knots (2: a patch with many knot spans is not forced into an
+        8 x 8 grid, 128 triangles, whatever its error; the check pass samples
+        every triangle again).
     refine_passes: check-and-insert passes after the CDT.
     """
 
     samples: int = 4
     max_depth: int = 18
-    start_cells: int = 8
+    start_cells: int = 2
     refine_passes: int = 16
 
     def validate(self) -> None:
@@ -145,13 +162,14 @@ def _kd_cells(s: Surface, box, error, o: TessellateOptions):
         dv = cells[:, 3] - cells[:, 2]
         uu = cells[:, :1] + du[:, None] * A
         vv = cells[:, 2:3] + dv[:, None] * B
-        S = surface_points(s, uu.ravel(), vv.ravel()).reshape(len(cells), -1, 3)
+        SKL = surface_derivs(s, uu.ravel(), vv.ravel(), 1)
+        S = SKL[0, 0].reshape(len(cells), -1, 3)
         P00, Pm0, P0m, Pmm = S[:, 0], S[:, k * (k + 1)], S[:, k], S[:, -1]
         a, b = A[None, :, None], B[None, :, None]
         lin_lo = P00[:, None] + a * (Pm0 - P00)[:, None] + b * (Pmm - Pm0)[:, None]
         lin_hi = P00[:, None] + b * (P0m - P00)[:, None] + a * (Pmm - P0m)[:, None]
         lin = np.where(lower[None, :, None], lin_lo, lin_hi)
-        d = np.linalg.norm(S - lin, axis=2)
+        d = _deviation(S - lin, SKL[1, 0].reshape(S.shape), SKL[0, 1].reshape(S.shape))
         worst = d.argmax(1)
         split = (d.max(1) > error) & ((du > min_du) | (dv > min_dv))
         leaves.append(cells[~split])
@@ -185,6 +203,22 @@ def _kd_cells(s: Surface, box, error, o: TessellateOptions):
         second[~along_u, 2] = vs[~along_u]
         cells = np.concatenate([first, second])
     return np.concatenate(leaves) if leaves else np.zeros((0, 4))
+
+
+def _deviation(gap, Su, Sv):
+    """How far a point of the mesh is from the surface, estimated from
+    ``gap`` = S(u, v) - (the mesh point at the same parameters): its
+    component along the surface normal there, but at least
+    ``_TANGENTIAL_SHARE`` of the whole gap (the normal component alone
+    missed the error on strongly bent triangles: race car nose, 1.25e
+    measured against the trimmed face). The whole gap where the normal is
+    undefined (a pole)."""
+    n = np.cross(Su, Sv)
+    ln = np.linalg.norm(n, axis=-1)
+    full = np.linalg.norm(gap, axis=-1)
+    ok = ln > 1e-12 * np.linalg.norm(Su, axis=-1) * np.linalg.norm(Sv, axis=-1)
+    normal = np.abs(np.einsum("...d,...d->...", gap, n)) / np.where(ok, ln, 1.0)
+    return np.where(ok, np.maximum(normal, _TANGENTIAL_SHARE * full), full)
 
 
 def _inside(pts, seg_a, seg_b):
@@ -573,8 +607,9 @@ def _triangle_errors(s: Surface, uv, xyz, tri, nb, boundary_edges):
     Xt = xyz[tri]
     suv = np.einsum("kj,mjd->mkd", W, UVt)
     lin = np.einsum("kj,mjd->mkd", W, Xt)
-    S = surface_points(s, suv[..., 0].ravel(), suv[..., 1].ravel()).reshape(m, len(W), 3)
-    d = np.linalg.norm(S - lin, axis=2)
+    SKL = surface_derivs(s, suv[..., 0].ravel(), suv[..., 1].ravel(), 1)
+    S = SKL[0, 0].reshape(m, len(W), 3)
+    d = _deviation(S - lin, SKL[1, 0].reshape(S.shape), SKL[0, 1].reshape(S.shape))
     d[:, len(bary):] = np.where(inner_edge, d[:, len(bary):], 0.0)
     w = d.argmax(1)
     return d[np.arange(m), w], suv[np.arange(m), w], inner_edge

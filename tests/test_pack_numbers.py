@@ -209,6 +209,20 @@ def test_the_real_pack_as_schema_1_0_passes(art, tmp_path):
         "patches/weights: 1 value not > 0 (first at row 3, patch 0: 0.0)"]
 
 
+def test_a_domain_just_past_its_knots_passes(art):
+    """Trim loops whose box leaves the knot span by 2.2e-6 of its width
+    (repatch_hpdc face 62: the compiler's own pack was refused) pass; 1e-2
+    of it does not."""
+    g = {k: {n: (v.copy() if isinstance(v, np.ndarray) else v) for n, v in d.items()} for k, d in art.groups.items()}
+    p = g["patches"]
+    a, b = p["knots_v_offsets"][5], p["knots_v_offsets"][6] - 1
+    lo, hi = p["knots_v"][a], p["knots_v"][b]
+    p["domain"][5, 3] = hi + 2.2e-6 * (hi - lo)
+    assert numeric_problems(g, art.attrs) == []
+    p["domain"][5, 3] = hi + 1e-2 * (hi - lo)
+    assert [m.split(":")[0] for m in numeric_problems(g, art.attrs)] == ["patches/domain"]
+
+
 def test_messages_name_the_dataset_and_the_first_row(art):
     g = {k: {n: (v.copy() if isinstance(v, np.ndarray) else v) for n, v in d.items()} for k, d in art.groups.items()}
     off = g["patches"]["poles_offsets"]
