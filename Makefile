@@ -6,12 +6,13 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 OUT    := out
+NODE_STAMP := tools/node/node_modules/.installed
 # Debian packages: OCP links libGL/libX11 bits; headless EGL for the previewer.
 DEB_PACKAGES := libgl1 libegl1 libegl-mesa0 libgl1-mesa-dri libglib2.0-0 libxrender1 libxext6 libsm6
 
-.PHONY: setup test test-all demo samples bench clean
+.PHONY: setup node test test-all demo samples bench clean
 
-setup: $(STAMP)
+setup: $(STAMP) $(NODE_STAMP)
 
 $(STAMP): pyproject.toml
 	@bash tools/ensure_debs.sh $(DEB_PACKAGES)
@@ -20,14 +21,24 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q -e '.[test]'
 	@touch $(STAMP)
 
+# Node tools of the glTF export tests (tools/node/package-lock.json pins them):
+# the Khronos glTF-Validator and three.js, and Debian's chromium for the browser check.
+node: $(NODE_STAMP)
+
+$(NODE_STAMP): tools/node/package.json tools/node/package-lock.json
+	@command -v npm >/dev/null || bash tools/ensure_debs.sh nodejs npm
+	@bash tools/ensure_debs.sh chromium
+	npm ci --prefix tools/node --no-audit --no-fund --loglevel=error
+	@touch $(NODE_STAMP)
+
 # Both cores: test files are spread over workers (a file stays on one, so its
 # module fixtures are built once); `-n 0` in PYTEST_ARGS runs in one process.
 PYTEST_ARGS ?= -n auto --dist loadfile
 
-test: $(STAMP)
+test: $(STAMP) $(NODE_STAMP)
 	$(PY) -m pytest -q -m "not slow" $(PYTEST_ARGS)
 
-test-all: $(STAMP)
+test-all: $(STAMP) $(NODE_STAMP)
 	$(PY) -m pytest -q $(PYTEST_ARGS)
 
 demo: $(STAMP)

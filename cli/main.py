@@ -6,6 +6,7 @@
     nmcompile info FILE [--json]              schema, version, statistics and counts
     nmcompile options [--json]                every stage option, default and help
     nmcompile report MODEL... [--json]        the paper's Table 1
+    nmcompile export PACK -o OUT.glb|.gltf    glTF 2.0 LOD levels (nmcompile.preview.gltf)
 
 Exit codes (BSD sysexits): 0 success, 64 usage, 65 bad input data, 66 missing
 input, 70 internal error, 73 cannot create output, 74 I/O error. Errors are
@@ -319,6 +320,7 @@ def check(file, as_json, **limits):
 
 
 cli.add_command(importlib.import_module("nmcompile.cli.report").command, "report")
+cli.add_command(importlib.import_module("nmcompile.preview.export_cli").command, "export")
 
 
 @cli.command()

@@ -1,0 +1,455 @@
+"""glTF 2.0 export (``nmcompile export``, ``preview.gltf``), checked on the files it writes.
+
+* the Khronos glTF-Validator (npm ``gltf-validator`` in tools/node, ``make
+  setup``): 0 errors and 0 warnings, .glb and .gltf;
+* every level welds by position into a closed surface on the closed solids
+  (0 boundary, 0 non-manifold and 0 inconsistent edges);
+* units (positions are the pack's box / 1000), unit tangents orthogonal to
+  the normals with w = +-1, same bytes twice, the CLI's exit codes;
+* the normal map shades like the exact surface: the viewer's lookup
+  (bilinear, interpolated T/B/N) against the exact normal at random points;
+* every level within its error of the trimmed OCCT face (``occt_oracle``,
+  a seeded subset of the patches of the filleted part).
+
+Plus a real browser: three.js's GLTFLoader in headless Chromium against
+nmpreview's frame of the same triangles and camera.
+
+Default-run cost about 25 s on one core besides compiling the packs (which
+the rest of the suite shares); the wheel rim at the default levels (1e-4x
+finest), as .gltf at resolution 2, is ``-m slow``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import ROOT
+from nmcompile.preview.gltf import (
+    ExportOptions,
+    accessor,
+    build_level,
+    export_gltf,
+    image_size,
+    read_glb,
+)
+from nmcompile.preview.meshio import edge_counts, weld
+
+NODE_TOOLS = ROOT / "tools" / "node"
+
+
+def validate(path) -> dict:
+    """The validator's report of ``path`` (a dict, as validate.mjs prints it)."""
+    node = shutil.which("node")
+    if node is None or not (NODE_TOOLS / "node_modules" / "gltf-validator").is_dir():
+        pytest.fail("the glTF validator is not installed: run `make setup` (npm ci --prefix tools/node)")
+    r = subprocess.run([node, str(NODE_TOOLS / "validate.mjs"), str(path)], capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 0, r.stderr
+    return json.loads(r.stdout)
+
+
+def assert_valid(path):
+    rep = validate(path)
+    issues = rep["issues"]
+    bad = [m for m in issues["messages"] if m["severity"] <= 1]
+    print(f"\n{Path(path).name}: validator {issues['numErrors']} errors, {issues['numWarnings']} warnings, "
+          f"{issues['numInfos']} infos ({sorted({m['code'] for m in issues['messages']})})")
+    assert issues["numErrors"] == 0 and issues["numWarnings"] == 0, bad[:10]
+    return rep
+
+
+def run_cli(*args) -> int:
+    """``nmcompile ARGS`` in process (the exit code)."""
+    from nmcompile.cli.main import main
+
+    with pytest.raises(SystemExit) as exc:
+        main([str(a) for a in args])
+    return exc.value.code
+
+
+def levels_of(doc, buf):
+    """Per level (scene): [(positions (n, 3) float64 m, triangles (m, 3), normals, tangents, primitive)]."""
+    out = []
+    for sc in doc["scenes"]:
+        prims = []
+        stack = list(sc["nodes"])
+        while stack:
+            nd = doc["nodes"][stack.pop(0)]
+            stack.extend(nd.get("children", []))
+            if "mesh" in nd:
+                for p in doc["meshes"][nd["mesh"]]["primitives"]:
+                    a = p["attributes"]
+                    prims.append((accessor(doc, buf, a["POSITION"]).astype(np.float64),
+                                  accessor(doc, buf, p["indices"]).reshape(-1, 3).astype(np.int64),
+                                  accessor(doc, buf, a["NORMAL"]), accessor(doc, buf, a["TANGENT"]), p))
+        out.append(prims)
+    return out
+
+
+def welded(prims):
+    xyz = np.concatenate([p[0] for p in prims])
+    base = np.cumsum([0] + [len(p[0]) for p in prims])[:-1]
+    tri = np.concatenate([p[1] + b for p, b in zip(prims, base)])
+    _, t, keep = weld(xyz, tri)
+    return edge_counts(t[keep])
+
+
+WHEEL_ERRORS = "1e-2x,1e-3x,3e-4x"
+
+
+@pytest.fixture(scope="module")
+def wheel(compiled, tmp_path_factory):
+    """The wheel rim exported through the CLI at 1e-2x, 1e-3x and 3e-4x (the default
+    finest level, 1e-4x, costs 6 s more: test_wheel_rim_default_levels, -m slow)."""
+    pack = compiled("wheel_rim.step")
+    out = tmp_path_factory.mktemp("export") / "wheel_rim.glb"
+    assert run_cli("export", pack, "-o", out, "--errors", WHEEL_ERRORS, "-q") == 0
+    return pack, out
+
+
+def test_wheel_rim_glb_is_valid_and_watertight(wheel):
+    check_wheel(*wheel, [3e-4, 1e-3, 1e-2])
+
+
+def check_wheel(pack, out, rel):
+    from nmcompile.preview.scene import load_scene
+
+    rep = assert_valid(out)
+    doc, buf = read_glb(out.read_bytes()) if out.suffix == ".glb" else (None, None)
+    if doc is None:  # .gltf: the JSON and its .bin
+        doc = json.loads(out.read_text())
+        buf = (out.parent / doc["buffers"][0]["uri"]).read_bytes()
+    scene = load_scene(pack)
+    lv = doc["extras"]["nmcompile"]["levels"]
+    assert [x["error_rel"] for x in lv] == pytest.approx(rel)
+    assert rep["info"]["totalTriangleCount"] == sum(x["triangles"] for x in lv)  # every level's meshes
+    # MSFT_lod: the finest level's root names the coarser roots, finest first, with one coverage each
+    root = doc["nodes"][doc["scenes"][0]["nodes"][0]]
+    assert root["extensions"]["MSFT_lod"]["ids"] == [doc["scenes"][k]["nodes"][0] for k in (1, 2)]
+    cov = root["extras"]["MSFT_screencoverage"]
+    assert len(cov) == 3 and cov[0] > cov[1] > cov[2] == 0
+    bbox = np.asarray(scene.attrs["bbox_mm"]) / 1000.0
+    for k, prims in enumerate(levels_of(doc, buf)):
+        c = welded(prims)
+        xyz = np.concatenate([p[0] for p in prims])
+        tris = sum(len(p[1]) for p in prims)
+        print(f"level {k}: {tris} triangles, welded {c}")
+        assert tris == lv[k]["triangles"]
+        assert c["boundary"] == 0, (k, c)
+        assert c["non_manifold"] == 0 and c["inconsistent"] == 0, (k, c)
+        # metres: the box of every level is the pack's box / 1000, within the level's error or
+        # 1e-3 of the size (the pack's box is sampled on a grid: it misses the rim's y extremes
+        # by 0.17 mm; a mm export would be 1000x off)
+        tol = max(1e-3 * float(np.linalg.norm(bbox[1] - bbox[0])), 1e-3 * lv[k]["error_mm"])
+        assert np.allclose(xyz.min(0), bbox[0], atol=tol) and np.allclose(xyz.max(0), bbox[1], atol=tol), k
+        for _, _, n, t, _ in prims:
+            assert np.abs(np.linalg.norm(n, axis=1) - 1).max() < 1e-6
+            assert np.abs(np.linalg.norm(t[:, :3], axis=1) - 1).max() < 1e-6
+            assert np.abs(np.einsum("ij,ij->i", n, t[:, :3])).max() < 1e-6
+            assert set(np.unique(t[:, 3]).tolist()) <= {-1.0, 1.0}
+
+
+def test_small_models_gltf_and_glb_valid(compiled, tmp_path):
+    """filleted part (closed) and surface soup (open, two-sided) through the CLI, .gltf
+    and .glb, two levels: valid, watertight where closed; the .gltf's buffers
+    and images are files beside it."""
+    for name, closed, suffixes in (("filleted_part.step", True, (".glb",)),
+                                   ("surface_soup.iges", False, (".glb", ".gltf"))):
+        pack = compiled(name)
+        stem = Path(name).stem
+        for suffix in suffixes:
+            out = tmp_path / f"{stem}{suffix}"
+            assert run_cli("export", pack, "-o", out, "--errors", "1e-2x,1e-3x", "-q") == 0
+            assert_valid(out)
+        if ".gltf" in suffixes:
+            doc = json.loads((tmp_path / f"{stem}.gltf").read_text())
+            assert doc["buffers"][0]["uri"] == f"{stem}.bin" and (tmp_path / f"{stem}.bin").is_file()
+            assert [im["uri"] for im in doc["images"]] == [f"{stem}_lod0.png", f"{stem}_lod1.png"]
+            assert all((tmp_path / im["uri"]).is_file() for im in doc["images"])
+        gdoc, buf = read_glb((tmp_path / f"{stem}.glb").read_bytes())
+        assert any(m.get("doubleSided") for m in gdoc["materials"]) == (not closed)
+        for prims in levels_of(gdoc, buf):
+            c = welded(prims)
+            if closed:
+                assert c["boundary"] == 0 and c["non_manifold"] == 0 and c["inconsistent"] == 0, c
+            else:
+                assert c["boundary"] > 0 and c["non_manifold"] == 0
+
+
+def test_export_is_deterministic(compiled, tmp_path):
+    from nmcompile.preview.scene import load_scene
+
+    pack = compiled("surface_soup.iges")
+    opts = ExportOptions(errors=("1e-2x", "2e-3x"))
+    a = export_gltf(load_scene(pack), opts, name="surface_soup").glb_bytes()
+    b = export_gltf(load_scene(pack), opts, name="surface_soup").glb_bytes()
+    assert hashlib.sha256(a).hexdigest() == hashlib.sha256(b).hexdigest()
+    # the order the errors are given in does not matter: levels are finest first
+    c = export_gltf(load_scene(pack), ExportOptions(errors=("2e-3x", "1e-2x")), name="surface_soup").glb_bytes()
+    assert c == a
+
+
+def _bilinear(img, u, v):
+    """glTF's texture lookup: UV (0, 0) is the first texel's corner, clamp to edge, linear."""
+    H, W = img.shape[:2]
+    x = np.clip(u * W - 0.5, 0, W - 1)
+    y = np.clip(v * H - 0.5, 0, H - 1)
+    x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
+    x1, y1 = np.minimum(x0 + 1, W - 1), np.minimum(y0 + 1, H - 1)
+    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
+    return (img[y0, x0] * (1 - fx) * (1 - fy) + img[y0, x1] * fx * (1 - fy) + img[y1, x0] * (1 - fx) * fy
+            + img[y1, x1] * fx * fy)
+
+
+def _unit(a):
+    return a / np.linalg.norm(a, axis=-1, keepdims=True)
+
+
+def test_normal_map_shading(compiled):
+    """At the coarse level (1e-2x) of the wheel rim: at a random point of every
+    triangle, the normal a viewer reconstructs (bilinear lookup of the 8-bit map,
+    T, B = cross(N, T) w and N interpolated and normalized) against the exact
+    normal at the parameter drawn there. Measured: mean 0.41 deg, p95 1.2 deg;
+    the interpolated vertex normals alone: mean 1.64, p95 5.2."""
+    from nmcompile.nurbs import surface_normals
+    from nmcompile.preview.gltf import extent_of
+    from nmcompile.preview.scene import load_scene
+
+    scene = load_scene(compiled("wheel_rim.step"))
+    lev = build_level(scene, 1e-2 * extent_of(scene.attrs), 1)
+    img = lev.image.astype(np.float64) / 127.5 - 1.0
+    IH, IW = image_size(scene, 1)
+    assert img.shape[:2] == (IH, IW) and IH & (IH - 1) == 0
+    rect = scene.patches["atlas_rect"].astype(np.float64)
+    rng = np.random.default_rng(3)
+    err_map, err_vertex = [], []
+    for i, m in sorted(lev.meshes.items()):
+        T, w = lev.tangent[i]
+        N = m.normal
+        B = np.cross(N, T) * w[:, None]
+        x0, y0, W, H = rect[i]
+        tex = np.column_stack([(x0 + m.st[:, 0] * (W - 1) + 0.5) / IW, (y0 + m.st[:, 1] * (H - 1) + 0.5) / IH])
+        b = rng.dirichlet(np.ones(3), size=len(m.triangles))
+
+        def at(a):
+            return np.einsum("nj,njd->nd", b, a[m.triangles])
+
+        uv = at(m.uv)
+        exact = surface_normals(scene.geometry[i], uv[:, 0], uv[:, 1])
+        t = at(tex)
+        c = _bilinear(img, t[:, 0], t[:, 1])
+        seen = _unit(_unit(at(T)) * c[:, :1] + _unit(at(B)) * c[:, 1:2] + _unit(at(N)) * c[:, 2:3])
+        err_map.append(np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", seen, exact), -1, 1))))
+        err_vertex.append(np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", _unit(at(N)), exact), -1, 1))))
+    em, ev = np.concatenate(err_map), np.concatenate(err_vertex)
+    print(f"\nnormal map: mean {em.mean():.3f} p95 {np.quantile(em, 0.95):.3f} deg; vertex normals: mean "
+          f"{ev.mean():.3f} p95 {np.quantile(ev, 0.95):.3f} deg over {len(em)} points")
+    assert em.mean() < 0.6 and np.quantile(em, 0.95) < 1.5
+    assert em.mean() < 0.4 * ev.mean()
+
+
+def test_levels_within_error_of_trimmed_face(compiled, tmp_path):
+    """Every level of the filleted part within e + chord_tol + sewing gap of the
+    trimmed OCCT face (the bound of tests/test_trimmed_error.py for seam
+    triangles, taken for all), at the centroid and edge midpoints of the
+    triangles of a seeded third of the patches, read back from the GLB
+    (float32 metres)."""
+    from nmcompile.preview.scene import load_scene
+    from occt_oracle import sample_triangles
+    from test_trimmed_error import faces_of
+
+    name = "filleted_part.step"
+    pack = compiled(name)
+    out = tmp_path / "f.glb"
+    assert run_cli("export", pack, "-o", out, "-q") == 0
+    doc, buf = read_glb(out.read_bytes())
+    scene = load_scene(pack)
+    faces = faces_of(name)
+    chord = float(scene.attrs["chord_tol_mm"])
+    gap = np.zeros(scene.n_patches)
+    np.maximum.at(gap, scene.seam["incidences"]["patch"], scene.seam["incidences"]["gap_mm"])
+    rng = np.random.default_rng(7)
+    pick = set(np.nonzero(rng.random(scene.n_patches) < 0.34)[0].tolist())
+    lv = doc["extras"]["nmcompile"]["levels"]
+    for k, prims in enumerate(levels_of(doc, buf)):
+        e = lv[k]["error_mm"]
+        worst = 0.0
+        n_pts = 0
+        for xyz, tri, _, _, p in prims:
+            x = p["extras"]["nmcompile"]
+            fv = x["first_vertex"] + [len(xyz)]
+            ft = x["first_triangle"] + [len(tri)]
+            for j, (patch, fid) in enumerate(zip(x["patch"], x["face_id"])):
+                if patch not in pick:
+                    continue
+                t = tri[ft[j]:ft[j + 1]] - fv[j]
+                pts, _, _ = sample_triangles(xyz[fv[j]:fv[j + 1]] * 1000.0, t, 0, rng)
+                d, _ = faces.distances(int(fid), pts, instance=int(scene.patches["instance"][patch]))
+                bound = e + chord + gap[patch] + 1e-6 * 1000.0 * np.abs(xyz).max()  # + float32 metres
+                worst = max(worst, float((d / bound).max()))
+                n_pts += len(pts)
+        print(f"level {k} (e {e:.4g} mm): {n_pts} samples, max distance / bound {worst:.3f}")
+        assert n_pts > 0 and worst <= 1.0
+
+
+def test_bad_input_exit_codes(compiled, tmp_path, capsys):
+    pack = compiled("surface_soup.iges")
+    assert run_cli("export", tmp_path / "missing.nmpack", "-o", tmp_path / "a.glb") == 66
+    junk = tmp_path / "junk.nmpack"
+    junk.write_bytes(b"not an hdf5 file at all")
+    assert run_cli("export", junk, "-o", tmp_path / "a.glb") == 65
+    assert run_cli("export", pack, "-o", pack) == 64  # .nmpack is not an output format
+    copy = tmp_path / "in.glb"
+    shutil.copy(pack, copy)  # a pack named .glb, exported over itself
+    assert run_cli("export", copy, "-o", copy) == 73
+    side = tmp_path / "m.bin"
+    shutil.copy(pack, side)  # a .gltf whose buffer file would overwrite the input
+    assert run_cli("export", side, "-o", tmp_path / "m.gltf") == 73
+    assert copy.read_bytes() == side.read_bytes() == Path(pack).read_bytes()
+    for bad in ("1e-2x,abc", "", "0", "1e-2x,1e-2x", "1e-9x"):
+        assert run_cli("export", pack, "-o", tmp_path / "b.glb", "--errors", bad) == 64, bad
+    assert run_cli("export", pack, "-o", tmp_path / "b.glb", "--resolution", "3") == 64
+    assert run_cli("export", pack, "-o", tmp_path / "nofolder" / "b.glb") == 73
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert lines and all(ln.startswith("nmcompile: error:") for ln in lines), lines
+    assert "export" in err and not (tmp_path / "b.glb").exists()
+
+
+def test_options_validate():
+    with pytest.raises(Exception, match="export"):
+        ExportOptions(errors=()).validate()
+    with pytest.raises(Exception, match="export"):
+        ExportOptions(up="x").validate()
+    e = ExportOptions(errors=("0.5", "1e-3x")).level_errors(1000.0, 0.01)
+    assert e.tolist() == [0.5, 1.0]
+    assert ExportOptions(errors=("1e-5x",)).level_errors(1000.0, 0.07).tolist() == [0.07]  # chord floor
+
+
+@pytest.mark.slow
+def test_wheel_rim_default_levels(compiled, tmp_path):
+    """The default levels (1e-4x finest), as .gltf at resolution 2: valid and watertight."""
+    pack = compiled("wheel_rim.step")
+    out = tmp_path / "w.gltf"
+    assert run_cli("export", pack, "-o", out, "--resolution", "2", "-q") == 0
+    check_wheel(pack, out, [1e-4, 1e-3, 1e-2])
+
+
+# --------------------------------------------------------------------------
+# a real browser: three.js's GLTFLoader in headless Chromium against nmpreview
+
+CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--enable-unsafe-swiftshader", "--use-angle=swiftshader",
+                  "--disable-quic", "--no-first-run", "--disable-background-networking", "--disable-component-update",
+                  "--disable-sync", "--virtual-time-budget=60000", "--dump-dom"]
+_Y_UP = np.array([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]])  # CAD (z up) -> glTF (y up), the root node's rotation
+
+
+def browser_frame(glb: Path, cam, level: int, mode: str, workdir: Path) -> np.ndarray:
+    """(H, W, 4) uint8 frame of ``glb``'s scene ``level`` rendered by three.js in headless
+    Chromium (tools/node/render.html) at nmpreview's camera ``cam`` (mm, z up)."""
+    import base64
+    import functools
+    import http.server
+    import io
+    import threading
+    from urllib.parse import urlencode
+
+    from PIL import Image
+
+    exe = shutil.which("chromium") or shutil.which("chromium-headless-shell")
+    if exe is None or not (NODE_TOOLS / "node_modules" / "three").is_dir():
+        pytest.fail("the browser check needs chromium and three.js: run `make setup`")
+    www = workdir / "www"
+    www.mkdir(exist_ok=True)
+    shutil.copy(NODE_TOOLS / "render.html", www / "render.html")
+    if not (www / "node_modules").exists():
+        (www / "node_modules").symlink_to(NODE_TOOLS / "node_modules")
+    shutil.copy(glb, www / glb.name)
+    handler = functools.partial(_QuietHandler, directory=str(www))
+    srv = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
+    threading.Thread(target=srv.serve_forever, daemon=True).start()
+    try:
+        g = lambda p: ",".join(repr(float(x)) for x in _Y_UP @ np.asarray(p, float))
+        q = urlencode(dict(model=glb.name, w=cam.width, h=cam.height, fov=cam.fov_deg, eye=g(np.asarray(cam.eye) / 1e3),
+                           target=g(np.asarray(cam.target) / 1e3), up=g(cam.up), near=cam.near / 1e3,
+                           far=cam.far / 1e3, mode=mode, scene=level))
+        # on a loaded machine the page can still be loading three.js when
+        # chromium dumps the DOM ("pending"): try again, with a fresh profile
+        for attempt in range(3):
+            prof = workdir / f"profile-{mode}-{level}-{attempt}"
+            r = subprocess.run([exe, *CHROMIUM_FLAGS, f"--user-data-dir={prof}",
+                                f"http://127.0.0.1:{srv.server_address[1]}/render.html?{q}"],
+                               capture_output=True, text=True, timeout=120)
+            text = r.stdout.split('<pre id="out">', 1)[-1].split("</pre>", 1)[0]
+            if text.startswith("data:image/png;base64,"):
+                break
+    finally:
+        srv.shutdown()
+    assert text.startswith("data:image/png;base64,"), (text[:300], r.stderr[-500:])
+    return np.asarray(Image.open(io.BytesIO(base64.b64decode(text.split(",", 1)[1]))).convert("RGBA"))
+
+
+class _QuietHandler(__import__("http.server").server.SimpleHTTPRequestHandler):
+    def log_message(self, *args):
+        pass
+
+
+def test_browser_frame_matches_nmpreview(compiled, tmp_path):
+    """The coarse level (1e-2x) of the wheel rim in three.js (headless
+    Chromium, SwiftShader WebGL), view-space normals with the normal map,
+    against nmpreview's frame of the same triangles and camera: the covered
+    pixels overlap (IoU >= 0.98), and the browser's per-pixel normal is
+    within a mean 1.5 deg of the exact normal of the surface point nmpreview
+    sees there (its ``surface-id`` frame: patch and (u, v) per pixel).  Why
+    1.5 deg: the 8-bit map (mean 0.3-0.4 deg, test_normal_map_shading) plus
+    the 8-bit frame (a step of 1/255 in n * 0.5 + 0.5 is 0.45 deg per
+    component).  Without the map the same pixels are worse by more than 2x
+    (the map matters, and the frames line up)."""
+    from nmcompile.nurbs import surface_normals
+    from nmcompile.preview.gltf import extent_of
+    from nmcompile.preview.lod import tessellate_cut
+    from nmcompile.preview.render import Renderer
+    from nmcompile.preview.scene import load_scene
+    from nmcompile.preview.view import auto_camera
+    from scipy.ndimage import binary_erosion
+
+    pack = compiled("wheel_rim.step")
+    glb = tmp_path / "w.glb"
+    assert run_cli("export", pack, "-o", glb, "--errors", "1e-2x", "-q") == 0
+    scene = load_scene(pack)
+    cam = auto_camera(scene.bounds, (320, 240), 35.0)
+    meshes = tessellate_cut(scene, 1e-2 * extent_of(scene.attrs))[0]
+    ren = Renderer(scene)
+    sid = ren.render(meshes, cam, "surface-id")
+    ren.release()
+    mask_ref = sid[..., 3] > 0.5
+    # float framebuffer cleared to 0: a covered pixel has alpha 1 (patch 0 has id 0, so not the id)
+    ys, xs = np.nonzero(mask_ref)
+    exact = np.zeros(sid.shape[:2] + (3,))
+    pid = np.rint(sid[ys, xs, 0]).astype(int)
+    for p in np.unique(pid):
+        k = pid == p
+        exact[ys[k], xs[k]] = surface_normals(scene.geometry[p], sid[ys[k], xs[k], 1], sid[ys[k], xs[k], 2])
+    R, U, F = cam.basis()
+    errs = {}
+    for mode in ("normals", "nomap"):
+        img = browser_frame(glb, cam, 0, mode, tmp_path)
+        shown = img[..., 3] > 0
+        iou = (shown & mask_ref).sum() / (shown | mask_ref).sum()
+        nv = img[..., :3].astype(np.float64) / 255.0 * 2 - 1  # view space: x right, y up, z towards the eye
+        world = nv[..., :1] * R + nv[..., 1:2] * U - nv[..., 2:3] * F
+        world /= np.maximum(np.linalg.norm(world, axis=-1, keepdims=True), 1e-12)
+        both = binary_erosion(shown & mask_ref, iterations=1)  # silhouette pixels rasterize differently
+        ang = np.degrees(np.arccos(np.clip(np.einsum("ijk,ijk->ij", world, exact)[both], -1, 1)))
+        errs[mode] = ang
+        print(f"\nbrowser {mode}: IoU {iou:.4f} with nmpreview, normal error mean {ang.mean():.3f} p95 "
+              f"{np.quantile(ang, 0.95):.3f} deg over {both.sum()} pixels")
+        assert iou >= 0.98
+    assert errs["normals"].mean() < 1.5
+    assert errs["normals"].mean() < 0.5 * errs["nomap"].mean()
