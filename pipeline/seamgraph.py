@@ -639,7 +639,7 @@ def _doubles_ok(st: SimplifyState, new_segments, gone_slot: int = -1, rep=None) 
 
 
 def _collapse_doubles_ok(st: SimplifyState, v, w) -> bool:
-    """``_doubles_ok`` for moving graph vertex v onto w."""
+    """``_doubles_ok`` and ``_contacts_ok`` for moving graph vertex v onto w."""
     rep = st.rep.copy()
     rep[rep == v] = w
     keys: dict = {}
