@@ -124,13 +124,16 @@ def test_killing_the_driver_leaves_no_worker(built, tmp_path):
     finally:
         proc.send_signal(signal.SIGKILL)
         proc.wait()
-    deadline = time.time() + 5
+    # 30 s: a worker still importing numpy on a loaded machine (the CI run of
+    # 0.3.0, with the browser tests beside it: 3 of 4 alive after 5 s) sees
+    # the dead driver only once it reaches its task loop
+    deadline = time.time() + 30
     while time.time() < deadline and any(_alive(c) for c in children):
         time.sleep(0.1)
     alive = [c for c in children if _alive(c)]
     for c in alive:
         os.kill(c, signal.SIGKILL)
-    assert not alive, f"{len(alive)} of {len(children)} worker processes outlived the driver by 5 s"
+    assert not alive, f"{len(alive)} of {len(children)} worker processes outlived the driver by 30 s"
 
 
 def _children(pid: int) -> set[int]:
