@@ -75,12 +75,6 @@ def pack_of(model: Path, folder: Path) -> Path:
     return pack
 
 
-def extent_of(attrs) -> float:
-    from nmcompile.scale import model_extent
-
-    return float(attrs["extent_mm"]) if "extent_mm" in attrs else model_extent(attrs["bbox_mm"])
-
-
 def measured_max(faces, meshes, per_triangle: int, seed: int = 0, first=(), stop_above=np.inf, area_ref=None):
     """Largest oracle distance over samples of every triangle, and the
     largest per face; ``meshes``: (face_id, instance, xyz, triangles, uv) per
@@ -203,6 +197,7 @@ def main(argv=None):
     from occt_oracle import TrimmedFaces
 
     from nmcompile.preview.scene import load_scene
+    from nmcompile.scale import recorded_extent
 
     rows = []
     print("| model | e / size | e mm | ours triangles | ours max err / e | BRepMesh d / e | BRepMesh triangles | "
@@ -213,7 +208,7 @@ def main(argv=None):
         model = model_file(name)
         scene = load_scene(pack_of(model, Path(a.packs)))
         faces = TrimmedFaces(model)
-        size = extent_of(scene.attrs)
+        size = recorded_extent(scene.attrs)
         face_ids = sorted(set(int(x) for x in scene.patches["face_id"]))
         for r in levels:
             e = r * size

@@ -33,7 +33,7 @@ import numpy as np
 
 from .errors import OptionsError
 
-__all__ = ["model_extent", "parse_length", "resolve_length", "trimmed_bbox"]
+__all__ = ["model_extent", "parse_length", "recorded_extent", "resolve_length", "trimmed_bbox"]
 
 
 def model_extent(bbox_mm) -> float:
@@ -41,6 +41,12 @@ def model_extent(bbox_mm) -> float:
     b = np.asarray(bbox_mm, dtype=np.float64).reshape(2, 3)
     d = float(np.linalg.norm(b[1] - b[0]))
     return d if np.isfinite(d) and d > 0 else 1.0
+
+
+def recorded_extent(attrs) -> float:
+    """The model's size as an artifact records it: ``extent_mm``, else the
+    diagonal of ``bbox_mm`` (artifacts from before read 1.2)."""
+    return float(attrs["extent_mm"]) if "extent_mm" in attrs else model_extent(attrs["bbox_mm"])
 
 
 def parse_length(value, stage: str, name: str) -> tuple[float, bool]:

@@ -96,7 +96,7 @@ import numpy as np
 from nmcompile.errors import OptionsError
 from nmcompile.files import atomic_write
 from nmcompile.nurbs import surface_derivs, surface_normals
-from nmcompile.scale import model_extent, parse_length
+from nmcompile.scale import parse_length, recorded_extent
 
 __all__ = ["MAX_LEVELS", "Export", "ExportOptions", "accessor", "export_gltf", "read_glb"]
 
@@ -171,11 +171,6 @@ class ExportOptions:
         return mm
 
 
-def extent_of(attrs) -> float:
-    """The model's size as the pack records it (``extent_mm``, else the diagonal of ``bbox_mm``)."""
-    return float(attrs["extent_mm"]) if "extent_mm" in attrs else model_extent(attrs["bbox_mm"])
-
-
 # --------------------------------------------------------------------------
 # per-vertex frames
 
@@ -227,6 +222,7 @@ class _Level:
     error_mm: float
     meshes: dict  # {patch: PatchMesh}
     tangent: dict  # {patch: (T (n, 3), w (n,))}
+    texel: dict  # {patch: (n, 2) texel-centre coordinates of the vertices in the level's image}
     image: np.ndarray  # (AH*r, AW*r, 3) uint8, tangent-space normals
 
 
@@ -250,7 +246,7 @@ def image_size(scene, r: int) -> tuple[int, int]:
     return H, max(AW, 1) * r
 
 
-def _bake(scene, meshes, tangent, r):
+def _bake(scene, meshes, tangent, txy, r):
     """The level's tangent-space normal map (AH*r, AW*r, 3) uint8 (see the module docstring)."""
     from scipy.ndimage import distance_transform_edt
 
@@ -258,7 +254,6 @@ def _bake(scene, meshes, tangent, r):
     out = np.zeros((H, W, 3))
     filled = np.zeros((H, W), bool)
     rect = scene.patches["atlas_rect"].astype(np.int64)
-    txy = _texel_xy(scene, meshes, r)
     for i in sorted(meshes):
         m = meshes[i]
         if not len(m.triangles):
@@ -381,7 +376,8 @@ def build_level(scene, error_mm: float, r: int) -> _Level:
     meshes, _ = tessellate_cut(scene, np.full(scene.n_patches, float(error_mm)))
     meshes = {i: m for i, m in meshes.items() if len(m.triangles)}
     tangent = {i: vertex_frames(scene.geometry[i], scene.texture[i], m.uv, m.normal) for i, m in meshes.items()}
-    return _Level(float(error_mm), meshes, tangent, _bake(scene, meshes, tangent, r))
+    txy = _texel_xy(scene, meshes, r)
+    return _Level(float(error_mm), meshes, tangent, txy, _bake(scene, meshes, tangent, txy, r))
 
 
 # --------------------------------------------------------------------------
@@ -522,7 +518,7 @@ def export_gltf(scene, options: ExportOptions = ExportOptions(), name: str | Non
     """Export ``scene`` (``scene.load_scene``) as glTF 2.0 (see the module docstring)."""
     options.validate()
     attrs = scene.attrs
-    extent = extent_of(attrs)
+    extent = recorded_extent(attrs)
     errors = options.level_errors(extent, float(attrs.get("chord_tol_mm", 0.0)))
     r = options.resolution
     name = name or Path(str(attrs.get("source_file", scene.path))).stem or "model"
@@ -588,16 +584,13 @@ def export_gltf(scene, options: ExportOptions = ExportOptions(), name: str | Non
                 xyz, nrm, tan, tex, tri = [], [], [], [], []
                 base = 0
                 first_v, first_t = [], []
-                rect = scene.patches["atlas_rect"].astype(np.float64)
                 for i in pl:
                     m = lev.meshes[i]
                     T, w = lev.tangent[i]
-                    x0, y0, W, H = rect[i]
                     xyz.append(m.xyz * 1e-3)
                     nrm.append(m.normal)
                     tan.append(np.column_stack([T, w]))
-                    tex.append(np.column_stack([(x0 + m.st[:, 0] * (W - 1) + 0.5) * r / IW,
-                                                (y0 + m.st[:, 1] * (H - 1) + 0.5) * r / IH]))
+                    tex.append((lev.texel[i] + 0.5) / [IW, IH])  # texel centres -> [0, 1]
                     first_v.append(base)
                     first_t.append(sum(len(x) for x in tri))
                     tri.append(m.triangles.astype(np.int64) + base)

@@ -218,11 +218,11 @@ def test_normal_map_shading(compiled):
     normal at the parameter drawn there. Measured: mean 0.41 deg, p95 1.2 deg;
     the interpolated vertex normals alone: mean 1.64, p95 5.2."""
     from nmcompile.nurbs import surface_normals
-    from nmcompile.preview.gltf import extent_of
+    from nmcompile.scale import recorded_extent
     from nmcompile.preview.scene import load_scene
 
     scene = load_scene(compiled("wheel_rim.step"))
-    lev = build_level(scene, 1e-2 * extent_of(scene.attrs), 1)
+    lev = build_level(scene, 1e-2 * recorded_extent(scene.attrs), 1)
     img = lev.image.astype(np.float64) / 127.5 - 1.0
     IH, IW = image_size(scene, 1)
     assert img.shape[:2] == (IH, IW) and IH & (IH - 1) == 0
@@ -412,7 +412,7 @@ def test_browser_frame_matches_nmpreview(compiled, tmp_path):
     component).  Without the map the same pixels are worse by more than 2x
     (the map matters, and the frames line up)."""
     from nmcompile.nurbs import surface_normals
-    from nmcompile.preview.gltf import extent_of
+    from nmcompile.scale import recorded_extent
     from nmcompile.preview.lod import tessellate_cut
     from nmcompile.preview.render import Renderer
     from nmcompile.preview.scene import load_scene
@@ -424,7 +424,7 @@ def test_browser_frame_matches_nmpreview(compiled, tmp_path):
     assert run_cli("export", pack, "-o", glb, "--errors", "1e-2x", "-q") == 0
     scene = load_scene(pack)
     cam = auto_camera(scene.bounds, (320, 240), 35.0)
-    meshes = tessellate_cut(scene, 1e-2 * extent_of(scene.attrs))[0]
+    meshes = tessellate_cut(scene, 1e-2 * recorded_extent(scene.attrs))[0]
     ren = Renderer(scene)
     sid = ren.render(meshes, cam, "surface-id")
     ren.release()

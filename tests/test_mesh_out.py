@@ -21,6 +21,7 @@ import pytest
 
 from nmcompile.preview.lod import tessellate_cut
 from nmcompile.preview.meshio import concatenate, edge_counts, read_ply, weld
+from nmcompile.scale import recorded_extent
 
 NMPREVIEW = [sys.executable, "-m", "nmcompile.preview.cli"]
 MODEL = "wheel_rim.step"  # a closed solid
@@ -30,11 +31,6 @@ def run(*args):
     return subprocess.run(NMPREVIEW + [str(a) for a in args], capture_output=True, text=True)
 
 
-def extent_of(attrs) -> float:
-    """The model's size as the pack records it (extent_mm, else the diagonal of bbox_mm)."""
-    from nmcompile.scale import model_extent
-
-    return float(attrs["extent_mm"]) if "extent_mm" in attrs else model_extent(attrs["bbox_mm"])
 
 
 @pytest.fixture(scope="module")
@@ -51,7 +47,7 @@ def scene(pack):
 
 def mixed_errors(scene, seed):
     """Log-uniform in [1e-3, 1e-2] x size: the same draws as test_preview's mixed-cut sweep for one seed."""
-    ext = extent_of(scene.attrs)
+    ext = recorded_extent(scene.attrs)
     return ext * 10 ** np.random.default_rng(seed).uniform(-3.0, -2.0, scene.n_patches)
 
 
@@ -100,7 +96,7 @@ def test_ply_round_trip_is_exact(tmp_path):
 def test_uniform_cut_ply_is_watertight_and_deterministic(pack, scene, tmp_path):
     """--patch-errors with one error for every patch (1e-3 x size), through
     the CLI, twice: identical bytes; welded, 0 boundary, 0 non-manifold."""
-    e = np.full(scene.n_patches, 1e-3 * extent_of(scene.attrs))
+    e = np.full(scene.n_patches, 1e-3 * recorded_extent(scene.attrs))
     errs = write_errors(tmp_path / "e.json", e)
     outs = [tmp_path / "a.ply", tmp_path / "b.ply"]
     for o in outs:
@@ -125,7 +121,7 @@ def test_uniform_coarse_cut_is_watertight(scene):
     that double a 3D segment, patches 195 and 198 each ran one welded edge
     twice (a circle down to a diameter: 1 non-manifold edge, 2 same-direction
     uses)."""
-    e = np.full(scene.n_patches, 1e-2 * extent_of(scene.attrs))
+    e = np.full(scene.n_patches, 1e-2 * recorded_extent(scene.attrs))
     xyz, tri, patch = concatenate(tessellate_cut(scene, e)[0])
     c = welded_counts(xyz, tri)
     print(f"\nuniform 1e-2x: {len(tri)} triangles, welded {c}")

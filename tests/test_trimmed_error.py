@@ -29,6 +29,7 @@ from conftest import model_path
 from occt_oracle import TrimmedFaces, sample_triangles
 
 from nmcompile.preview.lod import tessellate_cut
+from nmcompile.scale import recorded_extent
 
 _faces: dict = {}
 
@@ -39,11 +40,6 @@ def faces_of(name) -> TrimmedFaces:
     return _faces[name]
 
 
-def extent_of(attrs) -> float:
-    """The model's size as the pack records it (extent_mm, else the diagonal of bbox_mm)."""
-    from nmcompile.scale import model_extent
-
-    return float(attrs["extent_mm"]) if "extent_mm" in attrs else model_extent(attrs["bbox_mm"])
 
 
 def measure(scene, faces: TrimmedFaces, rel: float, per_triangle: int, subset: float = 1.0, seed: int = 0) -> dict:
@@ -51,7 +47,7 @@ def measure(scene, faces: TrimmedFaces, rel: float, per_triangle: int, subset: f
     patches when < 1: the cut of a single error is the same for the rest)
     and measure every triangle with the oracle."""
     P = scene.n_patches
-    e = rel * extent_of(scene.attrs)
+    e = rel * recorded_extent(scene.attrs)
     errors = np.full(P, e)
     if subset < 1:
         errors[np.random.default_rng(seed + 1).random(P) >= subset] = np.inf
