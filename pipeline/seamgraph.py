@@ -593,34 +593,42 @@ def _key_add(st: SimplifyState, a: int) -> None:
         st.segs.setdefault(k, set()).add(a)
 
 
-def _traversals(st: SimplifyState, slots, gone_slot: int = -1, rep=None) -> int:
+def _reps(st: SimplifyState, points, moved=None) -> np.ndarray:
+    """Current 3D points of ``points``, with graph vertex v already on w where ``moved`` = (v, w)."""
+    r = st.rep[points]
+    if moved is not None:
+        r = np.where(r == moved[0], moved[1], r)
+    return r
+
+
+def _traversals(st: SimplifyState, slots, gone_slot: int = -1, moved=None) -> int:
     """How many times the loops that are drawn after a step run along the
     segments starting at ``slots``: one per incidence of their chain, on a
     patch not vanished, where both the loop and its patch's outer loop keep
     3 distinct 3D points (with fewer, every triangle on the loop's points
     is degenerate or a fold). The step: slot ``gone_slot`` removed, or
-    points mapped by ``rep`` (a collapse)."""
+    graph vertex v moved onto w, ``moved`` = (v, w)."""
     n = 0
     for a in slots:
         for i in st.chain_incs[int(st.slot_chain[a])]:
             P, lp = int(st.inc_patch[i]), int(st.inc_loop[i])
-            if st.vanished[P] or _loop_points(st, lp, gone_slot, rep) < 3:
+            if st.vanished[P] or _loop_points(st, lp, gone_slot, moved) < 3:
                 continue
             outer = int(st.patch_loff[P])
-            if outer != lp and st.loop_outer[outer] and _loop_points(st, outer, gone_slot, rep) < 3:
+            if outer != lp and st.loop_outer[outer] and _loop_points(st, outer, gone_slot, moved) < 3:
                 continue
             n += 1
     return n
 
 
-def _loop_points(st: SimplifyState, lp: int, gone_slot: int, rep) -> int:
+def _loop_points(st: SimplifyState, lp: int, gone_slot: int, moved) -> int:
     """Distinct 3D points of loop lp after the step."""
     rows = st.loop_rows[st.loop_roff[lp]:st.loop_roff[lp + 1]]
     rows = rows[st.alive[st.row_slot[rows]] & (st.row_slot[rows] != gone_slot)]
-    return len(np.unique((st.rep if rep is None else rep)[st.row_point[rows]]))
+    return len(np.unique(_reps(st, st.row_point[rows], moved)))
 
 
-def _doubles_ok(st: SimplifyState, new_segments, gone_slot: int = -1, rep=None) -> bool:
+def _doubles_ok(st: SimplifyState, new_segments, gone_slot: int = -1, moved=None) -> bool:
     """The step makes no 3D segment non-manifold: where a new segment
     (a key, the slots that will start it) lands on a segment that is already
     there, the loops tessellated afterwards may run along it at most twice
@@ -632,7 +640,7 @@ def _doubles_ok(st: SimplifyState, new_segments, gone_slot: int = -1, rep=None) 
         there = [a for a in st.segs.get(k, ()) if a not in slots]
         if not there:
             continue
-        after = _traversals(st, there + list(slots), gone_slot, rep)
+        after = _traversals(st, there + list(slots), gone_slot, moved)
         if after > max(2, _traversals(st, there), _traversals(st, slots)):
             return False
     return True
@@ -640,17 +648,16 @@ def _doubles_ok(st: SimplifyState, new_segments, gone_slot: int = -1, rep=None) 
 
 def _collapse_doubles_ok(st: SimplifyState, v, w) -> bool:
     """``_doubles_ok`` and ``_contacts_ok`` for moving graph vertex v onto w."""
-    rep = st.rep.copy()
-    rep[rep == v] = w
+    moved = (v, w)
     keys: dict = {}
     for a in _segments_at(st, st.ends[v]):
-        x, y = int(rep[st.slot_point[a]]), int(rep[st.slot_point[st.nxt[a]]])
+        x, y = (int(r) for r in _reps(st, st.slot_point[[a, st.nxt[a]]], moved))
         if x != y:
             keys.setdefault((min(x, y), max(x, y)), []).append(a)
-    return _doubles_ok(st, list(keys.items()), rep=rep) and _contacts_ok(st, v, w, rep)
+    return _doubles_ok(st, list(keys.items()), moved=moved) and _contacts_ok(st, v, w)
 
 
-def _contacts_ok(st: SimplifyState, v, w, rep) -> bool:
+def _contacts_ok(st: SimplifyState, v, w) -> bool:
     """Two patches that share no seam may come to touch, after the collapse,
     only along segments both their loops run (a vanished fillet's two sides
     meeting) or at one point: at two points apart from such segments both
@@ -670,7 +677,7 @@ def _contacts_ok(st: SimplifyState, v, w, rep) -> bool:
              if b not in st.adjacent[a]]
     if not pairs:
         return True
-    touch = {P: _patch_touch(st, P, rep) for P in {x for pr in pairs for x in pr}}
+    touch = {P: _patch_touch(st, P, (v, w)) for P in {x for pr in pairs for x in pr}}
     for a, b in pairs:
         shared = touch[a][0] & touch[b][0]
         if len(shared) < 2:
@@ -681,12 +688,12 @@ def _contacts_ok(st: SimplifyState, v, w, rep) -> bool:
     return True
 
 
-def _patch_touch(st: SimplifyState, P: int, rep):
-    """Patch P's live 3D points and 3D segments (sorted pairs) under ``rep``."""
+def _patch_touch(st: SimplifyState, P: int, moved):
+    """Patch P's live 3D points and 3D segments (sorted pairs), v on w where ``moved`` = (v, w)."""
     pts, segs = set(), set()
     for lp in range(int(st.patch_loff[P]), int(st.patch_loff[P + 1])):
         rows = st.loop_rows[st.loop_roff[lp]:st.loop_roff[lp + 1]]
-        r = rep[st.row_point[rows[st.alive[st.row_slot[rows]]]]]
+        r = _reps(st, st.row_point[rows[st.alive[st.row_slot[rows]]]], moved)
         if len(r) < 3:
             continue
         pts.update(r.tolist())
