@@ -174,7 +174,7 @@ def test_no_cracks_in_images(scenes, renderer_of, name):
     the inside of the far wall (front faces green, back faces red)."""
     from nmcompile.preview.lod import Lod, LodOptions
 
-    from scipy.ndimage import binary_erosion, binary_fill_holes
+    from scipy.ndimage import binary_erosion, binary_fill_holes, label
 
     scene = scenes[name]
     lod = Lod(scene, LodOptions(pixel_error=1.0))
@@ -188,8 +188,6 @@ def test_no_cracks_in_images(scenes, renderer_of, name):
         # a rasterization tie on a silhouette can show a lone back pixel (wheel
         # rim, first view: 3, two on the outline, one where a pole patch has
         # a triangle folded back); a crack shows a line
-        from scipy.ndimage import label
-
         lines, n = label(back, structure=np.ones((3, 3)))
         longest = int(np.bincount(lines.ravel())[1:].max()) if n else 0
         assert back.sum() <= 4 and longest <= 1, f"{int(back.sum())} back-face pixels, {longest} in a row"
