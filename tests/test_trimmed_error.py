@@ -16,6 +16,10 @@ The bound asserted, per sample, is the one the design states:
   of the sewn polylines (``seamgraph``), which are within chord_tol of the
   exact edge curves (``polyline``).
 
+Mixed cuts (one error per patch, as the view-dependent runtime makes
+them) are measured the same way, each triangle against its own patch's
+error (``test_mixed_cut_triangles_within_bound_of_trimmed_face``).
+
 Each case prints max and p99 distance / e (seam and interior triangles
 apart) and the worst patches; ``-s`` shows them.  Failing cases at the time
 of writing are ``xfail(strict=False)`` with their measured numbers.
@@ -40,18 +44,28 @@ def faces_of(name) -> TrimmedFaces:
     return _faces[name]
 
 
-
-
-def measure(scene, faces: TrimmedFaces, rel: float, per_triangle: int, subset: float = 1.0, seed: int = 0) -> dict:
-    """Tessellate at e = rel x size (only a seeded ``subset`` share of the
-    patches when < 1: the cut of a single error is the same for the rest)
-    and measure every triangle with the oracle."""
-    P = scene.n_patches
-    e = rel * recorded_extent(scene.attrs)
-    errors = np.full(P, e)
+def uniform_errors(scene, rel: float, subset: float = 1.0, seed: int = 0) -> np.ndarray:
+    """e = rel x size for every patch (only a seeded ``subset`` share of the
+    patches when < 1, inf for the rest: the cut of a single error is the
+    same for them)."""
+    errors = np.full(scene.n_patches, rel * recorded_extent(scene.attrs))
     if subset < 1:
-        errors[np.random.default_rng(seed + 1).random(P) >= subset] = np.inf
+        errors[np.random.default_rng(seed + 1).random(scene.n_patches) >= subset] = np.inf
+    return errors
+
+
+def mixed_errors(scene, rel: float, seed: int) -> np.ndarray:
+    """Log-uniform in [rel, 10 rel] x size, one error per patch (seeded)."""
+    return rel * recorded_extent(scene.attrs) * 10 ** np.random.default_rng(seed).uniform(0, 1, scene.n_patches)
+
+
+def measure(scene, faces: TrimmedFaces, errors: np.ndarray, per_triangle: int, seed: int = 0) -> dict:
+    """Tessellate every patch with a finite error against one cut at those
+    errors and measure every triangle with the oracle; distances are given
+    as multiples of each patch's own error (``e`` below: the smallest)."""
+    P = scene.n_patches
     meshes = tessellate_cut(scene, errors)[0]
+    e = float(errors[np.isfinite(errors)].min())
     chord = float(scene.attrs["chord_tol_mm"])
     inc = scene.seam["incidences"]
     gap = np.zeros(P)
@@ -66,11 +80,13 @@ def measure(scene, faces: TrimmedFaces, rel: float, per_triangle: int, subset: f
         pts, uv, tri_of = sample_triangles(m.xyz, m.triangles, per_triangle, rng, m.uv)
         d, _ = faces.distances(int(fid[i]), pts, uv, instance=int(inst[i]))
         seam = (m.seam_point[m.triangles] >= 0).any(1)[tri_of]
-        bound = e + np.where(seam, chord + gap[i], 0.0)
-        ratio.append(d / e)
+        # a seam's points are cut at the lowest error of its patches, so at most this one's
+        ei = float(errors[i])
+        bound = ei + np.where(seam, chord + gap[i], 0.0)
+        ratio.append(d / ei)
         over.append(d / bound)
         seam_of.append(seam)
-        per_patch.append((i, float((d / e).max()), float((d / bound).max()), m.error / e))
+        per_patch.append((i, float((d / ei).max()), float((d / bound).max()), m.error / ei))
     r, o, s = np.concatenate(ratio), np.concatenate(over), np.concatenate(seam_of)
     worst = sorted(per_patch, key=lambda x: -x[2])[:5]
     return dict(e=e, chord=chord, points=len(r), triangles=sum(len(m.triangles) for m in meshes.values()),
@@ -106,11 +122,35 @@ def test_triangles_within_bound_of_trimmed_face(compiled, name, rel, per_triangl
     from nmcompile.preview.scene import load_scene
 
     scene = load_scene(compiled(name))
-    r = measure(scene, faces_of(name), rel, per_triangle, subset)
+    r = measure(scene, faces_of(name), uniform_errors(scene, rel, subset), per_triangle)
     print(f"\n{name} at {rel:g}x (e = {r['e']:.4g} mm, chord_tol {r['chord']:.4g} mm, subset {subset}): "
           f"{r['triangles']} triangles, {r['points']} samples: max {r['max']:.3f}e (interior {r['max_interior']:.3f}e, "
           f"seam triangles {r['max_seam']:.3f}e, seam bound {r['seam_bound']:.2f}e), p99 {r['p99']:.3f}e, "
           f"worst / bound {r['over_bound']:.3f}; worst patches (patch, max/e, max/bound, check pass/e) {r['worst']}")
+    assert r["over_bound"] <= 1.0 + 1e-9, r["worst"]
+
+
+MIXED = [
+    pytest.param("filleted_part.step", 1e-3, 2, id="filleted_part-seed2"),
+    pytest.param("filleted_part.step", 1e-3, 3, id="filleted_part-seed3", marks=pytest.mark.slow),
+    pytest.param("wheel_rim.step", 1e-3, 0, id="wheel_rim-seed0", marks=pytest.mark.slow),
+    pytest.param("wheel_rim.step", 1e-3, 1, id="wheel_rim-seed1", marks=pytest.mark.slow),
+    pytest.param("race_car_nose_ansys.stp", 1e-3, 0, id="race_car_nose-seed0", marks=pytest.mark.slow),
+]
+
+
+@pytest.mark.parametrize("name, rel, seed", MIXED)
+def test_mixed_cut_triangles_within_bound_of_trimmed_face(compiled, name, rel, seed):
+    """A mixed cut (one error per patch, log-uniform in [1e-3, 1e-2] x size,
+    seeded: the runtime's view-dependent cuts are of this kind): every
+    sample within its own patch's bound of the trimmed OCCT face."""
+    from nmcompile.preview.scene import load_scene
+
+    scene = load_scene(compiled(name))
+    r = measure(scene, faces_of(name), mixed_errors(scene, rel, seed), 1, seed)
+    print(f"\n{name} mixed cut, seed {seed}: {r['triangles']} triangles, {r['points']} samples: max {r['max']:.3f} "
+          f"of the patch's error (interior {r['max_interior']:.3f}, seam triangles {r['max_seam']:.3f}), "
+          f"worst / bound {r['over_bound']:.3f}; worst patches {r['worst']}")
     assert r["over_bound"] <= 1.0 + 1e-9, r["worst"]
 
 
