@@ -31,8 +31,6 @@ def run(*args):
     return subprocess.run(NMPREVIEW + [str(a) for a in args], capture_output=True, text=True)
 
 
-
-
 @pytest.fixture(scope="module")
 def pack(compiled):
     return compiled(MODEL)
