@@ -61,6 +61,8 @@ bench: $(STAMP)
 	$(PY) bench/bench_compile.py --scaling
 	$(PY) bench/bench_compile.py --incremental
 	$(PY) bench/bench_preview.py
+	$(PY) bench/bench_lod.py
+	$(PY) bench/bench_export.py
 
 clean:
 	rm -rf $(OUT) .pytest_cache

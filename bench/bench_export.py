@@ -1,0 +1,171 @@
+"""glTF export against the GLBs a user would make otherwise, side by side in one run.
+
+    .venv/bin/python bench/bench_export.py [MODEL ...] [--levels 1e-2,1e-3] [--packs bench/out]
+
+Per model and level e = r x size (the pack's recorded extent), measured by
+one oracle (``tests/occt_oracle.py``: distance of triangle samples to the
+*trimmed* OCCT face, the sampling of ``bench_lod.measured_max``):
+
+* ours: ``nmcompile export`` of that one level (``preview.gltf``): GLB bytes
+  (normal map included), triangles, measured maximum error;
+* cadquery: ``cq.Assembly.save`` (OCCT's RWGltf_CafWriter over BRepMesh) at
+  linear deflection e, angular 0.5 rad (cadquery's defaults otherwise):
+  GLB bytes and triangles (``bench_compile.occt_mesh``), and BRepMesh's
+  measured maximum at that deflection;
+* gltfpack (npm ``gltfpack`` in ``bench/.npm``, installed by this script on
+  first use): a fine BRepMesh (deflection e / 10, one node per face so the
+  faces stay apart and every triangle keeps its face) simplified with
+  ``-si`` to our triangle count (``-se 1``: no error cap; ``-noq``: float
+  positions, so the measured error is the simplifier's alone): triangles it
+  reached, GLB bytes, measured maximum error.
+
+Issue 15's target: at equal triangles, lower error than gltfpack's
+simplification (the normal-error part, in the browser, is not measured
+here).  The per-pixel normal comparison is in ``tests/test_export.py``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "tests"))
+sys.path.insert(0, str(ROOT / "bench"))
+NPM = ROOT / "bench" / ".npm"
+DEFAULT_MODELS = ("sample_models/filleted_part.step", "sample_models/wheel_rim.step", "race_car_nose_ansys.stp")
+
+
+def gltfpack_bin() -> list:
+    cli = NPM / "node_modules" / "gltfpack" / "cli.js"
+    if not cli.exists():
+        NPM.mkdir(parents=True, exist_ok=True)
+        subprocess.run(["npm", "install", "--prefix", str(NPM), "--no-audit", "--no-fund", "--loglevel=error",
+                        "gltfpack@1.3.0"], check=True)
+    return ["node", str(cli)]
+
+
+def faces_glb(items) -> bytes:
+    """A GLB of (face_id, _, xyz, triangles, _) items: one node and mesh per face, named by its face id."""
+    from nmcompile.preview.gltf import _Buffer
+
+    buf = _Buffer()
+    doc = {"asset": {"version": "2.0"}, "scene": 0, "scenes": [{"nodes": []}], "nodes": [], "meshes": []}
+    for fid, _, xyz, tri, _ in items:
+        if not len(tri):
+            continue
+        pos = buf.accessor(np.asarray(xyz, "<f4"), "VEC3", 34962, minmax=True)
+        idx = buf.accessor(np.asarray(tri, "<u4").reshape(-1), "SCALAR", 34963)
+        doc["meshes"].append({"name": f"face {fid}", "primitives": [{"attributes": {"POSITION": pos}, "indices": idx}]})
+        doc["nodes"].append({"name": f"face {fid}", "mesh": len(doc["meshes"]) - 1})
+        doc["scenes"][0]["nodes"].append(len(doc["nodes"]) - 1)
+    data = buf.data()
+    doc["buffers"] = [{"byteLength": len(data)}]
+    doc["bufferViews"], doc["accessors"] = buf.views, buf.accessors
+    js = json.dumps(doc, separators=(",", ":")).encode()
+    js += b" " * ((-len(js)) % 4)
+    import struct
+
+    return (struct.pack("<III", 0x46546C67, 2, 28 + len(js) + len(data)) + struct.pack("<II", len(js), 0x4E4F534A)
+            + js + struct.pack("<II", len(data), 0x004E4942) + data)
+
+
+def glb_faces(data: bytes):
+    """(face_id, None, xyz, triangles, None) per node named ``face N`` of a GLB (gltfpack's output, -noq)."""
+    from nmcompile.preview.gltf import read_glb
+
+    doc, b = read_glb(data)
+    items = []
+    for nd in doc.get("nodes", []):
+        if "mesh" not in nd or not str(nd.get("name", "")).startswith("face "):
+            continue
+        fid = int(nd["name"].split()[1])
+        for pr in doc["meshes"][nd["mesh"]]["primitives"]:
+            xyz = _read(doc, b, pr["attributes"]["POSITION"]).reshape(-1, 3).astype(np.float64)
+            tri = _read(doc, b, pr["indices"]).reshape(-1, 3).astype(np.int64)
+            m = np.asarray(nd.get("matrix", np.eye(4).ravel()), np.float64).reshape(4, 4).T
+            t = np.asarray(nd.get("translation", (0, 0, 0)), np.float64)
+            s = np.asarray(nd.get("scale", (1, 1, 1)), np.float64)
+            if "rotation" in nd and not np.allclose(nd["rotation"], (0, 0, 0, 1)):
+                raise SystemExit("bench_export: gltfpack rotated a node; not handled")
+            xyz = (xyz * s + t) @ m[:3, :3].T + m[:3, 3]
+            items.append((fid, None, xyz, tri, None))
+    return items
+
+
+def _read(doc, b, index):
+    """An accessor of a non-interleaved view (byteStride absent or equal to the element size)."""
+    a = doc["accessors"][index]
+    v = doc["bufferViews"][a["bufferView"]]
+    dt = {5126: "<f4", 5125: "<u4", 5123: "<u2", 5121: "u1"}[a["componentType"]]
+    n = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4}[a["type"]]
+    if v.get("byteStride", np.dtype(dt).itemsize * n) != np.dtype(dt).itemsize * n:
+        raise SystemExit("bench_export: interleaved view in gltfpack's output; not handled")
+    return np.frombuffer(b, dt, a["count"] * n, v.get("byteOffset", 0) + a.get("byteOffset", 0))
+
+
+def main(argv=None):
+    import bench_lod as L
+    from bench_compile import occt_mesh
+    from occt_oracle import TrimmedFaces
+
+    from nmcompile.preview.gltf import ExportOptions, export_gltf
+    from nmcompile.preview.scene import load_scene
+    from nmcompile.scale import recorded_extent
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("models", nargs="*", default=list(DEFAULT_MODELS))
+    ap.add_argument("--levels", default="1e-2,1e-3", help="errors as multiples of the model's size")
+    ap.add_argument("--packs", default=str(ROOT / "bench" / "out"), help="folder of the compiled packs")
+    a = ap.parse_args(argv)
+    pack = gltfpack_bin()
+    print("| model | e / size | ours: triangles, max err / e, GLB bytes | cadquery GLB (BRepMesh d = e): triangles, "
+          "max err / e, GLB bytes | gltfpack -si of BRepMesh d = e/10: triangles, max err / e, GLB bytes | "
+          "gltfpack err / ours |")
+    print("|---|---|---|---|---|---|")
+    rows = []
+    for name in a.models:
+        model = L.model_file(name)
+        scene = load_scene(L.pack_of(model, Path(a.packs)))
+        faces = TrimmedFaces(model)
+        size = recorded_extent(scene.attrs)
+        face_ids = sorted(set(int(x) for x in scene.patches["face_id"]))
+        for r in [float(x) for x in a.levels.split(",")]:
+            e = r * size
+            ours_glb = export_gltf(scene, ExportOptions(errors=(f"{r}x",))).glb_bytes()
+            items, n_ours, _ = L.ours(scene, e)
+            area = L.mean_area(items)
+            m_ours, _ = L.measured_max(faces, items, 1, area_ref=area)
+            _, _, cq_bytes, cq_tris = occt_mesh(model, e)
+            occt_items, n_occt, _ = L.brepmesh(faces, face_ids, e, 0.5)
+            m_occt, _ = L.measured_max(faces, occt_items, 1, area_ref=area)
+            fine, n_fine, _ = L.brepmesh(faces, face_ids, e / 10, 0.5)
+            with tempfile.TemporaryDirectory() as d:
+                src, dst = Path(d) / "fine.glb", Path(d) / "simple.glb"
+                src.write_bytes(faces_glb(fine))
+                ratio = min(1.0, n_ours / max(n_fine, 1))
+                subprocess.run(pack + ["-i", str(src), "-o", str(dst), "-si", f"{ratio:.6f}", "-se", "1", "-noq",
+                                       "-kn"], check=True, capture_output=True)
+                simple = dst.read_bytes()
+            gp_items = glb_faces(simple)
+            n_gp = sum(len(x[3]) for x in gp_items)
+            m_gp, _ = L.measured_max(faces, gp_items, 1, area_ref=area)
+            row = dict(model=model.name, level=r, ours=n_ours, ours_err=m_ours / e, ours_bytes=len(ours_glb),
+                       cq=cq_tris, cq_err=m_occt / e, cq_bytes=cq_bytes, gp=n_gp, gp_err=m_gp / e,
+                       gp_bytes=len(simple))
+            rows.append(row)
+            print(f"| {model.name} | {r:g} | {n_ours:,}, {row['ours_err']:.3f}, {len(ours_glb):,} | "
+                  f"{cq_tris:,}, {row['cq_err']:.3f}, {cq_bytes if cq_bytes is None else f'{cq_bytes:,}'} | "
+                  f"{n_gp:,}, {row['gp_err']:.3f}, {len(simple):,} | {row['gp_err'] / row['ours_err']:.2f} |",
+                  flush=True)
+    return rows
+
+
+if __name__ == "__main__":
+    main()
