@@ -17,7 +17,9 @@ one oracle (``tests/occt_oracle.py``: distance of triangle samples to the
   faces stay apart and every triangle keeps its face) simplified with
   ``-si`` to our triangle count (``-se 1``: no error cap; ``-noq``: float
   positions, so the measured error is the simplifier's alone): triangles it
-  reached, GLB bytes, measured maximum error.
+  reached, GLB bytes, measured maximum error; then (``--equal-error``) the
+  ratio is searched until its measured maximum matches ours, for issue
+  11's comparison at equal measured error.
 
 Issue 15's target: at equal triangles, lower error than gltfpack's
 simplification (the normal-error part, in the browser, is not measured
@@ -110,6 +112,21 @@ def _read(doc, b, index):
     return np.frombuffer(b, dt, a["count"] * n, v.get("byteOffset", 0) + a.get("byteOffset", 0))
 
 
+def simplify(pack, fine_glb: bytes, ratio: float, faces, area: float):
+    """gltfpack -si ratio of the fine mesh: (triangles, measured maximum error, GLB bytes)."""
+    import bench_lod as L
+
+    with tempfile.TemporaryDirectory() as d:
+        src, dst = Path(d) / "fine.glb", Path(d) / "simple.glb"
+        src.write_bytes(fine_glb)
+        subprocess.run(pack + ["-i", str(src), "-o", str(dst), "-si", f"{ratio:.6f}", "-se", "1", "-noq", "-kn"],
+                       check=True, capture_output=True)
+        simple = dst.read_bytes()
+    items = glb_faces(simple)
+    m, _ = L.measured_max(faces, items, 1, area_ref=area)
+    return sum(len(x[3]) for x in items), m, len(simple)
+
+
 def main(argv=None):
     import bench_lod as L
     from bench_compile import occt_mesh
@@ -123,12 +140,16 @@ def main(argv=None):
     ap.add_argument("models", nargs="*", default=list(DEFAULT_MODELS))
     ap.add_argument("--levels", default="1e-2,1e-3", help="errors as multiples of the model's size")
     ap.add_argument("--packs", default=str(ROOT / "bench" / "out"), help="folder of the compiled packs")
+    ap.add_argument("--equal-error", type=int, default=4, metavar="N",
+                    help="also search gltfpack's ratio (N more simplifications at most) until its measured maximum "
+                         "matches ours: triangles at equal error (issue 11); 0: equal triangles only")
     a = ap.parse_args(argv)
     pack = gltfpack_bin()
     print("| model | e / size | ours: triangles, max err / e, GLB bytes | cadquery GLB (BRepMesh d = e): triangles, "
           "max err / e, GLB bytes | gltfpack -si of BRepMesh d = e/10: triangles, max err / e, GLB bytes | "
-          "gltfpack err / ours |")
-    print("|---|---|---|---|---|---|")
+          "gltfpack err / ours |" + (" gltfpack at equal error: triangles, max err / e | ours / gltfpack triangles |"
+                                     if a.equal_error else ""))
+    print("|---|---|---|---|---|---|" + ("---|---|" if a.equal_error else ""))
     rows = []
     for name in a.models:
         model = L.model_file(name)
@@ -146,24 +167,31 @@ def main(argv=None):
             occt_items, n_occt, _ = L.brepmesh(faces, face_ids, e, 0.5)
             m_occt, _ = L.measured_max(faces, occt_items, 1, area_ref=area)
             fine, n_fine, _ = L.brepmesh(faces, face_ids, e / 10, 0.5)
-            with tempfile.TemporaryDirectory() as d:
-                src, dst = Path(d) / "fine.glb", Path(d) / "simple.glb"
-                src.write_bytes(faces_glb(fine))
-                ratio = min(1.0, n_ours / max(n_fine, 1))
-                subprocess.run(pack + ["-i", str(src), "-o", str(dst), "-si", f"{ratio:.6f}", "-se", "1", "-noq",
-                                       "-kn"], check=True, capture_output=True)
-                simple = dst.read_bytes()
-            gp_items = glb_faces(simple)
-            n_gp = sum(len(x[3]) for x in gp_items)
-            m_gp, _ = L.measured_max(faces, gp_items, 1, area_ref=area)
+            fine_glb = faces_glb(fine)
+            ratio = min(1.0, n_ours / max(n_fine, 1))
+            n_gp, m_gp, gp_bytes = simplify(pack, fine_glb, ratio, faces, area)
             row = dict(model=model.name, level=r, ours=n_ours, ours_err=m_ours / e, ours_bytes=len(ours_glb),
-                       cq=cq_tris, cq_err=m_occt / e, cq_bytes=cq_bytes, gp=n_gp, gp_err=m_gp / e,
-                       gp_bytes=len(simple))
+                       cq=cq_tris, cq_err=m_occt / e, cq_bytes=cq_bytes, gp=n_gp, gp_err=m_gp / e, gp_bytes=gp_bytes)
+            if a.equal_error:  # the ratio whose measured maximum matches ours (error ~ 1 / ratio)
+                tries = [(ratio, n_gp, m_gp)]
+                for _ in range(a.equal_error):
+                    ratio = min(1.0, ratio * tries[-1][2] / m_ours)
+                    tries.append((ratio,) + simplify(pack, fine_glb, ratio, faces, area)[:2])
+                    if abs(tries[-1][2] / m_ours - 1) < 0.03 or ratio >= 1.0:
+                        break
+                ok = [t for t in tries if t[2] <= 1.03 * m_ours]
+                best = min(ok, key=lambda t: t[1]) if ok else min(tries, key=lambda t: abs(t[2] / m_ours - 1))
+                row.update(gp_eq=best[1], gp_eq_err=best[2] / e, gp_eq_matched=bool(ok),
+                           gp_tries=[(round(t[0], 5), t[1], round(t[2] / e, 3)) for t in tries])
             rows.append(row)
+            eq = (f" | {row['gp_eq']:,}, {row['gp_eq_err']:.3f}{'' if row['gp_eq_matched'] else ' (not matched)'} | "
+                  f"{n_ours / max(row['gp_eq'], 1):.2f}" if a.equal_error else "")
             print(f"| {model.name} | {r:g} | {n_ours:,}, {row['ours_err']:.3f}, {len(ours_glb):,} | "
                   f"{cq_tris:,}, {row['cq_err']:.3f}, {cq_bytes if cq_bytes is None else f'{cq_bytes:,}'} | "
-                  f"{n_gp:,}, {row['gp_err']:.3f}, {len(simple):,} | {row['gp_err'] / row['ours_err']:.2f} |",
+                  f"{n_gp:,}, {row['gp_err']:.3f}, {gp_bytes:,} | {row['gp_err'] / row['ours_err']:.2f}{eq} |",
                   flush=True)
+            if a.equal_error:
+                print(f"<!-- gltfpack tries (ratio, triangles, max err / e): {row['gp_tries']} -->", flush=True)
     return rows
 
 
