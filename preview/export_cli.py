@@ -41,8 +41,6 @@ def _errors(text: str) -> tuple:
 @click.option("--json", "as_json", is_flag=True, help="Print the levels (error, triangles, bytes) as JSON.")
 def command(model, output, errors, resolution, up, as_json):
     """Export MODEL.nmpack as glTF 2.0: crack-free LOD levels (MSFT_lod) with tangent-space normal maps."""
-    from nmcompile.artifact import read_artifact
-
     from .scene import load_scene
 
     opts = ExportOptions(errors=_errors(errors), resolution=resolution, up=up)
@@ -59,10 +57,7 @@ def command(model, output, errors, resolution, up, as_json):
         refuse_overwrite(p, [src])
     t = time.perf_counter()
     scene = load_scene(src)
-    g = read_artifact(src).groups  # names (load_scene keeps the arrays the renderer needs)
-    ex = export_gltf(scene, opts, name=Path(str(scene.attrs.get("source_file") or src.name)).stem,
-                     instance_names=[str(x) for x in g["instances"]["name"]],
-                     material_names=[str(x) for x in g["materials"]["name"]])
+    ex = export_gltf(scene, opts, name=Path(str(scene.attrs.get("source_file") or src.name)).stem)
     files = ex.write(out)
     sizes = {str(p): p.stat().st_size for p in files}
     for lev in ex.levels:

@@ -525,12 +525,12 @@ def export_gltf(scene, options: ExportOptions = ExportOptions(), name: str | Non
     P = scene.n_patches
     inst = np.asarray(scene.patches["instance"], np.int64)
     n_inst = int(inst.max()) + 1 if P else 0
-    inames = list(instance_names) if instance_names is not None else [f"instance {k}" for k in range(n_inst)]
+    inames = list(scene.instance_names if instance_names is None else instance_names)[:n_inst]
     inames += [f"instance {k}" for k in range(len(inames), n_inst)]
     mat = np.asarray(scene.patches["material"], np.int64)
     fid = np.asarray(scene.patches["face_id"], np.int64)
     two = np.asarray(scene.two_sided, bool)
-    mnames = list(material_names) if material_names is not None else []
+    mnames = list(scene.material_names if material_names is None else material_names)
     levels = [build_level(scene, e, r) for e in errors]
 
     buf = _Buffer()

@@ -50,6 +50,8 @@ class Scene:
     table: np.ndarray  # (8192, 3) float32
     patch_rgba: np.ndarray  # (P, 4) float32, the patch's material colour
     attrs: dict = field(default_factory=dict)
+    instance_names: list = field(default_factory=list)  # per instance, its name path ("asm/sub/part")
+    material_names: list = field(default_factory=list)
 
     @property
     def n_patches(self) -> int:
@@ -129,4 +131,6 @@ def load_scene(path) -> Scene:
                           else default, default).astype(np.float32)
     return Scene(path=str(path), patches=Patches(g["patches"]), seam={k: g[f"seamgraph/{k}"] for k in SEAM_GROUPS},
                  atlas_normals=g["atlas"]["normals"], index_map=g["atlas"]["index_map"],
-                 table=g["atlas"]["table"], patch_rgba=patch_rgba, attrs=art.attrs)
+                 table=g["atlas"]["table"], patch_rgba=patch_rgba, attrs=art.attrs,
+                 instance_names=[str(x) for x in g["instances"]["name"]],
+                 material_names=[str(x) for x in g["materials"]["name"]])

@@ -129,6 +129,9 @@ def check_wheel(pack, out, rel):
     lv = doc["extras"]["nmcompile"]["levels"]
     assert [x["error_rel"] for x in lv] == pytest.approx(rel)
     assert rep["info"]["totalTriangleCount"] == sum(x["triangles"] for x in lv)  # every level's meshes
+    # the pack's instance name paths are the node tree of every level
+    names = [nd.get("name") for nd in doc["nodes"]]
+    assert scene.instance_names and all(names.count(p.split("/")[-1]) >= len(lv) for p in scene.instance_names)
     # MSFT_lod: the finest level's root names the coarser roots, finest first, with one coverage each
     root = doc["nodes"][doc["scenes"][0]["nodes"][0]]
     assert root["extensions"]["MSFT_lod"]["ids"] == [doc["scenes"][k]["nodes"][0] for k in (1, 2)]
