@@ -345,63 +345,7 @@ def test_wheel_rim_default_levels(compiled, tmp_path):
 
 
 # --------------------------------------------------------------------------
-# a real browser: three.js's GLTFLoader in headless Chromium against nmpreview
-
-CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--enable-unsafe-swiftshader", "--use-angle=swiftshader",
-                  "--disable-quic", "--no-first-run", "--disable-background-networking", "--disable-component-update",
-                  "--disable-sync", "--virtual-time-budget=60000", "--dump-dom"]
-_Y_UP = np.array([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]])  # CAD (z up) -> glTF (y up), the root node's rotation
-
-
-def browser_frame(glb: Path, cam, level: int, mode: str, workdir: Path) -> np.ndarray:
-    """(H, W, 4) uint8 frame of ``glb``'s scene ``level`` rendered by three.js in headless
-    Chromium (tools/node/render.html) at nmpreview's camera ``cam`` (mm, z up)."""
-    import base64
-    import functools
-    import http.server
-    import io
-    import threading
-    from urllib.parse import urlencode
-
-    from PIL import Image
-
-    exe = shutil.which("chromium") or shutil.which("chromium-headless-shell")
-    if exe is None or not (NODE_TOOLS / "node_modules" / "three").is_dir():
-        pytest.fail("the browser check needs chromium and three.js: run `make setup`")
-    www = workdir / "www"
-    www.mkdir(exist_ok=True)
-    shutil.copy(NODE_TOOLS / "render.html", www / "render.html")
-    if not (www / "node_modules").exists():
-        (www / "node_modules").symlink_to(NODE_TOOLS / "node_modules")
-    shutil.copy(glb, www / glb.name)
-    handler = functools.partial(_QuietHandler, directory=str(www))
-    srv = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
-    threading.Thread(target=srv.serve_forever, daemon=True).start()
-    try:
-        g = lambda p: ",".join(repr(float(x)) for x in _Y_UP @ np.asarray(p, float))
-        q = urlencode(dict(model=glb.name, w=cam.width, h=cam.height, fov=cam.fov_deg, eye=g(np.asarray(cam.eye) / 1e3),
-                           target=g(np.asarray(cam.target) / 1e3), up=g(cam.up), near=cam.near / 1e3,
-                           far=cam.far / 1e3, mode=mode, scene=level))
-        # on a loaded machine the page can still be loading three.js when
-        # chromium dumps the DOM ("pending"): try again, with a fresh profile
-        for attempt in range(3):
-            prof = workdir / f"profile-{mode}-{level}-{attempt}"
-            r = subprocess.run([exe, *CHROMIUM_FLAGS, f"--user-data-dir={prof}",
-                                f"http://127.0.0.1:{srv.server_address[1]}/render.html?{q}"],
-                               capture_output=True, text=True, timeout=120)
-            text = r.stdout.split('<pre id="out">', 1)[-1].split("</pre>", 1)[0]
-            if text.startswith("data:image/png;base64,"):
-                break
-    finally:
-        srv.shutdown()
-    assert text.startswith("data:image/png;base64,"), (text[:300], r.stderr[-500:])
-    return np.asarray(Image.open(io.BytesIO(base64.b64decode(text.split(",", 1)[1]))).convert("RGBA"))
-
-
-class _QuietHandler(__import__("http.server").server.SimpleHTTPRequestHandler):
-    def log_message(self, *args):
-        pass
-
+# a real browser: three.js's GLTFLoader in headless Chromium against nmpreview (tests/browser.py)
 
 def test_browser_frame_matches_nmpreview(compiled, tmp_path):
     """The coarse level (1e-2x) of the wheel rim in three.js (headless
@@ -414,12 +358,11 @@ def test_browser_frame_matches_nmpreview(compiled, tmp_path):
     the 8-bit frame (a step of 1/255 in n * 0.5 + 0.5 is 0.45 deg per
     component).  Without the map the same pixels are worse by more than 2x
     (the map matters, and the frames line up)."""
-    from nmcompile.nurbs import surface_normals
-    from nmcompile.scale import recorded_extent
+    from browser import browser_frame, exact_normals, normal_error
     from nmcompile.preview.lod import tessellate_cut
-    from nmcompile.preview.render import Renderer
     from nmcompile.preview.scene import load_scene
     from nmcompile.preview.view import auto_camera
+    from nmcompile.scale import recorded_extent
     from scipy.ndimage import binary_erosion
 
     pack = compiled("wheel_rim.step")
@@ -427,29 +370,14 @@ def test_browser_frame_matches_nmpreview(compiled, tmp_path):
     assert run_cli("export", pack, "-o", glb, "--errors", "1e-2x", "-q") == 0
     scene = load_scene(pack)
     cam = auto_camera(scene.bounds, (320, 240), 35.0)
-    meshes = tessellate_cut(scene, 1e-2 * recorded_extent(scene.attrs))[0]
-    ren = Renderer(scene)
-    sid = ren.render(meshes, cam, "surface-id")
-    ren.release()
-    mask_ref = sid[..., 3] > 0.5
-    # float framebuffer cleared to 0: a covered pixel has alpha 1 (patch 0 has id 0, so not the id)
-    ys, xs = np.nonzero(mask_ref)
-    exact = np.zeros(sid.shape[:2] + (3,))
-    pid = np.rint(sid[ys, xs, 0]).astype(int)
-    for p in np.unique(pid):
-        k = pid == p
-        exact[ys[k], xs[k]] = surface_normals(scene.geometry[p], sid[ys[k], xs[k], 1], sid[ys[k], xs[k], 2])
-    R, U, F = cam.basis()
+    mask_ref, exact = exact_normals(scene, tessellate_cut(scene, 1e-2 * recorded_extent(scene.attrs))[0], cam)
     errs = {}
     for mode in ("normals", "nomap"):
         img = browser_frame(glb, cam, 0, mode, tmp_path)
         shown = img[..., 3] > 0
         iou = (shown & mask_ref).sum() / (shown | mask_ref).sum()
-        nv = img[..., :3].astype(np.float64) / 255.0 * 2 - 1  # view space: x right, y up, z towards the eye
-        world = nv[..., :1] * R + nv[..., 1:2] * U - nv[..., 2:3] * F
-        world /= np.maximum(np.linalg.norm(world, axis=-1, keepdims=True), 1e-12)
         both = binary_erosion(shown & mask_ref, iterations=1)  # silhouette pixels rasterize differently
-        ang = np.degrees(np.arccos(np.clip(np.einsum("ijk,ijk->ij", world, exact)[both], -1, 1)))
+        ang = normal_error(img, exact, both, cam)
         errs[mode] = ang
         print(f"\nbrowser {mode}: IoU {iou:.4f} with nmpreview, normal error mean {ang.mean():.3f} p95 "
               f"{np.quantile(ang, 0.95):.3f} deg over {both.sum()} pixels")
