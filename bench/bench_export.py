@@ -21,9 +21,16 @@ one oracle (``tests/occt_oracle.py``: distance of triangle samples to the
   ratio is searched until its measured maximum matches ours, for issue
   11's comparison at equal measured error.
 
+At the coarsest level, in the browser (three.js in headless Chromium,
+``tests/browser.py``, at nmpreview's automatic camera, 320 x 240): the mean
+per-pixel normal error of ours (its normal map) and of gltfpack's mesh at
+equal triangles (simplified from the fine BRepMesh with OCCT's exact
+normals at its nodes, drawn with them), both against the exact normal of
+the surface point seen at the pixel.
+
 Issue 15's target: at equal triangles, lower error than gltfpack's
-simplification (the normal-error part, in the browser, is not measured
-here).  The per-pixel normal comparison is in ``tests/test_export.py``.
+simplification and at most 1/3 of its per-pixel normal error at the
+coarsest level.
 """
 
 from __future__ import annotations
@@ -53,18 +60,35 @@ def gltfpack_bin() -> list:
     return ["node", str(cli)]
 
 
-def faces_glb(items) -> bytes:
-    """A GLB of (face_id, _, xyz, triangles, _) items: one node and mesh per face, named by its face id."""
-    from nmcompile.preview.gltf import _Buffer
+# CAD (z up, mm) -> glTF (y up, m), as nmcompile export's root node turns it
+_Y_UP = np.array([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]])
+
+
+def faces_glb(items, normals=None, viewer=False) -> bytes:
+    """A GLB of (face_id, _, xyz, triangles, _) items: one node and mesh per face, named by its face id;
+    with ``normals`` (per item, (n, 3)) a NORMAL attribute; ``viewer``: in metres, y up (for the browser)."""
+    from nmcompile.preview.gltf import _Buffer, _renorm
 
     buf = _Buffer()
     doc = {"asset": {"version": "2.0"}, "scene": 0, "scenes": [{"nodes": []}], "nodes": [], "meshes": []}
-    for fid, _, xyz, tri, _ in items:
+    for k, (fid, _, xyz, tri, _) in enumerate(items):
         if not len(tri):
             continue
-        pos = buf.accessor(np.asarray(xyz, "<f4"), "VEC3", 34962, minmax=True)
+        xyz = np.asarray(xyz, np.float64)
+        n = None if normals is None else np.asarray(normals[k], np.float64)
+        if viewer:
+            xyz = xyz @ _Y_UP.T * 1e-3
+            n = None if n is None else n @ _Y_UP.T
+        attrs = {"POSITION": buf.accessor(xyz.astype("<f4"), "VEC3", 34962, minmax=True)}
+        if n is not None:
+            attrs["NORMAL"] = buf.accessor(_renorm(n), "VEC3", 34962)
+        tri = np.asarray(tri, np.int64)
+        if n is not None and len(tri):  # BRepMesh winds by the surface's parameters: turn it to the face's normal
+            X = xyz[tri]
+            if np.einsum("ij,ij->", np.cross(X[:, 1] - X[:, 0], X[:, 2] - X[:, 0]), n[tri].sum(1)) < 0:
+                tri = tri[:, ::-1]
         idx = buf.accessor(np.asarray(tri, "<u4").reshape(-1), "SCALAR", 34963)
-        doc["meshes"].append({"name": f"face {fid}", "primitives": [{"attributes": {"POSITION": pos}, "indices": idx}]})
+        doc["meshes"].append({"name": f"face {fid}", "primitives": [{"attributes": attrs, "indices": idx}]})
         doc["nodes"].append({"name": f"face {fid}", "mesh": len(doc["meshes"]) - 1})
         doc["scenes"][0]["nodes"].append(len(doc["nodes"]) - 1)
     data = buf.data()
@@ -112,16 +136,57 @@ def _read(doc, b, index):
     return np.frombuffer(b, dt, a["count"] * n, v.get("byteOffset", 0) + a.get("byteOffset", 0))
 
 
+def gltfpack(pack, glb: bytes, ratio: float) -> bytes:
+    """``gltfpack -si ratio -se 1 -noq -kn`` of a GLB's bytes."""
+    with tempfile.TemporaryDirectory() as d:
+        src, dst = Path(d) / "fine.glb", Path(d) / "simple.glb"
+        src.write_bytes(glb)
+        subprocess.run(pack + ["-i", str(src), "-o", str(dst), "-si", f"{ratio:.6f}", "-se", "1", "-noq", "-kn"],
+                       check=True, capture_output=True)
+        return dst.read_bytes()
+
+
+def face_normals(faces, items) -> list:
+    """OCCT's exact normals (oriented as the face) at the (u, v) nodes of BRepMesh items."""
+    from OCP.BRepGProp import BRepGProp_Face
+    from OCP.gp import gp_Pnt, gp_Vec
+
+    out = []
+    for fid, _, xyz, _, uv in items:
+        g = BRepGProp_Face(faces.face(fid))
+        n = np.zeros((len(xyz), 3))
+        p, v = gp_Pnt(), gp_Vec()
+        for j, (a, b) in enumerate(uv.tolist() if uv is not None else []):  # one OCP call per node
+            g.Normal(a, b, p, v)
+            n[j] = (v.X(), v.Y(), v.Z())
+        out.append(n)
+    return out
+
+
+def browser_normal_errors(scene, cam, ours_glb: bytes, gp_glb: bytes, e_ref: float, workdir: Path):
+    """Mean per-pixel normal error (deg) of ours (normal-mapped) and of gltfpack's mesh (vertex
+    normals) in three.js, against the exact normal of the surface point seen there (nmpreview's
+    surface-id frame of a tessellation at ``e_ref``), on the pixels all three cover."""
+    from browser import browser_frame, exact_normals, normal_error
+    from scipy.ndimage import binary_erosion
+
+    from nmcompile.preview.lod import tessellate_cut
+
+    mask, exact = exact_normals(scene, tessellate_cut(scene, e_ref)[0], cam)
+    (workdir / "ours.glb").write_bytes(ours_glb)
+    (workdir / "gltfpack.glb").write_bytes(gp_glb)
+    a = browser_frame(workdir / "ours.glb", cam, 0, "normals", workdir)
+    b = browser_frame(workdir / "gltfpack.glb", cam, 0, "nomap", workdir)
+    both = binary_erosion(mask & (a[..., 3] > 0) & (b[..., 3] > 0), iterations=1)
+    return float(normal_error(a, exact, both, cam).mean()), float(normal_error(b, exact, both, cam).mean()), \
+        int(both.sum())
+
+
 def simplify(pack, fine_glb: bytes, ratio: float, faces, area: float):
     """gltfpack -si ratio of the fine mesh: (triangles, measured maximum error, GLB bytes)."""
     import bench_lod as L
 
-    with tempfile.TemporaryDirectory() as d:
-        src, dst = Path(d) / "fine.glb", Path(d) / "simple.glb"
-        src.write_bytes(fine_glb)
-        subprocess.run(pack + ["-i", str(src), "-o", str(dst), "-si", f"{ratio:.6f}", "-se", "1", "-noq", "-kn"],
-                       check=True, capture_output=True)
-        simple = dst.read_bytes()
+    simple = gltfpack(pack, fine_glb, ratio)
     items = glb_faces(simple)
     m, _ = L.measured_max(faces, items, 1, area_ref=area)
     return sum(len(x[3]) for x in items), m, len(simple)
@@ -143,6 +208,9 @@ def main(argv=None):
     ap.add_argument("--equal-error", type=int, default=4, metavar="N",
                     help="also search gltfpack's ratio (N more simplifications at most) until its measured maximum "
                          "matches ours: triangles at equal error (issue 11); 0: equal triangles only")
+    ap.add_argument("--no-normals", dest="normals", action="store_false",
+                    help="skip the browser comparison of per-pixel normal error at the coarsest level (needs "
+                         "`make setup`: chromium and tools/node)")
     a = ap.parse_args(argv)
     pack = gltfpack_bin()
     print("| model | e / size | ours: triangles, max err / e, GLB bytes | cadquery GLB (BRepMesh d = e): triangles, "
@@ -183,6 +251,15 @@ def main(argv=None):
                 best = min(ok, key=lambda t: t[1]) if ok else min(tries, key=lambda t: abs(t[2] / m_ours - 1))
                 row.update(gp_eq=best[1], gp_eq_err=best[2] / e, gp_eq_matched=bool(ok),
                            gp_tries=[(round(t[0], 5), t[1], round(t[2] / e, 3)) for t in tries])
+            if a.normals and r == max(float(x) for x in a.levels.split(",")):  # the coarsest level
+                from nmcompile.preview.view import auto_camera
+
+                cam = auto_camera(scene.bounds, (320, 240), 35.0)
+                viewer_glb = gltfpack(pack, faces_glb(fine, face_normals(faces, fine), viewer=True), ratio)
+                with tempfile.TemporaryDirectory() as d:
+                    row["ours_deg"], row["gp_deg"], row["pixels"] = browser_normal_errors(
+                        scene, cam, export_gltf(scene, ExportOptions(errors=(f"{r}x",)), name="ours").glb_bytes(),
+                        viewer_glb, e / 10, Path(d))
             rows.append(row)
             eq = (f" | {row['gp_eq']:,}, {row['gp_eq_err']:.3f}{'' if row['gp_eq_matched'] else ' (not matched)'} | "
                   f"{n_ours / max(row['gp_eq'], 1):.2f}" if a.equal_error else "")
@@ -190,6 +267,10 @@ def main(argv=None):
                   f"{cq_tris:,}, {row['cq_err']:.3f}, {cq_bytes if cq_bytes is None else f'{cq_bytes:,}'} | "
                   f"{n_gp:,}, {row['gp_err']:.3f}, {gp_bytes:,} | {row['gp_err'] / row['ours_err']:.2f}{eq} |",
                   flush=True)
+            if "ours_deg" in row:
+                print(f"<!-- browser, per-pixel normal error at the coarsest level over {row['pixels']} pixels: ours "
+                      f"(normal map) {row['ours_deg']:.3f} deg, gltfpack (vertex normals) {row['gp_deg']:.3f} deg, "
+                      f"ratio {row['ours_deg'] / row['gp_deg']:.2f} -->", flush=True)
             if a.equal_error:
                 print(f"<!-- gltfpack tries (ratio, triangles, max err / e): {row['gp_tries']} -->", flush=True)
     return rows
