@@ -487,6 +487,9 @@ def _refine(s: Surface, B, bnd_uv, bnd_xyz, e, inner_uv, constraints, origin, sc
     nothing is inside."""
     seg_a, seg_b = B[e[:, 0]], B[e[:, 1]]
     nb = len(B)
+    # how far the Seam Graph puts each boundary vertex off this surface (the file's gap, the cut's moves)
+    bnd_off = bnd_xyz - surface_points(s, bnd_uv[:, 0], bnd_uv[:, 1])
+    history = []  # the largest fixable error after each pass
     for p in range(passes + 1):
         verts = np.concatenate([B, _to_plane(inner_uv, origin, scale)])
         tri, all_v = _triangulate(verts, constraints, seg_a, seg_b, len(e))
@@ -498,14 +501,28 @@ def _refine(s: Surface, B, bnd_uv, bnd_xyz, e, inner_uv, constraints, origin, sc
         xyz[nb:] = surface_points(s, uv[nb:, 0], uv[nb:, 1]) if len(uv) > nb else 0
         if not len(tri):
             return None
-        err_t, worst_uv, inner_side = _triangle_errors(s, uv, xyz, tri, nb, e)
-        bad = err_t > error
-        if not bad.any() or p == passes:
+        off = np.zeros_like(xyz)
+        off[:nb] = bnd_off
+        err_t, fixable, worst_uv, inner_side = _triangle_errors(s, uv, xyz, tri, e, off)
+        bad = fixable > error
+        history.append(float(fixable.max()))
+        if not bad.any() or p == passes or _stalled(history):
             break
         new_uv, constraints = _split_failing(tri[bad], inner_side[bad], worst_uv[bad], _to_plane(uv, origin, scale),
                                              uv, n_in, constraints)
         inner_uv = np.concatenate([inner_uv, new_uv])
     return tri, uv, xyz, err_t, len(extra)
+
+
+def _stalled(history, window: int = 3, gain: float = 0.05) -> bool:
+    """The last ``window`` passes lowered the largest error by less than
+    ``gain`` of it: what is left is not the interior's (a triangle on a
+    trim segment whose surface image strays from its 3D chord keeps that
+    share at its samples however often it is split: tail section face 341
+    doubled its triangles every pass, 18,065 after 16 passes against
+    BRepMesh's 8, at 1.62e from the 4th pass on). The patch reports the
+    error it reached (``PatchMesh.error`` above ``target``)."""
+    return len(history) > window and history[-1] > (1 - gain) * history[-1 - window]
 
 
 def _split_failing(tb, inner_side, worst_uv, T_plane, uv, n_in, constraints):
@@ -590,8 +607,17 @@ def _cancel_folds(tri, bnd_id):
     return tri[~fold]
 
 
-def _triangle_errors(s: Surface, uv, xyz, tri, nb, boundary_edges):
-    """Largest sampled distance per triangle and the parameters where it is."""
+def _triangle_errors(s: Surface, uv, xyz, tri, boundary_edges, offset):
+    """Per triangle: the largest sampled distance, the largest part of it that
+    more vertices can remove, and the parameters where that is. ``offset``:
+    each vertex's position less its surface point (non-zero on the boundary
+    only). A triangle on boundary vertices that sit off the surface (a sewing
+    gap, a collapsed seam) carries their offset interpolated; no inner vertex
+    changes that, so the check pass splits by the rest (the distance of the
+    triangle on the vertices' surface points). Splitting by the whole
+    distance never converged where the offset is above the error: tail
+    section face 341, 18,065 triangles after 16 passes against BRepMesh's 8,
+    still at 1.6e.)"""
     bary = _BARY
     # midpoints of edges that are not trim segments (those are the seam's own chords)
     m = len(tri)
@@ -609,10 +635,14 @@ def _triangle_errors(s: Surface, uv, xyz, tri, nb, boundary_edges):
     lin = np.einsum("kj,mjd->mkd", W, Xt)
     SKL = surface_derivs(s, suv[..., 0].ravel(), suv[..., 1].ravel(), 1)
     S = SKL[0, 0].reshape(m, len(W), 3)
-    d = _deviation(S - lin, SKL[1, 0].reshape(S.shape), SKL[0, 1].reshape(S.shape))
+    Su, Sv = SKL[1, 0].reshape(S.shape), SKL[0, 1].reshape(S.shape)
+    d = _deviation(S - lin, Su, Sv)
+    fix = _deviation(S - lin + np.einsum("kj,mjd->mkd", W, offset[tri]), Su, Sv)
     d[:, len(bary):] = np.where(inner_edge, d[:, len(bary):], 0.0)
-    w = d.argmax(1)
-    return d[np.arange(m), w], suv[np.arange(m), w], inner_edge
+    fix[:, len(bary):] = np.where(inner_edge, fix[:, len(bary):], 0.0)
+    w = fix.argmax(1)
+    r = np.arange(m)
+    return d.max(1), fix[r, w], suv[r, w], inner_edge
 
 
 def _empty(error) -> PatchMesh:
