@@ -178,8 +178,9 @@ def browser_normal_errors(scene, cam, ours_glb: bytes, gp_glb: bytes, e_ref: flo
     a = browser_frame(workdir / "ours.glb", cam, 0, "normals", workdir)
     b = browser_frame(workdir / "gltfpack.glb", cam, 0, "nomap", workdir)
     both = binary_erosion(mask & (a[..., 3] > 0) & (b[..., 3] > 0), iterations=1)
-    return float(normal_error(a, exact, both, cam).mean()), float(normal_error(b, exact, both, cam).mean()), \
-        int(both.sum())
+    # either side: open shells are two-sided, and three.js turns their normals towards the eye
+    return (float(normal_error(a, exact, both, cam, unoriented=True).mean()),
+            float(normal_error(b, exact, both, cam, unoriented=True).mean()), int(both.sum()))
 
 
 def simplify(pack, fine_glb: bytes, ratio: float, faces, area: float):

@@ -105,6 +105,8 @@ def frame_normals(img, cam) -> np.ndarray:
     return world / np.maximum(np.linalg.norm(world, axis=-1, keepdims=True), 1e-12)
 
 
-def normal_error(img, exact, mask, cam) -> np.ndarray:
-    """Degrees between the frame's normals and ``exact`` on ``mask``."""
-    return np.degrees(np.arccos(np.clip(np.einsum("ijk,ijk->ij", frame_normals(img, cam), exact)[mask], -1, 1)))
+def normal_error(img, exact, mask, cam, unoriented: bool = False) -> np.ndarray:
+    """Degrees between the frame's normals and ``exact`` on ``mask``; ``unoriented``: either
+    side of the surface (a two-sided material turns the normal towards the eye)."""
+    c = np.einsum("ijk,ijk->ij", frame_normals(img, cam), exact)[mask]
+    return np.degrees(np.arccos(np.clip(np.abs(c) if unoriented else c, -1, 1)))
