@@ -211,15 +211,16 @@ class Lod:
         meshes = {int(i): self.meshes[int(i)] for i in np.nonzero(visible)[0] if int(i) in self.meshes}
         tri = sum(len(m.triangles) for m in meshes.values())
         vis_err = [m.error / vt.pixel_size[i] * vt.sin_alpha[i] for i, m in meshes.items() if len(m.triangles)]
-        # the patches whose measured error is above what they were made for
-        # (the check pass ran out), worst first: the frame names them
+        # the patches whose measured error is above what they were made for,
+        # worst first, with the reason (``PatchMesh.short_of_target``): the frame names them
         over = sorted((i for i, m in meshes.items() if len(m.triangles) and m.error > m.target),
                       key=lambda i: -meshes[i].error / meshes[i].target)
         stats.update(triangles=int(tri), vertices=int(sum(len(m.xyz) for m in meshes.values())),
                      seam_vertices=int(cu["vertices"]),
                      max_error_px=float(max(vis_err)) if vis_err else 0.0,
                      mean_error_px=float(np.mean(vis_err)) if vis_err else 0.0,
-                     over_target=[(int(i), round(meshes[i].error / meshes[i].target, 3)) for i in over],
+                     over_target=[(int(i), round(meshes[i].error / meshes[i].target, 3),
+                                   meshes[i].short_of_target) for i in over],
                      ms_view=(t1 - t0) * 1e3, ms_cut=(t2 - t1) * 1e3, ms_tessellate=(t3 - t2) * 1e3)
         self.frame_index += 1
         return meshes, stats

@@ -128,6 +128,11 @@ class PatchMesh:
     target: float  # the error asked for, mm
     crossings: int = 0  # vertices the CDT added where trim segments crossed
     folds: int = 0  # triangle pairs dropped as folds (see ``_cancel_folds``)
+    # why ``error`` is above ``target``: "" (it is not), "offset" (by the
+    # offset of its Seam Graph vertices from the surface alone: a sewing gap,
+    # a collapsed seam), "stalled" (the check pass stopped gaining, see
+    # ``_stalled``) or "passes" (``refine_passes`` ran out)
+    short_of_target: str = ""
 
 
 def _span_cuts(knots, lo, hi, n_max):
@@ -406,8 +411,10 @@ def tessellate(geometry: Surface, texture: Surface, loop_uv: np.ndarray, loop_of
                   constraints, origin, scale, error, options.refine_passes)
     if res is None:
         return _empty(error)
-    tri, uv, xyz, err_t, crossings = res
-    return _finish(geometry, texture, uv, xyz, tri, np.asarray(seam_id)[keep_v], err_t, error, crossings)
+    tri, uv, xyz, err_t, crossings, why = res
+    mesh = _finish(geometry, texture, uv, xyz, tri, np.asarray(seam_id)[keep_v], err_t, error, crossings)
+    mesh.short_of_target = why if mesh.error > mesh.target else ""
+    return mesh
 
 
 def _trim_box(s: Surface, loop_uv):
@@ -483,13 +490,14 @@ def _refine(s: Surface, B, bnd_uv, bnd_xyz, e, inner_uv, constraints, origin, sc
     """CDT, then check passes: the failing triangles' longest inner sides are
     split (``_split_failing``) and the CDT redone, ``passes`` times at most.
     Returns triangles, (u, v), positions (the boundary's from the Seam
-    Graph), per-triangle errors and the CDT's crossing vertices; None when
-    nothing is inside."""
+    Graph), per-triangle errors, the CDT's crossing vertices and why the
+    passes stopped short ("offset", "stalled", "passes"); None when nothing
+    is inside."""
     seg_a, seg_b = B[e[:, 0]], B[e[:, 1]]
     nb = len(B)
     # how far the Seam Graph puts each boundary vertex off this surface (the file's gap, the cut's moves)
     bnd_off = bnd_xyz - surface_points(s, bnd_uv[:, 0], bnd_uv[:, 1])
-    history = []  # the largest fixable error after each pass
+    history = []  # (largest fixable error, triangles) after each pass
     for p in range(passes + 1):
         verts = np.concatenate([B, _to_plane(inner_uv, origin, scale)])
         tri, all_v = _triangulate(verts, constraints, seg_a, seg_b, len(e))
@@ -505,24 +513,34 @@ def _refine(s: Surface, B, bnd_uv, bnd_xyz, e, inner_uv, constraints, origin, sc
         off[:nb] = bnd_off
         err_t, fixable, worst_uv, inner_side = _triangle_errors(s, uv, xyz, tri, e, off)
         bad = fixable > error
-        history.append(float(fixable.max()))
-        if not bad.any() or p == passes or _stalled(history):
+        history.append((float(fixable.max()), len(tri)))
+        if not bad.any():
+            why = "offset"  # above target, if at all, by its boundary vertices' offset alone
+            break
+        why = "stalled" if _stalled(history) else "passes"
+        if p == passes or why == "stalled":
             break
         new_uv, constraints = _split_failing(tri[bad], inner_side[bad], worst_uv[bad], _to_plane(uv, origin, scale),
                                              uv, n_in, constraints)
         inner_uv = np.concatenate([inner_uv, new_uv])
-    return tri, uv, xyz, err_t, len(extra)
+    return tri, uv, xyz, err_t, len(extra), why
 
 
-def _stalled(history, window: int = 3, gain: float = 0.05) -> bool:
-    """The last ``window`` passes lowered the largest error by less than
-    ``gain`` of it: what is left is not the interior's (a triangle on a
-    trim segment whose surface image strays from its 3D chord keeps that
-    share at its samples however often it is split: tail section face 341
-    doubled its triangles every pass, 18,065 after 16 passes against
-    BRepMesh's 8, at 1.62e from the 4th pass on). The patch reports the
-    error it reached (``PatchMesh.error`` above ``target``)."""
-    return len(history) > window and history[-1] > (1 - gain) * history[-1 - window]
+def _stalled(history, window: int = 4, gain: float = 0.05, growth: float = 6.0) -> bool:
+    """Over the last ``window`` passes the triangles grew ``growth``-fold and
+    the largest error fell by less than ``gain`` of it: what is left is not
+    the interior's (a triangle on a trim segment whose surface image strays
+    from its 3D chord keeps that share at its samples however often it is
+    split: tail section face 341 doubled its triangles every pass, 18,065
+    after 16 passes against BRepMesh's 8, at 1.62e from the 4th pass on).
+    ``history``: (largest error, triangles) per pass. A plain "no gain in 3
+    passes" stopped four filleted-part patches at 1e-4x that were still
+    converging (measured maximum 1.56e against 1.07e). The patch then
+    reports the error it reached (``PatchMesh.short_of_target``)."""
+    if len(history) <= window:
+        return False
+    (e0, n0), (e1, n1) = history[-1 - window], history[-1]
+    return e1 > (1 - gain) * e0 and n1 > growth * n0
 
 
 def _split_failing(tb, inner_side, worst_uv, T_plane, uv, n_in, constraints):

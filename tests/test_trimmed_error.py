@@ -197,3 +197,38 @@ def test_oracle_against_known_distances():
     far = c + np.array([3.0, -3.0, 5.0])[:, None] * (r + 100.0) * t  # in the plane, outside the trim
     d, counts = faces.distances(15, far)
     assert counts["OUT"] == 3 and np.all(d >= 2 * (r + 100.0))
+
+
+def test_patches_short_of_target_say_why(compiled):
+    """The check pass reaches its target or the patch says why not: on the
+    filleted part at 1e-4x (chord_tol = e, so seam triangles may not get
+    there) every patch above its target names a reason, none within it does."""
+    from nmcompile.preview.scene import load_scene
+
+    scene = load_scene(compiled("filleted_part.step"))
+    meshes = tessellate_cut(scene, uniform_errors(scene, 1e-4))[0]
+    drawn = [m for m in meshes.values() if len(m.triangles)]
+    over = [m for m in drawn if m.error > m.target]
+    print(f"\n{len(over)} of {len(drawn)} patches above target:",
+          sorted((round(m.error / m.target, 2), m.short_of_target) for m in over))
+    assert all(m.short_of_target in ("offset", "stalled", "passes") for m in over)
+    assert all(m.short_of_target == "" for m in drawn if m.error <= m.target)
+
+
+@pytest.mark.slow
+def test_a_check_pass_that_stops_gaining_stops(compiled):
+    """Tail section face 341 at 1e-3x: the error left is on its trim segments
+    (1.62e in our estimate, 0.54e measured on BRepMesh's 8 triangles). The
+    check pass used to double its triangles every pass, 18,065 after 16; it
+    now stops (``_stalled``) and says so, and the model stays below
+    BRepMesh's 7,266 triangles at the same measured maximum (it had 22,996)."""
+    from nmcompile.preview.scene import load_scene
+
+    scene = load_scene(compiled("tail_section_asm_analysissitus.stp"))
+    meshes = tessellate_cut(scene, uniform_errors(scene, 1e-3))[0]
+    p = int(np.nonzero(scene.patches["face_id"] == 341)[0][0])
+    total = sum(len(m.triangles) for m in meshes.values())
+    print(f"\nface 341: {len(meshes[p].triangles)} triangles, {meshes[p].error / meshes[p].target:.2f} of its target "
+          f"({meshes[p].short_of_target}); model {total} triangles")
+    assert len(meshes[p].triangles) < 1000 and meshes[p].short_of_target == "stalled"
+    assert total < 7266
