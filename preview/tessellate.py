@@ -632,10 +632,9 @@ def _triangle_errors(s: Surface, uv, xyz, tri, boundary_edges, offset):
     only). A triangle on boundary vertices that sit off the surface (a sewing
     gap, a collapsed seam) carries their offset interpolated; no inner vertex
     changes that, so the check pass splits by the rest (the distance of the
-    triangle on the vertices' surface points). Splitting by the whole
-    distance never converged where the offset is above the error: tail
-    section face 341, 18,065 triangles after 16 passes against BRepMesh's 8,
-    still at 1.6e.)"""
+    triangle on the vertices' surface points). On the models measured this
+    changed no triangle count; where splitting does not converge for other
+    reasons, ``_stalled`` stops it."""
     bary = _BARY
     # midpoints of edges that are not trim segments (those are the seam's own chords)
     m = len(tri)
