@@ -1,15 +1,24 @@
 """Benchmark: the whole compile against the static mesh a user would make instead.
 
-    python bench/bench_compile.py [MODEL ...] [--quick]
+    python bench/bench_compile.py [MODEL ...] [--quick | --all] [--scaling [--copies-of MODEL]]
 
-Per model, side by side in one run:
-- seconds per stage of `nmcompile compile` (fresh work folder);
+Per model, side by side in one run, each measurement in its own process
+(so peak memory is that job's alone):
+- seconds per stage of `nmcompile compile` (fresh work folder, `-j 1`);
 - total compile time against OCCT's read + BRepMesh_IncrementalMesh at the
-  same chordal tolerance (the polyline stage's), as a ratio;
+  same chordal tolerance (the polyline stage's), as a ratio, and the
+  geometric mean of the ratios;
+- peak RSS of the compile (the process and its supervised read child)
+  against OCCT's read + mesh;
 - .nmpack bytes against that mesh (float32 positions + normals, uint32
-  indices) and against cadquery's GLB export at the same tolerance.
-Then, on the first model, -j 2 against -j 1. `--scaling` compiles 1, 4 and
-16 placed copies of filleted_part and prints milliseconds per patch.
+  indices), against cadquery's GLB export at the same tolerance and against
+  gltfpack at its defaults on that GLB;
+- `-j 2` against `-j 1` on every model with more than 1,000 patches, and
+  whether the two packs are the same bytes.
+`--scaling` compiles 1, 4 and 16 placed copies of filleted_part (or
+`--copies-of MODEL`) and prints milliseconds per patch and peak memory.
+Issue 12's targets: time ratio at most 2.0 per model and 1.5 geometric
+mean; -j 2 at least 1.7x; bytes ratio at most 0.25; memory at most 2x.
 """
 
 from __future__ import annotations
@@ -17,6 +26,9 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
+import resource
+import subprocess
 import sys
 import tempfile
 import time
@@ -28,8 +40,9 @@ DEFAULT = [ROOT / "sample_models" / "filleted_part.step", ROOT / "sample_models"
            MODELS / "repatch_hpdc_analysissitus.stp", MODELS / "race_car_nose_ansys.stp"]
 
 
-def occt_mesh(path: Path, deflection: float):
-    """Seconds, mesh bytes (f32 pos+normal, u32 index), GLB bytes."""
+def occt_mesh(path: Path, deflection: float, glb: Path):
+    """Seconds, mesh bytes (f32 pos+normal, u32 index), GLB bytes (written to ``glb``),
+    triangles and the peak RSS (MB) once meshed (before the GLB export)."""
     import cadquery as cq
     from OCP.BRep import BRep_Tool
     from OCP.BRepMesh import BRepMesh_IncrementalMesh
@@ -58,16 +71,15 @@ def occt_mesh(path: Path, deflection: float):
             tris += tri.NbTriangles()
         exp.Next()
     mesh_bytes = nodes * 24 + tris * 12
-    with tempfile.TemporaryDirectory() as d:
-        glb = Path(d) / "m.glb"
-        try:
-            asm = cq.Assembly(cq.Shape.cast(shape))
-            asm.save(str(glb), tolerance=deflection, angularTolerance=0.5)
-            glb_bytes = glb.stat().st_size
-        except Exception as exc:  # cadquery's exporter is not ours to fix
-            print(f"  (GLB export failed: {type(exc).__name__}: {exc})")
-            glb_bytes = None
-    return seconds, mesh_bytes, glb_bytes, tris
+    peak = sum(peak_mb())
+    try:
+        asm = cq.Assembly(cq.Shape.cast(shape))
+        asm.save(str(glb), tolerance=deflection, angularTolerance=0.5)
+        glb_bytes = glb.stat().st_size
+    except Exception as exc:  # cadquery's exporter is not ours to fix
+        print(f"  (GLB export failed: {type(exc).__name__}: {exc})", file=sys.stderr)
+        glb_bytes = None
+    return seconds, mesh_bytes, glb_bytes, tris, peak
 
 
 def compile_once(model: Path, out: Path, work: Path, jobs: int = 1):
@@ -109,15 +121,13 @@ def copies(model: Path, n: int, out: Path) -> Path:
 
 
 def scaling(model: Path, tmp: Path, ns=(1, 4, 16)):
-    """Seconds per patch for N placed copies of a model: should stay flat."""
+    """Seconds per patch and peak memory for N placed copies of a model: should stay flat."""
     for n in ns:
         src = copies(model, n, tmp / f"copies{n}.step")
-        secs, res = compile_once(src, tmp / f"copies{n}.nmpack", tmp / f"wc{n}")
-        from nmcompile.artifact import read_artifact
-
-        P = len(read_artifact(tmp / f"copies{n}.nmpack").groups["patches"]["face_id"])
-        print(json.dumps(dict(model=model.name, copies=n, patches=P, compile_s=round(secs, 2),
-                              ms_per_patch=round(1000 * secs / P, 1))), flush=True)
+        row = in_process("compile", src, tmp / f"copies{n}.nmpack", tmp / f"wc{n}", 1)
+        print(json.dumps(dict(model=model.name, copies=n, patches=row["patches"], compile_s=round(row["seconds"], 2),
+                              ms_per_patch=round(1000 * row["seconds"] / row["patches"], 1),
+                              peak_mb=round(row["peak_mb"]))), flush=True)
 
 
 def incremental(tmp: Path, n_faces: int = 200):
@@ -135,11 +145,95 @@ def incremental(tmp: Path, n_faces: int = 200):
                           identical=same)), flush=True)
 
 
+def peak_mb() -> tuple[float, float]:
+    """Peak RSS (MB) of this process and of its largest finished child (the read stage's);
+    their sum bounds the job's peak from above."""
+    return (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+            resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0)
+
+
+def child(args) -> int:
+    """One measurement in this (fresh) process; prints one JSON line."""
+    logging.basicConfig(level=logging.ERROR)
+    if args[0] == "compile":
+        model, out, work, jobs = Path(args[1]), Path(args[2]), Path(args[3]), int(args[4])
+        secs, res = compile_once(model, out, work, jobs)
+        from nmcompile.artifact import read_artifact
+
+        art = read_artifact(out)
+        row = dict(seconds=secs, stages={st.name: st.seconds for st in res.stages},
+                   patches=int(len(art.groups["patches"]["face_id"])), chord_tol_mm=float(art.attrs["chord_tol_mm"]))
+    else:
+        secs, mesh_bytes, glb_bytes, tris, peak = occt_mesh(Path(args[1]), float(args[2]), Path(args[3]))
+        row = dict(seconds=secs, mesh_bytes=mesh_bytes, glb_bytes=glb_bytes, triangles=tris, peak_mb=peak)
+        print("BENCH " + json.dumps(row), flush=True)
+        return 0
+    row["peak_mb"] = sum(peak_mb())
+    print("BENCH " + json.dumps(row), flush=True)
+    return 0
+
+
+def in_process(*args) -> dict:
+    """Run ``child(args)`` in a fresh Python; its JSON row."""
+    p = subprocess.run([sys.executable, __file__, "--child", *map(str, args)], capture_output=True, text=True)
+    rows = [ln for ln in p.stdout.splitlines() if ln.startswith("BENCH ")]
+    if p.returncode or not rows:
+        raise SystemExit(f"bench_compile: {args[0]} {args[1]} failed:\n{p.stderr[-2000:]}")
+    return json.loads(rows[-1][6:])
+
+
+def gltfpack_default(glb: Path) -> int | None:
+    """Bytes of gltfpack at its defaults (quantized, not simplified) on a GLB; None without node."""
+    sys.path.insert(0, str(ROOT / "bench"))
+    try:
+        from bench_export import gltfpack_bin
+
+        out = glb.with_suffix(".gltfpack.glb")
+        subprocess.run(gltfpack_bin() + ["-i", str(glb), "-o", str(out)], check=True, capture_output=True)
+        return out.stat().st_size
+    except (OSError, subprocess.CalledProcessError) as exc:
+        print(f"  (gltfpack failed: {exc})")
+        return None
+
+
+def compare(models: list[Path], tmp: Path) -> None:
+    """The per-model table, then the geometric mean of the time ratios."""
+    ratios = []
+    for m in models:
+        out = tmp / f"{m.stem}.nmpack"
+        ours = in_process("compile", m, out, tmp / f"w-{m.stem}", 1)
+        occt = in_process("occt", m, ours["chord_tol_mm"], tmp / f"{m.stem}.glb")
+        gp = gltfpack_default(tmp / f"{m.stem}.glb") if occt["glb_bytes"] else None
+        nb = out.stat().st_size
+        ours_mb, occt_mb = ours["peak_mb"], occt["peak_mb"]
+        row = dict(model=m.name, patches=ours["patches"], chord_tol_mm=round(ours["chord_tol_mm"], 6),
+                   compile_s=round(ours["seconds"], 2), stages={k: round(v, 2) for k, v in ours["stages"].items()},
+                   occt_read_mesh_s=round(occt["seconds"], 2), ratio_time=round(ours["seconds"] / occt["seconds"], 2),
+                   compile_peak_mb=round(ours_mb), occt_peak_mb=round(occt_mb), ratio_memory=round(ours_mb / occt_mb, 2),
+                   nmpack_bytes=nb, mesh_bytes=occt["mesh_bytes"], mesh_triangles=occt["triangles"],
+                   ratio_bytes_mesh=round(nb / occt["mesh_bytes"], 3),
+                   ratio_bytes_glb=round(nb / occt["glb_bytes"], 3) if occt["glb_bytes"] else None,
+                   ratio_bytes_gltfpack=round(nb / gp, 3) if gp else None)
+        ratios.append(row["ratio_time"])
+        if ours["patches"] > 1000:  # -j 2 against -j 1, side by side
+            two = in_process("compile", m, tmp / f"{m.stem}.j2.nmpack", tmp / f"w2-{m.stem}", 2)
+            row.update(j2_s=round(two["seconds"], 2), speedup_j2=round(ours["seconds"] / two["seconds"], 2),
+                       j2_identical=out.read_bytes() == (tmp / f"{m.stem}.j2.nmpack").read_bytes())
+        print(json.dumps(row), flush=True)
+    if ratios:
+        print(json.dumps(dict(models=len(ratios), geomean_ratio_time=round(math.exp(sum(map(math.log, ratios)) / len(ratios)), 2),
+                              max_ratio_time=max(ratios))), flush=True)
+
+
 def main():
+    if len(sys.argv) > 2 and sys.argv[1] == "--child":
+        return child(sys.argv[2:])
     ap = argparse.ArgumentParser()
     ap.add_argument("models", nargs="*")
     ap.add_argument("--quick", action="store_true", help="only the sample models")
-    ap.add_argument("--scaling", action="store_true", help="only the N-copies scaling run (filleted_part)")
+    ap.add_argument("--scaling", action="store_true", help="only the N-copies scaling run")
+    ap.add_argument("--copies-of", default=str(ROOT / "sample_models" / "filleted_part.step"),
+                    help="the model --scaling copies (e.g. sample_models/car_body.step: 16 copies, ~16,000 patches)")
     ap.add_argument("--incremental", action="store_true", help="only the one-face-changed rebuild")
     ap.add_argument("--all", action="store_true", help="every good model of shared/models and the samples")
     args = ap.parse_args()
@@ -151,36 +245,14 @@ def main():
     if args.all:
         odd = {"broken_header_dme_ansys.stp", "odd_tessellated_nist_ftc_08.stp", "odd_wireframe_only_analysissitus.igs"}
         args.models = [str(p) for p in sorted(MODELS.iterdir()) if p.suffix.lower() in (".stp", ".step", ".igs", ".iges")
-                       and p.name not in odd] + [str(p) for p in sorted((ROOT / "sample_models").glob("*.st*p"))]
+                       and p.name not in odd] + [str(p) for p in sorted((ROOT / "sample_models").glob("*.st*p"))] + [str(ROOT / "sample_models" / "surface_soup.iges")]
     if args.scaling:
         with tempfile.TemporaryDirectory() as tmp:
-            scaling(ROOT / "sample_models" / "filleted_part.step", Path(tmp))
+            scaling(Path(args.copies_of), Path(tmp))
         return 0
     models = [Path(m) for m in args.models] or (DEFAULT[:2] if args.quick else DEFAULT)
-    rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        tmp = Path(tmp)
-        for m in models:
-            out = tmp / f"{m.stem}.nmpack"
-            secs, res = compile_once(m, out, tmp / f"w-{m.stem}")
-            from nmcompile.artifact import read_artifact
-
-            tol = float(read_artifact(out).attrs["chord_tol_mm"])
-            ms, mesh_bytes, glb_bytes, tris = occt_mesh(m, tol)
-            per = {s.name: round(s.seconds, 2) for s in res.stages}
-            rows.append(dict(model=m.name, chord_tol_mm=tol, compile_s=round(secs, 2), stages=per,
-                             occt_read_mesh_s=round(ms, 2), ratio_time=round(secs / ms, 1),
-                             nmpack_bytes=out.stat().st_size, mesh_bytes=mesh_bytes, mesh_triangles=tris,
-                             glb_bytes=glb_bytes, ratio_bytes_mesh=round(out.stat().st_size / mesh_bytes, 3),
-                             ratio_bytes_glb=round(out.stat().st_size / glb_bytes, 3) if glb_bytes else None))
-            print(json.dumps(rows[-1]), flush=True)
-        # -j 2 against -j 1, side by side on the first model
-        m = models[0]
-        t1, _ = compile_once(m, tmp / "j1.nmpack", tmp / "wj1", jobs=1)
-        t2, _ = compile_once(m, tmp / "j2.nmpack", tmp / "wj2", jobs=2)
-        same = (tmp / "j1.nmpack").read_bytes() == (tmp / "j2.nmpack").read_bytes()
-        print(json.dumps(dict(model=m.name, j1_s=round(t1, 2), j2_s=round(t2, 2), speedup=round(t1 / t2, 2),
-                              identical=same)))
+        compare(models, Path(tmp))
     return 0
 
 

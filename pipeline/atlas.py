@@ -86,7 +86,9 @@ import numpy as np
 from .errors import OptionsError
 from .options import StageOptions, option
 from .nurbs import surface_derivs, surface_derivs_grid, surface_normals
-from .sae import area_rms, normal_table, pad, patch_samples, quantize, sample_count, texture_sq
+from .nurbs_kernels import newton_texels
+from .polyline import linear_patches
+from .sae import angle_deg, area_rms, normal_table, pad, patch_samples, quantize, sample_count, texture_sq
 from .model import GRID_BYTES, Patches, carried_forward, patch_surface
 from .patchwork import map_patches
 from .stage import Stage, StageData
@@ -235,41 +237,15 @@ def _newton_t(st, scale, u, v, tx, ty, iters, tol, kdom):
     """Damped Newton on the texture surface: (u, v) with t(u, v) = (tx, ty)
     texels.  A step is halved (up to 6 times) until the residual drops, so a
     texel that t cannot reach (just outside its image) stays at the closest
-    point found instead of being thrown across the domain."""
-    ku0, ku1, kv0, kv1 = kdom
-
-    def resid(uu, vv):
-        P0 = surface_derivs(st, uu, vv, 0)[0, 0]
-        return np.stack([tx - P0[:, 0] * scale[0], ty - P0[:, 1] * scale[1]], axis=-1)
-
-    r = resid(u, v)
-    rn = np.hypot(r[:, 0], r[:, 1])
-    for _ in range(iters):
-        if rn.max(initial=0.0) < tol:
-            break
-        D = surface_derivs(st, u, v, 1)
-        ju = D[1, 0][:, :2] * scale
-        jv = D[0, 1][:, :2] * scale
-        det = ju[:, 0] * jv[:, 1] - ju[:, 1] * jv[:, 0]
-        good = np.abs(det) > 1e-300
-        det = np.where(good, det, 1.0)
-        du = np.where(good, (r[:, 0] * jv[:, 1] - r[:, 1] * jv[:, 0]) / det, 0.0)
-        dv = np.where(good, (ju[:, 0] * r[:, 1] - ju[:, 1] * r[:, 0]) / det, 0.0)
-        todo = rn >= tol
-        lam = 1.0
-        for _h in range(7):
-            if not todo.any():
-                break
-            un = np.clip(u + lam * du, ku0, ku1)
-            vn = np.clip(v + lam * dv, kv0, kv1)
-            rr = resid(un, vn)
-            rrn = np.hypot(rr[:, 0], rr[:, 1])
-            acc = todo & (rrn < rn)
-            u, v, r, rn = (np.where(acc, un, u), np.where(acc, vn, v),
-                           np.where(acc[:, None], rr, r), np.where(acc, rrn, rn))
-            todo &= ~acc
-            lam *= 0.5
-    return u, v, rn
+    point found instead of being thrown across the domain.  Compiled per
+    texel (``nurbs_kernels.newton_texels``): a patch has a few dozen texels,
+    where numpy's per-call overhead was most of the bake."""
+    L, refs = st._local_nets
+    nu, nv = st.shape
+    f64 = lambda x: np.ascontiguousarray(x, dtype=np.float64)  # noqa: E731
+    return newton_texels(st.knots_u, st.knots_v, st.degree_u, st.degree_v, nu, nv, L, refs,
+                         st._is_rational, f64(scale), f64(u), f64(v), f64(tx), f64(ty), int(iters),
+                         float(tol), f64(kdom))
 
 
 def bake_patch(s, domain, grid, size, tex, options: AtlasOptions):
@@ -292,6 +268,24 @@ def bake_patch(s, domain, grid, size, tex, options: AtlasOptions):
     return n_nurbs.reshape(H, W, 3), u.reshape(H, W), v.reshape(H, W), res.reshape(H, W)
 
 
+def _affine_bake(s, domain, W: int, H: int, table: np.ndarray) -> dict | None:
+    """``bake_patches``' result for an affine patch (a planar parallelogram,
+    about half the patches of a machined part) in closed form: the normal
+    is one vector, so no texel needs inverting and every SAE sample reads
+    that vector back; the sums are its float16 and table errors times the
+    patch area.  None when the patch is degenerate (no normal)."""
+    u0, u1, v0, v1 = (float(x) for x in domain)
+    D = surface_derivs(s, [0.5 * (u0 + u1)], [0.5 * (v0 + v1)], 1)
+    area = float(np.linalg.norm(np.cross(D[1, 0, 0], D[0, 1, 0]))) * (u1 - u0) * (v1 - v0)
+    if not area > 0:
+        return None
+    n = surface_normals(s, [0.5 * (u0 + u1)], [0.5 * (v0 + v1)])  # (1, 3)
+    shipped = (n.astype(np.float16).astype(np.float64), table[quantize(n[None])][0])
+    sq = [area * float(angle_deg(n, t)[0]) ** 2 for t in shipped]
+    return {"nurbs": np.broadcast_to(n[0], (H, W, 3)).copy(), "residual": np.float64(0.0),
+            "sae_area": np.float64(area), **{f"sae_sq_{k}": np.float64(v) for k, v in zip(SAE_NAMES, sq)}}
+
+
 def bake_patches(geometry: dict, grid: np.ndarray, size: np.ndarray, tex_poles: np.ndarray,
                  options: AtlasOptions = AtlasOptions()) -> list[dict]:
     """Per-patch bakes and their SAE, independent of the other patches (so
@@ -301,11 +295,17 @@ def bake_patches(geometry: dict, grid: np.ndarray, size: np.ndarray, tex_poles: 
     of ``SAE_NAMES``."""
     off = geometry["poles_offsets"]
     table = normal_table()
+    affine = linear_patches(geometry)[0]
     out = []
     for i in range(len(geometry["degree_u"])):  # inherent: each patch has its own surface
         s = patch_surface(geometry, i)
         d = geometry["domain"][i]
         W, H = int(size[i, 0]), int(size[i, 1])
+        if affine[i]:
+            bake = _affine_bake(s, d, W, H, table)
+            if bake is not None:
+                out.append(bake)
+                continue
         tex = tex_poles[off[i]:off[i + 1]].astype(np.float64).reshape(s.shape[0], s.shape[1], 2)
         nn, _, _, res = bake_patch(s, d, grid[i], size[i], tex, options)
         U, V, exact, w = patch_samples(s, d, sample_count(W, H, options.sae_samples, options.sae_max_samples))

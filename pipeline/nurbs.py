@@ -26,9 +26,10 @@ the tests).
 
 Algorithms: Piegl & Tiller, *The NURBS Book*, A2.1 (spans), A2.3 (basis
 functions and derivatives), A3.2/A3.6 (derivatives of the homogeneous
-curve/surface) and A4.2/A4.4 (quotient rule for rational derivatives), all
-vectorized over the parameters.  Python loops run only over degree and
-derivative order.
+curve/surface) and A4.2/A4.4 (quotient rule for rational derivatives).  Curves and bases are
+vectorized over the parameters in numpy; surfaces run in the compiled
+kernels of :mod:`nmcompile.nurbs_kernels` (most calls carry a few dozen
+points, where numpy's per-call overhead dominated).
 
 Derivative arrays: ``curve_derivs`` returns ``CK[k]`` = d^k C/dt^k with shape
 ``(nder+1, N, dim)``.  ``surface_derivs`` returns ``SKL[k, l]`` =
@@ -70,6 +71,8 @@ from functools import cached_property
 from math import comb
 
 import numpy as np
+
+from nmcompile import nurbs_kernels as kernels
 
 __all__ = [
     "Curve",
@@ -400,47 +403,19 @@ def curve_points(c: Curve, t) -> np.ndarray:
 # --------------------------------------------------------------------------
 
 
-def _surface_derivs_chunk(s: Surface, u, v, nder):
-    pu, pv = s.degree_u, s.degree_v
-    nu, nv = s.shape
-    su, bu = basis_derivs(s.knots_u, pu, nu, u, nder)  # (N,), (N, K, pu+1)
-    sv, bv = basis_derivs(s.knots_v, pv, nv, v, nder)
-    # local control nets (N, pu+1, pv+1, 4), translated by their first pole
-    L, refs = s._local_nets
-    pair = (su - pu) * (nv - pv) + (sv - pv)
-    P = np.take(L, pair, axis=0).reshape(-1, pu + 1, pv + 1, 4)
-    ref = np.take(refs, pair, axis=0)
-    # contract v first: (N, pu+1, K, 4), then u: (N, K, K*4) -> (K, K, N, 4)
-    # (batched matmul: much faster than einsum here)
-    N = u.shape[0]
-    K = nder + 1
-    T = np.matmul(bv[:, None, :, :], P).reshape(N, pu + 1, K * 4)
-    Aw = np.matmul(bu, T).reshape(N, K, K, 4).transpose(1, 2, 0, 3)
-    SKL = _rational_surface(Aw, s._is_rational)
-    SKL[0, 0] += ref
-    return SKL
-
-
 def surface_derivs(s: Surface, u, v, nder: int = 0, chunk: int = 8192) -> np.ndarray:
     """``SKL[k, l] = d^{k+l} S / du^k dv^l`` at scattered ``(u[i], v[i])``.
 
-    Shape ``(nder+1, nder+1, N, 3)``; parameters are processed in chunks of
-    ``chunk`` points (keeps the gathered local nets in cache).
-    """
+    Shape ``(nder+1, nder+1, N, 3)``.  ``chunk`` is kept for callers of the
+    numpy evaluator; the compiled kernel needs no chunks."""
     u = np.asarray(u, dtype=np.float64).ravel()
     v = np.asarray(v, dtype=np.float64).ravel()
     if u.shape != v.shape:
         u, v = np.broadcast_arrays(u, v)
-    N = u.shape[0]
-    K = nder + 1
-    chunk = max(1, int(chunk))
-    if N <= chunk:
-        return _surface_derivs_chunk(s, u, v, nder)
-    out = np.empty((K, K, N, 3))
-    for a in range(0, N, chunk):
-        b = min(N, a + chunk)
-        out[:, :, a:b] = _surface_derivs_chunk(s, u[a:b], v[a:b], nder)
-    return out
+    L, refs = s._local_nets
+    nu, nv = s.shape
+    return kernels.surface_derivs(s.knots_u, s.knots_v, s.degree_u, s.degree_v, nu, nv, L, refs,
+                                  s._is_rational, np.ascontiguousarray(u), np.ascontiguousarray(v), int(nder))
 
 
 def surface_points(s: Surface, u, v, chunk: int = 8192) -> np.ndarray:
@@ -457,46 +432,15 @@ def surface_derivs_grid(s: Surface, u, v, nder: int = 0) -> np.ndarray:
     """Derivatives on the grid ``u (Nu,) x v (Nv,)``.
 
     Shape ``(nder+1, nder+1, Nu, Nv, 3)``.  The basis is computed once per
-    axis; the homogeneous net is contracted along u (``(K, Nu, nv, 4)``) and
-    then along v, looping only over the degree.
-    """
-    u = np.asarray(u, dtype=np.float64).ravel()
-    v = np.asarray(v, dtype=np.float64).ravel()
-    pu, pv = s.degree_u, s.degree_v
+    axis, then contracted per grid point on its span-local net."""
+    u = np.ascontiguousarray(np.asarray(u, dtype=np.float64).ravel())
+    v = np.ascontiguousarray(np.asarray(v, dtype=np.float64).ravel())
+    L, refs = s._local_nets
     nu, nv = s.shape
     K = nder + 1
-    su, bu = basis_derivs(s.knots_u, pu, nu, u, nder)  # (Nu, K, pu+1)
-    sv, bv = basis_derivs(s.knots_v, pv, nv, v, nder)  # (Nv, K, pv+1)
-    Nu, Nv = u.shape[0], v.shape[0]
-    # Everything is evaluated relative to the local corner pole
-    # ref(iu, jv) = P[su-pu, sv-pv] (exact algebra; keeps the sums from
-    # cancelling at the scale of the absolute coordinates):
-    #   w_ab (P_ab - P_a0b0) = w_ab (P_ab - P_a0b) + w_ab (P_a0b - P_a0b0)
-    # the first part is local to the u-span (stage 1), the second only needs
-    # the w-part of stage 1 (stage 2).
-    Pe = s.Pw[..., :3] / s.Pw[..., 3:]
-    a0 = su - pu
-    b0 = sv - pv
-    R1 = Pe[a0]  # (Nu, nv, 3): row a0 of each u point
-    # stage 1: along u -> T (K, Nu, nv, 4)
-    T = np.zeros((K, Nu, nv, 4))
-    for a in range(pu + 1):
-        rows = s.Pw[a0 + a].copy()  # (Nu, nv, 4)
-        rows[..., :3] -= rows[..., 3:] * R1
-        for k in range(K):
-            T[k] += bu[:, k, a][:, None, None] * rows
-    # stage 2: along v -> Aw (K, K, Nu, Nv, 4)
-    Aw = np.zeros((K, K, Nu, Nv, 4))
-    base = R1[:, b0, :]  # (Nu, Nv, 3) = ref
-    for b in range(pv + 1):
-        cols = T[:, :, b0 + b, :]  # (K, Nu, Nv, 4), a copy
-        if b:
-            cols[..., :3] += cols[..., 3:] * (R1[:, b0 + b, :] - base)[None]
-        for l in range(K):
-            Aw[:, l] += bv[:, l, b][None, None, :, None] * cols
-    SKL = _rational_surface(Aw, s.rational)
-    SKL[0, 0] += base
-    return SKL
+    SKL = kernels.surface_derivs_grid(s.knots_u, s.knots_v, s.degree_u, s.degree_v, nu, nv, L, refs,
+                                      s._is_rational, u, v, int(nder))
+    return SKL.reshape(K, K, u.shape[0], v.shape[0], 3)
 
 
 def surface_points_grid(s: Surface, u, v) -> np.ndarray:

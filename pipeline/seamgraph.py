@@ -141,6 +141,7 @@ from .nurbs import surface_points
 from .options import StageOptions, option
 from .polyline import linear_patches
 from .seamcut import cut  # noqa: F401  (the runtime's half of the Seam Graph)
+from .seamgraph_kernels import point_in_triangle, seg_dist
 from .scale import resolve_length
 from .stage import Stage, StageData
 
@@ -163,13 +164,9 @@ class SeamGraphOptions(StageOptions):
 
 
 def _seg_dist(X, A, B):
-    """Distances of points X (n,3) to the segment [A, B]."""
-    d = B - A
-    dd = float(d @ d)
-    if dd <= 0:
-        return np.linalg.norm(X - A, axis=1)
-    t = np.clip((X - A) @ d / dd, 0.0, 1.0)
-    return np.linalg.norm(X - (A + t[:, None] * d), axis=1)
+    """Distances of points X (n,3) to the segment [A, B] (compiled: called per step on a few points)."""
+    return seg_dist(np.ascontiguousarray(X, dtype=np.float64), np.ascontiguousarray(A, dtype=np.float64),
+                    np.ascontiguousarray(B, dtype=np.float64))
 
 
 def _dist_to_spans(X: np.ndarray, Y: np.ndarray) -> np.ndarray:
@@ -689,18 +686,25 @@ def _contacts_ok(st: SimplifyState, v, w) -> bool:
 
 
 def _patch_touch(st: SimplifyState, P: int, moved):
-    """Patch P's live 3D points and 3D segments (sorted pairs), v on w where ``moved`` = (v, w)."""
-    pts, segs = set(), set()
-    for lp in range(int(st.patch_loff[P]), int(st.patch_loff[P + 1])):
-        rows = st.loop_rows[st.loop_roff[lp]:st.loop_roff[lp + 1]]
-        r = _reps(st, st.row_point[rows[st.alive[st.row_slot[rows]]]], moved)
-        if len(r) < 3:
-            continue
-        pts.update(r.tolist())
-        nx = np.roll(r, -1)
-        k = r != nx
-        segs.update(zip(np.minimum(r, nx)[k].tolist(), np.maximum(r, nx)[k].tolist()))
-    return pts, segs
+    """Patch P's live 3D points and 3D segments (sorted pairs), v on w where ``moved`` = (v, w).
+    Loops with fewer than 3 live points draw nothing and do not count.  All loops at once:
+    this runs for every collapse that brings two patches near each other."""
+    l0, l1 = int(st.patch_loff[P]), int(st.patch_loff[P + 1])
+    roff = st.loop_roff[l0:l1 + 1]
+    rows = st.loop_rows[roff[0]:roff[-1]]  # the patch's loops are consecutive
+    lid = np.repeat(np.arange(l1 - l0), np.diff(roff))
+    keep = st.alive[st.row_slot[rows]]
+    rows, lid = rows[keep], lid[keep]
+    drawn = (np.bincount(lid, minlength=l1 - l0) >= 3)[lid]
+    r, lid = _reps(st, st.row_point[rows[drawn]], moved), lid[drawn]
+    if not len(r):
+        return set(), set()
+    # the next point along each (cyclic) loop
+    last = np.append(lid[1:] != lid[:-1], True)
+    nxt = np.where(last, np.searchsorted(lid, lid, side="left"), np.arange(1, len(r) + 1) % len(r))
+    nx = r[nxt]
+    k = r != nx
+    return set(r.tolist()), set(zip(np.minimum(r, nx)[k].tolist(), np.maximum(r, nx)[k].tolist()))
 
 
 def collapse_cost(st: SimplifyState, v, w) -> float:
@@ -789,36 +793,14 @@ def _requeue(heap, exact, key, is_exact, kind, ident, ver) -> bool:
 def _uv_ok(st: SimplifyState, s, a, b) -> bool:
     """No other current UV point of any live patch on the chain inside triangle (a, s, b)."""
     c = int(st.slot_chain[s])
-    excl = np.array([st.slot_point[a], st.slot_point[s], st.slot_point[b]])
+    excl = np.array([st.slot_point[a], st.slot_point[s], st.slot_point[b]], dtype=np.int64)
     for i in st.chain_incs[c]:
         P = int(st.inc_patch[i])
         if st.vanished[P]:
             continue
         base = int(st.ioff[i]) - int(st.coff[c])
-        ta, ts, tb = st.uv[base + a], st.uv[base + s], st.uv[base + b]
-        rows = st.prow[st.poff[P]:st.poff[P + 1]]
-        rows = rows[st.alive[st.row_slot[rows]]]
-        pts = st.row_point[rows]
-        X = st.uv[rows[~np.isin(pts, excl)]]
-        if not len(X):
-            continue
-        area = (ts[0] - ta[0]) * (tb[1] - ta[1]) - (ts[1] - ta[1]) * (tb[0] - ta[0])
-        if area == 0.0:
-            continue
-        T = np.stack([ta, ts, tb])
-        L2 = float(((T - np.roll(T, 1, axis=0)) ** 2).sum(axis=1).max())
-        eps = 1e-12 * L2
-        lo, hi = T.min(axis=0) - 1e-9 * np.sqrt(L2), T.max(axis=0) + 1e-9 * np.sqrt(L2)
-        X = X[np.all((X >= lo) & (X <= hi), axis=1)]  # only points in the triangle's box
-        if not len(X):
-            continue
-        sg = 1.0 if area > 0 else -1.0
-
-        def side(p, q):
-            return sg * ((q[0] - p[0]) * (X[:, 1] - p[1]) - (q[1] - p[1]) * (X[:, 0] - p[0]))
-
-        inside = (side(ta, ts) >= -eps) & (side(ts, tb) >= -eps) & (side(tb, ta) >= -eps)
-        if inside.any():
+        if point_in_triangle(st.uv, st.prow[st.poff[P]:st.poff[P + 1]], st.alive, st.row_slot, st.row_point,
+                             excl, st.uv[base + a], st.uv[base + s], st.uv[base + b]):
             return False
     return True
 

@@ -93,6 +93,7 @@ from .options import StageOptions, option
 from .patchwork import map_patches
 from .stage import Stage, StageData
 from .nurbs import Surface, surface_normals, surface_normals_grid
+from .polyline import linear_patches
 
 __all__ = ["StretchOptions", "StretchResult", "stretch", "edge_signal", "start_parametrization",
            "minimize", "energy", "cell_min_cross", "patch_surface", "N_CELLS", "MIN_CROSS"]
@@ -153,6 +154,51 @@ class StretchResult:
 def _angles(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Angle (degrees) between unit vectors, stable for small and large angles."""
     return np.degrees(2.0 * np.arctan2(np.linalg.norm(a - b, axis=-1), np.linalg.norm(a + b, axis=-1)))
+
+
+def extruded(patches: dict) -> tuple[np.ndarray, np.ndarray]:
+    """Per patch: S(u, v) = C(u) + f(v) d (an extrusion along v: cylinders,
+    extruded profiles), and the same with u and v swapped.  Its normal then
+    depends on u alone, so the edge signal is one iso-line's."""
+    _, lin_u, lin_v = linear_patches(patches)
+    P = len(lin_u)
+    off, Pw = patches["poles_offsets"], patches["poles"]
+    if not P:
+        return lin_v, lin_u
+    E = Pw[:, :3] / Pw[:, 3:]
+    nu, nv = patches["n_poles_u"].astype(np.int64), patches["n_poles_v"].astype(np.int64)
+    size = np.linalg.norm(np.maximum.reduceat(E, off[:-1]) - np.minimum.reduceat(E, off[:-1]), axis=1)
+    out = []
+    for lin, along_v in ((lin_v, True), (lin_u, False)):
+        i = np.flatnonzero(lin)
+        cnt = nu[i] if along_v else nv[i]
+        start = np.cumsum(cnt) - cnt
+        pid = np.repeat(i, cnt)
+        j = np.arange(int(cnt.sum())) - np.repeat(start, cnt)
+        a = off[pid] + (2 * j if along_v else j)  # the pole at f = 0 of each line
+        d = E[a + (1 if along_v else nv[pid])] - E[a]  # its translation to f = 1
+        worst = np.zeros(P)
+        np.maximum.at(worst, pid, np.abs(d - d[np.repeat(start, cnt)]).max(axis=1) if len(d) else np.zeros(0))
+        ext = lin.copy()
+        ext[i] = (worst[i] <= 1e-12 * size[i]) & (np.linalg.norm(d[start], axis=1) > 1e-9 * size[i])
+        out.append(ext)
+    return out[0], out[1]
+
+
+def _extruded_signal(s: Surface, domain, substeps: int, n: int, along_v: bool) -> dict:
+    """``edge_signal`` of an extrusion: the normal varies along one parameter only,
+    so the edges across it carry no signal and the diagonals carry the edges' own."""
+    u0, u1, v0, v1 = (float(x) for x in domain)
+    m = int(substeps)
+    if along_v:  # normal depends on u
+        nrm = surface_normals_grid(s, np.linspace(u0, u1, n * m + 1), [0.5 * (v0 + v1)])[:, 0]
+    else:
+        nrm = surface_normals_grid(s, [0.5 * (u0 + u1)], np.linspace(v0, v1, n * m + 1))[0]
+    line = _angles(nrm[1:], nrm[:-1]).reshape(n, m).sum(axis=1)  # (n,)
+    diag = np.repeat(line[:, None], n, axis=1) if along_v else np.repeat(line[None, :], n, axis=0)
+    if along_v:
+        return {"u": np.repeat(line[:, None], n + 1, axis=1), "v": np.zeros((n + 1, n)), "d1": diag, "d2": diag.copy()}
+    return {"u": np.zeros((n, n + 1)), "v": np.repeat(line[None, :], n + 1, axis=0), "d1": diag, "d2": diag.copy()}
 
 
 def edge_signal(s: Surface, domain, substeps: int = 8, n: int = N_CELLS) -> dict:
@@ -382,8 +428,14 @@ def stretch(patches: dict, options: StretchOptions = StretchOptions()) -> Stretc
     r = float(options.resolution)
     sig = {"u": np.zeros((P, n, n + 1)), "v": np.zeros((P, n + 1, n)),
            "d1": np.zeros((P, n, n)), "d2": np.zeros((P, n, n))}
-    for i in range(P):  # inherent: every patch has its own basis
-        e = edge_signal(patch_surface(patches, i), patches["domain"][i], options.substeps, n)
+    affine = linear_patches(patches)[0]  # one normal: no signal, in closed form
+    ext_v, ext_u = extruded(patches)
+    for i in np.flatnonzero(~affine):  # inherent: every patch has its own basis
+        s = patch_surface(patches, i)
+        if ext_v[i] or ext_u[i]:
+            e = _extruded_signal(s, patches["domain"][i], options.substeps, n, bool(ext_v[i]))
+        else:
+            e = edge_signal(s, patches["domain"][i], options.substeps, n)
         for k in sig:
             sig[k][i] = e[k]
     for k in sig:  # round-off of the arclength sums must not flip sizes

@@ -67,7 +67,9 @@ from .model import GRID_BYTES, Patches, carried_forward, patch_surface
 from .nurbs import Surface, basis_derivs, surface_derivs_grid
 from .options import StageOptions, option
 from .patchwork import map_patches
+from .polyline import linear_patches
 from .stage import Stage, StageData
+from .stretch import uniform_grid
 
 FIT_BLENDS = (0.0, 0.05, 0.1, 0.2, 0.35, 0.5, 0.75, 1.0)
 
@@ -243,6 +245,19 @@ def _fit_one(s: Surface, domain, grid, size, options: TexfitOptions):
     return out
 
 
+def _uniform_affine(s: Surface, domain) -> np.ndarray:
+    """Texture poles (2, 2, 2) of the uniform map of a bilinear patch in closed form:
+    the poles sit at the knot ends (Greville abscissae of degree 1), so t there
+    is their normalized parameter, also where the trimmed domain is smaller."""
+    u0, u1, v0, v1 = (float(x) for x in domain)
+    gu = (s.knots_u[1:3] - u0) / (u1 - u0)
+    gv = (s.knots_v[1:3] - v0) / (v1 - v0)
+    T = np.empty((2, 2, 2))
+    T[..., 0] = gu[:, None]
+    T[..., 1] = gv[None, :]
+    return T
+
+
 def _jacobians(s: Surface, domain, T: np.ndarray, m: int):
     """t and its u/v derivatives on an m x m check grid (normalized units)."""
     u0, u1, v0, v1 = (float(x) for x in domain)
@@ -290,9 +305,18 @@ def texfit(geometry: dict, grid: np.ndarray, size: np.ndarray,
     tex = np.zeros((int(off[-1]) if P else 0, 2), dtype=np.float32)
     stats = np.zeros((P, 5))
     blend = np.zeros(P)
+    affine = linear_patches(geometry)[0]
+    uniform = uniform_grid(size, grid.shape[1] - 1) if P else grid
     for i in range(P):  # inherent: each patch has its own basis matrices
         s = patch_surface(geometry, i)
         d = geometry["domain"][i]
+        if affine[i] and np.array_equal(grid[i], uniform[i]):
+            # a flat patch on its uniform grid: t is the bilinear map itself
+            T = _uniform_affine(s, d).astype(np.float32)
+            tex[off[i]:off[i + 1]] = T.reshape(-1, 2)
+            blend[i] = 0.0
+            stats[i] = _check_one(s, d, grid[i], size[i], T, options)
+            continue
         Tg, Tu = _fit_one(s, d, grid[i], size[i], options)
         # fold-free: the smallest blend towards the fitted uniform map whose
         # Jacobian is positive on the check grid (t is linear in the data)

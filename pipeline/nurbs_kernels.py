@@ -1,0 +1,302 @@
+"""Compiled (numba) kernels behind :mod:`nmcompile.nurbs`.
+
+The numpy evaluator vectorized over the parameters of one call, but most
+calls carry a few dozen points (a patch's texels, one Newton step, one
+seam's samples), so the compile spent more time in numpy's per-call
+overhead than in arithmetic: 96,000 calls of ~106 points on the laptop
+case, 72-140 us each even at 4 points.  These kernels run the same
+algorithms point by point in compiled loops:
+
+* ``span_basis``: Piegl & Tiller A2.1 + A2.3 (right-continuous spans,
+  clipped parameters, the last non-empty span at the domain end: the rules
+  of ``nurbs.find_spans``).
+* ``surface_derivs``: the tensor contraction on the span-local net
+  translated by its first pole (``Surface._local_nets``), then A4.4 on the
+  full square of derivatives.  Same algebra as the numpy version, so
+  results agree to rounding (about 1e-15 relative); the order of the sums
+  differs, so bytes may differ from the numpy evaluator's.
+* ``newton_texels``: the atlas bake's damped Newton inversion of a texture
+  surface, the whole loop per texel (halving steps, the residual test).
+
+Contributor notes: ``cache=True`` keeps the compiled code in
+``__pycache__`` so only the first process pays the compile (about 2 s per
+kernel).  No ``fastmath`` and no ``parallel``: results must be the same
+bytes on every run and every machine, and the callers spread work over
+processes already.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+__all__ = ["span_basis", "surface_derivs", "surface_derivs_grid", "newton_texels"]
+
+
+@njit(cache=True, error_model="numpy")
+def _span(knots, p, n, t):
+    """A2.1 with the clipping rules of ``nurbs.find_spans``; returns (span, t)."""
+    t0 = knots[p]
+    t1 = knots[n]
+    if t < t0:
+        t = t0
+    elif t > t1:
+        t = t1
+    # last span of non-zero length (the domain end evaluates on it)
+    lo, hi = p, n
+    while lo < hi:  # first index in [p, n] with knots[i] >= t1
+        mid = (lo + hi) // 2
+        if knots[mid] < t1:
+            lo = mid + 1
+        else:
+            hi = mid
+    last = lo - 1
+    lo, hi = p, n + 1
+    while lo < hi:  # first index in [p, n] with knots[i] > t
+        mid = (lo + hi) // 2
+        if knots[mid] <= t:
+            lo = mid + 1
+        else:
+            hi = mid
+    s = lo - 1
+    if s > last:
+        s = last
+    if s < p:
+        s = p
+    return s, t
+
+
+@njit(cache=True, error_model="numpy")
+def _basis(knots, p, span, t, nder, ders, ndu, a, left, right):
+    """A2.3 into ders[0:nder+1, 0:p+1] (work arrays passed in)."""
+    for k in range(nder + 1):
+        for j in range(p + 1):
+            ders[k, j] = 0.0
+    if p == 0:
+        ders[0, 0] = 1.0
+        return
+    ndu[0, 0] = 1.0
+    for j in range(1, p + 1):
+        left[j] = t - knots[span + 1 - j]
+        right[j] = knots[span + j] - t
+        saved = 0.0
+        for r in range(j):
+            ndu[j, r] = right[r + 1] + left[j - r]
+            temp = ndu[r, j - 1] / ndu[j, r]
+            ndu[r, j] = saved + right[r + 1] * temp
+            saved = left[j - r] * temp
+        ndu[j, j] = saved
+    for j in range(p + 1):
+        ders[0, j] = ndu[j, p]
+    kmax = min(nder, p)
+    for r in range(p + 1):
+        s1, s2 = 0, 1
+        a[0, 0] = 1.0
+        for k in range(1, kmax + 1):
+            d = 0.0
+            rk = r - k
+            pk = p - k
+            if r >= k:
+                a[s2, 0] = a[s1, 0] / ndu[pk + 1, rk]
+                d = a[s2, 0] * ndu[rk, pk]
+            j1 = 1 if rk >= -1 else -rk
+            j2 = k - 1 if (r - 1) <= pk else p - r
+            for j in range(j1, j2 + 1):
+                a[s2, j] = (a[s1, j] - a[s1, j - 1]) / ndu[pk + 1, rk + j]
+                d += a[s2, j] * ndu[rk + j, pk]
+            if r <= pk:
+                a[s2, k] = -a[s1, k - 1] / ndu[pk + 1, r]
+                d += a[s2, k] * ndu[r, pk]
+            ders[k, r] = d
+            s1, s2 = s2, s1
+    fac = float(p)
+    for k in range(1, kmax + 1):
+        for j in range(p + 1):
+            ders[k, j] *= fac
+        fac *= p - k
+
+
+@njit(cache=True, error_model="numpy")
+def span_basis(knots, p, n, t, nder):
+    """Spans (N,) and basis derivatives (N, nder+1, p+1) at parameters t."""
+    N = t.shape[0]
+    spans = np.empty(N, np.int64)
+    out = np.zeros((N, nder + 1, p + 1))
+    ders = np.zeros((nder + 1, p + 1))
+    ndu = np.empty((p + 1, p + 1))
+    a = np.empty((2, p + 1))
+    left = np.empty(p + 1)
+    right = np.empty(p + 1)
+    for i in range(N):
+        s, ti = _span(knots, p, n, t[i])
+        _basis(knots, p, s, ti, nder, ders, ndu, a, left, right)
+        spans[i] = s
+        out[i] = ders
+    return spans, out
+
+
+@njit(cache=True, error_model="numpy")
+def _binomials(K):
+    c = np.zeros((K, K))
+    for k in range(K):
+        c[k, 0] = 1.0
+        for i in range(1, k + 1):
+            c[k, i] = c[k - 1, i - 1] + (c[k - 1, i] if i < k else 0.0)
+    return c
+
+
+@njit(cache=True, error_model="numpy")
+def _contract(L, ref, pair, pu, pv, K, bu, bv, rational, binom, T, Aw, out, i):
+    """out[:, :, i] = derivatives at one point from its local net and bases."""
+    nb = pv + 1
+    for aa in range(pu + 1):
+        for l in range(K):
+            for c in range(4):
+                acc = 0.0
+                for b in range(nb):
+                    acc += bv[l, b] * L[pair, aa * nb + b, c]
+                T[aa, l, c] = acc
+    for k in range(K):
+        for l in range(K):
+            for c in range(4):
+                acc = 0.0
+                for aa in range(pu + 1):
+                    acc += bu[k, aa] * T[aa, l, c]
+                Aw[k, l, c] = acc
+    if not rational:
+        for k in range(K):
+            for l in range(K):
+                for c in range(3):
+                    out[k, l, i, c] = Aw[k, l, c]
+    else:
+        inv_w0 = 1.0 / Aw[0, 0, 3]
+        for k in range(K):
+            for l in range(K):
+                for c in range(3):
+                    v = Aw[k, l, c]
+                    for j in range(1, l + 1):
+                        v -= binom[l, j] * Aw[0, j, 3] * out[k, l - j, i, c]
+                    for ii in range(1, k + 1):
+                        v -= binom[k, ii] * Aw[ii, 0, 3] * out[k - ii, l, i, c]
+                        for j in range(1, l + 1):
+                            v -= binom[k, ii] * binom[l, j] * Aw[ii, j, 3] * out[k - ii, l - j, i, c]
+                    out[k, l, i, c] = v * inv_w0
+    for c in range(3):
+        out[0, 0, i, c] += ref[pair, c]
+
+
+@njit(cache=True, error_model="numpy")
+def surface_derivs(ku, kv, pu, pv, nu, nv, L, ref, rational, u, v, nder):
+    """SKL (nder+1, nder+1, N, 3) at scattered (u[i], v[i])."""
+    N = u.shape[0]
+    K = nder + 1
+    out = np.empty((K, K, N, 3))
+    bu = np.zeros((K, pu + 1))
+    bv = np.zeros((K, pv + 1))
+    pmax = max(pu, pv) + 1
+    ndu = np.empty((pmax, pmax))
+    a = np.empty((2, pmax))
+    left = np.empty(pmax)
+    right = np.empty(pmax)
+    T = np.empty((pu + 1, K, 4))
+    Aw = np.empty((K, K, 4))
+    binom = _binomials(K)
+    for i in range(N):
+        su, tu = _span(ku, pu, nu, u[i])
+        sv, tv = _span(kv, pv, nv, v[i])
+        _basis(ku, pu, su, tu, nder, bu, ndu, a, left, right)
+        _basis(kv, pv, sv, tv, nder, bv, ndu, a, left, right)
+        pair = (su - pu) * (nv - pv) + (sv - pv)
+        _contract(L, ref, pair, pu, pv, K, bu, bv, rational, binom, T, Aw, out, i)
+    return out
+
+
+@njit(cache=True, error_model="numpy")
+def surface_derivs_grid(ku, kv, pu, pv, nu, nv, L, ref, rational, u, v, nder):
+    """SKL (nder+1, nder+1, Nu*Nv, 3) on the grid u x v (row-major: u slow)."""
+    Nu, Nv = u.shape[0], v.shape[0]
+    K = nder + 1
+    spu, BU = span_basis(ku, pu, nu, u, nder)
+    spv, BV = span_basis(kv, pv, nv, v, nder)
+    out = np.empty((K, K, Nu * Nv, 3))
+    T = np.empty((pu + 1, K, 4))
+    Aw = np.empty((K, K, 4))
+    binom = _binomials(K)
+    for iu in range(Nu):
+        for iv in range(Nv):
+            pair = (spu[iu] - pu) * (nv - pv) + (spv[iv] - pv)
+            _contract(L, ref, pair, pu, pv, K, BU[iu], BV[iv], rational, binom, T, Aw, out, iu * Nv + iv)
+    return out
+
+
+@njit(cache=True, error_model="numpy")
+def _texel(ku, kv, pu, pv, nu, nv, L, ref, rational, uu, vv, nder, sx, sy, bu, bv, ndu, a, left, right,
+           T, Aw, binom, out):
+    su, tu = _span(ku, pu, nu, uu)
+    sv, tv = _span(kv, pv, nv, vv)
+    _basis(ku, pu, su, tu, nder, bu, ndu, a, left, right)
+    _basis(kv, pv, sv, tv, nder, bv, ndu, a, left, right)
+    pair = (su - pu) * (nv - pv) + (sv - pv)
+    _contract(L, ref, pair, pu, pv, nder + 1, bu, bv, rational, binom, T, Aw, out, 0)
+
+
+@njit(cache=True, error_model="numpy")
+def newton_texels(ku, kv, pu, pv, nu, nv, L, ref, rational, scale, u, v, tx, ty, iters, tol, dom):
+    """Damped Newton per texel: (u, v) with t(u, v) * scale = (tx, ty).
+
+    A step is halved (up to 6 times) until the residual drops; a texel that
+    t cannot reach stays at the closest point found.  Returns u, v and the
+    final residual in texels."""
+    N = u.shape[0]
+    u = u.copy()
+    v = v.copy()
+    res = np.empty(N)
+    bu = np.zeros((2, pu + 1))
+    bv = np.zeros((2, pv + 1))
+    pmax = max(pu, pv) + 1
+    ndu = np.empty((pmax, pmax))
+    a = np.empty((2, pmax))
+    left = np.empty(pmax)
+    right = np.empty(pmax)
+    T = np.empty((pu + 1, 2, 4))
+    Aw = np.empty((2, 2, 4))
+    binom = _binomials(2)
+    D = np.empty((2, 2, 1, 3))
+    for i in range(N):
+        ui, vi = u[i], v[i]
+        _texel(ku, kv, pu, pv, nu, nv, L, ref, rational, ui, vi, 0, scale[0], scale[1], bu, bv, ndu, a,
+               left, right, T, Aw, binom, D)
+        r0 = tx[i] - D[0, 0, 0, 0] * scale[0]
+        r1 = ty[i] - D[0, 0, 0, 1] * scale[1]
+        rn = np.hypot(r0, r1)
+        for _ in range(iters):
+            if rn < tol:
+                break
+            _texel(ku, kv, pu, pv, nu, nv, L, ref, rational, ui, vi, 1, scale[0], scale[1], bu, bv, ndu, a,
+                   left, right, T, Aw, binom, D)
+            ju0, ju1 = D[1, 0, 0, 0] * scale[0], D[1, 0, 0, 1] * scale[1]
+            jv0, jv1 = D[0, 1, 0, 0] * scale[0], D[0, 1, 0, 1] * scale[1]
+            det = ju0 * jv1 - ju1 * jv0
+            if abs(det) > 1e-300:
+                du = (r0 * jv1 - r1 * jv0) / det
+                dv = (ju0 * r1 - ju1 * r0) / det
+            else:
+                du = 0.0
+                dv = 0.0
+            lam = 1.0
+            for _h in range(7):
+                un = min(max(ui + lam * du, dom[0]), dom[1])
+                vn = min(max(vi + lam * dv, dom[2]), dom[3])
+                _texel(ku, kv, pu, pv, nu, nv, L, ref, rational, un, vn, 0, scale[0], scale[1], bu, bv, ndu,
+                       a, left, right, T, Aw, binom, D)
+                q0 = tx[i] - D[0, 0, 0, 0] * scale[0]
+                q1 = ty[i] - D[0, 0, 0, 1] * scale[1]
+                qn = np.hypot(q0, q1)
+                if qn < rn:
+                    ui, vi, r0, r1, rn = un, vn, q0, q1, qn
+                    break
+                lam *= 0.5
+        u[i] = ui
+        v[i] = vi
+        res[i] = rn
+    return u, v, res

@@ -1,0 +1,77 @@
+"""Compiled (numba) kernels of the seamgraph stage's simplification.
+
+Each simplification step measures a handful of points: the distance of a
+chain's original points to its new segment, whether another UV point of a
+patch falls inside the triangle a collapse sweeps.  In numpy each of those
+cost tens of microseconds of call overhead (``_seg_dist`` 144,000 calls,
+``_uv_ok`` half of the stage on the laptop case).  The kernels do the same
+arithmetic as the numpy code they replace.  ``point_in_triangle`` gives the
+same answers; ``seg_dist`` sums its dot products left to right where numpy's
+``@`` went through BLAS (whose order depends on the CPU it dispatches to), so
+a few distances move in the last bit and a few steps of a large model come
+out in another order (laptop case: 23 of 26,157 point errors, 6 parents).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+__all__ = ["seg_dist", "point_in_triangle"]
+
+
+@njit(cache=True, error_model="numpy")
+def seg_dist(X, A, B):
+    """Distances of points X (n, 3) to the segment [A, B]."""
+    n = X.shape[0]
+    out = np.empty(n)
+    d0, d1, d2 = B[0] - A[0], B[1] - A[1], B[2] - A[2]
+    dd = d0 * d0 + d1 * d1 + d2 * d2
+    for i in range(n):
+        w0, w1, w2 = X[i, 0] - A[0], X[i, 1] - A[1], X[i, 2] - A[2]
+        if dd <= 0:
+            out[i] = np.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+            continue
+        t = (w0 * d0 + w1 * d1 + w2 * d2) / dd
+        t = min(max(t, 0.0), 1.0)
+        e0 = X[i, 0] - (A[0] + t * d0)
+        e1 = X[i, 1] - (A[1] + t * d1)
+        e2 = X[i, 2] - (A[2] + t * d2)
+        out[i] = np.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+    return out
+
+
+@njit(cache=True, error_model="numpy")
+def point_in_triangle(uv, rows, alive, row_slot, row_point, excl, ta, ts, tb):
+    """Whether a live UV point ``uv[rows]`` (its point not in ``excl``) lies in
+    the triangle (ta, ts, tb), edges included up to 1e-12 of the longest edge
+    squared.  A degenerate (zero-area) triangle contains nothing."""
+    area = (ts[0] - ta[0]) * (tb[1] - ta[1]) - (ts[1] - ta[1]) * (tb[0] - ta[0])
+    if area == 0.0:
+        return False
+    L2 = 0.0
+    for p, q in ((ta, tb), (ts, ta), (tb, ts)):
+        e = (p[0] - q[0]) ** 2 + (p[1] - q[1]) ** 2
+        if e > L2:
+            L2 = e
+    eps = 1e-12 * L2
+    m = 1e-9 * np.sqrt(L2)
+    lo0 = min(ta[0], ts[0], tb[0]) - m
+    lo1 = min(ta[1], ts[1], tb[1]) - m
+    hi0 = max(ta[0], ts[0], tb[0]) + m
+    hi1 = max(ta[1], ts[1], tb[1]) + m
+    sg = 1.0 if area > 0 else -1.0
+    for r in rows:
+        if not alive[row_slot[r]]:
+            continue
+        pt = row_point[r]
+        if pt == excl[0] or pt == excl[1] or pt == excl[2]:
+            continue
+        x0, x1 = uv[r, 0], uv[r, 1]
+        if not (x0 >= lo0 and x0 <= hi0 and x1 >= lo1 and x1 <= hi1):
+            continue
+        if (sg * ((ts[0] - ta[0]) * (x1 - ta[1]) - (ts[1] - ta[1]) * (x0 - ta[0])) >= -eps
+                and sg * ((tb[0] - ts[0]) * (x1 - ts[1]) - (tb[1] - ts[1]) * (x0 - ts[0])) >= -eps
+                and sg * ((ta[0] - tb[0]) * (x1 - tb[1]) - (ta[1] - tb[1]) * (x0 - tb[0])) >= -eps):
+            return True
+    return False
