@@ -277,13 +277,19 @@ def check(file, as_json, **limits):
 
     report = check_artifact(file)
     if report["valid"] and report.get("schema") == "nmcompile.pack":
+        from nmcompile.artifact import ArtifactError
         from nmcompile.pack import summary
+        from nmcompile.pack_codec import read_pack
         from nmcompile.pack_numbers import pack_problems
 
-        art = read_artifact(file)
+        try:
+            art = read_pack(file)  # the 1.1 layout (a compact 2.0 pack dequantized)
+        except ArtifactError as exc:
+            report["problems"].extend(exc.problems)
         # the numbers first: consistency and the summary evaluate patches and walk indices
         # that only hold once they pass
-        report["problems"].extend(pack_problems(art.groups, art.attrs))
+        if not report["problems"]:
+            report["problems"].extend(pack_problems(art.groups, art.attrs))
         if not report["problems"]:
             s = summary(art.groups, art.attrs)
             report["sae_deg"], report["free_edges"] = s["sae_deg"]["nurbs"], s["free_edges"]
@@ -335,7 +341,10 @@ def info(file, as_json):
     art = read_artifact(file)
     if art.schema == "nmcompile.pack":  # the summary walks indices that hold only once the numbers do
         from nmcompile.artifact import ArtifactError
+        from nmcompile.pack_codec import read_pack
         from nmcompile.pack_numbers import numeric_problems
+
+        art = read_pack(file)  # the 1.1 layout (a compact 2.0 pack dequantized)
 
         problems = numeric_problems(art.groups, art.attrs)
         if problems:

@@ -8,11 +8,28 @@ import importlib
 def summarize(art) -> dict:
     import os
 
-    out = {"bytes": os.path.getsize(art.path)}
+    out = {"bytes": os.path.getsize(art.path), "stored_bytes": stored_bytes(art.path)}
     out.update(_stage_summary(art))
     if art.schema == "nmcompile.pack":
         out["stage_seconds"] = _build_times(art.path)
     return out
+
+
+def stored_bytes(path) -> dict:
+    """Bytes per component: each dataset's stored (compressed) bytes, their sums per group,
+    and ``metadata``, the rest of the file (HDF5 headers, attributes, indices)."""
+    import os
+
+    from nmcompile.artifact import stored_bytes as per_dataset
+
+    datasets = per_dataset(path)
+    groups: dict[str, int] = {}
+    for label, n in datasets.items():
+        g = label.rpartition("/")[0]
+        groups[g] = groups.get(g, 0) + n
+    total = sum(datasets.values())
+    return {"datasets": datasets, "groups": dict(sorted(groups.items())), "total": total,
+            "metadata": os.path.getsize(path) - total}
 
 
 def _build_times(path) -> dict | None:

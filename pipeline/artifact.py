@@ -35,7 +35,11 @@ caught.  A dataset with ``"offsets_of": "flat"`` holds CSR offsets into the
 flat dataset ``flat`` (same group, or a root-relative path when the name has
 a ``/``): int64, starting at 0, non-decreasing and ending at ``len(flat)``.
 Ragged data is stored as flat arrays plus offsets because variable-length
-numeric datasets barely compress.
+numeric datasets barely compress.  A dataset with ``"chunk_columns": true``
+(numeric, two or more axes) is chunked one index of its last axis at a time,
+so each column (the x of every point, then the y, ...) is shuffled and
+compressed on its own: 25-30 % smaller than interleaved rows for
+coordinates and normals, and the same array for readers.
 
 In the ``attrs`` mappings of this API a key ``"name"`` is a root attribute
 and ``"group/path/name"`` an attribute of group ``group/path``.
@@ -109,6 +113,7 @@ __all__ = [
     "validate_data",
     "read_artifact",
     "check_artifact",
+    "stored_bytes",
     "is_temp_path",
 ]
 
@@ -417,6 +422,11 @@ def _check_schema_doc(doc: Any) -> list[str]:
                     problems.append(f"{label}: offsets must be int64")
                 if not isinstance(shape, list) or len(shape) != 1:
                     problems.append(f"{label}: offsets must be one-dimensional")
+            columns = ddoc.get("chunk_columns", False)
+            if not isinstance(columns, bool):
+                problems.append(f"{label}: chunk_columns must be true or false")
+            elif columns and (ddoc.get("dtype") == "string" or not isinstance(shape, list) or len(shape) < 2):
+                problems.append(f"{label}: chunk_columns needs a numeric dataset of two or more axes")
     return problems
 
 
@@ -731,11 +741,13 @@ def validate_data(schema_doc: dict | str, groups: Mapping[str, Mapping[str, Any]
     return _prepare(doc, groups, attrs)[2]
 
 
-def _chunks_for(shape: tuple[int, ...], itemsize: int) -> tuple[int, ...]:
-    """Deterministic chunk shape: whole trailing axes, ~256 KiB along axis 0."""
-    row = itemsize * int(np.prod(shape[1:], dtype=np.int64)) if len(shape) > 1 else itemsize
+def _chunks_for(shape: tuple[int, ...], itemsize: int, columns: bool = False) -> tuple[int, ...]:
+    """Deterministic chunk shape: whole trailing axes (``columns``: the last one a single index,
+    so each column compresses on its own), ~256 KiB along axis 0."""
+    inner = tuple(shape[1:-1]) + (1,) if columns and len(shape) > 1 else tuple(shape[1:])
+    row = itemsize * int(np.prod(inner, dtype=np.int64))
     rows = max(1, min(shape[0], CHUNK_TARGET_BYTES // max(row, 1)))
-    return (rows,) + tuple(shape[1:])
+    return (rows,) + inner
 
 
 def _text_attr(text: str) -> tuple[Any, Any]:
@@ -769,7 +781,7 @@ def _create_group(parent: h5py.Group, name: str) -> h5py.Group:
     return h5py.Group(h5py.h5g.create(parent.id, name.encode("utf-8"), gcpl=gcpl))
 
 
-def _write_dataset(group: h5py.Group, name: str, arr: np.ndarray, declared: str) -> None:
+def _write_dataset(group: h5py.Group, name: str, arr: np.ndarray, declared: str, columns: bool = False) -> None:
     if declared == "string":
         # Fixed-length UTF-8, width = longest encoded string, NUL padded: the
         # bytes sit in checksummed chunks.  (Variable-length strings live in
@@ -787,7 +799,7 @@ def _write_dataset(group: h5py.Group, name: str, arr: np.ndarray, declared: str)
     if arr.ndim == 0:  # scalar datasets cannot be chunked: contiguous, no checksum
         group.create_dataset(name, data=arr, dtype=dtype, track_times=False)
         return
-    kwargs: dict[str, Any] = dict(chunks=_chunks_for(arr.shape, arr.dtype.itemsize), fletcher32=True)
+    kwargs: dict[str, Any] = dict(chunks=_chunks_for(arr.shape, arr.dtype.itemsize, columns), fletcher32=True)
     if arr.nbytes > COMPRESS_MIN_BYTES:
         kwargs.update(compression="gzip", compression_opts=GZIP_LEVEL,
                       shuffle=arr.dtype.itemsize > 1 and declared != "string")
@@ -880,7 +892,8 @@ def write_artifact(path: str | os.PathLike, schema: str,
                 datasets = doc["groups"][gname].get("datasets", {})
                 for dname in sorted(datasets):
                     if (gname, dname) in arrays:
-                        _write_dataset(g, dname, arrays[(gname, dname)], datasets[dname]["dtype"])
+                        _write_dataset(g, dname, arrays[(gname, dname)], datasets[dname]["dtype"],
+                                       datasets[dname].get("chunk_columns", False))
             f.flush()
             image = f.id.get_file_image()
         with open(tmp, "wb") as out:
@@ -1363,6 +1376,21 @@ def read_artifact(path: str | os.PathLike, schema: str | None = None) -> Artifac
         raise ArtifactError.from_problems(result.path, result.problems)
     assert result.artifact is not None
     return result.artifact
+
+
+def stored_bytes(path: str | os.PathLike) -> dict[str, int]:
+    """``{"group/dataset": bytes}``: what each dataset of an artifact takes in the file
+    (its chunks as stored, after compression; HDF5's metadata is not counted), sorted.
+    Raises :class:`ArtifactError` for a file that is not safe or not HDF5."""
+    path = Path(path)
+    try:
+        with h5py.File(path, "r") as f:
+            walk = _walk(f)
+            if walk.unsafe:
+                raise ArtifactError.from_problems(path, walk.unsafe)
+            return {_label(g, d): int(ds.id.get_storage_size()) for (g, d), ds in sorted(walk.datasets.items())}
+    except OSError as exc:
+        raise ArtifactError(path, f"cannot read file ({_one_line(exc)})") from None
 
 
 def check_artifact(path: str | os.PathLike) -> dict:

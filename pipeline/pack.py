@@ -2,7 +2,10 @@
 
 Inputs: the seamgraph artifact (the multiresolution trims) and the atlas
 artifact (patches with 5D control points, the baked normal atlas, the index
-map and the 8192-normal table). Output groups (``schemas/nmcompile.pack-1.1.json``):
+map and the 8192-normal table). Output groups, in the 1.1 layout
+(``schemas/nmcompile.pack-1.1.json``), stored compactly as schema 2.0 by
+:mod:`nmcompile.pack_codec` (quantized Seam Graph, float32 errors; readers
+get the 1.1 layout back through ``pack_codec.read_pack``):
 
 - ``patches``: degrees, knots (float64), 5D control points (x, y, z, s, t)
   and weights (float32), orientation, domain, material, instance, atlas
@@ -15,7 +18,7 @@ map and the 8192-normal table). Output groups (``schemas/nmcompile.pack-1.1.json
 
 Example::
 
-    groups = pack(seam.groups, atlas.groups, PackOptions())
+    groups, attrs = pack(seam.groups, atlas.groups, PackOptions(), chord_tol_mm=0.07)   # 2.0 layout
 
 Orientation: the sew stage's orientation step (``nmcompile.sew``, step 4)
 may turn patches of soups and one-face shells; ``patches/reversed`` comes
@@ -28,6 +31,9 @@ stretch, texture fit and SAE do not depend on the sign.
 
 Contributor notes:
 
+- Bounding spheres and everything else derived from the Seam Graph are
+  computed from the quantized positions and UV a reader decodes, not from
+  the stage's float64 ones, so they hold for what is drawn.
 - Bounding spheres enclose the trimmed patch, so culling and LOD distances
   by them are conservative: the poles of the sub-patch over the trim's
   parameter box (knot insertion; a NURBS patch lies in the convex hull of
@@ -57,6 +63,7 @@ from .options import StageOptions, option
 from .stage import Stage, StageData
 from .model import PATCH_KEYS, Patches, patch_surface
 from .nurbs import Surface, surface_normals_grid
+from . import pack_codec
 # consistency() lives with the numeric checks, which the previewer runs on load without
 # importing a stage module; it stays importable from here
 from .pack_numbers import consistency  # noqa: F401
@@ -166,6 +173,12 @@ def bounding_spheres(patches: dict, seam: dict, refine: int = 32, margin: float 
         r = float(np.linalg.norm(X - c, axis=1).max()) * (1 + margin)
         if r < out[i, 3]:
             out[i] = [*c, r]
+    # a kept control-point sphere holds the surface, not always the loop points: they are sewn
+    # (up to the gap off it) and quantized (up to sqrt(3)/2 grid steps, pack_codec)
+    if len(row_patch):
+        reach = np.zeros(P)
+        np.maximum.at(reach, row_patch, np.linalg.norm(xyz - out[row_patch, :3], axis=1))
+        out[:, 3] = np.maximum(out[:, 3], reach * (1 + 1e-9))
     out[:, 3] += 2.0 ** -22 * (np.linalg.norm(out[:, :3], axis=1) + out[:, 3])
     return out
 
@@ -219,8 +232,9 @@ def flip_atlas(at: dict, owner, flip: np.ndarray) -> dict:
     return dict(at, normals=normals, index_map=index_map)
 
 
-def pack(seam: dict, atlas: dict, options: PackOptions) -> dict:
-    """Combine the seamgraph and atlas groups into the .nmpack groups."""
+def pack(seam: dict, atlas: dict, options: PackOptions, chord_tol_mm: float) -> tuple[dict, dict]:
+    """Combine the seamgraph and atlas groups into the .nmpack groups (schema 2.0 layout) and
+    the codec's attributes (``{"group/attr": value}``)."""
     options.validate()
     ap, pa = atlas["patches"], atlas["patches_atlas"]
     sp = seam["patches"]
@@ -234,7 +248,6 @@ def pack(seam: dict, atlas: dict, options: PackOptions) -> dict:
     patches["control_points"] = pa["control_points"]
     patches["weights"] = pa["weights"]
     patches["atlas_rect"] = pa["rect"]
-    patches["bounding_sphere"] = bounding_spheres(ap, seam)
     patches["normal_cone"] = (np.array([normal_cone(geo.surface(i), ap["domain"][i], options.cone_samples)
                                         for i in range(P)]) if P else np.zeros((0, 4)))
     patches["sae_deg"] = pa["sae_nurbs"]
@@ -243,7 +256,11 @@ def pack(seam: dict, atlas: dict, options: PackOptions) -> dict:
                                   atlas["atlas"].get("owner"), flip)}
     for g in SEAMGRAPH_GROUPS:
         groups[f"seamgraph/{g}"] = dict(seam[g])
-    return groups
+    stored, attrs = pack_codec.encode(groups, chord_tol_mm, geo)
+    # the spheres hold the points readers decode (quantized), not the stage's
+    read, _ = pack_codec.decode(stored, attrs, f"{pack_codec.COMPACT_MAJOR}.0")
+    stored["patches"]["bounding_sphere"] = bounding_spheres(ap, {g: read[f"seamgraph/{g}"] for g in SEAMGRAPH_GROUPS})
+    return stored, attrs
 
 
 # --------------------------------------------------------------------------
@@ -258,7 +275,7 @@ def run(inputs: dict, options: PackOptions, ctx=None) -> StageData:
     records what its two inputs carry.
     """
     seam, atl = inputs["seamgraph"], inputs["atlas"]
-    groups = pack(seam.groups, atl.groups, options)
+    groups, codec_attrs = pack(seam.groups, atl.groups, options, float(seam.attrs["chord_tol_mm"]))
     meta = getattr(ctx, "metadata", None) or {}
     from .atlas import STAGE as ATLAS
     from .seamgraph import STAGE as SEAMGRAPH
@@ -269,6 +286,7 @@ def run(inputs: dict, options: PackOptions, ctx=None) -> StageData:
                  bbox_mm=seam.attrs.get("bbox_mm"), chord_tol_mm=float(seam.attrs["chord_tol_mm"]),
                  resolution_deg=float(atl.attrs["resolution_deg"]), utilization=float(atl.attrs["utilization"]),
                  sae_deg=atl.attrs["sae_deg"], options=opts, stages=stages)
+    attrs.update(codec_attrs)  # the position grid (seamgraph/points attributes)
     return StageData(groups, attrs)
 
 
@@ -282,7 +300,7 @@ STAGE = Stage(name="pack", schema="nmcompile.pack", inputs=("seamgraph", "atlas"
 
 
 def summary(groups: dict, attrs: dict) -> dict:
-    """What `nmcompile info` reports for a .nmpack."""
+    """What `nmcompile info` reports for a .nmpack (groups in the 1.1 layout: ``pack_codec.read_pack``)."""
     from .seamgraph import cut
 
     seam = {g: groups[f"seamgraph/{g}"] for g in SEAMGRAPH_GROUPS}

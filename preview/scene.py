@@ -30,9 +30,10 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from nmcompile.artifact import ArtifactError, read_artifact
+from nmcompile.artifact import ArtifactError
 from nmcompile.model import Patches
 from nmcompile.nurbs import Surface
+from nmcompile.pack_codec import read_pack
 from nmcompile.pack_numbers import pack_problems
 
 SEAM_GROUPS = ("patches", "loops", "points", "chains", "incidences")
@@ -118,8 +119,9 @@ class Scene:
 def load_scene(path) -> Scene:
     """Read and validate an ``.nmpack`` (raises ``ArtifactError`` on any problem): its
     schema, then its numbers and consistency (``nmcompile.pack_numbers.pack_problems``,
-    what ``nmcompile check`` runs), before any per-patch work."""
-    art = read_artifact(path, schema="nmcompile.pack")
+    what ``nmcompile check`` runs), before any per-patch work. Any 1.x or 2.x pack: the
+    arrays come in the 1.1 layout (``pack_codec.read_pack`` dequantizes a compact 2.0 pack)."""
+    art = read_pack(path)
     problems = pack_problems(art.groups, art.attrs)
     if problems:
         raise ArtifactError.from_problems(path, problems)

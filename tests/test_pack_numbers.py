@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 
 from nmcompile.artifact import read_artifact, write_artifact
+from nmcompile.pack_codec import read_pack
 from nmcompile.pack_numbers import numeric_problems, pack_problems
 
 NMCOMPILE = [sys.executable, "-m", "nmcompile.cli.main"]
@@ -148,11 +149,12 @@ def pack(compiled):
 
 @pytest.fixture(scope="module")
 def art(pack):
-    return read_artifact(pack, schema="nmcompile.pack")
+    return read_pack(pack)  # the 1.1 layout: float64 positions and UV, the numbers the checks read
 
 
 def damaged(art, case: str, path):
-    """A schema-valid copy of the pack with ``case``'s damage, written to ``path``."""
+    """A schema-valid copy of the pack with ``case``'s damage, written to ``path`` as a 1.1 pack
+    (the decoded layout: a NaN position has no 2.0 form, and 1.x packs must stay checked too)."""
     g = {k: {n: (v.copy() if isinstance(v, np.ndarray) else v) for n, v in d.items()} for k, d in art.groups.items()}
     attrs = dict(art.attrs)
     damage = CASES[case][0]
@@ -160,8 +162,7 @@ def damaged(art, case: str, path):
         damage(g, attrs)
     else:
         damage(g)
-    write_artifact(path, "nmcompile.pack", g, params=art.params, inputs=art.inputs, attrs=attrs,
-                   version=art.version)
+    write_artifact(path, "nmcompile.pack", g, params=art.params, inputs=art.inputs, attrs=attrs, version="1.1")
     return path
 
 

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from nmcompile.artifact import read_artifact
+from nmcompile.pack_codec import read_pack
 from nmcompile.model import Patches
 from nmcompile.nurbs import Curve, curve_points, surface_points_grid
 from nmcompile.pack import _restriction, bounding_spheres
@@ -32,7 +33,7 @@ def test_spheres_enclose_the_trimmed_patch(compiled, name, n):
     points: small patches far from the origin test the rounding margin)
     lies inside the pack's sphere; no sphere is larger than the
     control-point sphere and some are much smaller."""
-    g = read_artifact(compiled(name), schema="nmcompile.pack").groups
+    g = read_pack(compiled(name)).groups  # positions and UV as the previewer decodes them
     p = Patches(g["patches"])
     seam = {k: g[f"seamgraph/{k}"] for k in ("loops", "incidences", "points")}
     sph = p["bounding_sphere"]
@@ -50,7 +51,11 @@ def test_spheres_enclose_the_trimmed_patch(compiled, name, n):
     pole_r = np.array([np.linalg.norm(cp[off[i]:off[i + 1]] - 0.5 * (cp[off[i]:off[i + 1]].min(0)
                                                                         + cp[off[i]:off[i + 1]].max(0)), axis=1).max()
                        for i in range(p.n_patches)])
-    assert np.all(sph[:, 3] <= pole_r * (1 + 1e-5) + 2.0 ** -21 * np.linalg.norm(sph, axis=1))
+    # never larger than the control-point sphere, except to hold loop points off the surface:
+    # sewn (the gap) and quantized (sqrt(3)/2 position grid steps, pack_codec)
+    step = read_artifact(compiled(name)).attrs["seamgraph/points/position_step_mm"]
+    slack = float(np.max(g["seamgraph/incidences"]["gap_mm"], initial=0.0)) + np.sqrt(3) / 2 * step
+    assert np.all(sph[:, 3] <= pole_r * (1 + 1e-5) + 2.0 ** -21 * np.linalg.norm(sph, axis=1) + slack)
     if name == "wheel_rim.step":
         assert np.sum(sph[:, 3] < 0.7 * pole_r) >= 10
 

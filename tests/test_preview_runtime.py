@@ -20,9 +20,10 @@ import pytest
 from nmcompile.errors import OptionsError
 
 RUNTIME = ("scene", "lod", "tessellate", "view", "render")
-# what the runtime may import of nmcompile: the .nmpack reader and its value checks, NURBS, Patches, the cut
-ALLOWED = {"nmcompile", "nmcompile.artifact", "nmcompile.files", "nmcompile.errors", "nmcompile.nurbs",
-           "nmcompile.model", "nmcompile.pack_numbers", "nmcompile.seamcut", "nmcompile.preview"}
+# what the runtime may import of nmcompile: the .nmpack reader and its value checks, NURBS (and its
+# compiled kernels), Patches, the cut
+ALLOWED = {"nmcompile", "nmcompile.artifact", "nmcompile.files", "nmcompile.errors", "nmcompile.nurbs", "nmcompile.nurbs_kernels",
+           "nmcompile.model", "nmcompile.pack_codec", "nmcompile.pack_numbers", "nmcompile.seamcut", "nmcompile.preview"}
 STAGES = ("read", "polyline", "sew", "seamgraph", "stretch", "texfit", "atlas", "pack")
 
 

@@ -215,12 +215,29 @@ def test_patches_short_of_target_say_why(compiled):
     assert all(m.short_of_target == "" for m in drawn if m.error <= m.target)
 
 
+def test_the_stall_rule():
+    """``_stalled``: four passes that grew the triangles six-fold without
+    lowering the error 5 % stop the check pass; converging ones do not."""
+    from nmcompile.preview.tessellate import _stalled
+
+    doubling_stuck = [(1.62, 8 * 2 ** k) for k in range(6)]
+    slow_but_converging = [(1.56 * 0.9 ** k, 8 * 2 ** k) for k in range(6)]
+    few_passes = [(1.62, 8 * 2 ** k) for k in range(4)]
+    assert _stalled(doubling_stuck)
+    assert not _stalled(slow_but_converging)
+    assert not _stalled(few_passes)
+    assert not _stalled([(1.62, 100)] * 6)  # stuck but not growing: the pass limit ends it
+
+
 @pytest.mark.slow
-def test_a_check_pass_that_stops_gaining_stops(compiled):
-    """Tail section face 341 at 1e-3x: the error left is on its trim segments
-    (1.62e in our estimate, 0.54e measured on BRepMesh's 8 triangles). The
-    check pass used to double its triangles every pass, 18,065 after 16; it
-    now stops (``_stalled``) and says so, and the model stays below
+def test_a_trim_bound_patch_does_not_run_away(compiled):
+    """Tail section face 341 at 1e-3x. With the pcurves NurbsConvert
+    re-projected, the error left was on its trim segments (1.62e in our
+    estimate, 0.54e measured on BRepMesh's 8 triangles) and the check pass
+    doubled its triangles every pass, 18,065 after 16, until ``_stalled``
+    stopped it at 525. With the pcurves the read stage now maps in closed
+    form or fits to a quarter of the edge tolerance, it meets its target in
+    11 triangles. Either way it may not run away, and the model stays below
     BRepMesh's 7,266 triangles at the same measured maximum (it had 22,996)."""
     from nmcompile.preview.scene import load_scene
 
@@ -228,7 +245,9 @@ def test_a_check_pass_that_stops_gaining_stops(compiled):
     meshes = tessellate_cut(scene, uniform_errors(scene, 1e-3))[0]
     p = int(np.nonzero(scene.patches["face_id"] == 341)[0][0])
     total = sum(len(m.triangles) for m in meshes.values())
-    print(f"\nface 341: {len(meshes[p].triangles)} triangles, {meshes[p].error / meshes[p].target:.2f} of its target "
-          f"({meshes[p].short_of_target}); model {total} triangles")
-    assert len(meshes[p].triangles) < 1000 and meshes[p].short_of_target == "stalled"
+    m = meshes[p]
+    print(f"\nface 341: {len(m.triangles)} triangles, {m.error / m.target:.2f} of its target "
+          f"({m.short_of_target or 'met'}); model {total} triangles")
+    assert len(m.triangles) < 1000
+    assert m.error <= m.target or m.short_of_target == "stalled"
     assert total < 7266

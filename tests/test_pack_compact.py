@@ -1,0 +1,243 @@
+"""The compact .nmpack (schema nmcompile.pack 2.0, issue 12): quantized Seam Graph, old packs still read.
+
+Real compiles of the sample models (the session's ``compiled`` packs). The
+2.0 pack decoded by ``pack_codec.read_pack`` is held against the seamgraph
+stage artifact of the same build (the float64 values a 1.1 pack stored):
+positions within sqrt(3)/2 grid steps (step <= chord_tol / 64), UV moving
+the surface by <= chord_tol / 64, errors rounded up by < 2^-10, one grid
+point per Seam Graph point. A 1.1 pack of the same arrays (written through
+``write_artifact`` with the 1.1 schema, the old writer) still reads
+everywhere; a newer major version is refused in one line naming the file.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import subprocess
+import sys
+
+import h5py
+import numpy as np
+import pytest
+
+from conftest import model_path
+
+from nmcompile.artifact import read_artifact, write_artifact
+from nmcompile.nurbs import surface_points
+from nmcompile.pack_codec import ERROR_MANTISSA_BITS, POSITION_STEP_OF_TOL, UV_MOVE_OF_TOL, read_pack
+
+NMCOMPILE = [sys.executable, "-m", "nmcompile.cli.main"]
+NMPREVIEW = [sys.executable, "-m", "nmcompile.preview.cli"]
+MODELS = ("filleted_part.step", "wheel_rim.step")
+
+
+def stage_seamgraph(pack):
+    """The seamgraph stage artifact of the build that made ``pack`` (float64, as 1.1 stored it)."""
+    work = pack.parent / ".nmcompile" / pack.stem
+    (path,) = work.glob("*.seamgraph.*.h5")
+    return read_artifact(path, schema="nmcompile.seamgraph")
+
+
+def as_1_1(art, path):
+    """The decoded arrays of ``art`` written as a 1.1 pack (the 1.x writer: the 1.1 schema as it is)."""
+    write_artifact(path, "nmcompile.pack", art.groups, params=art.params, inputs=art.inputs, attrs=art.attrs,
+                   version="1.1")
+    return path
+
+
+@pytest.fixture(scope="module", params=MODELS)
+def built(request, compiled):
+    pack = compiled(request.param)
+    return pack, read_pack(pack), stage_seamgraph(pack)
+
+
+def test_positions_are_within_the_grid_bound(built):
+    pack, art, seam = built
+    tol = art.attrs["chord_tol_mm"]
+    step = read_artifact(pack).attrs["seamgraph/points/position_step_mm"]
+    assert math.log2(step) == round(math.log2(step)) and step <= tol * POSITION_STEP_OF_TOL
+    exact = seam.groups["points"]["position"]
+    got = art.groups["seamgraph/points"]["position"]
+    assert got.dtype == np.float64 and got.shape == exact.shape
+    err = np.linalg.norm(got - exact, axis=1).max()
+    print(f"\n{pack.name}: step {step:.3g} mm = chord_tol / {tol / step:.0f}, "
+          f"max position error {err:.3g} mm = chord_tol / {tol / err:.0f}")
+    assert np.abs(got - exact).max() <= 0.5 * step and err <= math.sqrt(3) / 2 * step
+
+
+def test_shared_points_stay_shared(built):
+    """One grid point per Seam Graph point: points equal in float64 are equal decoded, distinct
+    ones stay distinct, and every seam side reads its chain's points."""
+    _, art, seam = built
+    exact = seam.groups["points"]["position"]
+    got = art.groups["seamgraph/points"]["position"]
+    _, inv_exact = np.unique(exact, axis=0, return_inverse=True)
+    _, inv_got = np.unique(got, axis=0, return_inverse=True)
+    # the same partition of the points (labels aside): as many classes as (exact, decoded) pairs
+    pairs = np.unique(np.column_stack([inv_exact.ravel(), inv_got.ravel()]), axis=0)
+    assert len(pairs) == inv_exact.max() + 1 == inv_got.max() + 1
+    for g in ("loops", "chains"):
+        for k, v in seam.groups[g].items():
+            assert np.array_equal(art.groups[f"seamgraph/{g}"][k], v), (g, k)
+
+
+def test_uv_moves_the_surface_within_budget(built):
+    pack, art, seam = built
+    from nmcompile.model import Patches
+
+    tol = art.attrs["chord_tol_mm"]
+    inc, exact_inc = art.groups["seamgraph/incidences"], seam.groups["incidences"]
+    uv, exact = inc["uv"], exact_inc["uv"]
+    assert uv.dtype == np.float64 and uv.shape == exact.shape
+    row_patch = np.repeat(inc["patch"], np.diff(inc["uv_offsets"]))
+    geo = Patches(art.groups["patches"])
+    worst = 0.0
+    for i in np.unique(row_patch):
+        r = row_patch == i
+        s = geo.surface(int(i))
+        moved = np.linalg.norm(surface_points(s, uv[r, 0], uv[r, 1]) - surface_points(s, exact[r, 0], exact[r, 1]),
+                               axis=1)
+        worst = max(worst, float(moved.max()))
+    print(f"\n{pack.name}: UV moves the surface by at most {worst:.3g} mm = chord_tol / {tol / worst:.0f}")
+    # the codec measured it on the float64 poles; the pack's float32 poles move it by ~1e-7 relative more
+    assert worst <= tol * UV_MOVE_OF_TOL * (1 + 1e-3)
+    assert np.all(inc["gap_mm"] >= exact_inc["gap_mm"])
+
+
+def test_errors_are_rounded_up_by_less_than_the_mantissa_step(built):
+    _, art, seam = built
+    for g, k in (("points", "error"), ("patches", "vanish_error")):
+        exact, got = seam.groups[g][k], art.groups[f"seamgraph/{g}"][k]
+        assert got.dtype == np.float64
+        assert np.array_equal(np.isinf(got), np.isinf(exact))
+        fin = np.isfinite(exact)
+        assert np.all(got[fin] >= exact[fin])
+        assert np.all(got[fin] <= exact[fin] * (1 + 2.0 ** -ERROR_MANTISSA_BITS))
+
+
+def test_cuts_keep_the_seams_of_a_slightly_lower_error(built):
+    """A cut of the 2.0 pack at error e keeps the points of a 1.1 cut at some e' in
+    [e / (1 + 2^-10), e] (here: between the cuts at those two errors)."""
+    from nmcompile.seamgraph import cut
+
+    _, art, seam = built
+    new = {g: art.groups[f"seamgraph/{g}"] for g in ("patches", "loops", "points", "chains", "incidences")}
+    for e in np.quantile(seam.groups["points"]["error"][np.isfinite(seam.groups["points"]["error"])], [0.2, 0.6]):
+        got = set(cut(new, e)["point"].tolist())
+        lo = set(cut(seam.groups, e / (1 + 2.0 ** -ERROR_MANTISSA_BITS))["point"].tolist())
+        hi = set(cut(seam.groups, e)["point"].tolist())
+        assert hi <= got <= lo
+
+
+@pytest.mark.parametrize("name", MODELS)
+def test_welded_preview_mesh_stays_watertight(compiled, name):
+    """A closed solid's cut at 1e-3 x its size, tessellated by the previewer from the 2.0 pack and
+    welded by exact position: no boundary, no non-manifold edge, consistent orientation."""
+    from nmcompile.preview.lod import tessellate_cut
+    from nmcompile.preview.meshio import concatenate, edge_counts, weld
+    from nmcompile.preview.scene import load_scene
+    from nmcompile.scale import recorded_extent
+
+    scene = load_scene(compiled(name))
+    e = np.full(scene.n_patches, 1e-3 * recorded_extent(scene.attrs))
+    xyz, tri, _ = concatenate(tessellate_cut(scene, e)[0])
+    _, t, keep = weld(xyz, tri)
+    c = edge_counts(t[keep])
+    assert c["boundary"] == 0 and c["non_manifold"] == 0 and c["inconsistent"] == 0, c
+
+
+def test_two_compiles_give_identical_bytes(compiled, tmp_path):
+    """A second compile of the same model in a fresh work folder: the same .nmpack, byte for byte."""
+    from nmcompile.build import build
+
+    first = compiled("filleted_part.step")
+    out = tmp_path / "again.nmpack"
+    build(model_path("filleted_part.step"), out, {}, work_dir=tmp_path / "work")
+    assert hashlib.sha256(out.read_bytes()).hexdigest() == hashlib.sha256(first.read_bytes()).hexdigest()
+
+
+def test_the_compact_pack_is_smaller_than_1_1(built, tmp_path):
+    """Against the 1.1 pack of this build: the stage's float64 Seam Graph as 0.3.0 stored it."""
+    pack, art, seam = built
+    exact = dataclasses.replace(art, groups={g: ({k: seam.groups[g.split("/", 1)[1]][k] for k in ds}
+                                                 if g.startswith("seamgraph/") else ds)
+                                             for g, ds in art.groups.items()})
+    old = as_1_1(exact, tmp_path / "old.nmpack")
+    a, b = pack.stat().st_size, old.stat().st_size
+    print(f"\n{pack.name}: 2.0 {a} bytes, 1.1 {b} bytes ({a / b:.2f})")
+    assert a < 0.6 * b
+
+
+def test_a_1_1_pack_still_reads_everywhere(built, tmp_path):
+    """The 1.1 layout of the same arrays: read_pack gives them back unchanged; check, info and
+    the previewer take it and say what they say of the 2.0 pack."""
+    pack, art, _ = built
+    old = as_1_1(art, tmp_path / "old.nmpack")
+    back = read_pack(old)
+    assert back.version == "1.1"
+    for g, ds in art.groups.items():
+        for k, v in ds.items():
+            assert np.array_equal(back.groups[g][k], v), (g, k)
+
+    def verdict(cmd, f):
+        res = subprocess.run(NMCOMPILE + [cmd, str(f), "--json"], capture_output=True, text=True)
+        out = json.loads(res.stdout) if res.returncode == 0 or cmd == "check" else None
+        return res.returncode, out, res.stderr.replace(str(f), "FILE")
+
+    (rc_old, chk_old, _), (rc_new, chk_new, _) = verdict("check", old), verdict("check", pack)
+    assert rc_old == rc_new and chk_old["problems"] == chk_new["problems"], (chk_old, chk_new)
+    assert chk_old["version"] == "1.1" and chk_new["version"] == "2.0"
+    (rc_old, a, err_old), (rc_new, b, err_new) = verdict("info", old), verdict("info", pack)
+    assert rc_old == rc_new and err_old == err_new
+    if rc_new == 0:
+        assert a["version"] == "1.1" and b["version"] == "2.0"
+        for k in ("patches", "seam_vertices", "seam_edges", "free_edges", "sae_deg", "atlas"):
+            assert a[k] == b[k], k
+    if pack.name == "filleted_part.nmpack":
+        png = tmp_path / "frame.png"
+        res = subprocess.run(NMPREVIEW + [str(old), "-o", str(png), "--size", "64x48", "-q"], capture_output=True,
+                             text=True)
+        assert res.returncode == 0 and png.stat().st_size > 0, res.stderr
+
+
+def test_a_newer_major_version_is_refused_in_one_line(compiled, tmp_path):
+    pack = compiled("filleted_part.step")
+    f = tmp_path / "future.nmpack"
+    f.write_bytes(pack.read_bytes())
+    with h5py.File(f, "r+") as h:
+        h.attrs.create("schema_version", np.bytes_(b"3.0"), dtype=h5py.string_dtype("utf-8", 3))
+    for cmd in (NMCOMPILE + ["info", str(f)], NMCOMPILE + ["check", str(f)],
+                NMPREVIEW + [str(f), "-o", str(tmp_path / "x.png"), "--size", "64x48"]):
+        res = subprocess.run(cmd, capture_output=True, text=True)
+        lines = res.stderr.strip().splitlines()
+        assert res.returncode != 0 and len(lines) == 1, res.stderr
+        assert str(f) in lines[0] and "3.0" in lines[0] and "newer nmcompile" in lines[0], lines
+
+
+def test_a_damaged_position_grid_is_refused_in_one_line(compiled, tmp_path):
+    """Codec attributes that cannot decode (a NaN grid step) are named, with the file."""
+    pack = compiled("filleted_part.step")
+    art = read_artifact(pack)
+    f = tmp_path / "bad-step.nmpack"
+    write_artifact(f, "nmcompile.pack", art.groups, params=art.params, inputs=art.inputs,
+                   attrs={**art.attrs, "seamgraph/points/position_step_mm": float("nan")})
+    res = subprocess.run(NMCOMPILE + ["check", str(f)], capture_output=True, text=True)
+    assert res.returncode == 65 and res.stderr.strip().splitlines() == [
+        f"{f}: seamgraph/points/@position_step_mm: not a positive number (nan)"], res.stderr
+
+
+def test_info_json_reports_bytes_per_component(built):
+    pack, _, _ = built
+    res = subprocess.run(NMCOMPILE + ["info", str(pack), "--json"], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    sb = json.loads(res.stdout)["stored_bytes"]
+    size = pack.stat().st_size
+    assert sum(sb["datasets"].values()) == sb["total"] == sum(sb["groups"].values()) <= size
+    assert sb["metadata"] == size - sb["total"] and sb["metadata"] >= 0
+    assert {"seamgraph/points/position_delta", "seamgraph/incidences/uv_delta", "atlas/normals",
+            "patches/control_points"} <= set(sb["datasets"])
+    assert all(n >= 0 for n in sb["datasets"].values())
+    print(f"\n{pack.name}: {size} bytes; per group {sb['groups']}, metadata {sb['metadata']}")
