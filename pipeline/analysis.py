@@ -38,7 +38,8 @@ Contributor notes:
 * The samples and area weights are recomputed here with
   ``sae.patch_samples`` (the atlas keeps only their per-patch sums); they
   are the same function of the same inputs, so ``patch_area`` equals the
-  atlas's bit for bit, which the tests check.
+  atlas's bit for bit, which the tests check (affine patches: both take
+  ``atlas.affine_area``, the closed form the atlas bakes them with).
 * Quantized baselines quantize the float64 normals, as the index map does
   for the NURBS texture, so grid, uniform and NURBS are quantized alike.
   Before this module (atlas schema 1.0) the grid and uniform variants
@@ -55,8 +56,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .atlas import AtlasOptions, AtlasResult, atlas, invert_grid
+from .atlas import AtlasOptions, AtlasResult, affine_area, atlas, invert_grid
 from .model import Patches
+from .polyline import linear_patches
 from .nurbs import surface_normals
 from .sae import area_rms, normal_table, patch_samples, sample_count, texture_sq
 from .texfit import grid_lookup
@@ -119,11 +121,14 @@ def baselines(patches: dict, grid: np.ndarray, size: np.ndarray, tex_poles: np.n
     table = normal_table()
     area = np.zeros(P)
     sq = {f"{b}{q}": np.zeros(P) for b in BASELINES for q in ("", "_quantized")}
+    affine = linear_patches(patches)[0]
     for i in range(P):  # inherent: each patch has its own surface
         s, d = geo.surface(i), geo["domain"][i]
         W, H = int(size[i, 0]), int(size[i, 1])
         U, V, exact, w = patch_samples(s, d, sample_count(W, H, options.sae_samples, options.sae_max_samples))
         area[i] = w.sum()
+        if affine[i] and affine_area(s, d) > 0:  # the atlas's closed form, bit for bit
+            area[i] = affine_area(s, d)
         u0, u1, v0, v1 = (float(x) for x in d)
         scale = np.array([max(W - 1, 1), max(H - 1, 1)], dtype=np.float64)
         # texel-centre coordinates of the samples and the baked texture, per parametrization

@@ -268,6 +268,15 @@ def bake_patch(s, domain, grid, size, tex, options: AtlasOptions):
     return n_nurbs.reshape(H, W, 3), u.reshape(H, W), v.reshape(H, W), res.reshape(H, W)
 
 
+def affine_area(s, domain) -> float:
+    """The SAE weight of an affine patch in closed form: |Su x Sv| times its
+    domain's area (the sum of ``sae.patch_samples``' weights, up to rounding;
+    ``analysis`` uses this too, so both report the same bits)."""
+    u0, u1, v0, v1 = (float(x) for x in domain)
+    D = surface_derivs(s, [0.5 * (u0 + u1)], [0.5 * (v0 + v1)], 1)
+    return float(np.linalg.norm(np.cross(D[1, 0, 0], D[0, 1, 0]))) * (u1 - u0) * (v1 - v0)
+
+
 def _affine_bake(s, domain, W: int, H: int, table: np.ndarray) -> dict | None:
     """``bake_patches``' result for an affine patch (a planar parallelogram,
     about half the patches of a machined part) in closed form: the normal
@@ -275,8 +284,7 @@ def _affine_bake(s, domain, W: int, H: int, table: np.ndarray) -> dict | None:
     that vector back; the sums are its float16 and table errors times the
     patch area.  None when the patch is degenerate (no normal)."""
     u0, u1, v0, v1 = (float(x) for x in domain)
-    D = surface_derivs(s, [0.5 * (u0 + u1)], [0.5 * (v0 + v1)], 1)
-    area = float(np.linalg.norm(np.cross(D[1, 0, 0], D[0, 1, 0]))) * (u1 - u0) * (v1 - v0)
+    area = affine_area(s, domain)
     if not area > 0:
         return None
     n = surface_normals(s, [0.5 * (u0 + u1)], [0.5 * (v0 + v1)])  # (1, 3)

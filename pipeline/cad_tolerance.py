@@ -8,6 +8,14 @@ values as ``declared_tolerance``.
 Separate because it measures the stage's output arrays with nmcompile's own
 evaluator (``nurbs``, ``model.ReadModel``), not OCCT: it imports no OCP and
 needs none of the conversion code.
+
+Contributor notes: all uses are sampled at once (``tolerance_kernels``:
+parameters and pcurve / 3D curve points from the CSR arrays), each patch's
+surface once at all its uses' samples; the per-use loop with its ~20 small
+numpy calls took 6.7 s of the laptop case's 16.3 s read, this 1 s. The
+values are those of that loop (tests/test_read_tolerances.py keeps it as
+the reference), to rounding: a use whose deviation is provably linear in
+its parameter (``_linear_uses``) is measured at its two ends only.
 """
 
 from __future__ import annotations
@@ -17,7 +25,8 @@ import logging
 import numpy as np
 
 from .model import ReadModel
-from .nurbs import curve_points, surface_points
+from .nurbs import surface_points
+from .tolerance_kernels import patch_uses, segment_max_distance, use_samples
 
 __all__ = ["honest_tolerances"]
 
@@ -42,43 +51,37 @@ def honest_tolerances(groups: dict, samples: int = 513, margin: float = 1.25) ->
     e, v = groups["edges"], groups["vertices"]
     edge_dev = np.zeros(m.n_edges)
     vert_dev = np.zeros(len(v["position"]))
-    vpos, evert = v["position"], e["vertices"]
+    vpos, evert = np.asarray(v["position"], np.float64), np.asarray(e["vertices"])
     x = 0.5 - 0.5 * np.cos(np.linspace(0.0, np.pi, samples))
     per_span = np.linspace(0.0, 1.0, 17)[1:-1]
-    curves = {}
-    for i in range(m.n_patches):
-        s = m.surface(i)
-        uses = [k for loop in m.loops_of(i) for k in m.uses_of(loop)]
-        if not uses:
-            continue
-        ts, uvs = [], []
-        for k in uses:
-            ed = int(m.use_edge[k])
-            if ed not in curves:
-                curves[ed] = None if m.edge_degenerate[ed] else m.edge_curve(ed)
-            a, b = m.use_range[k]
-            pc = m.pcurve(k)
-            # Dense knot vectors make the deviation oscillate span by span:
-            # sample every span of both curves, not only a uniform set.
-            knots = pc.knots if curves[ed] is None else np.concatenate([pc.knots, curves[ed].knots])
-            kn = np.unique(np.clip(knots, min(a, b), max(a, b)))
-            inner = (kn[:-1, None] + np.diff(kn)[:, None] * per_span).ravel()
-            t = np.concatenate([a + (b - a) * x, inner])
-            ts.append(t)
-            uvs.append(curve_points(pc, t))
-        uv = np.concatenate(uvs)
-        p_all = surface_points(s, uv[:, 0], uv[:, 1])
-        off = np.cumsum([0] + [len(t) for t in ts])
-        for j, k in enumerate(uses):
-            ed = int(m.use_edge[k])
-            c = curves[ed]
-            p = p_all[off[j]:off[j + 1]]
-            q = np.broadcast_to(vpos[evert[ed, 0]], p.shape) if c is None else curve_points(c, ts[j])
-            edge_dev[ed] = max(edge_dev[ed], float(np.linalg.norm(p - q, axis=1).max()))
-            v0, v1 = evert[ed]
-            # the first `samples` entries run from range[0] to range[1]
-            for vi, a_, b_ in ((v0, p[0], q[0]), (v1, p[samples - 1], q[samples - 1])):
-                vert_dev[vi] = max(vert_dev[vi], float(np.linalg.norm(a_ - vpos[vi])), float(np.linalg.norm(b_ - vpos[vi])))
+    uses, loop_off, patch_loop_off = patch_uses(groups)
+    patch_off = loop_off[patch_loop_off]  # patch i's uses: uses[patch_off[i]:patch_off[i+1]]
+    if len(uses):
+        surfaces = {i: m.surface(i) for i in range(m.n_patches) if patch_off[i + 1] > patch_off[i]}
+        patch = np.repeat(np.arange(m.n_patches), np.diff(patch_off))
+        short = _linear_uses(groups, uses, patch, surfaces)
+        # Dense knot vectors make the deviation oscillate span by span:
+        # sample every span of both curves, not only a uniform set.
+        _, off, uv, q = use_samples(groups, uses, x, per_span, short=short, edge_points=True)
+        p = np.empty((len(uv), 3))
+        for i, s in surfaces.items():
+            a, b = off[patch_off[i]], off[patch_off[i + 1]]
+            p[a:b] = surface_points(s, uv[a:b, 0], uv[a:b, 1])
+        ed = np.asarray(m.use_edge)[uses].astype(np.int64)
+        v0, v1 = evert[ed, 0], evert[ed, 1]
+        # a degenerate edge's "curve" is its vertex
+        degen = np.ascontiguousarray(m.edge_degenerate[ed])
+        at = np.ascontiguousarray(vpos[v0])
+        use_dev = segment_max_distance(p, q, off, at, degen)
+        # an edge keeps the largest of its uses' deviations that is not NaN
+        np.fmax.at(edge_dev, ed, use_dev)
+        # the first `samples` entries of a use run from range[0] to range[1]
+        first = off[:-1]
+        last = first + np.where(short, min(samples, 2), samples) - 1
+        for vi, i in ((v0, first), (v1, last)):
+            qi = np.where(degen[:, None], at, q[i])
+            np.fmax.at(vert_dev, vi, np.linalg.norm(p[i] - vpos[vi], axis=1))
+            np.fmax.at(vert_dev, vi, np.linalg.norm(qi - vpos[vi], axis=1))
     e["declared_tolerance"] = e["tolerance"].copy()
     v["declared_tolerance"] = v["tolerance"].copy()
     e["tolerance"] = np.maximum(e["tolerance"], margin * edge_dev)
@@ -87,3 +90,71 @@ def honest_tolerances(groups: dict, samples: int = 513, margin: float = 1.25) ->
     if raised:
         log.debug("%d of %d edges: tolerance raised to the measured pcurve deviation (max %.3g mm)",
                  raised, m.n_edges, float(e["tolerance"].max()))
+
+
+def _linear_uses(groups: dict, uses: np.ndarray, patch: np.ndarray, surfaces: dict) -> np.ndarray:
+    """Uses whose deviation S(pcurve(t)) - C(t) is affine in t, so that |.|
+    is largest at an end of the range: a polynomial line (degree 1, two
+    poles, weights 1) for pcurve and 3D curve (or a degenerate edge, a
+    point), the range inside both curves' domains and the pcurve's poles
+    (so the whole segment) inside the patch's domain (nothing clipped), and
+    the patch affine along the pcurve: a polynomial bilinear patch with zero
+    twist (a parallelogram), or a pcurve along a parameter line (u fixed)
+    on a patch of one linear span in v whose weights do not change along v
+    (S(u, .) is then affine: the rulings of a cylinder or an extrusion), or
+    the same with u and v swapped. Everything else, a pcurve that may
+    disagree with its 3D curve included, is sampled.
+    """
+    U, E = groups["uses"], groups["edges"]
+    n = max(int(patch.max()) + 1, 1) if len(uses) else 1
+    flat = np.zeros(n, bool)  # S affine in (u, v)
+    lin_u, lin_v = np.zeros(n, bool), np.zeros(n, bool)  # S affine along u / along v
+    box = np.full((n, 4), np.nan)
+    for i, s in surfaces.items():
+        nu, nv = s.shape
+        w = s.Pw[..., 3]
+        lin_u[i] = s.degree_u == 1 and nu == 2 and bool(np.all(w[0] == w[1]))
+        lin_v[i] = s.degree_v == 1 and nv == 2 and bool(np.all(w[:, 0] == w[:, 1]))
+        if lin_u[i] and lin_v[i] and np.all(w == 1.0):
+            P = s.Pw[..., :3]
+            flat[i] = bool(np.all((P[0, 0] - P[1, 0]) - (P[0, 1] - P[1, 1]) == 0.0))
+        if lin_u[i] or lin_v[i]:
+            box[i] = s.domain
+    out = np.zeros(len(uses), bool)
+    if not (lin_u[patch] | lin_v[patch]).any():
+        return out
+    a, b = np.asarray(U["range"], np.float64)[uses].T
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    # the pcurve: a polynomial line with the range in its domain ...
+    ok, P0, P1 = _lines(U, uses, lo, hi)
+    # ... its poles in the patch's domain ...
+    bx = box[patch]
+    for P in (P0, P1):
+        ok &= (P[:, 0] >= bx[:, 0]) & (P[:, 0] <= bx[:, 1]) & (P[:, 1] >= bx[:, 2]) & (P[:, 1] <= bx[:, 3])
+    # ... on which S is affine
+    ok &= flat[patch] | ((P0[:, 0] == P1[:, 0]) & lin_v[patch]) | ((P0[:, 1] == P1[:, 1]) & lin_u[patch])
+    # the 3D curve: a point or a polynomial line with the range in its domain
+    ed = np.asarray(U["edge"]).astype(np.int64)[uses]
+    eline, _, _ = _lines(E, ed, lo, hi)
+    ok &= np.asarray(E["degenerate"]).astype(bool)[ed] | eline
+    return ok
+
+
+def _lines(g: dict, idx: np.ndarray, lo: np.ndarray, hi: np.ndarray):
+    """Which curves ``idx`` of a CSR group are polynomial lines (degree 1,
+    two poles, weights 1) with [lo, hi] inside their domain; their poles
+    (zeros where not lines)."""
+    deg = np.asarray(g["degree"])[idx]
+    poff, koff = np.asarray(g["poles_offsets"], np.int64), np.asarray(g["knots_offsets"], np.int64)
+    line = (deg == 1) & (poff[idx + 1] - poff[idx] == 2) & (koff[idx + 1] - koff[idx] == 4)
+    dim = g["poles"].shape[1] - 1
+    if not line.any():
+        z = np.zeros((len(idx), dim))
+        return line, z, z
+    pi = np.where(line, poff[idx], 0)
+    ki = np.where(line, koff[idx], 0)
+    poles, knots = np.asarray(g["poles"], np.float64), np.asarray(g["knots"], np.float64)
+    P0, P1 = poles[pi], poles[np.where(line, pi + 1, 0)]
+    k1, k2 = knots[np.where(line, ki + 1, 0)], knots[np.where(line, ki + 2, 0)]
+    line &= (P0[:, dim] == 1.0) & (P1[:, dim] == 1.0) & (lo >= k1) & (hi <= k2)
+    return line, P0[:, :dim], P1[:, :dim]

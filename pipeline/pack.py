@@ -3,12 +3,13 @@
 Inputs: the seamgraph artifact (the multiresolution trims) and the atlas
 artifact (patches with 5D control points, the baked normal atlas, the index
 map and the 8192-normal table). Output groups, in the 1.1 layout
-(``schemas/nmcompile.pack-1.1.json``), stored compactly as schema 2.0 by
-:mod:`nmcompile.pack_codec` (quantized Seam Graph, float32 errors; readers
-get the 1.1 layout back through ``pack_codec.read_pack``):
+(``schemas/nmcompile.pack-1.1.json``), stored compactly as schema 2.1 by
+:mod:`nmcompile.pack_codec` (quantized Seam Graph and control points,
+float32 errors; readers get the 1.1 layout back through
+``pack_codec.read_pack``):
 
-- ``patches``: degrees, knots (float64), 5D control points (x, y, z, s, t)
-  and weights (float32), orientation, domain, material, instance, atlas
+- ``patches``: degrees, knots (float64), 5D control points (x, y, z, s, t:
+  on grids, read as float32) and weights (float32), orientation, domain, material, instance, atlas
   rectangle, and for culling a bounding sphere and a normal cone; whether
   the patch is drawn two-sided (``two_sided``);
 - ``seamgraph/*``: the Seam Graph hierarchy exactly as the seamgraph stage
@@ -18,7 +19,7 @@ get the 1.1 layout back through ``pack_codec.read_pack``):
 
 Example::
 
-    groups, attrs = pack(seam.groups, atlas.groups, PackOptions(), chord_tol_mm=0.07)   # 2.0 layout
+    groups, attrs = pack(seam.groups, atlas.groups, PackOptions(), chord_tol_mm=0.07)   # 2.1 layout
 
 Orientation: the sew stage's orientation step (``nmcompile.sew``, step 4)
 may turn patches of soups and one-face shells; ``patches/reversed`` comes
@@ -31,9 +32,10 @@ stretch, texture fit and SAE do not depend on the sign.
 
 Contributor notes:
 
-- Bounding spheres and everything else derived from the Seam Graph are
-  computed from the quantized positions and UV a reader decodes, not from
-  the stage's float64 ones, so they hold for what is drawn.
+- Bounding spheres, normal cones and everything else derived from the Seam
+  Graph or the surfaces are computed from the quantized positions, UV and
+  control points a reader decodes, not from the stages' float64 / float32
+  ones, so they hold for what is drawn.
 - Bounding spheres enclose the trimmed patch, so culling and LOD distances
   by them are conservative: the poles of the sub-patch over the trim's
   parameter box (knot insertion; a NURBS patch lies in the convex hull of
@@ -233,7 +235,7 @@ def flip_atlas(at: dict, owner, flip: np.ndarray) -> dict:
 
 
 def pack(seam: dict, atlas: dict, options: PackOptions, chord_tol_mm: float) -> tuple[dict, dict]:
-    """Combine the seamgraph and atlas groups into the .nmpack groups (schema 2.0 layout) and
+    """Combine the seamgraph and atlas groups into the .nmpack groups (schema 2.1 layout) and
     the codec's attributes (``{"group/attr": value}``)."""
     options.validate()
     ap, pa = atlas["patches"], atlas["patches_atlas"]
@@ -244,22 +246,27 @@ def pack(seam: dict, atlas: dict, options: PackOptions, chord_tol_mm: float) -> 
     patches = {k: ap[k] for k in PACK_PATCH_KEYS}
     # the sew stage's orientation wins: the atlas branch carries the file's
     flip, patches["reversed"], patches["two_sided"] = orientation(seam, ap)
-    geo = Patches(ap, reversed=patches["reversed"])
     patches["control_points"] = pa["control_points"]
     patches["weights"] = pa["weights"]
     patches["atlas_rect"] = pa["rect"]
-    patches["normal_cone"] = (np.array([normal_cone(geo.surface(i), ap["domain"][i], options.cone_samples)
-                                        for i in range(P)]) if P else np.zeros((0, 4)))
     patches["sae_deg"] = pa["sae_nurbs"]
     groups = {"patches": patches, "materials": dict(atlas["materials"]), "instances": dict(atlas["instances"]),
               "atlas": flip_atlas({k: atlas["atlas"][k] for k in ("normals", "index_map", "table")},
                                   atlas["atlas"].get("owner"), flip)}
     for g in SEAMGRAPH_GROUPS:
         groups[f"seamgraph/{g}"] = dict(seam[g])
-    stored, attrs = pack_codec.encode(groups, chord_tol_mm, geo)
-    # the spheres hold the points readers decode (quantized), not the stage's
-    read, _ = pack_codec.decode(stored, attrs, f"{pack_codec.COMPACT_MAJOR}.0")
-    stored["patches"]["bounding_sphere"] = bounding_spheres(ap, {g: read[f"seamgraph/{g}"] for g in SEAMGRAPH_GROUPS})
+    stored, attrs = pack_codec.encode(groups, chord_tol_mm)
+    # cones and spheres hold what readers decode (quantized control points, positions and UV),
+    # not the stage's float64 values
+    read, _ = pack_codec.decode(stored, attrs, pack_codec.VERSION)
+    rp = read["patches"]
+    drawn = Patches(rp)
+    stored["patches"]["normal_cone"] = (np.array([normal_cone(drawn.surface(i), ap["domain"][i], options.cone_samples)
+                                                  for i in range(P)]) if P else np.zeros((0, 4)))
+    w = np.asarray(rp["weights"], np.float64)[:, None]
+    poles = np.concatenate([np.asarray(rp["control_points"], np.float64)[:, :3] * w, w], axis=1)
+    stored["patches"]["bounding_sphere"] = bounding_spheres(dict(rp, poles=poles),
+                                                            {g: read[f"seamgraph/{g}"] for g in SEAMGRAPH_GROUPS})
     return stored, attrs
 
 

@@ -1,10 +1,12 @@
-"""The compact ``.nmpack`` (schema ``nmcompile.pack`` 2.0): every quantization of the pack, in one place.
+"""The compact ``.nmpack`` (schema ``nmcompile.pack`` 2.x): every quantization of the pack, in one place.
 
 A 1.1 pack stored the Seam Graph as the seamgraph stage computed it: float64
 positions, UV and errors, int64 indices. On the wheel rim those were 80 % of
-the file. Schema 2.0 stores the same content smaller; :func:`read_pack`
+the file. Schema 2.0 stores the same content smaller, 2.1 (what
+:func:`encode` writes, :data:`VERSION`) the control points too; :func:`read_pack`
 gives every reader (``nmcompile check`` / ``info`` / ``export``, the
-previewer) the 1.1 layout back, so nothing downstream of the file changes:
+previewer) the 1.1 layout back from either, so nothing downstream of the
+file changes:
 
 - Seam Graph positions: integers on a grid of ``position_step_mm``, the
   largest power of two <= ``chord_tol_mm * POSITION_STEP_OF_TOL`` (1/64).
@@ -28,6 +30,32 @@ previewer) the 1.1 layout back, so nothing downstream of the file changes:
   into uint32 so that small steps of either sign have zero high bytes, and
   chunked per column (``chunk_columns`` in the schema); byte shuffle and gzip
   come from the artifact layer. About 6x smaller than the float64 values.
+- Control points (2.1; 2.0 stored them float32, as 1.1): x, y, z on a grid
+  of ``patches/@pole_step_mm``, a power of two <= ``chord_tol / 64`` chosen
+  as the Seam Graph's (:func:`position_grid`, its own origin; coarser only
+  past 2^28 steps of span), so each pole is within ``sqrt(3) / 2`` steps of
+  its float32 value. The weights are kept exactly (float32), so a point of
+  the rational surface, ``sum(N_i w_i P_i) / sum(N_i w_i)`` with
+  non-negative coefficients summing to 1, moves by at most the largest pole
+  displacement: ``sqrt(3) / 2`` steps, ``chord_tol / 74`` (measured on 33 x
+  33 samples of every patch: 0.56-0.83 steps on the four benchmark models).
+  That is inside the error budget of what is drawn: the seams are the Seam
+  Graph's points, stored and drawn exactly (crack-free whatever the
+  surface does), and only interior surface points move, by <=
+  ``chord_tol / 74``. Bounding spheres and normal cones (``pack``) and the
+  UV grids (:func:`uv_step_log2`) are computed from the decoded control
+  points, so they hold for the quantized surface. Texture coordinates
+  (s, t: ``s = x / (W - 1)`` of the patch texture's texels, ``atlas_rect``
+  W x H) on a grid of ``2^-(TEX_TEXEL_BITS + ceil(log2(W - 1)))`` (resp. H),
+  the largest power of two <= 2^-12 texel: t(u, v) moves by <= ``sqrt(2)/2 *
+  2^-12`` = 1.7e-4 texel (measured 1.5e-4), well below the texture fit's
+  own ~1e-3 texel and about float32's resolution of s near 1 on a
+  4096-texel texture. Each patch's integer net is stored as parallelogram
+  residuals ``q[i, j] - q[i-1, j] - q[i, j-1] + q[i-1, j-1]`` (first row and
+  column: differences; the first pole from the previous patch's first),
+  zigzag uint32, chunked per column: a smooth net leaves small residuals
+  (race car nose: 207 KB of float32 control points -> 74 KB). Decoded as
+  float32 (the 1.1 ``control_points``; exact below 2^24 steps).
 - Errors (``points/error``, ``patches/vanish_error``) float32, rounded *up* to
   ``ERROR_MANTISSA_BITS`` (10) mantissa bits. Rounding with any
   non-decreasing map keeps every comparison the cut makes (``err > e``,
@@ -46,6 +74,7 @@ Example::
 
     art = read_pack("car.nmpack")              # any 1.x or 2.x pack, 1.1 layout
     art.groups["seamgraph/points"]["position"]  # float64 (N, 3), mm
+    art.groups["patches"]["control_points"]     # float32 (NP, 5): x, y, z, s, t
 """
 
 from __future__ import annotations
@@ -57,8 +86,8 @@ import numpy as np
 
 from .artifact import Artifact, ArtifactError, read_artifact
 
-__all__ = ["POSITION_STEP_OF_TOL", "UV_MOVE_OF_TOL", "ERROR_MANTISSA_BITS", "COMPACT_MAJOR", "encode", "decode",
-           "read_pack", "round_up_float32", "position_grid"]
+__all__ = ["POSITION_STEP_OF_TOL", "UV_MOVE_OF_TOL", "ERROR_MANTISSA_BITS", "TEX_TEXEL_BITS", "COMPACT_MAJOR",
+           "VERSION", "encode", "decode", "read_pack", "round_up_float32", "position_grid", "tex_step_log2"]
 
 #: the position grid step is the largest power of two <= chord_tol times this
 POSITION_STEP_OF_TOL = 1.0 / 64
@@ -81,6 +110,10 @@ Q_BITS = 29
 K_RANGE = (-100, 60)
 #: packs of this major version and later are stored compactly
 COMPACT_MAJOR = 2
+#: the layout :func:`encode` writes (2.0 packs, float32 control points, still decode)
+VERSION = "2.1"
+#: texture coordinates of the control points on a grid of 2^-this texel of the patch's texture
+TEX_TEXEL_BITS = 12
 
 ERROR_KEYS = (("seamgraph/points", "error"), ("seamgraph/patches", "vanish_error"))
 # seamgraph/patches datasets that repeat patches/ (stored only where they differ)
@@ -90,6 +123,9 @@ INDEX_KEYS = (("seamgraph/loops", "row"), ("seamgraph/loops", "row_point"), ("se
               ("seamgraph/chains", "point"))
 STEP_ATTR = "seamgraph/points/position_step_mm"
 ORIGIN_ATTR = "seamgraph/points/position_origin_mm"
+POLE_STEP_ATTR = "patches/pole_step_mm"
+POLE_ORIGIN_ATTR = "patches/pole_origin_mm"
+CODEC_ATTRS = (STEP_ATTR, ORIGIN_ATTR, POLE_STEP_ATTR, POLE_ORIGIN_ATTR)
 
 
 # --------------------------------------------------------------------------
@@ -116,23 +152,119 @@ def round_up_float32(x, mantissa_bits: int = 23) -> np.ndarray:
     return y
 
 
-def _zigzag_deltas(q: np.ndarray) -> np.ndarray:
-    """(n, k) int64 grid coordinates -> uint32 zigzag-coded differences of consecutive rows."""
-    d = np.diff(q, axis=0, prepend=np.zeros((1,) + q.shape[1:], np.int64))
+def _zigzag(d: np.ndarray) -> np.ndarray:
+    """int64 differences -> uint32, small magnitudes of either sign small: (d << 1) ^ (d >> 63)."""
     if d.size and np.abs(d).max() >= 2 ** 31:  # guarded by Q_BITS; a bug if it happens
         raise ValueError("pack: grid coordinate steps beyond 2^31")
     return ((d << 1) ^ (d >> 63)).astype(np.uint32)
 
 
-def _undo_zigzag_deltas(z: np.ndarray) -> np.ndarray:
+def _unzigzag(z: np.ndarray) -> np.ndarray:
     z = np.asarray(z).astype(np.int64)
-    return np.cumsum((z >> 1) ^ -(z & 1), axis=0)
+    return (z >> 1) ^ -(z & 1)
 
 
-def position_grid(position: np.ndarray, chord_tol: float) -> tuple[float, np.ndarray]:
+def _zigzag_deltas(q: np.ndarray) -> np.ndarray:
+    """(n, k) int64 grid coordinates -> uint32 zigzag-coded differences of consecutive rows."""
+    return _zigzag(np.diff(q, axis=0, prepend=np.zeros((1,) + q.shape[1:], np.int64)))
+
+
+def _undo_zigzag_deltas(z: np.ndarray) -> np.ndarray:
+    return np.cumsum(_unzigzag(z), axis=0)
+
+
+def _pole_rows(offsets, n_poles_v):
+    """(start, end, poles per row) of each patch's control-point net; a net whose size is not a
+    multiple of n_poles_v (a damaged pack: the numeric checks name it) is taken as one row."""
+    off = np.asarray(offsets, np.int64)
+    nv = np.asarray(n_poles_v, np.int64)
+    for i in range(len(off) - 1):
+        a, b = int(off[i]), int(off[i + 1])
+        n = int(nv[i]) if i < len(nv) else 0
+        yield a, b, (n if n > 0 and (b - a) % n == 0 else max(b - a, 1))
+
+
+def _net_residuals(q: np.ndarray, offsets, n_poles_v) -> np.ndarray:
+    """(NP, k) int64 grid coordinates of control points -> uint32 zigzag-coded residuals: in each
+    patch's net (row-major, n_poles_v per row) the parallelogram prediction
+    q[i-1, j] + q[i, j-1] - q[i-1, j-1] subtracted (the first row and column: the previous pole),
+    the net's first pole from the previous net's first pole (the first from 0)."""
+    r = np.zeros_like(q)
+    prev = np.zeros(q.shape[1:], np.int64)
+    for a, b, nv in _pole_rows(offsets, n_poles_v):
+        if b <= a:
+            continue
+        g = q[a:b].reshape(-1, nv, q.shape[1])
+        d = np.diff(np.diff(g, axis=0, prepend=0), axis=1, prepend=0)
+        d[0, 0] -= prev
+        prev = g[0, 0]
+        r[a:b] = d.reshape(-1, q.shape[1])
+    return _zigzag(r)
+
+
+def _undo_net_residuals(z: np.ndarray, offsets, n_poles_v) -> np.ndarray:
+    r = _unzigzag(z)
+    q = np.zeros_like(r)
+    prev = np.zeros(r.shape[1:], np.int64)
+    for a, b, nv in _pole_rows(offsets, n_poles_v):
+        if b <= a:
+            continue
+        d = r[a:b].reshape(-1, nv, r.shape[1]).copy()
+        d[0, 0] += prev
+        g = np.cumsum(np.cumsum(d, axis=1), axis=0)
+        prev = g[0, 0]
+        q[a:b] = g.reshape(-1, r.shape[1])
+    return q
+
+
+def tex_step_log2(rect) -> np.ndarray:
+    """(P, 2) int64: each patch's grid of texture coordinates (s, t) is 2^k units of s and t, the
+    largest power of two <= 2^-TEX_TEXEL_BITS texel of its texture (s = x / (W - 1), t = y / (H - 1),
+    ``atlas_rect`` width W, height H): k = -TEX_TEXEL_BITS - ceil(log2(max(W - 1, 1)))."""
+    scale = np.maximum(np.asarray(rect, np.int64).reshape(-1, 4)[:, 2:4] - 1, 1)  # texels per unit
+    return np.array([-TEX_TEXEL_BITS - (int(x) - 1).bit_length() for x in scale.ravel()], np.int64).reshape(-1, 2)
+
+
+def _tex_steps(rect, offsets) -> np.ndarray:
+    """(NP, 2) grid steps of the control points' texture coordinates."""
+    k = np.clip(tex_step_log2(rect), -1000, 0).astype(np.int32)
+    counts = np.diff(np.asarray(offsets, np.int64))
+    if len(k) != len(counts):  # a damaged pack (the numeric checks name it): any grid decodes
+        k = np.resize(k, (len(counts), 2)) if len(k) else np.zeros((len(counts), 2), np.int32)
+    return np.ldexp(1.0, np.repeat(k, counts, axis=0))
+
+
+def encode_control_points(p: dict, chord_tol: float) -> tuple[np.ndarray, float, np.ndarray]:
+    """(control_points_delta (NP, 5) uint32, pole step, pole origin) of the patches' 5D control
+    points (see the module notes)."""
+    from .errors import BadInputError
+
+    cp = np.asarray(p["control_points"], np.float64).reshape(-1, 5)
+    if not np.all(np.isfinite(cp)):
+        raise BadInputError("pack: control points that are not finite numbers")
+    off, nv = p["poles_offsets"], p["n_poles_v"]
+    step, origin = position_grid(cp[:, :3], chord_tol, span_bits=Q_BITS - 1)
+    tex = np.rint(cp[:, 3:5] / _tex_steps(p["atlas_rect"], off))
+    if tex.size and np.abs(tex).max() > 2.0 ** (Q_BITS - 1):
+        raise BadInputError("pack: texture control points far outside their patch's texture "
+                            f"(|s| or |t| up to {np.abs(cp[:, 3:5]).max():.3g})")
+    q = np.column_stack([np.rint((cp[:, :3] - origin) / step), tex]).astype(np.int64)
+    return _net_residuals(q, off, nv), step, origin
+
+
+def decode_control_points(z, rect, offsets, n_poles_v, step, origin) -> np.ndarray:
+    """(NP, 5) float32 control points of a 2.1 pack's ``control_points_delta``."""
+    q = _undo_net_residuals(np.asarray(z).reshape(-1, 5), offsets, n_poles_v)
+    out = np.empty((len(q), 5), np.float32)
+    out[:, :3] = np.asarray(origin, np.float64) + q[:, :3] * step
+    out[:, 3:] = q[:, 3:] * _tex_steps(rect, offsets)
+    return out
+
+
+def position_grid(position: np.ndarray, chord_tol: float, span_bits: int = Q_BITS + 1) -> tuple[float, np.ndarray]:
     """(step, origin (3,)) of the position grid: step the largest power of two <= chord_tol / 64,
-    coarser only where the points span more than 2^30 steps (far below float32 resolution
-    of the control points then); origin the box centre, on the grid."""
+    coarser only where the points span more than 2^span_bits steps (2^30: far below float32
+    resolution of the control points then); origin the box centre, on the grid."""
     if not (math.isfinite(chord_tol) and chord_tol > 0):
         from .errors import BadInputError
 
@@ -143,7 +275,7 @@ def position_grid(position: np.ndarray, chord_tol: float) -> tuple[float, np.nda
     lo, hi = position.min(0), position.max(0)
     span = float((hi - lo).max())
     if span > 0:
-        k = max(k, math.ceil(math.log2(span)) - (Q_BITS + 1))
+        k = max(k, math.ceil(math.log2(span)) - span_bits)
     step = 2.0 ** k
     return step, np.rint(0.5 * (lo + hi) / step) * step
 
@@ -220,11 +352,20 @@ def uv_step_log2(uv, row_patch, incidence_of_row, domain, geometry, chord_tol) -
 # 1.1 layout <-> 2.0 layout
 
 
-def encode(groups: dict, chord_tol: float, geometry) -> tuple[dict, dict]:
-    """The 2.0 groups and their codec attributes (``{"group/attr": value}``) of a pack in the
-    1.1 layout; ``geometry`` (``model.Patches``) gives the surfaces the UV grids are measured on."""
+def encode(groups: dict, chord_tol: float, geometry=None) -> tuple[dict, dict]:
+    """The compact groups (layout :data:`VERSION`) and their codec attributes (``{"group/attr": value}``)
+    of a pack in the 1.1 layout. The UV grids are measured on the surfaces a reader draws: the
+    patches' decoded (quantized) control points (``geometry`` is not needed any more; ignored)."""
+    from .model import Patches
+
     out = {g: dict(v) for g, v in groups.items()}
     p, sp = groups["patches"], out["seamgraph/patches"]
+    cp_delta, pole_step, pole_origin = encode_control_points(p, chord_tol)
+    drawn = Patches(dict(p, control_points=decode_control_points(cp_delta, p["atlas_rect"], p["poles_offsets"],
+                                                                 p["n_poles_v"], pole_step, pole_origin)))
+    op = out["patches"]
+    del op["control_points"]
+    op["control_points_delta"] = cp_delta
     out["atlas"] = {k: v for k, v in groups["atlas"].items() if k != "table"}
     for k in SHARED_PATCH_KEYS:
         if k in sp and np.shape(sp[k]) == np.shape(p[k]) and np.array_equal(sp[k], p[k]):
@@ -241,17 +382,39 @@ def encode(groups: dict, chord_tol: float, geometry) -> tuple[dict, dict]:
     domain = np.asarray(groups["seamgraph/patches"]["domain"], np.float64).reshape(-1, 4)
     incidence = np.repeat(np.arange(len(inc["patch"])), np.diff(inc["uv_offsets"]))
     row_patch = np.asarray(inc["patch"], np.int64)[incidence]
-    k = uv_step_log2(uv, row_patch, incidence, domain, geometry, chord_tol)
+    k = uv_step_log2(uv, row_patch, incidence, domain, drawn, chord_tol)
     sp["uv_step_log2"] = k
     q, _ = _uv_grid(uv, domain[row_patch][:, [0, 2]], k[row_patch], domain[row_patch][:, [1, 3]])
     inc["uv_delta"] = _zigzag_deltas(q)
-    return out, {STEP_ATTR: float(step), ORIGIN_ATTR: [float(x) for x in origin]}
+    return out, {STEP_ATTR: float(step), ORIGIN_ATTR: [float(x) for x in origin],
+                 POLE_STEP_ATTR: float(pole_step), POLE_ORIGIN_ATTR: [float(x) for x in pole_origin]}
+
+
+def _grid_attrs(attrs: dict, step_key: str, origin_key: str, problems: list):
+    """(step, origin) of a grid's codec attributes, or None with a problem appended."""
+    step, origin = attrs.get(step_key), attrs.get(origin_key)
+    if not (isinstance(step, float) and math.isfinite(step) and step > 0):
+        problems.append(f"{_attr(step_key)}: not a positive number ({step!r:.40})")
+    elif not (isinstance(origin, list) and len(origin) == 3
+              and all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in origin)):
+        problems.append(f"{_attr(origin_key)}: not three finite numbers ({origin!r:.60})")
+    else:
+        return step, np.asarray(origin, np.float64)
+    return None
+
+
+def _k_problems(k: np.ndarray, label: str) -> list[str]:
+    bad = (k < K_RANGE[0]) | (k > K_RANGE[1])
+    if k.size and bad.any():
+        return [f"{label}: {int(bad.reshape(len(k), -1).any(axis=1).sum())} rows outside {K_RANGE[0]}..{K_RANGE[1]}"]
+    return []
 
 
 def decode(groups: dict, attrs: dict, version: str) -> tuple[dict, list[str]]:
     """(groups in the 1.1 layout, problems) of a pack's groups as ``read_artifact`` returns
     them; 1.x groups come back as they are. A problem is one line naming the dataset."""
-    if int(str(version).split(".")[0]) < COMPACT_MAJOR:
+    major, _, minor = str(version).partition(".")
+    if int(major) < COMPACT_MAJOR:
         return groups, []
     from .sae import normal_table
 
@@ -266,22 +429,22 @@ def decode(groups: dict, attrs: dict, version: str) -> tuple[dict, list[str]]:
         out[g][name] = np.asarray(out[g][name], np.float64)
     for g, name in INDEX_KEYS:
         out[g][name] = np.asarray(out[g][name], np.int64)
-    step, origin = attrs.get(STEP_ATTR), attrs.get(ORIGIN_ATTR)
-    if not (isinstance(step, float) and math.isfinite(step) and step > 0):
-        problems.append(f"{_attr(STEP_ATTR)}: not a positive number ({step!r:.40})")
-    elif not (isinstance(origin, list) and len(origin) == 3
-              and all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in origin)):
-        problems.append(f"{_attr(ORIGIN_ATTR)}: not three finite numbers ({origin!r:.60})")
+    if "control_points_delta" in p:  # 2.1: control points on grids
+        cp_delta = p.pop("control_points_delta")
+        grid = _grid_attrs(attrs, POLE_STEP_ATTR, POLE_ORIGIN_ATTR, problems)
+        if grid is not None:
+            p["control_points"] = decode_control_points(cp_delta, p["atlas_rect"], p["poles_offsets"], p["n_poles_v"],
+                                                        *grid)
+    grid = _grid_attrs(attrs, STEP_ATTR, ORIGIN_ATTR, problems)
     pts = out["seamgraph/points"]
     delta = pts.pop("position_delta")
-    if not problems:
-        pts["position"] = np.asarray(origin, np.float64) + _undo_zigzag_deltas(delta).reshape(-1, 3) * step
+    if grid is not None:
+        step, origin = grid
+        pts["position"] = origin + _undo_zigzag_deltas(delta).reshape(-1, 3) * step
     inc = out["seamgraph/incidences"]
     z = inc.pop("uv_delta")
     k = np.asarray(sp["uv_step_log2"], np.int64)
-    if k.size and ((k < K_RANGE[0]) | (k > K_RANGE[1])).any():
-        n = int(((k < K_RANGE[0]) | (k > K_RANGE[1])).any(axis=1).sum())
-        problems.append(f"seamgraph/patches/uv_step_log2: {n} rows outside {K_RANGE[0]}..{K_RANGE[1]}")
+    problems += _k_problems(k, "seamgraph/patches/uv_step_log2")
     if problems:
         return out, problems
     SP = len(k)
@@ -306,10 +469,10 @@ def read_pack(path) -> Artifact:
     """Read and validate an ``.nmpack`` of any known version (``artifact.read_artifact``) and
     give its groups in the 1.1 layout (:func:`decode`); ``ArtifactError`` (one line, naming the
     file) for a bad file or a version this build does not read. The codec's own attributes
-    (the position grid) are left out of ``attrs``, as the 1.1 layout has none."""
+    (the position and control-point grids) are left out of ``attrs``, as the 1.1 layout has none."""
     art = read_artifact(path, schema="nmcompile.pack")
     groups, problems = decode(art.groups, art.attrs, art.version)
     if problems:
         raise ArtifactError.from_problems(art.path, problems)
-    attrs = {k: v for k, v in art.attrs.items() if k not in (STEP_ATTR, ORIGIN_ATTR)}
+    attrs = {k: v for k, v in art.attrs.items() if k not in CODEC_ATTRS}
     return dataclasses.replace(art, groups=groups, attrs=attrs)

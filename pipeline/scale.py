@@ -84,30 +84,21 @@ def trimmed_bbox(groups: dict, per_span: int = 4, min_grid: int = 17, max_grid: 
     [0]*3]`` when there is no patch.
     """
     from .model import ReadModel
-    from .nurbs import curve_points, surface_points, surface_points_grid
+    from .nurbs import surface_points, surface_points_grid
+    from .tolerance_kernels import patch_uses, use_samples
 
     m = ReadModel(groups)
     lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
     x = 0.5 - 0.5 * np.cos(np.linspace(0.0, np.pi, 33))
     span_pts = np.linspace(0.0, 1.0, 9)[1:-1]
+    # every use's pcurve at once: each use's parameters sorted, in the loop's direction
+    uses, loop_off, patch_loop_off = patch_uses(groups)
+    _, off, uv_all, _ = use_samples(groups, uses, x, span_pts, sort=True, rev=m.use_reversed[uses])
     for i in range(m.n_patches):
         s = m.surface(i)
         umin, umax, vmin, vmax = (float(c) for c in m.domain(i))
-        loops = []
-        for loop in m.loops_of(i):
-            uvs = []
-            for k in m.uses_of(loop):
-                a, b = m.use_range[k]
-                pc = m.pcurve(k)
-                ed = int(m.use_edge[k])
-                knots = pc.knots if m.edge_degenerate[ed] else np.concatenate([pc.knots, m.edge_curve(ed).knots])
-                kn = np.unique(np.clip(knots, min(a, b), max(a, b)))
-                inner = (kn[:-1, None] + np.diff(kn)[:, None] * span_pts).ravel()
-                t = np.sort(np.concatenate([a + (b - a) * x, inner]))
-                uv = curve_points(pc, t[::-1] if m.use_reversed[k] else t)
-                uvs.append(uv)
-            if uvs:
-                loops.append(np.concatenate(uvs))
+        loops = [uv_all[off[loop_off[l]]:off[loop_off[l + 1]]]
+                 for l in range(patch_loop_off[i], patch_loop_off[i + 1]) if loop_off[l + 1] > loop_off[l]]
         pts = [surface_points(s, *np.concatenate(loops).T)] if loops else []
         if loops and s.Pw.shape[:2] == (2, 2) and not s.rational:
             # one bilinear piece (a plane): every coordinate is extreme on the boundary

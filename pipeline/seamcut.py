@@ -237,7 +237,12 @@ def doubled_patches(c: dict, groups: dict, n_patches: int) -> np.ndarray:
     mixed cut makes them where one side's seam lost its points and its
     neighbour's did not (wheel rim, errors in [1e-2, 1e-1] x size: 2-8 such
     edges per cut). Loops with fewer than 3 distinct 3D points draw nothing
-    (every triangle on them is degenerate or a fold) and do not count."""
+    (every triangle on them is degenerate or a fold) and do not count,
+    except a hole down to 2 points in a patch that is still drawn: it is a
+    slit, and the patch's triangles run its segment on both sides (wheel rim
+    read with exactly mapped pcurves, branch issue12-fast-read, errors in
+    [1e-2, 1e-1] x size, seed 105: plane 15's hole [86, 86, 25, 25] and both
+    halves of its wall on segment 25-86, four triangles)."""
     off, root = c["loop_offsets"], c["root"]
     bad = np.zeros(n_patches, bool)
     n = len(root)
@@ -251,7 +256,11 @@ def doubled_patches(c: dict, groups: dict, n_patches: int) -> np.ndarray:
     pair = np.unique(loop_of.astype(np.int64) * N + root)
     distinct = np.bincount(pair // N, minlength=len(lens))
     a, b = root, root[nxt]
-    drawn = (distinct[loop_of] >= 3) & (a != b)
+    outer = c["loop_outer"]
+    outer_distinct = np.full(n_patches, 3)  # a patch without an outer loop: its holes bound what is drawn
+    outer_distinct[c["loop_patch"][outer]] = distinct[outer]
+    slit = ~outer & (distinct == 2) & (outer_distinct[c["loop_patch"]] >= 3)
+    drawn = ((distinct >= 3) | slit)[loop_of] & (a != b)
     key = np.minimum(a, b).astype(np.int64) * N + np.maximum(a, b)
     key, idx = key[drawn], np.flatnonzero(drawn)
     if not len(key):

@@ -91,9 +91,11 @@ def test_check_thresholds_and_damage(built, tmp_path):
     rep = json.loads(res.stdout)
     assert res.returncode == 65 and not rep["valid"] and "max-sae" in rep["problems"][0]
     # schema-valid but inconsistent: an index out of range, a texture leaving its rectangle
-    from nmcompile.artifact import read_artifact, write_artifact
+    # (written in the decoded 1.1 layout, which check reads as it reads any pack)
+    from nmcompile.artifact import write_artifact
+    from nmcompile.pack_codec import read_pack
 
-    art = read_artifact(out)
+    art = read_pack(out)
     for what in ("material", "texture"):
         g = {k: dict(v) for k, v in art.groups.items()}
         p = g["patches"]
@@ -104,7 +106,7 @@ def test_check_thresholds_and_damage(built, tmp_path):
             p["control_points"] = p["control_points"].copy()
             p["control_points"][p["poles_offsets"][2]:p["poles_offsets"][3], 3] += 5.0
         f = tmp_path / f"{what}.nmpack"
-        write_artifact(f, "nmcompile.pack", g, params=art.params, inputs=art.inputs, attrs=art.attrs)
+        write_artifact(f, "nmcompile.pack", g, params=art.params, inputs=art.inputs, attrs=art.attrs, version="1.1")
         res = run("check", f, "--json")
         rep = json.loads(res.stdout)
         assert res.returncode == 65 and len(rep["problems"]) == 1, rep

@@ -85,3 +85,22 @@ def test_untangling_is_what_keeps_loops_simple(read_model):
     # uniform cuts need no refinement
     for f in (1e-4, 1e-3, 1e-2):
         assert len(cut(sg, np.full(P, f * extent))["untangled"]) == 0
+
+
+def test_a_hole_down_to_a_slit_counts_twice():
+    """``doubled_patches``: a hole of a drawn patch down to 2 points is a slit
+    whose segment the patch runs on both sides; with the two walls that meet
+    on it, four triangles would weld on one edge, so all three are refined.
+    A loop down to 2 points that is a patch's outer loop draws nothing."""
+    from nmcompile.seamcut import doubled_patches
+
+    # patch 0: outer [0, 1, 2, 3], hole [5, 5, 6, 6]; patches 1, 2: walls [5, 6, 7], [5, 6, 8]
+    loops = [([0, 1, 2, 3], 0, True), ([5, 5, 6, 6], 0, False), ([5, 6, 7], 1, True), ([5, 6, 8], 2, True)]
+    root = np.concatenate([r for r, _, _ in loops])
+    c = dict(root=root, loop_offsets=np.cumsum([0] + [len(r) for r, _, _ in loops]),
+             loop_patch=np.array([p for _, p, _ in loops]), loop_outer=np.array([o for _, _, o in loops]),
+             incidence=np.arange(len(root)))
+    groups = {"incidences": {"chain": np.arange(len(root))}}  # every row its own one-sided chain
+    assert doubled_patches(c, groups, 3).tolist() == [True, True, True]
+    c["loop_outer"] = np.array([True, True, True, True])  # the slit as an outer loop: no triangles on it
+    assert doubled_patches(c, groups, 3).tolist() == [False, False, False]

@@ -1,12 +1,16 @@
-"""The compact .nmpack (schema nmcompile.pack 2.0, issue 12): quantized Seam Graph, old packs still read.
+"""The compact .nmpack (schema nmcompile.pack 2.x, issue 12): quantized Seam Graph and control points,
+old packs still read.
 
 Real compiles of the sample models (the session's ``compiled`` packs). The
-2.0 pack decoded by ``pack_codec.read_pack`` is held against the seamgraph
+2.1 pack decoded by ``pack_codec.read_pack`` is held against the seamgraph
 stage artifact of the same build (the float64 values a 1.1 pack stored):
 positions within sqrt(3)/2 grid steps (step <= chord_tol / 64), UV moving
 the surface by <= chord_tol / 64, errors rounded up by < 2^-10, one grid
-point per Seam Graph point. A 1.1 pack of the same arrays (written through
-``write_artifact`` with the 1.1 schema, the old writer) still reads
+point per Seam Graph point; and against the atlas stage artifact (the
+float32 control points 1.1 and 2.0 stored): the surfaces, evaluated densely,
+move by <= sqrt(3)/2 pole grid steps, the texture maps by <= sqrt(2)/2 *
+2^-12 texel. A 1.1 pack and a 2.0 pack of the same arrays (written through
+``write_artifact`` with their schemas, the old writers) still read
 everywhere; a newer major version is refused in one line naming the file.
 """
 
@@ -27,7 +31,8 @@ from conftest import model_path
 
 from nmcompile.artifact import read_artifact, write_artifact
 from nmcompile.nurbs import surface_points
-from nmcompile.pack_codec import ERROR_MANTISSA_BITS, POSITION_STEP_OF_TOL, UV_MOVE_OF_TOL, read_pack
+from nmcompile.pack_codec import (ERROR_MANTISSA_BITS, POSITION_STEP_OF_TOL, TEX_TEXEL_BITS, UV_MOVE_OF_TOL, VERSION,
+                                  read_pack)
 
 NMCOMPILE = [sys.executable, "-m", "nmcompile.cli.main"]
 NMPREVIEW = [sys.executable, "-m", "nmcompile.preview.cli"]
@@ -39,6 +44,25 @@ def stage_seamgraph(pack):
     work = pack.parent / ".nmcompile" / pack.stem
     (path,) = work.glob("*.seamgraph.*.h5")
     return read_artifact(path, schema="nmcompile.seamgraph")
+
+
+def stage_atlas(pack):
+    """The atlas stage artifact of the build that made ``pack`` (the float32 control points 2.0 stored)."""
+    work = pack.parent / ".nmcompile" / pack.stem
+    (path,) = work.glob("*.atlas.*.h5")
+    return read_artifact(path, schema="nmcompile.atlas")
+
+
+def as_2_0(pack, path):
+    """``pack`` (2.1) written as a 2.0 pack: its stored groups with the decoded float32 control points
+    in place of the coded ones (the 2.0 writer: the 2.0 schema as it is)."""
+    raw, dec = read_artifact(pack), read_pack(pack)
+    groups = {g: dict(ds) for g, ds in raw.groups.items()}
+    del groups["patches"]["control_points_delta"]
+    groups["patches"]["control_points"] = dec.groups["patches"]["control_points"]
+    attrs = {k: v for k, v in raw.attrs.items() if not k.startswith("patches/")}
+    write_artifact(path, "nmcompile.pack", groups, params=raw.params, inputs=raw.inputs, attrs=attrs, version="2.0")
+    return path
 
 
 def as_1_1(art, path):
@@ -119,7 +143,7 @@ def test_errors_are_rounded_up_by_less_than_the_mantissa_step(built):
 
 
 def test_cuts_keep_the_seams_of_a_slightly_lower_error(built):
-    """A cut of the 2.0 pack at error e keeps the points of a 1.1 cut at some e' in
+    """A cut of the 2.1 pack at error e keeps the points of a 1.1 cut at some e' in
     [e / (1 + 2^-10), e] (here: between the cuts at those two errors)."""
     from nmcompile.seamgraph import cut
 
@@ -134,7 +158,7 @@ def test_cuts_keep_the_seams_of_a_slightly_lower_error(built):
 
 @pytest.mark.parametrize("name", MODELS)
 def test_welded_preview_mesh_stays_watertight(compiled, name):
-    """A closed solid's cut at 1e-3 x its size, tessellated by the previewer from the 2.0 pack and
+    """A closed solid's cut at 1e-3 x its size, tessellated by the previewer from the 2.1 pack and
     welded by exact position: no boundary, no non-manifold edge, consistent orientation."""
     from nmcompile.preview.lod import tessellate_cut
     from nmcompile.preview.meshio import concatenate, edge_counts, weld
@@ -160,20 +184,23 @@ def test_two_compiles_give_identical_bytes(compiled, tmp_path):
 
 
 def test_the_compact_pack_is_smaller_than_1_1(built, tmp_path):
-    """Against the 1.1 pack of this build: the stage's float64 Seam Graph as 0.3.0 stored it."""
+    """Against the 1.1 pack of this build: the stage's float64 Seam Graph and the float32 control points
+    as 0.3.0 stored them."""
     pack, art, seam = built
+    cp = stage_atlas(pack).groups["patches_atlas"]["control_points"]
     exact = dataclasses.replace(art, groups={g: ({k: seam.groups[g.split("/", 1)[1]][k] for k in ds}
-                                                 if g.startswith("seamgraph/") else ds)
+                                                 if g.startswith("seamgraph/") else
+                                                 dict(ds, control_points=cp) if g == "patches" else ds)
                                              for g, ds in art.groups.items()})
     old = as_1_1(exact, tmp_path / "old.nmpack")
     a, b = pack.stat().st_size, old.stat().st_size
-    print(f"\n{pack.name}: 2.0 {a} bytes, 1.1 {b} bytes ({a / b:.2f})")
+    print(f"\n{pack.name}: {VERSION} {a} bytes, 1.1 {b} bytes ({a / b:.2f})")
     assert a < 0.6 * b
 
 
 def test_a_1_1_pack_still_reads_everywhere(built, tmp_path):
     """The 1.1 layout of the same arrays: read_pack gives them back unchanged; check, info and
-    the previewer take it and say what they say of the 2.0 pack."""
+    the previewer take it and say what they say of the 2.1 pack."""
     pack, art, _ = built
     old = as_1_1(art, tmp_path / "old.nmpack")
     back = read_pack(old)
@@ -189,11 +216,11 @@ def test_a_1_1_pack_still_reads_everywhere(built, tmp_path):
 
     (rc_old, chk_old, _), (rc_new, chk_new, _) = verdict("check", old), verdict("check", pack)
     assert rc_old == rc_new and chk_old["problems"] == chk_new["problems"], (chk_old, chk_new)
-    assert chk_old["version"] == "1.1" and chk_new["version"] == "2.0"
+    assert chk_old["version"] == "1.1" and chk_new["version"] == VERSION
     (rc_old, a, err_old), (rc_new, b, err_new) = verdict("info", old), verdict("info", pack)
     assert rc_old == rc_new and err_old == err_new
     if rc_new == 0:
-        assert a["version"] == "1.1" and b["version"] == "2.0"
+        assert a["version"] == "1.1" and b["version"] == VERSION
         for k in ("patches", "seam_vertices", "seam_edges", "free_edges", "sae_deg", "atlas"):
             assert a[k] == b[k], k
     if pack.name == "filleted_part.nmpack":
@@ -238,6 +265,107 @@ def test_info_json_reports_bytes_per_component(built):
     assert sum(sb["datasets"].values()) == sb["total"] == sum(sb["groups"].values()) <= size
     assert sb["metadata"] == size - sb["total"] and sb["metadata"] >= 0
     assert {"seamgraph/points/position_delta", "seamgraph/incidences/uv_delta", "atlas/normals",
-            "patches/control_points"} <= set(sb["datasets"])
+            "patches/control_points_delta"} <= set(sb["datasets"])
     assert all(n >= 0 for n in sb["datasets"].values())
     print(f"\n{pack.name}: {size} bytes; per group {sb['groups']}, metadata {sb['metadata']}")
+
+
+def _dense(s, d, n=33):
+    u, v = np.meshgrid(np.linspace(d[0], d[1], n), np.linspace(d[2], d[3], n), indexing="ij")
+    return surface_points(s, u.ravel(), v.ravel())
+
+
+def test_control_points_move_the_surfaces_within_the_grid_bound(built):
+    """Every pole within sqrt(3)/2 steps of its float32 value (step a power of two <= chord_tol / 64),
+    the weights exact, and so every surface point (a convex combination of the poles, weights kept)
+    within that bound too: measured on a 33 x 33 grid over each patch's domain."""
+    from nmcompile.model import Patches
+
+    pack, art, _ = built
+    tol = art.attrs["chord_tol_mm"]
+    step = read_artifact(pack).attrs["patches/pole_step_mm"]
+    assert math.log2(step) == round(math.log2(step)) and step <= tol * POSITION_STEP_OF_TOL
+    pa = stage_atlas(pack).groups["patches_atlas"]
+    p = art.groups["patches"]
+    exact, got = pa["control_points"], p["control_points"]
+    assert got.dtype == np.float32 and got.shape == exact.shape
+    assert np.array_equal(p["weights"], pa["weights"])
+    pole = float(np.linalg.norm(got[:, :3].astype(np.float64) - exact[:, :3], axis=1).max())
+    assert pole <= math.sqrt(3) / 2 * step
+    before, after = Patches(dict(p, control_points=exact)), Patches(p)
+    worst = 0.0
+    for i in range(after.n_patches):
+        moved = np.linalg.norm(_dense(after.surface(i), p["domain"][i]) - _dense(before.surface(i), p["domain"][i]),
+                               axis=1)
+        worst = max(worst, float(moved.max()))
+    print(f"\n{pack.name}: pole step {step:.3g} mm = chord_tol / {tol / step:.0f}; poles move <= {pole / step:.3f} "
+          f"steps, the surfaces <= {worst / step:.3f} steps = chord_tol / {tol / max(worst, 1e-300):.0f}")
+    assert worst <= math.sqrt(3) / 2 * step * (1 + 1e-9) + 1e-12 * tol
+
+
+def test_texture_coordinates_move_by_a_small_fraction_of_a_texel(built):
+    """s, t on each patch's grid of <= 2^-12 texel of its texture: t(u, v), measured in that
+    patch's texels on a 33 x 33 grid, moves by <= sqrt(2)/2 * 2^-12 texel (1.7e-4; the texture
+    fit's own errors are ~1e-3 texel)."""
+    from nmcompile.model import Patches
+
+    pack, art, _ = built
+    p = art.groups["patches"]
+    exact = stage_atlas(pack).groups["patches_atlas"]["control_points"]
+    before, after = Patches(dict(p, control_points=exact)), Patches(p)
+    scale = np.maximum(p["atlas_rect"][:, 2:4] - 1, 1)
+    texel = 2.0 ** -TEX_TEXEL_BITS
+    pole = np.abs(p["control_points"][:, 3:].astype(np.float64) - exact[:, 3:]) * np.repeat(
+        scale, np.diff(p["poles_offsets"]), axis=0)
+    assert pole.max() <= 0.5 * texel * (1 + 1e-6)
+    worst = 0.0
+    for i in range(after.n_patches):
+        d = p["domain"][i]
+        moved = (_dense(after.texture_surface(i), d) - _dense(before.texture_surface(i), d))[:, :2] * scale[i]
+        worst = max(worst, float(np.linalg.norm(moved, axis=1).max()))
+    print(f"\n{pack.name}: texture poles move <= {pole.max():.3g} texel, t(u, v) <= {worst:.3g} texel")
+    assert worst <= math.sqrt(2) / 2 * texel * (1 + 1e-6)
+
+
+def test_the_net_residuals_round_trip():
+    """The parallelogram residuals of control-point nets decode to the same integers, damaged nets
+    (a size not a multiple of n_poles_v) and empty ones included."""
+    from nmcompile.pack_codec import _net_residuals, _undo_net_residuals
+
+    rng = np.random.default_rng(3)
+    sizes = [(3, 4), (1, 1), (0, 0), (5, 2), (2, 7)]
+    nv = np.array([b for _, b in sizes] + [4])
+    counts = [a * b for a, b in sizes] + [7]  # the last: 7 poles, n_poles_v 4
+    off = np.concatenate([[0], np.cumsum(counts)])
+    q = rng.integers(-2 ** 28, 2 ** 28, (off[-1], 5))
+    z = _net_residuals(q, off, nv)
+    assert z.dtype == np.uint32 and np.array_equal(_undo_net_residuals(z, off, nv), q)
+    # a smooth net: residuals of a bilinear grid vanish but for the first row and column
+    i, j = np.meshgrid(np.arange(6), np.arange(5), indexing="ij")
+    lin = np.stack([1000 * i + 7 * j + 3] * 5, axis=-1).reshape(-1, 5)
+    z = _net_residuals(lin, np.array([0, 30]), np.array([5]))
+    assert np.count_nonzero(z.reshape(6, 5, 5)[1:, 1:]) == 0
+
+
+def test_a_2_0_pack_still_reads_everywhere(built, tmp_path):
+    """The 2.0 layout (float32 control points) of the same pack: read_pack gives the same arrays;
+    check and info say what they say of the 2.1 pack."""
+    pack, art, _ = built
+    old = as_2_0(pack, tmp_path / "old-2.0.nmpack")
+    back = read_pack(old)
+    assert back.version == "2.0" and art.version == VERSION
+    assert back.attrs == art.attrs
+    for g, ds in art.groups.items():
+        assert set(back.groups[g]) == set(ds), g
+        for k, v in ds.items():
+            assert np.array_equal(back.groups[g][k], v), (g, k)
+    for cmd in ("check", "info"):
+        res = [subprocess.run(NMCOMPILE + [cmd, str(f), "--json"], capture_output=True, text=True) for f in (old, pack)]
+        assert res[0].returncode == res[1].returncode == 0, (res[0].stderr, res[1].stderr)
+        a, b = json.loads(res[0].stdout), json.loads(res[1].stdout)
+        assert a["version"] == "2.0" and b["version"] == VERSION
+        if cmd == "check":
+            assert a["problems"] == b["problems"]
+        else:
+            for k in ("patches", "seam_vertices", "seam_edges", "free_edges", "sae_deg", "atlas"):
+                assert a[k] == b[k], k
