@@ -26,9 +26,9 @@ the tests).
 
 Algorithms: Piegl & Tiller, *The NURBS Book*, A2.1 (spans), A2.3 (basis
 functions and derivatives), A3.2/A3.6 (derivatives of the homogeneous
-curve/surface) and A4.2/A4.4 (quotient rule for rational derivatives).  Curves and bases are
-vectorized over the parameters in numpy; surfaces run in the compiled
-kernels of :mod:`nmcompile.nurbs_kernels` (most calls carry a few dozen
+curve/surface) and A4.2/A4.4 (quotient rule for rational derivatives).  Curves are vectorized over
+the parameters in numpy; bases and surfaces run in the compiled kernels
+of :mod:`nmcompile.nurbs_kernels` (most calls carry a few dozen
 points, where numpy's per-call overhead dominated).
 
 Derivative arrays: ``curve_derivs`` returns ``CK[k]`` = d^k C/dt^k with shape
@@ -261,72 +261,15 @@ def find_spans(knots, degree, n_poles, t) -> np.ndarray:
 
 
 def basis_derivs(knots, degree, n_poles, t, nder):
-    """Vectorized A2.3.
+    """A2.3 at every parameter (compiled: ``nurbs_kernels.span_basis``).
 
     Returns ``(spans (N,), ders (N, nder+1, degree+1))`` where
     ``ders[:, k, j]`` is the k-th derivative of basis function
-    ``N_{span-degree+j, degree}`` at ``t``.  ``t`` is clipped into the domain.
+    ``N_{span-degree+j, degree}`` at ``t``.  ``t`` is clipped into the domain
+    (the span rules of ``find_spans``).
     """
-    knots = np.asarray(knots, dtype=np.float64)
-    p, n, nder = int(degree), int(n_poles), int(nder)
-    t = np.clip(np.asarray(t, dtype=np.float64).ravel(), knots[p], knots[n])
-    N = t.shape[0]
-    span = find_spans(knots, p, n, t)
-    ders = np.zeros((N, nder + 1, p + 1))
-    if p == 0:
-        ders[:, 0, 0] = 1.0
-        return span, ders
-
-    # left[j] = t - knots[span+1-j], right[j] = knots[span+j] - t, j = 1..p
-    left = np.empty((p + 1, N))
-    right = np.empty((p + 1, N))
-    # ndu[j, r]: basis functions (upper triangle incl. diagonal, j >= r as
-    # "row = function index") and knot differences (lower triangle)
-    ndu = np.empty((p + 1, p + 1, N))
-    ndu[0, 0] = 1.0
-    for j in range(1, p + 1):
-        left[j] = t - knots[span + 1 - j]
-        right[j] = knots[span + j] - t
-        saved = np.zeros(N)
-        for r in range(j):
-            ndu[j, r] = right[r + 1] + left[j - r]  # lower triangle
-            temp = ndu[r, j - 1] / ndu[j, r]
-            ndu[r, j] = saved + right[r + 1] * temp  # upper triangle
-            saved = left[j - r] * temp
-        ndu[j, j] = saved
-
-    for j in range(p + 1):
-        ders[:, 0, j] = ndu[j, p]
-    if nder == 0:
-        return span, ders
-
-    kmax = min(nder, p)
-    a = np.zeros((2, p + 1, N))
-    for r in range(p + 1):
-        s1, s2 = 0, 1
-        a[0, 0] = 1.0
-        for k in range(1, kmax + 1):
-            d = np.zeros(N)
-            rk = r - k
-            pk = p - k
-            if r >= k:
-                a[s2, 0] = a[s1, 0] / ndu[pk + 1, rk]
-                d = a[s2, 0] * ndu[rk, pk]
-            j1 = 1 if rk >= -1 else -rk
-            j2 = k - 1 if (r - 1) <= pk else p - r
-            for j in range(j1, j2 + 1):
-                a[s2, j] = (a[s1, j] - a[s1, j - 1]) / ndu[pk + 1, rk + j]
-                d = d + a[s2, j] * ndu[rk + j, pk]
-            if r <= pk:
-                a[s2, k] = -a[s1, k - 1] / ndu[pk + 1, r]
-                d = d + a[s2, k] * ndu[r, pk]
-            ders[:, k, r] = d
-            s1, s2 = s2, s1
-    fac = float(p)
-    for k in range(1, kmax + 1):
-        ders[:, k, :] *= fac
-        fac *= p - k
-    return span, ders
+    t = np.ascontiguousarray(np.asarray(t, dtype=np.float64).ravel())
+    return kernels.span_basis(np.ascontiguousarray(knots, dtype=np.float64), int(degree), int(n_poles), t, int(nder))
 
 
 # --------------------------------------------------------------------------

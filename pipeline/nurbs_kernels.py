@@ -17,6 +17,8 @@ algorithms point by point in compiled loops:
   differs, so bytes may differ from the numpy evaluator's.
 * ``newton_texels``: the atlas bake's damped Newton inversion of a texture
   surface, the whole loop per texel (halving steps, the residual test).
+* ``csr_curve_points``: points of many CSR-stored curves in one call (the
+  read stage's tolerance check: every pcurve and edge curve of a model).
 
 Contributor notes: ``cache=True`` keeps the compiled code in
 ``__pycache__`` so only the first process pays the compile (about 2 s per
@@ -30,7 +32,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["span_basis", "surface_derivs", "surface_derivs_grid", "newton_texels"]
+__all__ = ["span_basis", "surface_derivs", "surface_derivs_grid", "newton_texels", "csr_curve_points"]
 
 
 @njit(cache=True, error_model="numpy")
@@ -300,3 +302,59 @@ def newton_texels(ku, kv, pu, pv, nu, nv, L, ref, rational, scale, u, v, tx, ty,
         v[i] = vi
         res[i] = rn
     return u, v, res
+
+
+@njit(cache=True, error_model="numpy")
+def csr_curve_points(knots, koff, poles, poff, degree, curves, t, toff):
+    """Points (len(t), dim) of curve ``curves[j]`` at ``t[toff[j]:toff[j+1]]``.
+
+    Curve c has degree ``degree[c]``, knots ``knots[koff[c]:koff[c+1]]`` and
+    homogeneous poles ``poles[poff[c]:poff[c+1]]`` (dim + 1 columns). Rows
+    of a segment whose curve is < 0 are left NaN.  The pole sum runs on the
+    span-local poles translated by the first of them, then the rational
+    divide, in the order of ``nurbs.curve_derivs``: the points agree with
+    ``nurbs.curve_points`` to rounding (the read stage's tolerance check
+    evaluates every pcurve and edge curve in one call through this).
+    """
+    D = poles.shape[1]
+    dim = D - 1
+    out = np.full((t.shape[0], dim), np.nan)
+    pmax = 0
+    for j in range(curves.shape[0]):
+        c = curves[j]
+        if c >= 0 and degree[c] > pmax:
+            pmax = degree[c]
+    ders = np.zeros((1, pmax + 1))
+    ndu = np.empty((pmax + 1, pmax + 1))
+    a = np.empty((2, pmax + 1))
+    left = np.empty(pmax + 1)
+    right = np.empty(pmax + 1)
+    N = ders[0]
+    ref = np.empty(dim)
+    acc = np.empty(D)
+    for j in range(curves.shape[0]):
+        c = curves[j]
+        if c < 0:
+            continue
+        p = degree[c]
+        kn = knots[koff[c]:koff[c + 1]]
+        P = poles[poff[c]:poff[c + 1]]
+        n = P.shape[0]
+        for i in range(toff[j], toff[j + 1]):
+            s, ti = _span(kn, p, n, t[i])
+            _basis(kn, p, s, ti, 0, ders, ndu, a, left, right)
+            i0 = s - p
+            w0 = P[i0, dim]
+            for d in range(dim):
+                ref[d] = P[i0, d] / w0
+            for d in range(D):
+                acc[d] = 0.0
+            for r in range(p + 1):
+                w = P[i0 + r, dim]
+                for d in range(dim):
+                    acc[d] += N[r] * (P[i0 + r, d] - w * ref[d])
+                acc[dim] += N[r] * w
+            inv_w = 1.0 / acc[dim]
+            for d in range(dim):
+                out[i, d] = acc[d] * inv_w + ref[d]
+    return out

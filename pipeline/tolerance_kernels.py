@@ -11,17 +11,14 @@ all uses in one call:
 * ``use_params``: the sample parameters of a list of uses, flat with offsets
   (the same floating-point operations as the numpy code they replace, so the
   same values).
-* ``csr_curve_points``: points of CSR-stored curves at those parameters,
-  Piegl & Tiller A2.1 (the span rules of ``nurbs.find_spans``) and A2.2,
-  then the pole sum on the span-local poles translated by the first of them
-  and the rational divide, in the order of ``nurbs.curve_derivs``: the
-  points agree with ``nurbs.curve_points`` to rounding.
+* ``nurbs_kernels.csr_curve_points`` (the NURBS evaluator's): points of
+  CSR-stored curves at those parameters.
 * ``segment_max_distance``: each use's largest same-parameter distance.
 
 Contributor notes: ``cache=True`` without ``fastmath`` / ``parallel``, as in
-``nurbs_kernels``. The helpers are in this file, not imported from
-``nurbs_kernels``: numba's cache does not notice a change to a function
-compiled into it from another file.
+``nurbs_kernels``. No kernel here calls a compiled function of another file
+(numba's cache does not notice a change to one): the curve points are
+``nurbs_kernels``' kernel, called from Python.
 """
 
 from __future__ import annotations
@@ -29,54 +26,9 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["csr_curve_points", "patch_uses", "segment_max_distance", "use_params", "use_samples"]
+from .nurbs_kernels import csr_curve_points
 
-
-@njit(cache=True, error_model="numpy")
-def _span(knots, p, n, t):
-    """A2.1 with the clipping rules of ``nurbs.find_spans``; returns (span, t)."""
-    t0 = knots[p]
-    t1 = knots[n]
-    if t < t0:
-        t = t0
-    elif t > t1:
-        t = t1
-    lo, hi = p, n
-    while lo < hi:  # first index in [p, n] with knots[i] >= t1
-        mid = (lo + hi) // 2
-        if knots[mid] < t1:
-            lo = mid + 1
-        else:
-            hi = mid
-    last = lo - 1
-    lo, hi = p, n + 1
-    while lo < hi:  # first index in [p, n] with knots[i] > t
-        mid = (lo + hi) // 2
-        if knots[mid] <= t:
-            lo = mid + 1
-        else:
-            hi = mid
-    s = lo - 1
-    if s > last:
-        s = last
-    if s < p:
-        s = p
-    return s, t
-
-
-@njit(cache=True, error_model="numpy")
-def _basis(knots, p, span, t, N, left, right):
-    """A2.2 into N[0:p+1] (the operations of ``nurbs.basis_derivs``' first row)."""
-    N[0] = 1.0
-    for j in range(1, p + 1):
-        left[j] = t - knots[span + 1 - j]
-        right[j] = knots[span + j] - t
-        saved = 0.0
-        for r in range(j):
-            temp = N[r] / (right[r + 1] + left[j - r])
-            N[r] = saved + right[r + 1] * temp
-            saved = left[j - r] * temp
-        N[j] = saved
+__all__ = ["patch_uses", "segment_max_distance", "use_params", "use_samples"]
 
 
 @njit(cache=True, error_model="numpy")
@@ -180,55 +132,6 @@ def use_params(uses, ranges, pk, pkoff, edge_curve, ek, ekoff, x, per_span, shor
             for i in range(m):
                 t[off[j] + i] = seg[m - 1 - i] if rev[j] else seg[i]
     return t, off
-
-
-@njit(cache=True, error_model="numpy")
-def csr_curve_points(knots, koff, poles, poff, degree, curves, t, toff):
-    """Points (len(t), dim) of curve ``curves[j]`` at ``t[toff[j]:toff[j+1]]``.
-
-    Curve c has degree ``degree[c]``, knots ``knots[koff[c]:koff[c+1]]`` and
-    homogeneous poles ``poles[poff[c]:poff[c+1]]`` (dim + 1 columns). Rows
-    of a segment whose curve is < 0 are left NaN.
-    """
-    D = poles.shape[1]
-    dim = D - 1
-    out = np.full((t.shape[0], dim), np.nan)
-    pmax = 0
-    for j in range(curves.shape[0]):
-        c = curves[j]
-        if c >= 0 and degree[c] > pmax:
-            pmax = degree[c]
-    N = np.empty(pmax + 1)
-    left = np.empty(pmax + 1)
-    right = np.empty(pmax + 1)
-    ref = np.empty(dim)
-    acc = np.empty(D)
-    for j in range(curves.shape[0]):
-        c = curves[j]
-        if c < 0:
-            continue
-        p = degree[c]
-        kn = knots[koff[c]:koff[c + 1]]
-        P = poles[poff[c]:poff[c + 1]]
-        n = P.shape[0]
-        for i in range(toff[j], toff[j + 1]):
-            s, ti = _span(kn, p, n, t[i])
-            _basis(kn, p, s, ti, N, left, right)
-            i0 = s - p
-            w0 = P[i0, dim]
-            for d in range(dim):
-                ref[d] = P[i0, d] / w0
-            for d in range(D):
-                acc[d] = 0.0
-            for r in range(p + 1):
-                w = P[i0 + r, dim]
-                for d in range(dim):
-                    acc[d] += N[r] * (P[i0 + r, d] - w * ref[d])
-                acc[dim] += N[r] * w
-            inv_w = 1.0 / acc[dim]
-            for d in range(dim):
-                out[i, d] = acc[d] * inv_w + ref[d]
-    return out
 
 
 @njit(cache=True, error_model="numpy")
