@@ -2,11 +2,13 @@
 
     nmpreview car.nmpack -o frame.png [--size 1024x768] [--camera auto |
         --eye X,Y,Z --target X,Y,Z --up X,Y,Z] [--fov 35] [--pixel-error 0.67]
-        [--shading vertex|normalmap|lut|envmap|isophotes|reflection-lines] [--env FILE.exr]
+        [--shading vertex|normalmap|lut|envmap|isophotes|reflection-lines] [--env FILE.exr] [--msaa 4]
     nmpreview car.nmpack --path orbit.json -o frames/%04d.png --stats stats.csv
     nmpreview car.nmpack --compare --json
     nmpreview car.nmpack --mesh-out frame.ply [camera options as above] [-o frame.png]
     nmpreview car.nmpack --patch-errors errors.json --mesh-out cut.ply [-o cut.png]
+    nmpreview car.nmpack --window [camera, --shading, --pixel-error, --env, --msaa options as above]
+        [--screenshot shot.png | shots/%02d.png] [--exit-after-screenshot]
 
 --mesh-out writes the triangles of the frame as binary PLY (``preview.meshio``:
 float64 positions, per-face ``patch``); no PNG is needed, and with -o the same
@@ -16,6 +18,14 @@ are the cut at those errors instead of the camera's: every patch with an
 error is tessellated, none is culled; -o then renders those meshes from the
 camera. Neither combines with --path (one frame), --patch-errors not with
 --stats.
+
+--window opens a window (``preview.window``: needs a display; under
+xvfb-run without one): left drag orbits, right / middle / shift+left drag
+pans, the wheel zooms, 1..6 pick the shading, +/- double / halve the pixel
+tolerance, R resets the camera, P or F12 writes a screenshot (--screenshot;
+default nmpreview-NNNN.png here), Esc or Q closes. --exit-after-screenshot
+closes once the first one is written. It takes no -o, --path, --compare,
+--mesh-out, --patch-errors, --stats or --json.
 
 Exit codes are nmcompile's: 64 usage, 65 bad input, 66 missing input,
 70 no OpenGL context, 73 output not creatable, 74 I/O.
@@ -142,19 +152,26 @@ def _frame_path(pattern: str, k: int) -> Path:
 @click.option("--shading", type=click.Choice(["vertex", "normalmap", "lut", "envmap", "isophotes",
                                               "reflection-lines"]), default="normalmap", show_default=True)
 @click.option("--env", type=click.Path(dir_okay=False), help="Latitude-longitude OpenEXR for --shading envmap.")
+@click.option("--msaa", type=click.IntRange(0, 64), default=4, show_default=True,
+              help="Multisamples per pixel of the shading modes (0: off); --compare's buffers never are.")
 @click.option("--path", "path_file", type=click.Path(dir_okay=False), help="Camera keyframes (JSON): render a sequence.")
 @click.option("--budget-new", type=int, default=1000, show_default=True,
-              help="With --path: triangles per frame for patches entering the view.")
+              help="With --path or --window: triangles per frame for patches entering the view.")
 @click.option("--budget-updated", type=int, default=10000, show_default=True,
-              help="With --path: triangles per frame for re-tessellated patches.")
+              help="With --path or --window: triangles per frame for re-tessellated patches.")
 @click.option("--stats", "stats_file", type=click.Path(dir_okay=False),
               help="Per-frame statistics, .csv or .json.")
 @click.option("--compare", is_flag=True, help="Measure normal error against an exact-normal reference frame.")
 @click.option("--json", "as_json", is_flag=True, help="Print the result as JSON.")
+@click.option("--window", is_flag=True, help="Show the model in an interactive window (needs a display).")
+@click.option("--screenshot", type=click.Path(dir_okay=False),
+              help="With --window: PNG of P / F12, or a numbered pattern shots/%02d.png [nmpreview-NNNN.png].")
+@click.option("--exit-after-screenshot", is_flag=True, help="With --window: close once a screenshot is written.")
 @click.option("-q", "--quiet", is_flag=True, help="Errors only.")
 @click.option("-v", "--verbose", count=True, help="More detail.")
-def command(model, output, mesh_out, patch_errors, size, camera, eye, target, up, fov, pixel_error, shading, env,
-            path_file, budget_new, budget_updated, stats_file, compare, as_json, quiet, verbose):
+def command(model, output, mesh_out, patch_errors, size, camera, eye, target, up, fov, pixel_error, shading, env, msaa,
+            path_file, budget_new, budget_updated, stats_file, compare, as_json, window, screenshot,
+            exit_after_screenshot, quiet, verbose):
     """Render MODEL.nmpack with view-dependent LOD and normal maps."""
     from .lod import Lod, LodOptions
     from .render import Renderer, load_environment
@@ -163,7 +180,16 @@ def command(model, output, mesh_out, patch_errors, size, camera, eye, target, up
 
     setup_logging(quiet, verbose)
     LodOptions(pixel_error=pixel_error).validate()  # the one check, before the pack is read
-    if not output and not compare and not mesh_out:
+    if window:
+        clash = [flag for flag, given in (("-o", output), ("--path", path_file), ("--compare", compare),
+                                          ("--mesh-out", mesh_out), ("--patch-errors", patch_errors),
+                                          ("--stats", stats_file), ("--json", as_json)) if given]
+        if clash:
+            hint = " (--screenshot writes PNGs of the window)" if clash[0] == "-o" else ""
+            raise OptionsError(f"preview: --window shows frames on screen; it does not combine with {clash[0]}{hint}")
+    elif screenshot or exit_after_screenshot:
+        raise OptionsError("preview: --screenshot and --exit-after-screenshot need --window")
+    elif not output and not compare and not mesh_out:
         raise OptionsError("preview: give -o FILE.png, --mesh-out FILE.ply (or --compare)")
     if patch_errors and not (output or mesh_out):
         raise OptionsError("preview: --patch-errors needs --mesh-out FILE.ply or -o FILE.png")
@@ -185,6 +211,16 @@ def command(model, output, mesh_out, patch_errors, size, camera, eye, target, up
         require_input(patch_errors)
     # an output over an input would destroy it (exit 73)
     inputs = [Path(x) for x in (model, env, path_file, patch_errors) if x]
+    if window:
+        from .window import WindowOptions, require_display, screenshot_path
+
+        wopts = WindowOptions(shading=shading, pixel_error=pixel_error, msaa=msaa, budget_new=budget_new,
+                              budget_updated=budget_updated, screenshot=screenshot,
+                              exit_after_screenshot=exit_after_screenshot, title=f"nmpreview {Path(model).name}")
+        wopts.validate()
+        if screenshot:
+            refuse_overwrite(check_output(screenshot_path(screenshot, 1)), inputs)
+        require_display()  # before the pack is read: no display fails at once (exit 70)
     if output and not path_file:
         refuse_overwrite(check_output(output), inputs)
     if stats_file:
@@ -203,7 +239,12 @@ def command(model, output, mesh_out, patch_errors, size, camera, eye, target, up
     else:
         cam = auto_camera(scene.bounds, (w, h), fov, up=_vec3(up, "up"))
         cam.validate()
-    renderer = Renderer(scene, environment) if (output or compare) else None  # --mesh-out alone needs no OpenGL
+    if window:
+        from .window import run_window
+
+        run_window(scene, cam, wopts, environment)
+        return
+    renderer = Renderer(scene, environment, samples=msaa) if (output or compare) else None  # --mesh-out alone needs no OpenGL
     mapped = shading != "vertex"
     source = f"source {Path(model).name} patches {scene.n_patches}"
     if compare:

@@ -12,6 +12,12 @@ Shading modes (``SHADINGS``):
 - ``isophotes``: bands of equal n.l, normal-mapped;
 - ``reflection-lines``: the reflection of parallel light lines, normal-mapped.
 
+Both stripe modes are box-filtered over each pixel's footprint and never
+drawn narrower than ``STRIPE_PX`` (3) pixels: where the bands would crowd
+closer, their period doubles, blended between octaves as a mipmap is.
+The shading modes are drawn with ``samples``-fold multisampling (4; 0 turns
+it off); the measurement buffers never are.
+
 Internal modes ``normals-vertex`` / ``normals-map`` write the unit normal
 and ``surface-id`` the patch id and (u, v) into a float framebuffer, for
 ``--compare``; ``facing`` writes front / back faces, for the crack test.
@@ -29,7 +35,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from nmcompile.errors import BadInputError, NmError
+from nmcompile.errors import BadInputError, NmError, OptionsError
 
 SHADINGS = ("vertex", "normalmap", "lut", "envmap", "isophotes", "reflection-lines")
 _MODE = {"vertex": 0, "normalmap": 1, "lut": 2, "envmap": 3, "isophotes": 4, "reflection-lines": 5,
@@ -81,6 +87,26 @@ vec3 phong(vec3 n, vec3 v, vec3 albedo) {
 vec2 latlong(vec3 d) {
     return vec2(atan(d.y, d.x) / (2.0 * PI) + 0.5, acos(clamp(d.z, -1.0, 1.0)) / PI);
 }
+// Box-filtered square wave: 1 on the upper half of each period of x, filtered
+// over w periods (the pixel's footprint), so a stripe never aliases.
+float stripe_box(float x, float w) {
+    w = max(w, 1e-6);
+    float a = x - 0.5 * w, b = x + 0.5 * w;
+    float Fa = floor(a) * 0.5 + max(fract(a) - 0.5, 0.0);
+    float Fb = floor(b) * 0.5 + max(fract(b) - 0.5, 0.0);
+    return clamp((Fb - Fa) / w, 0.0, 1.0);
+}
+// Stripes of x (one per unit) at least STRIPE_PX pixels wide: where they would
+// be narrower, the period doubles (blended between octaves like a mipmap),
+// so stripe width on screen stays within [STRIPE_PX, 2 STRIPE_PX] wherever
+// it would fall below it.
+const float STRIPE_PX = 3.0;
+float stripes(float x, float w) {
+    float lod = max(log2(max(w, 1e-9) * 2.0 * STRIPE_PX), 0.0);
+    float l0 = floor(lod);
+    float s0 = exp2(-l0);
+    return mix(stripe_box(x * s0, w * s0), stripe_box(x * s0 * 0.5, w * s0 * 0.5), lod - l0);
+}
 void main() {
     vec3 v = normalize(v_view);
     bool two_sided = v_info.w > 0.5;
@@ -107,16 +133,21 @@ void main() {
         return;
     }
     if (u_mode == 4) {
-        float k = dot(n, u_light);
-        float band = step(0.5, fract(k * 10.0));
+        float k = dot(n, u_light) * 10.0;
+        float band = stripes(k, fwidth(k));
         f_color = vec4(mix(vec3(0.08), albedo * 0.5 + 0.5, band), 1.0);
         return;
     }
     // reflection lines: light tubes parallel to u_lines, stacked along u_lines_up
     vec3 r = reflect(-v, n);
     vec3 side = cross(u_lines, u_lines_up);
-    float a = atan(dot(r, u_lines_up), dot(r, side));
-    float line = step(0.5, fract(a * 12.0 / PI));
+    float y = dot(r, u_lines_up), x = dot(r, side);
+    float a = atan(y, x) * 12.0 / PI;
+    // the angle's footprint from the derivatives of its arguments (fwidth(a)
+    // itself jumps by 24 periods across atan's branch cut)
+    float q = max(x * x + y * y, 1e-12);
+    float w = (abs(x * dFdx(y) - y * dFdx(x)) + abs(x * dFdy(y) - y * dFdy(x))) / q * 12.0 / PI;
+    float line = stripes(a, w);
     f_color = vec4(mix(vec3(0.05), vec3(0.95), line), 1.0);
 }
 """
@@ -193,15 +224,25 @@ def prefilter(env: np.ndarray, exponent: float, out_width: int = 64, in_width: i
 class Renderer:
     """A headless moderngl context with the scene's atlas textures."""
 
-    def __init__(self, scene, env: np.ndarray | None = None):
+    def __init__(self, scene, env: np.ndarray | None = None, ctx=None, samples: int = 4):
         import moderngl
 
-        try:
-            self.ctx = moderngl.create_standalone_context(backend="egl", require=330)
-        except Exception as exc:
-            raise RenderError(f"preview: no headless OpenGL (EGL) context: {exc}; "
-                              "install libegl1 libegl-mesa0 libgl1 libgl1-mesa-dri") from None
-        ctx = self.ctx
+        if ctx is None:
+            try:
+                ctx = moderngl.create_standalone_context(backend="egl", require=330)
+            except Exception as exc:
+                raise RenderError(f"preview: no headless OpenGL (EGL) context: {exc}; "
+                                  "install libegl1 libegl-mesa0 libgl1 libgl1-mesa-dri") from None
+            self._own_ctx = True
+        else:
+            self._own_ctx = False  # a window's context: its owner releases it
+        self.ctx = ctx
+        if not (isinstance(samples, int) and 0 <= samples <= 64):
+            raise OptionsError(f"preview: --msaa must be a sample count 0..64, got {samples!r}")
+        # 0 or 1: no multisampling; above the context's limit: its limit
+        self.samples = 0 if samples <= 1 else min(samples, max(int(ctx.max_samples), 0))
+        if self.samples <= 1:
+            self.samples = 0
         self.prog = ctx.program(vertex_shader=_VS, fragment_shader=_FS)
         AH, AW = scene.atlas_normals.shape[:2]
         self.atlas_size = (float(max(AW, 1)), float(max(AH, 1)))
@@ -226,12 +267,17 @@ class Renderer:
         self.scene = scene
         self._fbo = {}
 
-    def _target(self, w, h, float_out):
-        key = (w, h, float_out)
+    def _target(self, w, h, float_out, samples=0):
+        key = (w, h, float_out, samples)
         if key not in self._fbo:
             ctx = self.ctx
-            col = ctx.texture((w, h), 4, dtype="f4") if float_out else ctx.renderbuffer((w, h), 4)
-            self._fbo[key] = ctx.framebuffer(color_attachments=[col], depth_attachment=ctx.depth_renderbuffer((w, h)))
+            if samples:
+                col = ctx.renderbuffer((w, h), 4, samples=samples, dtype="f4" if float_out else "f1")
+                depth = ctx.depth_renderbuffer((w, h), samples=samples)
+            else:
+                col = ctx.texture((w, h), 4, dtype="f4") if float_out else ctx.renderbuffer((w, h), 4)
+                depth = ctx.depth_renderbuffer((w, h))
+            self._fbo[key] = ctx.framebuffer(color_attachments=[col], depth_attachment=depth)
         return self._fbo[key]
 
     def vertex_arrays(self, meshes: dict, eye) -> np.ndarray:
@@ -255,13 +301,42 @@ class Renderer:
             return np.zeros((0, 16), np.float32), np.zeros((0, 3), np.int32)
         return np.concatenate(parts).astype(np.float32), np.concatenate(idx).astype(np.int32)
 
-    def render(self, meshes: dict, cam, mode: str = "normalmap", background=(0.0, 0.0, 0.0, 0.0)) -> np.ndarray:
-        """(H, W, 4) image, top row first: uint8 for shading modes, float32 for FLOAT_MODES."""
+    def draw(self, meshes: dict, cam, mode: str = "normalmap", background=(0.0, 0.0, 0.0, 0.0),
+             msaa: bool | None = None):
+        """Draw a frame; returns the framebuffer that holds it (resolved when
+        multisampled), for ``render`` to read or a window to blit.
+
+        msaa: None multisamples the shading modes and never the measurement
+        buffers (FLOAT_MODES, ``facing``): an id or normal averaged over an
+        edge is no patch's and no normal's. True / False force it (True is a
+        no-op on a context without multisampling)."""
         if mode not in _MODE:
             raise ValueError(f"unknown shading {mode!r}")
-        ctx = self.ctx
         float_out = mode in FLOAT_MODES
-        fbo = self._target(cam.width, cam.height, float_out)
+        if msaa is None:
+            msaa = mode in SHADINGS
+        samples = self.samples if msaa else 0
+        fbo = self._target(cam.width, cam.height, float_out, samples)
+        self._draw_into(fbo, meshes, cam, mode, background)
+        if not samples:
+            return fbo
+        out = self._target(cam.width, cam.height, float_out, 0)
+        self.ctx.copy_framebuffer(out, fbo)  # the resolve
+        return out
+
+    def render(self, meshes: dict, cam, mode: str = "normalmap", background=(0.0, 0.0, 0.0, 0.0),
+               msaa: bool | None = None) -> np.ndarray:
+        """(H, W, 4) image, top row first: uint8 for shading modes, float32 for FLOAT_MODES."""
+        fbo = self.draw(meshes, cam, mode, background, msaa)
+        if mode in FLOAT_MODES:
+            data = fbo.color_attachments[0].read()
+            img = np.frombuffer(data, np.float32).reshape(cam.height, cam.width, 4)
+        else:
+            img = np.frombuffer(fbo.read(components=4), np.uint8).reshape(cam.height, cam.width, 4)
+        return np.ascontiguousarray(img[::-1])
+
+    def _draw_into(self, fbo, meshes, cam, mode, background):
+        ctx = self.ctx
         fbo.use()
         ctx.viewport = (0, 0, cam.width, cam.height)
         ctx.enable(ctx.DEPTH_TEST)
@@ -295,15 +370,13 @@ class Renderer:
             vao.release()
             vbo.release()
             ibo.release()
-        if float_out:
-            data = fbo.color_attachments[0].read()
-            img = np.frombuffer(data, np.float32).reshape(cam.height, cam.width, 4)
-        else:
-            img = np.frombuffer(fbo.read(components=4), np.uint8).reshape(cam.height, cam.width, 4)
-        return np.ascontiguousarray(img[::-1])
 
     def release(self):
-        self.ctx.release()
+        for fbo in self._fbo.values():
+            fbo.release()
+        self._fbo.clear()
+        if self._own_ctx:
+            self.ctx.release()
 
 
 def _set(prog, name, value):

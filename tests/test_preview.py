@@ -285,6 +285,67 @@ def test_every_shading_mode_is_a_real_image_and_repeatable(scenes, renderer_of):
     assert len(set(digests.values())) == len(SHADINGS)
 
 
+def test_shading_is_multisampled_and_measurement_buffers_are_not(scenes, renderer_of):
+    """MSAA (4 samples) blends silhouettes into the clear colour; an id or
+    normal buffer averaged over an edge would be no patch's, so those never are."""
+    from nmcompile.preview.lod import Lod, LodOptions
+
+    name = "wheel_rim.step"
+    scene = scenes[name]
+    cam = _views(scene, 1)[0]
+    meshes, _ = Lod(scene, LodOptions()).frame(cam)
+    ren = renderer_of(name)
+    assert ren.samples == 4
+    alpha = ren.render(meshes, cam, "normalmap")[..., 3]
+    partial = ((alpha > 0) & (alpha < 255)).sum()
+    edge = ((alpha > 0) & (alpha < 255)) | (alpha == 0)
+    assert partial > 200, partial  # the outline's pixels are partly covered
+    assert edge.any()
+    hard = ren.render(meshes, cam, "normalmap", msaa=False)[..., 3]
+    assert set(np.unique(hard)) <= {0, 255}
+    for mode in ("surface-id", "normals-map", "normals-vertex"):
+        a = ren.render(meshes, cam, mode)[..., 3]
+        assert set(np.unique(a)) <= {0.0, 1.0}, mode
+    ids = ren.render(meshes, cam, "surface-id")
+    cover = ids[..., 3] > 0.5
+    pid = ids[..., 0][cover]
+    assert np.abs(pid - np.rint(pid)).max() < 1e-3  # whole patch ids only (a blend of two is neither)
+
+
+def _spikes(img) -> float:
+    """Share of covered pixels brighter or darker than both neighbours by
+    more than half the range: one-pixel stripes, the sign of aliasing."""
+    L = img[..., :3].astype(float).mean(-1) / 255
+    cov = img[..., 3] > 250
+    hits = n = 0
+    for A, C in ((L, cov), (L.T, cov.T)):
+        ok = C[:, :-2] & C[:, 1:-1] & C[:, 2:]
+        hits += (((A[:, 1:-1] - A[:, :-2]) * (A[:, 1:-1] - A[:, 2:]) > 0.25) & ok).sum()
+        n += ok.sum()
+    return hits / max(n, 1)
+
+
+def test_stripes_do_not_alias(scenes, renderer_of):
+    """Isophotes and reflection lines on the car body, small enough that the
+    bands crowd below a pixel: box-filtered stripes of >= 3 px leave few
+    one-pixel spikes (measured, old point-sampled bands at 320x240:
+    isophotes 2.5 %, reflection lines 7.5 %; filtered 1.0 % and 1.6 %,
+    with MSAA 0.5 % and 0.8 %)."""
+    from nmcompile.preview.lod import Lod, LodOptions
+    from nmcompile.preview.view import auto_camera
+
+    name = "car_body.step"
+    scene = scenes[name]
+    cam = auto_camera(scene.bounds, (320, 240))
+    meshes, _ = Lod(scene, LodOptions()).frame(cam)
+    ren = renderer_of(name)
+    for mode, bound in (("isophotes", 0.015), ("reflection-lines", 0.03)):
+        hard = _spikes(ren.render(meshes, cam, mode, msaa=False))
+        soft = _spikes(ren.render(meshes, cam, mode))
+        assert hard < bound, (mode, hard)
+        assert soft < hard, (mode, soft, hard)
+
+
 def test_cli_frame_is_identical_across_processes(packs, tmp_path):
     pack = packs["filleted_part.step"]
     outs = []
