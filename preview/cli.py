@@ -237,7 +237,7 @@ def command(model, output, mesh_out, patch_errors, size, camera, eye, target, up
         cam.validate()
         cam = cam.with_depth_range(centre, radius)
     else:
-        cam = auto_camera(scene.bounds, (w, h), fov, up=_vec3(up, "up"))
+        cam = auto_camera(scene.bounds, (w, h), fov, up=_vec3(up, "up"), points=scene.proxy.framing_points)
         cam.validate()
     if window:
         from .window import run_window

@@ -3,8 +3,9 @@
 ``Lod.frame(camera)`` runs steps 1-4 of a frame and returns the visible
 patches' meshes and the frame's statistics:
 
-1. the error every patch may have (``view.view_errors``), relaxed by sin(alpha)
-   for normal-mapped shading;
+1. the error every patch may have (``view.view_errors``) at its nearest
+   visible point (``nearest.nearest_visible``), relaxed by sin(alpha) for
+   normal-mapped shading;
 2. the Seam Graph cut where every point takes the lowest error of its
    visible patches (``seamcut.cut`` with one error per patch);
 3. frustum and normal-cone culling (in 1);
@@ -40,6 +41,7 @@ import numpy as np
 from nmcompile.errors import OptionsError
 from nmcompile.seamcut import cut
 
+from .nearest import nearest_visible
 from .tessellate import PatchMesh, TessellateOptions, tessellate
 from .view import Camera, view_errors
 
@@ -160,7 +162,8 @@ class Lod:
         t0 = time.perf_counter()
         s = self.scene
         o = self.o
-        vt = view_errors(cam, s.spheres, s.cones, s.two_sided, o.pixel_error, o.normal_mapped, o.min_sin)
+        vt = view_errors(cam, s.spheres, s.cones, s.two_sided, o.pixel_error, o.normal_mapped, o.min_sin,
+                         nearest=nearest_visible(cam, s.proxy))
         visible = vt.visible
         # no finer than the Seam Graph's own chords: the seams cannot follow,
         # and a close-up would otherwise ask a patch for ~0 mm (unbounded triangles)

@@ -72,6 +72,14 @@ class Scene:
         return self.patches["bounding_sphere"]
 
     @cached_property
+    def proxy(self):
+        """Each patch's coarse proxy (``nearest.PatchProxy``): the nearest
+        visible point of a frame, and the points ``auto_camera`` frames."""
+        from .nearest import scene_proxy
+
+        return scene_proxy(self)
+
+    @cached_property
     def cones(self) -> np.ndarray:
         return self.patches["normal_cone"]
 

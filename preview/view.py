@@ -13,9 +13,13 @@ Example::
 
 Contributor notes:
 
-* The distance of a patch is that of its bounding sphere's nearest point
-  (at least the near plane): conservative, a patch never gets more error
-  than its nearest point allows.
+* The distance of a patch is that of its nearest visible point
+  (``nearest.nearest_visible``, a lower bound from a coarse proxy of the
+  surface), at least that of its bounding sphere's nearest point and at
+  least the near plane: conservative, a patch never gets more error than
+  its nearest visible point allows. The sphere alone put the eye inside
+  3-27 patch spheres in every held-out close-up, and those patches were
+  asked for errors at the near plane.
 * Normal-mapped shading hides errors along the view direction; the visible
   error is the geometric error times sin(alpha), the largest sine of the
   angle between the view ray and a normal of the cone (widened by the
@@ -94,8 +98,14 @@ class Camera:
 
 
 def auto_camera(bounds, size=(1024, 768), fov_deg: float = 35.0,
-                direction=(1.0, -1.6, 0.9), up=(0.0, 0.0, 1.0)) -> Camera:
-    """A camera that frames the whole bounding sphere from ``direction``."""
+                direction=(1.0, -1.6, 0.9), up=(0.0, 0.0, 1.0), points=None, fill: float = 0.9) -> Camera:
+    """A camera looking from ``direction`` that frames the model.
+
+    With ``points`` (the model's framing points, ``Scene.proxy.framing_points``)
+    the view is centred on their image and the eye comes as close as lets
+    them all fit ``fill`` of the image's width or height, whichever binds
+    (held-out models framed by their bounding sphere filled about 40 %).
+    Without, the whole bounding sphere is framed."""
     centre, radius = bounds
     d = np.asarray(direction, float)
     d /= np.linalg.norm(d)
@@ -103,8 +113,36 @@ def auto_camera(bounds, size=(1024, 768), fov_deg: float = 35.0,
     half = min(half, np.arctan(np.tan(half) * size[0] / size[1]))
     dist = radius / np.sin(half) * 1.02
     eye = np.asarray(centre) + d * dist
-    return Camera(tuple(eye), tuple(centre), tuple(up), fov_deg, int(size[0]), int(size[1])
-                  ).with_depth_range(centre, radius)
+    cam = Camera(tuple(eye), tuple(centre), tuple(up), fov_deg, int(size[0]), int(size[1]))
+    if points is not None and len(points) and 0 < fill <= 1:
+        cam = _fit(cam, np.asarray(points, float), d, fill)
+    return cam.with_depth_range(centre, radius)
+
+
+def _fit(cam: Camera, X: np.ndarray, d: np.ndarray, fill: float) -> Camera:
+    """The eye along ``d`` from a target, as near as keeps every point
+    within ``fill`` of the half-widths; the target re-centred on the
+    points' image (twice: the centring moves the depths a little)."""
+    ty = np.tan(np.radians(cam.fov_deg) / 2)
+    tx = ty * cam.width / cam.height
+    R, U, _ = cam.basis()
+    target = np.asarray(cam.target, float)
+    for _ in range(3):
+        q = X - target
+        depth_off = q @ d  # towards the eye
+        a, b = q @ R, q @ U
+        D = float(np.max(depth_off + np.maximum(np.abs(a) / (fill * tx), np.abs(b) / (fill * ty))))
+        depth = D - depth_off
+        if not np.all(depth > 0):
+            break
+        xa, yb = a / depth, b / depth  # image coordinates, tan units
+        shift = 0.5 * (xa.max() + xa.min()), 0.5 * (yb.max() + yb.min())
+        # move the target (and the eye with it) so the image's box is centred
+        target = target + R * shift[0] * D + U * shift[1] * D
+    q = X - target
+    depth_off = q @ d
+    D = float(np.max(depth_off + np.maximum(np.abs(q @ R) / (fill * tx), np.abs(q @ U) / (fill * ty))))
+    return Camera(tuple(target + d * D), tuple(target), cam.up, cam.fov_deg, cam.width, cam.height)
 
 
 @dataclass
@@ -119,8 +157,13 @@ class ViewTerms:
 
 
 def view_errors(cam: Camera, spheres, cones, two_sided, pixel_error: float,
-                normal_mapped: bool = False, min_sin: float = 0.1) -> ViewTerms:
-    """Allowed error per patch and the visible set (steps 1 and 3 of a frame)."""
+                normal_mapped: bool = False, min_sin: float = 0.1, nearest=None) -> ViewTerms:
+    """Allowed error per patch and the visible set (steps 1 and 3 of a frame).
+
+    nearest: (P,) a lower bound of the distance of each patch's visible
+    points (``nearest.nearest_visible``; inf: none can be in view, the patch
+    is frustum-culled): the distance the error comes from where it is
+    farther than the sphere's nearest point."""
     if not (pixel_error > 0):
         raise OptionsError("preview: --pixel-error must be positive")
     c, r = spheres[:, :3], spheres[:, 3]
@@ -145,7 +188,13 @@ def view_errors(cam: Camera, spheres, cones, two_sided, pixel_error: float,
     gamma = np.where(dist_c > r, np.arcsin(np.clip(r / np.maximum(dist_c, 1e-300), 0, 1)), np.pi)
     back = (phi > np.pi / 2 + cones[:, 3] + gamma) & ~np.asarray(two_sided, bool)
     visible = inside & ~back
+    if nearest is not None:  # no part of the patch's proxy in view: it cannot be seen
+        nearest = np.asarray(nearest, float)
+        inside &= np.isfinite(nearest)
+        visible = inside & ~back
     dist = np.maximum(dist_c - r, cam.near)
+    if nearest is not None:
+        dist = np.where(np.isfinite(nearest), np.maximum(dist, nearest), dist)
     pix = 2 * dist * ty / cam.height
     if normal_mapped:
         # angles between view ray and cone normals span [phi - b, phi + b]

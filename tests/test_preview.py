@@ -74,7 +74,8 @@ def test_no_cracks_geometric(scenes, name):
     c, r = scene.bounds
     scene_all = type(scene)(**{k: getattr(scene, k) for k in scene.__dataclass_fields__})
     scene_all.__dict__["two_sided"] = np.ones(scene.n_patches, bool)  # no back-face culling
-    cam = Camera(tuple(c + np.array([0.9, -0.6, 0.5]) * r), tuple(c), (0, 0, 1), 150, 640, 480
+    # 0.8 r: near enough that the nearest visible points spread the errors 6-8x
+    cam = Camera(tuple(c + np.array([0.9, -0.6, 0.5]) * 0.8 * r), tuple(c), (0, 0, 1), 150, 640, 480
                  ).with_depth_range(c, r)
     meshes, stats = Lod(scene_all, LodOptions(pixel_error=0.67, normal_mapped=False)).frame(cam)
     assert stats["visible"] == scene.n_patches
@@ -344,6 +345,75 @@ def test_stripes_do_not_alias(scenes, renderer_of):
         soft = _spikes(ren.render(meshes, cam, mode))
         assert hard < bound, (mode, hard)
         assert soft < hard, (mode, soft, hard)
+
+
+@pytest.mark.parametrize("name", CLOSED + ("car_body.step",))
+def test_auto_camera_fills_the_frame(scenes, renderer_of, name):
+    """The automatic camera frames the model's points, not its bounding
+    sphere: the covered pixels span at least 60 % of the width or height
+    (measured 0.90 on all three from three directions; the sphere gave
+    0.43-0.69) and never touch the image's border."""
+    from nmcompile.preview.lod import Lod, LodOptions
+    from nmcompile.preview.view import auto_camera
+
+    scene = scenes[name]
+    for d in ((1, -1.6, 0.9), (0.2, 0.1, -1), (-1, 1, 0.4)):
+        cam = auto_camera(scene.bounds, (320, 240), 35, d, points=scene.proxy.framing_points)
+        meshes, _ = Lod(scene, LodOptions()).frame(cam)
+        cover = renderer_of(name).render(meshes, cam, "surface-id")[..., 3] > 0.5
+        ys, xs = np.nonzero(cover)
+        span = max((xs.max() - xs.min() + 1) / 320, (ys.max() - ys.min() + 1) / 240)
+        assert span >= 0.6, (d, span)
+        assert not (cover[0].any() or cover[-1].any() or cover[:, 0].any() or cover[:, -1].any()), d
+
+
+def _close_ups(scene, n=4, seed=0):
+    """Cameras 2 % of the model's radius from a random Seam Graph point, looking at the centre."""
+    from nmcompile.preview.view import Camera
+
+    c, R = scene.bounds
+    pts = np.asarray(scene.seam["points"]["position"])
+    rng = np.random.default_rng(seed)
+    cams = []
+    for p in pts[rng.integers(len(pts), size=n)]:
+        eye = p + (c - p) / np.linalg.norm(c - p) * 0.02 * R + np.array([0, 0, 0.01 * R])
+        cams.append(Camera(tuple(eye), tuple(c), (0, 0, 1), 35, 640, 480).with_depth_range(c, R))
+    return cams
+
+
+def test_close_ups_take_the_nearest_visible_point(scenes):
+    """Close to the car body the eye is inside patches' bounding spheres;
+    the error still comes from the nearest point of the patch that can be
+    in view. Checked against the frame's own meshes: every in-view vertex
+    of a drawn patch is at least that far (a lower bound), and the bound is
+    tight (median ratio < 1.5), where the sphere put 1-3 patches per frame
+    at the near plane."""
+    from nmcompile.preview.lod import Lod, LodOptions
+    from nmcompile.preview.nearest import nearest_visible
+
+    scene = scenes["car_body.step"]
+    inside_spheres = 0
+    ratios = []
+    for cam in _close_ups(scene):
+        eye = np.asarray(cam.eye)
+        inside_spheres += int((np.linalg.norm(scene.spheres[:, :3] - eye, axis=1) < scene.spheres[:, 3]).sum())
+        near = nearest_visible(cam, scene.proxy)
+        meshes, stats = Lod(scene, LodOptions()).frame(cam)
+        R, U, F = cam.basis()
+        ty = np.tan(np.radians(cam.fov_deg) / 2)
+        tx = ty * cam.width / cam.height
+        for i, m in meshes.items():
+            q = m.xyz - eye
+            z = q @ F
+            seen = (z > cam.near) & (np.abs(q @ R) < tx * z) & (np.abs(q @ U) < ty * z)
+            if not seen.any():
+                continue
+            true = np.linalg.norm(q[seen], axis=1).min()
+            assert np.isfinite(near[i]) and near[i] <= true * (1 + 1e-9), (i, near[i], true)
+            ratios.append(true / near[i])
+        assert stats["triangles"] < 20_000, stats["triangles"]
+    assert inside_spheres >= 3
+    assert np.median(ratios) < 1.5, np.median(ratios)
 
 
 def test_cli_frame_is_identical_across_processes(packs, tmp_path):
