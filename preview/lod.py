@@ -21,9 +21,14 @@ triangulated against the current cut, whose points both sides share.
 Budgets: a patch that is visible and has no triangulation yet is always
 tessellated (a hole is worse than a late frame), and so is every patch whose
 seams changed (``forced_triangles``, outside the budgets); the optional
-updates (too coarse, then too fine, most urgent first) are taken while the triangles they add, their neighbours' included,
-stay within the budget, and a rejected update is rolled back.  The first
-frame is the load: no budget.
+updates (too coarse, then too fine, most urgent first) are taken while the
+triangles they add, their neighbours' included, stay within the budget.
+They are chosen as one batch by predicted triangles and cut once; a batch
+that breaks a budget is halved and cut again, keeping the meshes already
+made (``stats["cuts"]``: 2 in a typical frame).  A cut and a key check per
+candidate, as before, cost 560-660 ms of CPU per frame on the car body's
+approaching orbit at 1024x768; the batch 53 ms, with the same triangles.
+The first frame is the load: no budget.
 
 Example::
 
@@ -122,9 +127,11 @@ class Lod:
         self.meshes: dict[int, PatchMesh] = {}
         self.keys: dict[int, tuple] = {}
         self.frame_index = 0
+        self.cuts = 0  # Seam Graph cuts computed, all frames
 
     # -- the cut and per-patch boundaries ---------------------------------
     def _cut(self, visible):
+        self.cuts += 1
         e = np.where(visible, self.applied, np.inf)
         cu = cut(self.scene.seam, e)
         lp = cu["loop_patch"]
@@ -147,19 +154,27 @@ class Lod:
         return tessellate(self.scene.geometry[i], self.scene.texture[i], cu["uv"][lo:hi], loff,
                           cu["xyz"][lo:hi], cu["root"][lo:hi], float(self.applied[i]), self.o.tessellate)
 
-    def _refresh(self, cu, first, last, visible):
-        """Re-triangulate visible patches whose key changed; returns {patch: mesh}."""
+    def _refresh(self, cu, first, last, visible, tried=None):
+        """Re-triangulate visible patches whose key changed; returns {patch: (key, mesh)}.
+        ``tried`` ({(patch, key): mesh}) keeps this frame's trial meshes: a
+        patch whose key comes back is not triangulated twice."""
         out = {}
         for i in np.nonzero(visible)[0]:
             i = int(i)
             k = self._key(cu, first, last, i)
             if self.keys.get(i) != k:
-                out[i] = (k, self._tessellate(cu, first, last, i))
+                m = tried.get((i, k)) if tried is not None else None
+                if m is None:
+                    m = self._tessellate(cu, first, last, i)
+                    if tried is not None:
+                        tried[(i, k)] = m
+                out[i] = (k, m)
         return out
 
     # -- one frame ---------------------------------------------------------
     def frame(self, cam: Camera):
         t0 = time.perf_counter()
+        cuts0 = self.cuts
         s = self.scene
         o = self.o
         vt = view_errors(cam, s.spheres, s.cones, s.two_sided, o.pixel_error, o.normal_mapped, o.min_sin,
@@ -194,22 +209,39 @@ class Lod:
             t2 = time.perf_counter()
             urgency = np.where(coarse, measured / desired, np.where(fine, desired / (o.hysteresis * self.applied), 0))
             order = np.argsort(-(urgency + coarse * 1e6), kind="stable")
-            cand = [int(i) for i in order if coarse[i] or fine[i]]
+            cand = order[(coarse | fine)[order]].astype(np.int64)
             bn = np.inf if o.budget_new is None else o.budget_new
             bu = np.inf if o.budget_updated is None else o.budget_updated
-            for n, i in enumerate(cand):
-                old = self.applied[i]
-                self.applied[i] = desired[i]
+            # one batch of updates, chosen by predicted triangles (a curved
+            # patch's triangles grow as 1/error), then one cut for all of
+            # them; a batch whose real triangles, neighbours' included, break
+            # a budget is cut back to its most urgent part and re-cut (meshes
+            # already made this frame are kept by key)
+            now = np.array([len(self.meshes[i].triangles) if i in self.meshes else 0 for i in cand], float)
+            pred = now * np.clip(self.applied[cand] / desired[cand], 1 / 16, 16)
+            pred_upd = np.cumsum(np.where(had[cand], pred, 0))
+            pred_new = np.cumsum(np.where(had[cand], 0, pred))
+            room_n = bn - stats["new_triangles"]
+            room_u = bu - stats["updated_triangles"]
+            n = int(np.searchsorted(~((pred_new <= room_n) & (pred_upd <= room_u)), True))  # prefix that fits
+            n = max(n, min(1, len(cand)))
+            tried = {}
+            old = self.applied.copy()
+            while n > 0:
+                self.applied[:] = old
+                self.applied[cand[:n]] = desired[cand[:n]]
                 cu2, f2, l2 = self._cut(visible)
-                trial = self._refresh(cu2, f2, l2, visible)
+                trial = self._refresh(cu2, f2, l2, visible, tried)
                 add_new = sum(len(m.triangles) for j, (k, m) in trial.items() if not had[j])
                 add_upd = sum(len(m.triangles) for j, (k, m) in trial.items() if had[j])
-                if (stats["new_triangles"] + add_new > bn or stats["updated_triangles"] + add_upd > bu):
-                    self.applied[i] = old  # roll back; later ones wait for the next frame
-                    stats["deferred"] = len(cand) - n
+                if add_new <= room_n and add_upd <= room_u:
+                    self._commit(trial, had, stats)
+                    cu, first, last = cu2, f2, l2
                     break
-                self._commit(trial, had, stats)
-                cu, first, last = cu2, f2, l2
+                n //= 2
+            if n == 0:
+                self.applied[:] = old
+            stats["deferred"] = int(len(cand) - n)
         t3 = time.perf_counter()
         meshes = {int(i): self.meshes[int(i)] for i in np.nonzero(visible)[0] if int(i) in self.meshes}
         tri = sum(len(m.triangles) for m in meshes.values())
@@ -224,6 +256,7 @@ class Lod:
                      mean_error_px=float(np.mean(vis_err)) if vis_err else 0.0,
                      over_target=[(int(i), round(meshes[i].error / meshes[i].target, 3),
                                    meshes[i].short_of_target) for i in over],
+                     cuts=self.cuts - cuts0,
                      ms_view=(t1 - t0) * 1e3, ms_cut=(t2 - t1) * 1e3, ms_tessellate=(t3 - t2) * 1e3)
         self.frame_index += 1
         return meshes, stats

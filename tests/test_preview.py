@@ -258,6 +258,8 @@ def test_budgets_hold_along_a_path(scenes):
         rows.append(st)
     for st in rows[1:]:
         assert st["new_triangles"] <= 50 and st["updated_triangles"] <= 150, st
+        assert st["cuts"] <= 12, st  # a batch halved at most ~log2(candidates) times, not a cut per candidate
+    assert np.mean([st["cuts"] for st in rows[1:]]) <= 4
     assert sum(st["deferred"] for st in rows) > 0  # the budget binds
     assert sum(st["updated_triangles"] for st in rows[1:]) > 0
 
