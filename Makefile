@@ -7,8 +7,10 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 OUT    := out
 NODE_STAMP := tools/node/node_modules/.installed
-# Debian packages: OCP links libGL/libX11 bits; headless EGL for the previewer.
-DEB_PACKAGES := libgl1 libegl1 libegl-mesa0 libgl1-mesa-dri libglib2.0-0 libxrender1 libxext6 libsm6
+# Debian packages: OCP links libGL/libX11 bits; headless EGL for the previewer;
+# GLX, Xvfb and xdotool for the --window test (tests/test_window.py).
+DEB_PACKAGES := libgl1 libegl1 libegl-mesa0 libgl1-mesa-dri libglib2.0-0 libxrender1 libxext6 libsm6 \
+                libglx-mesa0 xvfb xdotool
 
 .PHONY: setup node test test-all demo samples bench clean
 

@@ -50,7 +50,7 @@ from nmcompile.files import atomic_write
 log = logging.getLogger("nmcompile.preview")
 
 STAT_FIELDS = ("frame", "visible", "frustum_culled", "backface_culled", "triangles", "vertices", "seam_vertices",
-               "retessellated", "new_triangles", "updated_triangles", "forced_triangles", "deferred", "max_error_px", "mean_error_px",
+               "retessellated", "new_triangles", "updated_triangles", "forced_triangles", "deferred", "cuts", "max_error_px", "mean_error_px",
                "ms_view", "ms_cut", "ms_tessellate", "ms_render")
 
 
