@@ -207,7 +207,8 @@ class Lod:
             done = self._refresh(cu, first, last, visible)  # mandatory work
             self._commit(done, had, stats, forced=True)
             t2 = time.perf_counter()
-            urgency = np.where(coarse, measured / desired, np.where(fine, desired / (o.hysteresis * self.applied), 0))
+            with np.errstate(invalid="ignore", divide="ignore"):  # culled patches: inf / inf, never chosen
+                urgency = np.where(coarse, measured / desired, np.where(fine, desired / (o.hysteresis * self.applied), 0))
             order = np.argsort(-(urgency + coarse * 1e6), kind="stable")
             cand = order[(coarse | fine)[order]].astype(np.int64)
             bn = np.inf if o.budget_new is None else o.budget_new
