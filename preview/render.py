@@ -266,6 +266,8 @@ class Renderer:
             self.t_env.append(t)
         self.scene = scene
         self._fbo = {}
+        self._blocks = {}  # patch -> (mesh, positions, attributes): see vertex_arrays
+        self._rect = scene.patches["atlas_rect"].astype(np.float64)
 
     def _target(self, w, h, float_out, samples=0):
         key = (w, h, float_out, samples)
@@ -280,26 +282,43 @@ class Renderer:
             self._fbo[key] = ctx.framebuffer(color_attachments=[col], depth_attachment=depth)
         return self._fbo[key]
 
-    def vertex_arrays(self, meshes: dict, eye) -> np.ndarray:
-        """Interleaved float32 vertex data of the meshes (eye-relative) and int32 indices."""
+    def _block(self, i, m):
+        """Patch i's vertex block: float64 positions, and its other 13
+        attributes in float32; kept while the patch keeps that mesh."""
+        hit = self._blocks.get(i)
+        if hit is not None and hit[0] is m:
+            return hit[1], hit[2]
         s = self.scene
-        parts, idx, base = [], [], 0
-        rect = s.patches["atlas_rect"].astype(np.float64)
-        for i in sorted(meshes):
-            m = meshes[i]
-            if not len(m.triangles):
-                continue
-            x0, y0, W, H = rect[i]
-            tex = np.column_stack([x0 + m.st[:, 0] * (W - 1), y0 + m.st[:, 1] * (H - 1)])
-            n = len(m.xyz)
-            info = np.column_stack([np.full(n, float(i)), m.uv, np.full(n, float(s.two_sided[i]))])
-            parts.append(np.column_stack([m.xyz - np.asarray(eye, float), m.normal, tex,
-                                          np.repeat(s.patch_rgba[i][None], n, 0), info]))
-            idx.append(m.triangles.astype(np.int64) + base)
-            base += n
-        if not parts:
+        x0, y0, W, H = self._rect[i]
+        n = len(m.xyz)
+        attrs = np.empty((n, 13), np.float32)
+        attrs[:, 0:3] = m.normal
+        attrs[:, 3] = x0 + m.st[:, 0] * (W - 1)
+        attrs[:, 4] = y0 + m.st[:, 1] * (H - 1)
+        attrs[:, 5:9] = s.patch_rgba[i]
+        attrs[:, 9] = float(i)
+        attrs[:, 10:12] = m.uv
+        attrs[:, 12] = float(s.two_sided[i])
+        self._blocks[i] = (m, np.asarray(m.xyz, np.float64), attrs)
+        return self._blocks[i][1], attrs
+
+    def vertex_arrays(self, meshes: dict, eye) -> np.ndarray:
+        """Interleaved float32 vertex data of the meshes (eye-relative) and int32 indices.
+
+        Per-patch blocks are cached by mesh (an orbit keeps most meshes from
+        frame to frame); only the eye subtraction and the concatenation run
+        every frame."""
+        keep = [i for i in sorted(meshes) if len(meshes[i].triangles)]
+        if not keep:
             return np.zeros((0, 16), np.float32), np.zeros((0, 3), np.int32)
-        return np.concatenate(parts).astype(np.float32), np.concatenate(idx).astype(np.int32)
+        blocks = [self._block(i, meshes[i]) for i in keep]
+        sizes = np.array([len(b[0]) for b in blocks], np.int64)
+        base = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+        out = np.empty((int(sizes.sum()), 16), np.float32)
+        out[:, :3] = np.concatenate([b[0] for b in blocks]) - np.asarray(eye, float)
+        out[:, 3:] = np.concatenate([b[1] for b in blocks])
+        idx = np.concatenate([meshes[i].triangles.astype(np.int64) + b for i, b in zip(keep, base)])
+        return out, idx.astype(np.int32)
 
     def draw(self, meshes: dict, cam, mode: str = "normalmap", background=(0.0, 0.0, 0.0, 0.0),
              msaa: bool | None = None):
