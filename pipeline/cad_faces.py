@@ -30,12 +30,15 @@ Notes:
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 from .occt_console import captured_stdout
+
+log = logging.getLogger("nmcompile.read")
 
 __all__ = ["NUMBER_LIMIT", "Topology", "Use", "collect_faces", "convert_face"]
 
@@ -226,12 +229,58 @@ class Topology:
             self.vertices.append(rec)
         return idx - 1
 
-    def edge(self, orig_edge, conv_edge) -> int:
-        """Index of an original edge; its geometry taken from the converted edge."""
+    def prepare_edge(self, edge, pending: dict) -> dict:
+        """The record of an edge for ``cad_convert``: the table's, or a new one kept in ``pending``
+        (its 3D curve converted by GeomConvert, with its parameter map) until ``commit_edge``."""
         from OCP.BRep import BRep_Tool
         from OCP.TopAbs import TopAbs_FORWARD
         from OCP.TopExp import TopExp
         from OCP.TopoDS import TopoDS
+
+        from .cad_convert import edge_curve
+
+        idx = self.edge_map.FindIndex(edge)
+        if idx:
+            return self.edges[idx - 1]
+        fwd = TopoDS.Edge_s(edge.Oriented(TopAbs_FORWARD))
+        for key, rec in pending.items():
+            if key.IsSame(fwd):
+                return rec
+        v0 = self.vertex(TopExp.FirstVertex_s(fwd))
+        v1 = self.vertex(TopExp.LastVertex_s(fwd))
+        first, last = BRep_Tool.Range_s(fwd)
+        degenerate = BRep_Tool.Degenerated_s(fwd)
+        tol = BRep_Tool.Tolerance_s(fwd)
+        if degenerate:
+            p = np.array(self.vertices[v0][0])
+            deg, knots, pw, h = 1, np.array([first, first, last, last]), np.array([[*p, 1.0], [*p, 1.0]]), None
+        else:
+            deg, knots, pw, h, _ = edge_curve(fwd)
+        _finite("an edge curve", knots, pw, (first, last, tol))
+        rec = dict(degree=deg, knots=knots, pw=pw, range=(first, last), vertices=(v0, v1), tolerance=tol,
+                   degenerate=degenerate, seam=False, faces=set(), map=h, shape=fwd)
+        pending[fwd] = rec
+        return rec
+
+    def commit_edge(self, rec) -> int:
+        """Index of a prepared edge record, added to the table when new."""
+        if isinstance(rec, int):
+            return rec
+        idx = self.edge_map.FindIndex(rec["shape"])
+        if idx:
+            return idx - 1
+        idx = self.edge_map.Add(rec["shape"]) - 1
+        self.edges.append(rec)
+        return idx
+
+    def edge(self, orig_edge, conv_edge) -> int:
+        """Index of an original edge; its geometry taken from the converted edge (NurbsConvert)."""
+        from OCP.BRep import BRep_Tool
+        from OCP.TopAbs import TopAbs_FORWARD
+        from OCP.TopExp import TopExp
+        from OCP.TopoDS import TopoDS
+
+        from .cad_convert import NotExact, edge_curve
 
         idx = self.edge_map.FindIndex(orig_edge)
         if idx:
@@ -243,22 +292,51 @@ class Topology:
         first, last = BRep_Tool.Range_s(ce)
         # The flag lives on the original edge; conversion may not carry it.
         degenerate = BRep_Tool.Degenerated_s(orig_edge) or BRep_Tool.Degenerated_s(ce)
+        h = None
         if degenerate:
             p = np.array(self.vertices[v0][0])
             deg, knots, pw = 1, np.array([first, first, last, last]), np.array([[*p, 1.0], [*p, 1.0]])
         else:
             curve = BRep_Tool.Curve_s(ce, 0.0, 0.0)
             deg, knots, pw = _bspline_curve3d(curve, first, last)
+            # Faces converted without NurbsConvert may share this edge only when
+            # NurbsConvert's curve is GeomConvert's (then its parameter map is known).
+            try:
+                d2, k2, p2, h, _ = edge_curve(fwd)
+                if not (d2 == deg and k2.shape == knots.shape and p2.shape == pw.shape
+                        and np.allclose(k2, knots, rtol=0, atol=1e-12 * (1 + np.abs(knots).max()))
+                        and np.allclose(p2, pw, rtol=0, atol=1e-10 * (1 + np.abs(pw).max()))):
+                    h = "unknown"
+            except NotExact:
+                h = "unknown"
         tol = BRep_Tool.Tolerance_s(orig_edge)
         _finite("an edge curve", knots, pw, (first, last, tol))  # before it enters the table
         idx = self.edge_map.Add(orig_edge) - 1
         self.edges.append(dict(degree=deg, knots=knots, pw=pw, range=(first, last), vertices=(v0, v1),
-                               tolerance=tol, degenerate=degenerate, seam=False, faces=set()))
+                               tolerance=tol, degenerate=degenerate, seam=False, faces=set(), map=h, shape=fwd))
         return idx
 
 
 def convert_face(face, topo: Topology):
-    """One face to (surface arrays, loops of uses, domain). Raises on failure."""
+    """One face to (surface arrays, loops of uses, domain). Raises on failure.
+
+    ``cad_convert.fast_face`` first (GeomConvert and closed-form pcurves);
+    NurbsConvert only for the faces it cannot do exactly.
+    """
+    from OCP.TopAbs import TopAbs_FORWARD as _FWD
+    from OCP.TopoDS import TopoDS as _TopoDS
+
+    from .cad_convert import NotExact, fast_face
+
+    try:
+        return fast_face(_TopoDS.Face_s(face.Oriented(_FWD)), topo, _finite)
+    except Exception as exc:  # NotExact, or an OCCT failure: OCCT's own conversion decides
+        log.debug("face converted by NurbsConvert: %s", exc if isinstance(exc, NotExact) else repr(exc))
+    return _nurbs_convert_face(face, topo)
+
+
+def _nurbs_convert_face(face, topo: Topology):
+    """One face through BRepBuilderAPI_NurbsConvert (the faces ``fast_face`` cannot do)."""
     from OCP.BRep import BRep_Tool
     from OCP.BRepBuilderAPI import BRepBuilderAPI_NurbsConvert
     from OCP.BRepTools import BRepTools

@@ -258,10 +258,22 @@ def _uniform_affine(s: Surface, domain) -> np.ndarray:
     return T
 
 
+def _check_params(lo: float, hi: float, m: int) -> np.ndarray:
+    """m check parameters over [lo, hi], the two ends moved 1e-9 of the
+    width inside: on a domain that ends at a knot, the derivative at the
+    very end is the next span's, whose poles no sample of this patch
+    constrains (a cylinder's 2 pi knot on the propeller shaft read 0 or 0.7
+    there on a 1e-12 change of the grid)."""
+    t = np.linspace(lo, hi, m)
+    eps = 1e-9 * (hi - lo)
+    t[0], t[-1] = lo + eps, hi - eps
+    return t
+
+
 def _jacobians(s: Surface, domain, T: np.ndarray, m: int):
     """t and its u/v derivatives on an m x m check grid (normalized units)."""
     u0, u1, v0, v1 = (float(x) for x in domain)
-    D = surface_derivs_grid(texture_surface(s, T), np.linspace(u0, u1, m), np.linspace(v0, v1, m), 1)
+    D = surface_derivs_grid(texture_surface(s, T), _check_params(u0, u1, m), _check_params(v0, v1, m), 1)
     return D[0, 0][..., :2], D[1, 0][..., :2], D[0, 1][..., :2]
 
 
@@ -273,8 +285,8 @@ def _check_one(s: Surface, domain, grid, size, T32, options: TexfitOptions):
     u0, u1, v0, v1 = (float(x) for x in domain)
     st = texture_surface(s, T32.astype(np.float64))
     m = options.check_samples
-    us = np.linspace(u0, u1, m)
-    vs = np.linspace(v0, v1, m)
+    us = _check_params(u0, u1, m)
+    vs = _check_params(v0, v1, m)
     D = surface_derivs_grid(st, us, vs, 1)
     scale = np.maximum(size.astype(np.float64) - 1.0, 1.0)
     t = D[0, 0][..., :2] * scale
