@@ -1,16 +1,19 @@
 """Previewer benchmark, side by side in one run.
 
 1. The paper's Table 2 on a freeform model (default: the sample car body):
-   an orbit that approaches the model, per-vertex against normal-map
-   shading (normal-mapped LOD uses the sin(alpha) relaxation): maximum
-   triangles, mean frame time (LOD + render), maximum visible error in
-   pixels, and memory (vertex + index bytes of the largest frame, and the
-   process's peak RSS).
+   a 12-frame orbit that approaches the model, budgets 1,000 new / 10,000
+   updated triangles, per-vertex against normal-map shading (normal-mapped
+   LOD uses the sin(alpha) relaxation): maximum triangles, the first
+   frame's CPU time and the mean CPU time per later frame outside
+   rasterization (LOD and vertex data), the mean draw time and frames per
+   second on this machine's OpenGL, Seam Graph cuts per frame, maximum
+   visible error in pixels, and memory (vertex + index bytes of the largest
+   frame, and the process's peak RSS).
 2. Our tessellation against OCCT's BRepMesh_IncrementalMesh at the same
    chordal error (x bbox diagonal), triangles per model.
 3. Tessellation throughput: triangles per second of a full first frame.
 
-    .venv/bin/python bench/bench_preview.py [PACK.nmpack MODEL.step] [--frames 24] [--size 1024x768]
+    .venv/bin/python bench/bench_preview.py [PACK.nmpack MODEL.step] [--frames 12] [--size 1024x768]
 
 Without arguments it compiles sample_models/car_body.step into bench/out/.
 """
@@ -43,21 +46,30 @@ def orbit(scene, frames, size):
 
 
 def table2(scene, renderer, cams, shading):
+    """The orbit's frames: LOD and vertex data (CPU, outside rasterization)
+    apart from the draw (llvmpipe's rasterization, MSAA resolve, read-back)."""
     from nmcompile.preview.lod import Lod, LodOptions
 
     lod = Lod(scene, LodOptions(pixel_error=0.67, normal_mapped=shading != "vertex",
                                 budget_new=1000, budget_updated=10000))
-    tris, ms, err, mem = [], [], [], []
+    tris, cpu, wall, draw, err, mem, cuts = [], [], [], [], [], [], []
     for cam in cams:
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         meshes, st = lod.frame(cam)
+        renderer.vertex_arrays(meshes, cam.eye)
+        cpu.append((time.process_time() - c) * 1e3)
+        t1 = time.perf_counter()
         renderer.render(meshes, cam, shading)
-        ms.append((time.perf_counter() - t) * 1e3)
+        draw.append((time.perf_counter() - t1) * 1e3)
+        wall.append((time.perf_counter() - t) * 1e3)
         tris.append(st["triangles"])
         err.append(st["max_error_px"])
+        cuts.append(st["cuts"])
         mem.append(st["vertices"] * 64 + st["triangles"] * 12)
-    return dict(max_triangles=max(tris), mean_ms=float(np.mean(ms[1:] or ms)), first_ms=ms[0],
-                max_error_px=max(err), max_buffer_mb=max(mem) / 2**20)
+    later = slice(1, None) if len(cams) > 1 else slice(None)
+    return dict(max_triangles=max(tris), first_cpu_ms=cpu[0], mean_cpu_ms=float(np.mean(cpu[later])),
+                mean_draw_ms=float(np.mean(draw[later])), fps=1e3 / float(np.mean(wall[later])),
+                max_error_px=max(err), mean_cuts=float(np.mean(cuts[later])), max_buffer_mb=max(mem) / 2**20)
 
 
 def ours_at_chordal(scene, rel):
@@ -109,7 +121,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("pack", nargs="?")
     ap.add_argument("model", nargs="?")
-    ap.add_argument("--frames", type=int, default=24)
+    ap.add_argument("--frames", type=int, default=12)
     ap.add_argument("--size", default="1024x768")
     a = ap.parse_args()
     size = tuple(int(x) for x in a.size.split("x"))
@@ -127,12 +139,15 @@ def main():
     cams = orbit(scene, a.frames, size)
     print(f"# Table 2 ({pack.name}, {scene.n_patches} patches, {a.frames} frames at {size[0]}x{size[1]}, "
           f"budgets 1,000 new / 10,000 updated)")
-    print("| shading | max triangles | first frame ms | mean frame ms | max visible error px | max buffers MB |")
-    print("|---|---|---|---|---|---|")
+    print(f"renderer: {renderer.ctx.info['GL_RENDERER']}, {renderer.samples}x MSAA")
+    print("| shading | max triangles | first frame CPU ms | mean CPU ms outside rasterization | mean draw ms | "
+          "fps | cuts per frame | max visible error px | max buffers MB |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for shading in ("vertex", "normalmap"):
         r = table2(scene, renderer, cams, shading)
-        print(f"| {shading} | {r['max_triangles']:,} | {r['first_ms']:.0f} | {r['mean_ms']:.0f} | "
-              f"{r['max_error_px']:.2f} | {r['max_buffer_mb']:.2f} |")
+        print(f"| {shading} | {r['max_triangles']:,} | {r['first_cpu_ms']:.0f} | {r['mean_cpu_ms']:.0f} | "
+              f"{r['mean_draw_ms']:.0f} | {r['fps']:.1f} | {r['mean_cuts']:.1f} | {r['max_error_px']:.2f} | "
+              f"{r['max_buffer_mb']:.2f} |")
     print(f"peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
     print("\n# triangles at one chordal error (x bbox diagonal): ours (Seam Graph cut + kd/CDT) vs BRepMesh")
     print("| error | ours | ours s | BRepMesh | BRepMesh s | ratio | our throughput tri/s |")
