@@ -255,8 +255,10 @@ def command(model, output, mesh_out, patch_errors, size, camera, eye, target, up
             emit_json(res)
         else:
             for k in ("vertex", "normalmap", "normalmap_relaxed"):
-                click.echo(f"{k}: mean {res[k]['mean_deg']:.3f} deg, p95 {res[k]['p95_deg']:.3f} deg "
-                           f"over {res[k]['pixels']} pixels")
+                r = res[k]
+                click.echo(f"{k}: mean {r['mean_deg']:.3f} deg, p95 {r['p95_deg']:.3f} deg over {r['pixels']} pixels "
+                           f"(dropped {r['pixels_dropped']}: {r['pixels_other_patch']} another patch, "
+                           f"{r['pixels_uncovered']} uncovered; all covered: mean {r['covered']['mean_deg']:.3f} deg)")
             click.echo(f"triangles: {res['triangles']} (reference {res['reference_triangles']})")
         if not output and not mesh_out:
             return
