@@ -3,6 +3,7 @@
     nmpreview car.nmpack -o frame.png [--size 1024x768] [--camera auto |
         --eye X,Y,Z --target X,Y,Z --up X,Y,Z] [--fov 35] [--pixel-error 0.67]
         [--shading vertex|normalmap|lut|envmap|isophotes|reflection-lines] [--env FILE.exr] [--msaa 4]
+        [--normal-lookup p2-parallax|linear]
     nmpreview car.nmpack --path orbit.json -o frames/%04d.png --stats stats.csv
     nmpreview car.nmpack --compare --json
     nmpreview car.nmpack --mesh-out frame.ply [camera options as above] [-o frame.png]
@@ -152,6 +153,8 @@ def _frame_path(pattern: str, k: int) -> Path:
 @click.option("--shading", type=click.Choice(["vertex", "normalmap", "lut", "envmap", "isophotes",
                                               "reflection-lines"]), default="normalmap", show_default=True)
 @click.option("--env", type=click.Path(dir_okay=False), help="Latitude-longitude OpenEXR for --shading envmap.")
+@click.option("--normal-lookup", type=click.Choice(["p2-parallax", "linear"]), default="p2-parallax", show_default=True,
+              help="Normal-map texture coordinates: quadratic with one parallax step, or linear per triangle.")
 @click.option("--msaa", type=click.IntRange(0, 64), default=4, show_default=True,
               help="Multisamples per pixel of the shading modes (0: off); --compare's buffers never are.")
 @click.option("--path", "path_file", type=click.Path(dir_okay=False), help="Camera keyframes (JSON): render a sequence.")
@@ -169,7 +172,8 @@ def _frame_path(pattern: str, k: int) -> Path:
 @click.option("--exit-after-screenshot", is_flag=True, help="With --window: close once a screenshot is written.")
 @click.option("-q", "--quiet", is_flag=True, help="Errors only.")
 @click.option("-v", "--verbose", count=True, help="More detail.")
-def command(model, output, mesh_out, patch_errors, size, camera, eye, target, up, fov, pixel_error, shading, env, msaa,
+def command(model, output, mesh_out, patch_errors, size, camera, eye, target, up, fov, pixel_error, shading, env,
+            normal_lookup, msaa,
             path_file, budget_new, budget_updated, stats_file, compare, as_json, window, screenshot,
             exit_after_screenshot, quiet, verbose):
     """Render MODEL.nmpack with view-dependent LOD and normal maps."""
@@ -214,7 +218,8 @@ def command(model, output, mesh_out, patch_errors, size, camera, eye, target, up
     if window:
         from .window import WindowOptions, require_display, screenshot_path
 
-        wopts = WindowOptions(shading=shading, pixel_error=pixel_error, msaa=msaa, budget_new=budget_new,
+        wopts = WindowOptions(shading=shading, pixel_error=pixel_error, msaa=msaa, lookup=normal_lookup,
+                              budget_new=budget_new,
                               budget_updated=budget_updated, screenshot=screenshot,
                               exit_after_screenshot=exit_after_screenshot, title=f"nmpreview {Path(model).name}")
         wopts.validate()
@@ -244,7 +249,7 @@ def command(model, output, mesh_out, patch_errors, size, camera, eye, target, up
 
         run_window(scene, cam, wopts, environment)
         return
-    renderer = Renderer(scene, environment, samples=msaa) if (output or compare) else None  # --mesh-out alone needs no OpenGL
+    renderer = Renderer(scene, environment, samples=msaa, lookup=normal_lookup) if (output or compare) else None  # --mesh-out alone needs no OpenGL
     mapped = shading != "vertex"
     source = f"source {Path(model).name} patches {scene.n_patches}"
     if compare:

@@ -18,6 +18,25 @@ closer, their period doubles, blended between octaves as a mipmap is.
 The shading modes are drawn with ``samples``-fold multisampling (4; 0 turns
 it off); the measurement buffers never are.
 
+The normal map is read at texture coordinates corrected per triangle
+(``lookup="p2-parallax"``, the default; ``preview/shading_data.py``): one
+parallax step moves the lookup to where the view ray meets the triangle's
+Phong tessellation (corner positions and normals, shape factor 1/2) instead
+of the flat triangle, and st is interpolated quadratically (P2) from the
+corners' st and, per edge, t at the surface point closest to the edge's
+midpoint (computed once per mesh, Newton), instead of linearly while t(u, v)
+is not linear.  The triangles are then drawn un-indexed, each with its
+constants as flat attributes.  Measured with ``nmpreview --compare`` (1024x768,
+auto camera; mean normal error of normal-map over per-vertex shading on the
+same triangles, linear -> p2-parallax): filleted_part 0.76 -> 0.27 at 4 px,
+0.77 -> 0.37 at 0.67 px; car_body 0.87 -> 0.31, 0.85 -> 0.36; wheel_rim
+0.81 -> 0.49, 1.34 -> 0.84; race_car_nose 0.62 -> 0.32, 1.21 -> 0.94.  A
+cached frame draws in the same time (llvmpipe); a new mesh costs the
+midpoint projection (about 1 ms a patch).  ``lookup="linear"`` keeps the old
+lookup (interpolated st, indexed triangles), for comparison and for
+``compare.decompose_frame``, which describes it.  ``vertex``, ``lut`` and the
+``normals-vertex`` / ``surface-id`` / ``facing`` buffers do not change.
+
 Internal modes ``normals-vertex`` / ``normals-map`` write the unit normal
 and ``surface-id`` the patch id and (u, v) into a float framebuffer, for
 ``--compare``; ``facing`` writes front / back faces, for the crack test.
@@ -27,7 +46,7 @@ so large coordinates do not cost depth or position precision.
 
 Example::
 
-    r = Renderer(scene)
+    r = Renderer(scene)                 # lookup="linear": the old lookup
     rgba = r.render(meshes, camera, "normalmap")   # (H, W, 4) uint8
 """
 
@@ -41,6 +60,10 @@ SHADINGS = ("vertex", "normalmap", "lut", "envmap", "isophotes", "reflection-lin
 _MODE = {"vertex": 0, "normalmap": 1, "lut": 2, "envmap": 3, "isophotes": 4, "reflection-lines": 5,
          "normals-vertex": 10, "normals-map": 11, "surface-id": 12, "facing": 13}
 FLOAT_MODES = ("normals-vertex", "normals-map", "surface-id")
+LOOKUPS = ("p2-parallax", "linear")
+# the modes whose normal comes from the atlas through the texture lookup
+# (``lut`` keeps the linear lookup: its nearest index map is not what this targets)
+_LOOKUP_MODES = ("normalmap", "envmap", "isophotes", "reflection-lines", "normals-map")
 
 
 class RenderError(NmError):
@@ -52,8 +75,10 @@ class RenderError(NmError):
 _VS = """
 #version 330
 in vec3 in_pos; in vec3 in_normal; in vec2 in_tex; in vec4 in_color; in vec4 in_info;
-uniform mat4 u_mvp; uniform int u_mode; uniform vec3 u_light; uniform vec2 u_atlas;
+in vec4 in_t0; in vec4 in_t1; in vec4 in_t2; in vec4 in_t3; in vec4 in_t4; in vec4 in_t5; in vec4 in_t6; in vec4 in_t7;
+uniform mat4 u_mvp; uniform int u_mode; uniform vec3 u_light; uniform vec2 u_atlas; uniform int u_lookup;
 out vec3 v_normal; out vec3 v_view; out vec2 v_tex; out vec4 v_color; out vec4 v_info; out vec3 v_lit;
+out vec2 v_texel; out vec3 v_bary; flat out vec4 v_t[8];
 vec3 phong(vec3 n, vec3 v, vec3 albedo) {
     float d = max(dot(n, u_light), 0.0);
     vec3 h = normalize(u_light + v);
@@ -67,13 +92,20 @@ void main() {
     vec3 n = normalize(in_normal); vec3 v = normalize(-in_pos);
     if (in_info.w > 0.5 && dot(n, v) < 0.0) n = -n;
     v_lit = phong(n, v, in_color.rgb);
+    v_texel = in_tex;
+    // p2-parallax: un-indexed triangles, the corner from the vertex id, the
+    // triangle's constants the same on its three vertices (shading_data)
+    int k = gl_VertexID % 3;
+    v_bary = u_lookup == 1 ? vec3(float(k == 0), float(k == 1), float(k == 2)) : vec3(0.0);
+    v_t[0] = in_t0; v_t[1] = in_t1; v_t[2] = in_t2; v_t[3] = in_t3; v_t[4] = in_t4; v_t[5] = in_t5; v_t[6] = in_t6; v_t[7] = in_t7;
 }
 """
 
 _FS = """
 #version 330
 in vec3 v_normal; in vec3 v_view; in vec2 v_tex; in vec4 v_color; in vec4 v_info; in vec3 v_lit;
-uniform int u_mode; uniform vec3 u_light; uniform vec3 u_lines; uniform vec3 u_lines_up;
+in vec2 v_texel; in vec3 v_bary; flat in vec4 v_t[8];
+uniform int u_mode; uniform int u_lookup; uniform vec3 u_light; uniform vec3 u_lines; uniform vec3 u_lines_up;
 uniform sampler2D u_normals; uniform usampler2D u_index; uniform sampler2D u_table;
 uniform sampler2D u_env_diffuse; uniform sampler2D u_env_specular; uniform vec2 u_atlas;
 out vec4 f_color;
@@ -107,6 +139,27 @@ float stripes(float x, float w) {
     float s0 = exp2(-l0);
     return mix(stripe_box(x * s0, w * s0), stripe_box(x * s0 * 0.5, w * s0 * 0.5), lod - l0);
 }
+// The p2-parallax lookup (preview/shading_data.py): one parallax step onto
+// the triangle's Phong tessellation, then st interpolated quadratically (P2).
+vec2 p2_parallax_tex() {
+    vec3 g0 = v_t[0].xyz, g1 = vec3(v_t[0].w, v_t[1].xy);
+    vec3 js = vec3(v_t[1].zw, v_t[2].x), jt = v_t[2].yzw;
+    vec3 w01 = v_t[3].xyz, w12 = vec3(v_t[3].w, v_t[4].xy), w20 = vec3(v_t[4].zw, v_t[5].x);
+    vec2 d01 = v_t[5].yz, d12 = vec2(v_t[5].w, v_t[6].x), d20 = v_t[6].yz;
+    vec3 b = v_bary;
+    vec3 d = normalize(-v_view);
+    vec3 nb = normalize(v_normal);
+    vec3 off = b.x * b.y * w01 + b.y * b.z * w12 + b.z * b.x * w20;
+    float den = dot(d, nb);
+    float lam = abs(den) > 1e-6 ? dot(off, nb) / den : 0.0;
+    vec3 D = lam * d;
+    float db0 = dot(g0, D), db1 = dot(g1, D);
+    vec3 c = b + vec3(db0, db1, -db0 - db1);
+    vec2 st = v_texel + vec2(dot(js, D), dot(jt, D))
+              + 4.0 * (c.x * c.y * d01 + c.y * c.z * d12 + c.z * c.x * d20);
+    st = clamp(st, v_t[7].xy, v_t[7].zw);  // never into the gutter or a neighbour
+    return (st + 0.5) / u_atlas;
+}
 void main() {
     vec3 v = normalize(v_view);
     bool two_sided = v_info.w > 0.5;
@@ -119,7 +172,7 @@ void main() {
         ivec2 t = ivec2(floor(v_tex * u_atlas));
         uint k = texelFetch(u_index, t, 0).r;
         n = texelFetch(u_table, ivec2(int(k % 128u), int(k / 128u)), 0).xyz;
-    } else n = normalize(texture(u_normals, v_tex).xyz);
+    } else n = normalize(texture(u_normals, u_lookup == 1 ? p2_parallax_tex() : v_tex).xyz);
     if (two_sided && !gl_FrontFacing) n = -n;
     if (u_mode == 10 || u_mode == 11) { f_color = vec4(n, 1.0); return; }
     vec3 albedo = v_color.rgb;
@@ -224,8 +277,13 @@ def prefilter(env: np.ndarray, exponent: float, out_width: int = 64, in_width: i
 class Renderer:
     """A headless moderngl context with the scene's atlas textures."""
 
-    def __init__(self, scene, env: np.ndarray | None = None, ctx=None, samples: int = 4):
+    def __init__(self, scene, env: np.ndarray | None = None, ctx=None, samples: int = 4,
+                 lookup: str = "p2-parallax"):
         import moderngl
+
+        if lookup not in LOOKUPS:
+            raise OptionsError(f"preview: the normal-map lookup must be one of {', '.join(LOOKUPS)}, got {lookup!r}")
+        self.lookup = lookup
 
         if ctx is None:
             try:
@@ -267,6 +325,7 @@ class Renderer:
         self.scene = scene
         self._fbo = {}
         self._blocks = {}  # patch -> (mesh, positions, attributes): see vertex_arrays
+        self._tri_blocks = {}  # patch -> (mesh, corner positions, attributes): see triangle_arrays
         self._rect = scene.patches["atlas_rect"].astype(np.float64)
 
     def _target(self, w, h, float_out, samples=0):
@@ -320,6 +379,44 @@ class Renderer:
         idx = np.concatenate([meshes[i].triangles.astype(np.int64) + b for i, b in zip(keep, base)])
         return out, idx.astype(np.int32)
 
+    def _tri_block(self, i, m):
+        """Patch i's un-indexed block for the p2-parallax lookup: each
+        triangle's 3 corners (float64 positions) with the 13 attributes of
+        ``_block`` and the triangle's ``shading_data.N_CONST`` constants
+        (float32); kept while the patch keeps that mesh."""
+        hit = self._tri_blocks.get(i)
+        if hit is not None and hit[0] is m:
+            return hit[1], hit[2]
+        from . import shading_data
+
+        pos, attrs = self._block(i, m)
+        tri = np.asarray(m.triangles, dtype=np.int64)
+        T = len(tri)
+        s = self.scene
+        mid = shading_data.edge_midpoint_st(s.geometry[i], s.texture[i], m)
+        const = shading_data.triangle_constants(m, mid, self._rect[i])
+        out = np.empty((3 * T, 13 + shading_data.N_CONST), np.float32)
+        out[:, :13] = attrs[tri.ravel()]
+        out[:, 13:] = np.repeat(const, 3, axis=0)
+        self._tri_blocks[i] = (m, pos[tri.ravel()], out)
+        return self._tri_blocks[i][1], out
+
+    def triangle_arrays(self, meshes: dict, eye) -> np.ndarray:
+        """Un-indexed float32 vertex data of the meshes (eye-relative), three
+        vertices per triangle, with the per-triangle constants of the
+        p2-parallax lookup (``shading_data``); cached per mesh as
+        ``vertex_arrays``' blocks."""
+        from .shading_data import N_CONST
+
+        keep = [i for i in sorted(meshes) if len(meshes[i].triangles)]
+        if not keep:
+            return np.zeros((0, 16 + N_CONST), np.float32)
+        blocks = [self._tri_block(i, meshes[i]) for i in keep]
+        out = np.empty((sum(len(b[0]) for b in blocks), 16 + N_CONST), np.float32)
+        out[:, :3] = np.concatenate([b[0] for b in blocks]) - np.asarray(eye, float)
+        out[:, 3:] = np.concatenate([b[1] for b in blocks])
+        return out
+
     def draw(self, meshes: dict, cam, mode: str = "normalmap", background=(0.0, 0.0, 0.0, 0.0),
              msaa: bool | None = None):
         """Draw a frame; returns the framebuffer that holds it (resolved when
@@ -361,8 +458,15 @@ class Renderer:
         ctx.enable(ctx.DEPTH_TEST)
         ctx.disable(ctx.CULL_FACE)
         fbo.clear(*background, depth=1.0)
-        verts, tris = self.vertex_arrays(meshes, cam.eye)
-        if len(tris):
+        p2 = self.lookup == "p2-parallax" and mode in _LOOKUP_MODES
+        if p2:
+            verts = self.triangle_arrays(meshes, cam.eye)
+            tris = None
+            n_draw = len(verts)
+        else:
+            verts, tris = self.vertex_arrays(meshes, cam.eye)
+            n_draw = len(tris)
+        if n_draw:
             V = cam.view_matrix().copy()
             V[:3, 3] = 0.0  # positions are eye-relative
             mvp = (cam.projection() @ V).astype(np.float32)
@@ -373,6 +477,7 @@ class Renderer:
             _set(p, "u_light", tuple(light / np.linalg.norm(light)))
             _set(p, "u_mode", _MODE[mode])
             _set(p, "u_atlas", self.atlas_size)
+            _set(p, "u_lookup", 1 if p2 else 0)
             _set(p, "u_lines", tuple(R))
             _set(p, "u_lines_up", tuple(U))
             for unit, (name, tex) in enumerate((("u_normals", self.t_normals), ("u_index", self.t_index),
@@ -381,14 +486,22 @@ class Renderer:
                 tex.use(unit)
                 _set(p, name, unit)
             vbo = ctx.buffer(verts.tobytes())
-            ibo = ctx.buffer(tris.tobytes())
-            vao = ctx.vertex_array(p, [(vbo, "3f 3f 2f 4f 4f", "in_pos", "in_normal", "in_tex", "in_color", "in_info")],
-                                   index_buffer=ibo, index_element_size=4, skip_errors=True)
+            if p2:
+                ibo = None
+                vao = ctx.vertex_array(p, [(vbo, "3f 3f 2f 4f 4f 4f 4f 4f 4f 4f 4f 4f 4f", "in_pos", "in_normal", "in_tex",
+                                            "in_color", "in_info", *(f"in_t{k}" for k in range(8)))],
+                                       skip_errors=True)
+            else:
+                ibo = ctx.buffer(tris.tobytes())
+                vao = ctx.vertex_array(p, [(vbo, "3f 3f 2f 4f 4f", "in_pos", "in_normal", "in_tex", "in_color",
+                                            "in_info")],
+                                       index_buffer=ibo, index_element_size=4, skip_errors=True)
             vao.render()
             ctx.finish()
             vao.release()
             vbo.release()
-            ibo.release()
+            if ibo is not None:
+                ibo.release()
 
     def release(self):
         for fbo in self._fbo.values():

@@ -106,6 +106,7 @@ class WindowOptions:
     shading: str = "normalmap"
     pixel_error: float = 0.67
     msaa: int = 4
+    lookup: str = "p2-parallax"  # the normal-map lookup, as ``Renderer``'s
     budget_new: int | None = 1000
     budget_updated: int | None = 10000
     screenshot: str | os.PathLike | None = None
@@ -377,7 +378,7 @@ class _Viewer:
         except Exception as exc:
             raise RenderError(f"preview: --window: no OpenGL 3.3 context on the window ({exc}): "
                               f"{NO_DISPLAY_HINT}") from None
-        self.renderer = Renderer(scene, environment, ctx=self.ctx, samples=options.msaa)
+        self.renderer = Renderer(scene, environment, ctx=self.ctx, samples=options.msaa, lookup=options.lookup)
         self.overlay = Overlay(self.ctx, max(glfw.get_window_content_scale(window)[1], 1.0))
         self.view = Turntable(camera, scene.bounds)
         self.view.size = glfw.get_framebuffer_size(window)  # a window manager may not grant the size asked

@@ -18,7 +18,9 @@ def setup(compiled):
     from nmcompile.preview.view import auto_camera
 
     scene = load_scene(compiled("filleted_part.step"))
-    r = Renderer(scene)
+    # the decomposition (``compare.decompose_frame``) describes the linear
+    # texture lookup; the p2-parallax one is tested in test_shading_data
+    r = Renderer(scene, lookup="linear")
     yield scene, r, auto_camera(scene.bounds, SIZE, 35)
     r.release()
 

@@ -1,0 +1,151 @@
+"""Per-triangle data of the renderer's ``p2-parallax`` normal-map lookup.
+
+The fragment shader reads the normal map at texture coordinates that are
+(1) interpolated quadratically (P2) over the triangle, from its corners' st
+and, per edge, the st of the surface point closest to the edge's midpoint,
+and (2) shifted by one parallax step to where the view ray meets the
+triangle's Phong tessellation (shape factor ``PHONG_ALPHA``) instead of
+the flat triangle.  Both need per-triangle constants, computed here once per
+mesh in float64 (translation invariant, so independent of the eye) and sent
+as flat vertex attributes (``triangle_constants``).
+
+With barycentrics ``b`` of the pixel on the flat triangle, ``p0`` its point
+and ``d`` the unit view ray:
+
+- Phong offset ``o(b) = sum_{i<j} b_i b_j w_ij`` (the Phong point minus
+  the flat point), ``w_ij = -alpha ((V_j - V_i).N_i N_i + (V_i - V_j).N_j N_j)``;
+- ``lam = (o . n) / (d . n)`` with ``n`` the interpolated normal: the ray
+  meets the Phong point's tangent plane at ``p0 + lam d``;
+- the barycentric shift ``db_k = g_k . (lam d)`` (``g_k`` the in-plane
+  gradients of the barycentrics, ``g_2 = -g_0 - g_1``);
+- texture coordinates there, in atlas texels:
+  ``st = st_lin(p0) + J (lam d) + 4 sum_{i<j} b1_i b1_j delta_ij``,
+  ``J`` the gradient of the linear st, ``delta_ij = st_ij - (st_i + st_j) / 2``
+  and ``b1 = b + db``; this is ``sum_i st_i b_i (2 b_i - 1) + sum_{i<j} 4 b_i b_j st_ij``.
+
+This follows ``bench/bench_compare.py``'s ``triangle_emulation``
+(``phong_parallax+p2_st``) exactly.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from nmcompile.nurbs import surface_derivs, surface_points
+
+PHONG_ALPHA = 0.5  # Phong tessellation's shape factor: 1/2 is exact to second order on a circle
+EDGES = ((0, 1), (1, 2), (2, 0))
+N_CONST = 32  # floats per triangle (8 vec4; one spare)
+
+
+def closest_points(s, u, v, P, iters: int = 8, tol: float = 1e-10):
+    """(u, v) of the surface points closest to P (N, 3): Newton on the squared
+    distance from (u, v) (Gauss-Newton where its Hessian is not positive
+    definite), clamped to the surface's domain; a point stops once its step
+    is below ``tol`` of the domain.  Full Newton, not Gauss-Newton alone: the
+    midpoints of coarse chords lie millimetres off a curved surface, where
+    Gauss-Newton converges only linearly."""
+    u = np.array(u, dtype=np.float64)
+    v = np.array(v, dtype=np.float64)
+    P = np.asarray(P, dtype=np.float64)
+    lo_u, hi_u, lo_v, hi_v = s.domain
+    scale = max(hi_u - lo_u, hi_v - lo_v, 1e-300)
+    k = np.arange(len(u))
+    for _ in range(iters):
+        if not len(k):
+            break
+        D = surface_derivs(s, u[k], v[k], 2)
+        r = P[k] - D[0, 0]
+        Su, Sv = D[1, 0], D[0, 1]
+        a, b, c = (np.einsum("ij,ij->i", x, y) for x, y in ((Su, Su), (Su, Sv), (Sv, Sv)))
+        f, g = np.einsum("ij,ij->i", Su, r), np.einsum("ij,ij->i", Sv, r)
+        an, bn, cn = (x - np.einsum("ij,ij->i", r, y) for x, y in ((a, D[2, 0]), (b, D[1, 1]), (c, D[0, 2])))
+        newton = (an > 0) & (an * cn - bn * bn > 1e-12 * (a * c + 1e-300))
+        a, b, c = np.where(newton, an, a), np.where(newton, bn, b), np.where(newton, cn, c)
+        det = a * c - b * b
+        det = np.where(np.abs(det) > 1e-300, det, 1e-300)
+        du = np.nan_to_num((c * f - b * g) / det, nan=0.0, posinf=0.0, neginf=0.0)
+        dv = np.nan_to_num((a * g - b * f) / det, nan=0.0, posinf=0.0, neginf=0.0)
+        un, vn = np.clip(u[k] + du, lo_u, hi_u), np.clip(v[k] + dv, lo_v, hi_v)
+        moved = np.maximum(np.abs(un - u[k]), np.abs(vn - v[k])) > tol * scale
+        u[k], v[k] = un, vn
+        k = k[moved]
+    return u, v
+
+
+def edge_midpoint_uv(geometry, m) -> np.ndarray:
+    """(T, 3, 2) parameters of the surface points closest to the midpoints
+    of each triangle's edges (0-1, 1-2, 2-0): Newton projection of the 3D
+    midpoint, from the uv midpoint."""
+    tri = np.asarray(m.triangles, dtype=np.int64)
+    T = len(tri)
+    if not T:
+        return np.zeros((0, 3, 2))
+    X = np.asarray(m.xyz, dtype=np.float64)[tri]
+    UV = np.asarray(m.uv, dtype=np.float64)[tri]
+    P = np.concatenate([0.5 * (X[:, a] + X[:, b]) for a, b in EDGES])
+    uv = np.concatenate([0.5 * (UV[:, a] + UV[:, b]) for a, b in EDGES])
+    u, v = closest_points(geometry, uv[:, 0], uv[:, 1], P)
+    return np.column_stack([u, v]).reshape(3, T, 2).transpose(1, 0, 2)
+
+
+def edge_midpoint_st(geometry, texture, m) -> np.ndarray:
+    """(T, 3, 2) texture coordinates in [0, 1] at ``edge_midpoint_uv``: t(u, v)."""
+    uv = edge_midpoint_uv(geometry, m).reshape(-1, 2)
+    if not len(uv):
+        return np.zeros((0, 3, 2))
+    return surface_points(texture, uv[:, 0], uv[:, 1])[:, :2].reshape(-1, 3, 2)
+
+
+def triangle_constants(m, mid_st: np.ndarray, rect) -> np.ndarray:
+    """(T, N_CONST) float64 per-triangle constants of the lookup (module doc):
+    g_0, g_1, J_s, J_t (texels per length), w_01, w_12, w_20, delta_01,
+    delta_12, delta_20 (texels), one spare, and the texel-centre box of the
+    patch's atlas rectangle (x0, y0, x0 + W - 1, y0 + H - 1), which the
+    shifted lookup is clamped to.  ``rect``: the patch's atlas
+    rectangle (x0, y0, W, H); texel coordinates are ``x0 + s (W - 1)``."""
+    tri = np.asarray(m.triangles, dtype=np.int64)
+    T = len(tri)
+    out = np.zeros((T, N_CONST))
+    if not T:
+        return out
+    x0, y0, W, H = (float(x) for x in rect)
+    sc = np.array([W - 1, H - 1], dtype=np.float64)
+    org = np.array([x0, y0], dtype=np.float64)
+    V = np.asarray(m.xyz, dtype=np.float64)[tri]
+    N = np.asarray(m.normal, dtype=np.float64)[tri]
+    ST = org + np.asarray(m.st, dtype=np.float64)[tri] * sc
+    MID = org + mid_st * sc
+    e1, e2 = V[:, 0] - V[:, 2], V[:, 1] - V[:, 2]
+    a11, a12, a22 = (np.einsum("nd,nd->n", p, q) for p, q in ((e1, e1), (e1, e2), (e2, e2)))
+    det = a11 * a22 - a12 * a12
+    det = np.where(np.abs(det) > 1e-300, det, np.inf)  # degenerate: no shift
+    g0 = (a22[:, None] * e1 - a12[:, None] * e2) / det[:, None]
+    g1 = (a11[:, None] * e2 - a12[:, None] * e1) / det[:, None]
+    J = (ST[:, 0, :, None] - ST[:, 2, :, None]) * g0[:, None] + (ST[:, 1, :, None] - ST[:, 2, :, None]) * g1[:, None]
+    out[:, 0:3], out[:, 3:6] = g0, g1
+    out[:, 6:9], out[:, 9:12] = J[:, 0], J[:, 1]
+    for k, (i, j) in enumerate(EDGES):
+        ci = np.einsum("nd,nd->n", V[:, j] - V[:, i], N[:, i])
+        cj = np.einsum("nd,nd->n", V[:, i] - V[:, j], N[:, j])
+        out[:, 12 + 3 * k:15 + 3 * k] = -PHONG_ALPHA * (ci[:, None] * N[:, i] + cj[:, None] * N[:, j])
+        out[:, 21 + 2 * k:23 + 2 * k] = MID[:, k] - 0.5 * (ST[:, i] + ST[:, j])
+    out[:, 28:32] = (x0, y0, x0 + W - 1, y0 + H - 1)
+    return np.nan_to_num(out, nan=0.0, posinf=0.0, neginf=0.0)
+
+
+def lookup_st(const: np.ndarray, st_texel: np.ndarray, b: np.ndarray, d: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """The shader's lookup in numpy (for tests): per pixel the triangle's
+    constants (K, N_CONST), the linearly interpolated st in texels (K, 2),
+    barycentrics b (K, 3), unit view ray d (K, 3), interpolated normal n (K, 3)."""
+    w = [const[:, 12 + 3 * k:15 + 3 * k] for k in range(3)]
+    dl = [const[:, 21 + 2 * k:23 + 2 * k] for k in range(3)]
+    nb = n / np.linalg.norm(n, axis=1, keepdims=True)
+    off = sum((b[:, i] * b[:, j])[:, None] * w[k] for k, (i, j) in enumerate(EDGES))
+    den = np.einsum("nd,nd->n", d, nb)
+    lam = np.where(np.abs(den) > 1e-6, np.einsum("nd,nd->n", off, nb) / np.where(den == 0, 1, den), 0.0)
+    D = lam[:, None] * d
+    db0, db1 = np.einsum("nd,nd->n", const[:, 0:3], D), np.einsum("nd,nd->n", const[:, 3:6], D)
+    b1 = b + np.column_stack([db0, db1, -db0 - db1])
+    st = st_texel + np.column_stack([np.einsum("nd,nd->n", const[:, 6:9], D), np.einsum("nd,nd->n", const[:, 9:12], D)])
+    st = st + 4 * sum((b1[:, i] * b1[:, j])[:, None] * dl[k] for k, (i, j) in enumerate(EDGES))
+    return np.clip(st, const[:, 28:30], const[:, 30:32])

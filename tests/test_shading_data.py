@@ -1,0 +1,128 @@
+"""The renderer's p2-parallax normal-map lookup (``preview.shading_data``):
+its per-edge midpoint st is the texture of the surface point closest to the
+edge's midpoint, and the lookup lowers the per-pixel normal error against
+the exact NURBS normal relative to the linear lookup on the same triangles."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+SIZE = (320, 240)
+
+
+@pytest.fixture(scope="module")
+def setup(compiled):
+    from nmcompile.preview.lod import Lod, LodOptions
+    from nmcompile.preview.render import Renderer
+    from nmcompile.preview.scene import load_scene
+    from nmcompile.preview.view import auto_camera
+
+    scene = load_scene(compiled("filleted_part.step"))
+    cam = auto_camera(scene.bounds, SIZE, 35)
+    r = Renderer(scene)
+    lin = Renderer(scene, lookup="linear", ctx=r.ctx)
+    meshes, _ = Lod(scene, LodOptions(pixel_error=4.0, normal_mapped=False)).frame(cam)
+    yield scene, cam, r, lin, meshes
+    lin.release()
+    r.release()
+
+
+def test_midpoint_st_is_the_texture_of_the_closest_point(setup):
+    from nmcompile.nurbs import surface_derivs, surface_points
+    from nmcompile.preview import shading_data as S
+    from nmcompile.preview.compare import closest_points
+
+    scene, _, _, _, meshes = setup
+    checked = interior = 0
+    worst_gap, worst_cos, worst_texel = 0.0, 0.0, 0.0
+    for i, m in meshes.items():
+        if not len(m.triangles):
+            continue
+        s, t = scene.geometry[i], scene.texture[i]
+        uv = S.edge_midpoint_uv(s, m)
+        mid = S.edge_midpoint_st(s, t, m)
+        tri = m.triangles.astype(np.int64)
+        assert mid.shape == uv.shape == (len(tri), 3, 2)
+        X, UV = m.xyz[tri], m.uv[tri]
+        W, H = scene.patches["atlas_rect"][i, 2:4]
+        lo_u, hi_u, lo_v, hi_v = s.domain
+        for e, (a, b) in enumerate(S.EDGES):
+            P = 0.5 * (X[:, a] + X[:, b])
+            u, v = uv[:, e, 0], uv[:, e, 1]
+            # st is the texture there
+            st = surface_points(t, u, v)[:, :2]
+            worst_texel = max(worst_texel, float((np.abs(st - mid[:, e]) * [W - 1, H - 1]).max()))
+            # no farther than a long independent Gauss-Newton projection's point
+            uo, vo = closest_points(s, 0.5 * (UV[:, a, 0] + UV[:, b, 0]), 0.5 * (UV[:, a, 1] + UV[:, b, 1]), P, iters=40)
+            d = np.linalg.norm(P - surface_points(s, u, v), axis=1)
+            do = np.linalg.norm(P - surface_points(s, uo, vo), axis=1)
+            worst_gap = max(worst_gap, float((d - do).max()))
+            # and, inside the domain, stationary: the offset is normal to the surface
+            D = surface_derivs(s, u, v, 1)
+            r = P - D[0, 0]
+            rn = np.linalg.norm(r, axis=1)
+            ok = (u > lo_u) & (u < hi_u) & (v > lo_v) & (v < hi_v) & (rn > 1e-9)
+            for Sd in (D[1, 0], D[0, 1]):
+                c = np.abs(np.einsum("ij,ij->i", r, Sd))[ok] / (rn[ok] * np.linalg.norm(Sd[ok], axis=1))
+                worst_cos = max(worst_cos, float(c.max()) if len(c) else 0.0)
+            checked += len(P)
+            interior += int(ok.sum())
+    assert checked > 300 and interior > 100
+    assert worst_texel < 1e-9
+    assert worst_gap < 1e-6, worst_gap
+    assert worst_cos < 1e-6, worst_cos
+
+
+def test_p2_parallax_lowers_the_normal_error(setup):
+    from nmcompile.preview import compare as C
+
+    scene, cam, r, lin, meshes = setup
+    ref = C.Reference(scene, r, cam, 0.1)
+    ids = C._render(r, meshes, cam, "surface-id")
+    vertex = C._measure(scene, ref, ids, C._render(r, meshes, cam, "normals-vertex"))
+    old = C._measure(scene, ref, ids, C._render(lin, meshes, cam, "normals-map"))
+    new = C._measure(scene, ref, ids, C._render(r, meshes, cam, "normals-map"))
+    assert new["pixels"] == old["pixels"] > 5000
+    # measured on filleted_part at 4 px, 320x240: 0.46 -> 0.22 deg mean, p95 2.6 -> 1.0 (per vertex 0.64)
+    assert new["mean_deg"] < 0.6 * old["mean_deg"], (new["mean_deg"], old["mean_deg"])
+    assert new["mean_deg"] < 0.5 * vertex["mean_deg"]
+    assert new["p95_deg"] < old["p95_deg"]
+
+
+def test_other_modes_do_not_change(setup):
+    _, cam, r, lin, meshes = setup
+    for mode in ("vertex", "normals-vertex", "surface-id", "lut"):
+        assert np.array_equal(r.render(meshes, cam, mode), lin.render(meshes, cam, mode)), mode
+    for mode in ("normalmap", "normals-map"):
+        a, b = r.render(meshes, cam, mode), lin.render(meshes, cam, mode)
+        assert not np.array_equal(a, b), mode
+        assert np.isfinite(a.astype(np.float64)).all(), mode
+
+
+def test_numpy_lookup_on_a_plane_is_the_linear_one():
+    """On a flat triangle with the plane's normal at its corners there is
+    neither a Phong height nor (with st linear) a P2 term: the lookup is the
+    linear one, whatever the view ray."""
+    from types import SimpleNamespace
+
+    from nmcompile.preview import shading_data as S
+
+    m = SimpleNamespace(xyz=np.array([[0.0, 0, 0], [2, 0, 0], [0, 1, 0]]), normal=np.tile([0.0, 0, 1], (3, 1)),
+                        st=np.array([[0.0, 0], [1, 0], [0, 1]]), triangles=np.array([[0, 1, 2]]))
+    mid = np.array([[[0.5, 0.0], [0.5, 0.5], [0.0, 0.5]]])
+    c = S.triangle_constants(m, mid, (10, 20, 9, 5))
+    b = np.array([[0.2, 0.3, 0.5]])
+    st_lin = np.array([[10 + 0.3 * 8, 20 + 0.5 * 4]])
+    d = np.array([[0.3, -0.2, -0.9]]) / np.linalg.norm([0.3, -0.2, -0.9])
+    out = S.lookup_st(np.repeat(c, 1, 0), st_lin, b, d, np.array([[0.0, 0, 1]]))
+    assert np.allclose(out, st_lin)
+
+
+def test_bad_lookup_is_an_options_error(setup):
+    from nmcompile.errors import OptionsError
+    from nmcompile.preview.render import Renderer
+
+    scene = setup[0]
+    with pytest.raises(OptionsError, match="^preview: "):
+        Renderer(scene, lookup="cubic")
