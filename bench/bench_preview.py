@@ -72,49 +72,15 @@ def table2(scene, renderer, cams, shading):
                 max_error_px=max(err), mean_cuts=float(np.mean(cuts[later])), max_buffer_mb=max(mem) / 2**20)
 
 
-def ours_at_chordal(scene, rel):
+def ours_at_chordal(scene, e):
     from nmcompile.preview.lod import Lod, LodOptions
 
-    # every patch at one error (x the bbox diagonal of the seam points, as OCCT's box)
-    X = scene.seam["points"]["position"]
-    diag = float(np.linalg.norm(X.max(0) - X.min(0)))
     lod = Lod(scene, LodOptions(normal_mapped=False))
-    lod.applied[:] = rel * diag
+    lod.applied[:] = e
     cu, f, l = lod._cut(np.ones(scene.n_patches, bool))
     t = time.perf_counter()
-    n = sum(len(lod._tessellate(cu, f, l, i).triangles) for i in range(scene.n_patches))
+    n = sum(len(m.triangles) for m in lod._tessellate(cu, f, l, range(scene.n_patches)).values())
     return n, time.perf_counter() - t
-
-
-def occt_triangles(model: Path, deflection_rel: float):
-    from bench_trimming import occt_shape
-    from OCP.Bnd import Bnd_Box
-    from OCP.BRep import BRep_Tool
-    from OCP.BRepBndLib import BRepBndLib
-    from OCP.BRepMesh import BRepMesh_IncrementalMesh
-    from OCP.BRepTools import BRepTools
-    from OCP.TopAbs import TopAbs_FACE
-    from OCP.TopExp import TopExp_Explorer
-    from OCP.TopLoc import TopLoc_Location
-    from OCP.TopoDS import TopoDS
-
-    shape = occt_shape(model)
-    box = Bnd_Box()
-    BRepBndLib.Add_s(shape, box)
-    x0, y0, z0, x1, y1, z1 = box.Get()
-    diag = float(np.linalg.norm([x1 - x0, y1 - y0, z1 - z0]))
-    BRepTools.Clean_s(shape)
-    t = time.perf_counter()
-    BRepMesh_IncrementalMesh(shape, deflection_rel * diag, False, 0.5, False)
-    dt = time.perf_counter() - t
-    n = 0
-    ex = TopExp_Explorer(shape, TopAbs_FACE)
-    while ex.More():
-        tri = BRep_Tool.Triangulation_s(TopoDS.Face_s(ex.Current()), TopLoc_Location())
-        if tri is not None:
-            n += tri.NbTriangles()
-        ex.Next()
-    return n, dt
 
 
 def main():
@@ -131,8 +97,11 @@ def main():
         pack.parent.mkdir(parents=True, exist_ok=True)
         subprocess.run([sys.executable, "-m", "nmcompile.cli.main", str(model), "-o", str(pack), "-q"], check=True)
 
+    from bench_tessellate import brepmesh
+
     from nmcompile.preview.render import Renderer
     from nmcompile.preview.scene import load_scene
+    from nmcompile.scale import recorded_extent
 
     scene = load_scene(pack)
     renderer = Renderer(scene)
@@ -149,13 +118,21 @@ def main():
               f"{r['mean_draw_ms']:.0f} | {r['fps']:.1f} | {r['mean_cuts']:.1f} | {r['max_error_px']:.2f} | "
               f"{r['max_buffer_mb']:.2f} |")
     print(f"peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
-    print("\n# triangles at one chordal error (x bbox diagonal): ours (Seam Graph cut + kd/CDT) vs BRepMesh")
-    print("| error | ours | ours s | BRepMesh | BRepMesh s | ratio | our throughput tri/s |")
-    print("|---|---|---|---|---|---|---|")
+    # one size for both (the read stage's extent, as the pack records it): OCCT's own box
+    # follows control points and was up to 2.9x the geometry's (issue 11)
+    print("\n# triangles at one chordal error (x the recorded extent, for both): ours (Seam Graph cut + kd/CDT) "
+          "vs BRepMesh; ours on a fresh scene (surface caches built in the call)")
+    print("| error | ours | ours s fresh | ours s warm | BRepMesh | BRepMesh s | triangles ours / BRepMesh | "
+          "ours tri/s fresh | ours tri/s warm | BRepMesh tri/s | throughput warm ours / BRepMesh |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for rel in (1e-2, 1e-3, 1e-4):
-        n, dt = ours_at_chordal(load_scene(pack), rel)
-        m, dm = occt_triangles(model, rel)
-        print(f"| {rel:g} | {n:,} | {dt:.2f} | {m:,} | {dm:.2f} | {n / max(m, 1):.2f} | {n / dt:,.0f} |")
+        scene = load_scene(pack)
+        e = rel * recorded_extent(scene.attrs)
+        n, dt = ours_at_chordal(scene, e)
+        _, dw = ours_at_chordal(scene, e)  # again: the surfaces' kernel tables are built
+        m, dm = brepmesh(model, e)
+        print(f"| {rel:g} | {n:,} | {dt:.3f} | {dw:.3f} | {m:,} | {dm:.3f} | {n / max(m, 1):.2f} | {n / dt:,.0f} | "
+              f"{n / dw:,.0f} | {m / dm:,.0f} | {(n / dw) / (m / dm):.2f} |")
 
 
 if __name__ == "__main__":

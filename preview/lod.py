@@ -47,7 +47,7 @@ from nmcompile.errors import OptionsError
 from nmcompile.seamcut import cut
 
 from .nearest import nearest_visible
-from .tessellate import PatchMesh, TessellateOptions, tessellate
+from .tessellate import PatchMesh, TessellateOptions, tessellate_many
 from .view import Camera, view_errors
 
 
@@ -103,16 +103,29 @@ def tessellate_cut(scene, errors, options: TessellateOptions = TessellateOptions
     options.validate()
     e = np.broadcast_to(np.asarray(errors, dtype=np.float64), (scene.n_patches,))
     cu = cut(scene.seam, errors)
-    lp, off = cu["loop_patch"], cu["loop_offsets"]
-    first = np.searchsorted(lp, np.arange(scene.n_patches), side="left")
-    last = np.searchsorted(lp, np.arange(scene.n_patches), side="right")
-    meshes = {}
-    for i in np.nonzero(last > first)[0]:
-        lo, hi = int(off[first[i]]), int(off[last[i]])
-        meshes[int(i)] = tessellate(scene.geometry[i], scene.texture[i], cu["uv"][lo:hi],
-                                    off[first[i]:last[i] + 1] - lo, cu["xyz"][lo:hi], cu["root"][lo:hi],
-                                    float(e[i]), options)
+    first, last = _patch_loops(cu, scene.n_patches)
+    meshes = _tessellate_patches(scene, cu, first, last, np.nonzero(last > first)[0], e, options)
     return meshes, cu
+
+
+def _patch_loops(cu, n_patches):
+    """Patch i's loops in a cut are ``first[i]`` to ``last[i] - 1``."""
+    lp = cu["loop_patch"]
+    return (np.searchsorted(lp, np.arange(n_patches), side="left"),
+            np.searchsorted(lp, np.arange(n_patches), side="right"))
+
+
+def _tessellate_patches(scene, cu, first, last, patches, errors, options) -> dict:
+    """{patch: PatchMesh} for ``patches`` against the cut, in one
+    ``tessellate_many`` call (a call per patch costs more than the
+    tessellation of a small patch)."""
+    patches = [int(i) for i in patches]
+    if not patches:
+        return {}
+    meshes = tessellate_many([scene.geometry[i] for i in patches], [scene.texture[i] for i in patches],
+                             cu["uv"], cu["loop_offsets"], np.column_stack([first[patches], last[patches]]),
+                             cu["xyz"], cu["root"], np.asarray(errors, dtype=np.float64)[patches], options)
+    return dict(zip(patches, meshes))
 
 
 class Lod:
@@ -134,10 +147,7 @@ class Lod:
         self.cuts += 1
         e = np.where(visible, self.applied, np.inf)
         cu = cut(self.scene.seam, e)
-        lp = cu["loop_patch"]
-        first = np.searchsorted(lp, np.arange(self.scene.n_patches), side="left")
-        last = np.searchsorted(lp, np.arange(self.scene.n_patches), side="right")
-        return cu, first, last
+        return (cu, *_patch_loops(cu, self.scene.n_patches))
 
     def _boundary(self, cu, first, last, i):
         a, b = int(first[i]), int(last[i])
@@ -149,26 +159,28 @@ class Lod:
         lo, hi, loff = self._boundary(cu, first, last, i)
         return (float(self.applied[i]), cu["root"][lo:hi].tobytes(), loff.tobytes())
 
-    def _tessellate(self, cu, first, last, i) -> PatchMesh:
-        lo, hi, loff = self._boundary(cu, first, last, i)
-        return tessellate(self.scene.geometry[i], self.scene.texture[i], cu["uv"][lo:hi], loff,
-                          cu["xyz"][lo:hi], cu["root"][lo:hi], float(self.applied[i]), self.o.tessellate)
+    def _tessellate(self, cu, first, last, patches) -> dict:
+        return _tessellate_patches(self.scene, cu, first, last, patches, self.applied, self.o.tessellate)
 
     def _refresh(self, cu, first, last, visible, tried=None):
         """Re-triangulate visible patches whose key changed; returns {patch: (key, mesh)}.
         ``tried`` ({(patch, key): mesh}) keeps this frame's trial meshes: a
         patch whose key comes back is not triangulated twice."""
-        out = {}
+        out, todo = {}, []
         for i in np.nonzero(visible)[0]:
             i = int(i)
             k = self._key(cu, first, last, i)
             if self.keys.get(i) != k:
                 m = tried.get((i, k)) if tried is not None else None
                 if m is None:
-                    m = self._tessellate(cu, first, last, i)
-                    if tried is not None:
-                        tried[(i, k)] = m
-                out[i] = (k, m)
+                    todo.append((i, k))
+                else:
+                    out[i] = (k, m)
+        made = self._tessellate(cu, first, last, [i for i, _ in todo])
+        for i, k in todo:
+            out[i] = (k, made[i])
+            if tried is not None:
+                tried[(i, k)] = made[i]
         return out
 
     # -- one frame ---------------------------------------------------------

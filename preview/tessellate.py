@@ -69,13 +69,16 @@ Contributor notes:
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 import pythoncdt as cdt
 
 from nmcompile.errors import OptionsError
-from nmcompile.nurbs import Surface, surface_derivs, surface_normals, surface_points
+from nmcompile.nurbs import SINGULAR_TOL, Surface, surface_derivs, surface_normals, surface_points
+
+from . import tessellate_kernels as _k
 
 # the least share of the parametric gap counted as error (see ``_deviation``)
 _TANGENTIAL_SHARE = 0.3
@@ -384,7 +387,129 @@ def tessellate(geometry: Surface, texture: Surface, loop_uv: np.ndarray, loop_of
 
     loop_uv (n, 2) / seam_xyz (n, 3) / seam_id (n,): the loops' points in
     order, ``loop_offsets`` CSR over loops (each loop implicitly closed).
-    The steps, each arrays in and arrays out: ``_trim_box``, ``_kd_cells``,
+    The steps of ``tessellate_reference``, compiled (``tessellate_kernels``);
+    ``tessellate_many`` does many patches in one go.
+    """
+    options.validate()
+    _check_error(error)
+    loop_uv = np.asarray(loop_uv, dtype=np.float64)
+    if len(loop_uv) < 3:
+        return _empty(error)
+    loop_offsets = np.asarray(loop_offsets, dtype=np.int64)
+    return _run(_table_of(geometry), _table_of(texture), np.array([geometry.reversed]), loop_uv, loop_offsets,
+                np.array([[0, len(loop_offsets) - 1]]), np.asarray(seam_xyz, dtype=np.float64),
+                np.asarray(seam_id, dtype=np.int64), np.array([float(error)]), options)[0]
+
+
+def tessellate_many(geometry, texture, loop_uv, loop_offsets, patch_loops, seam_xyz, seam_id, errors,
+                    options: TessellateOptions = TessellateOptions()) -> list[PatchMesh]:
+    """``tessellate`` of many patches at once: the same meshes, with the work
+    of all patches in a few compiled calls (a call per patch costs more than
+    a patch of a few triangles).
+
+    geometry, texture: the n patches' surfaces; loop_uv (N, 2), seam_xyz
+    (N, 3), seam_id (N,): the points of all loops, ``loop_offsets`` CSR over
+    all loops (a Seam Graph cut's ``uv``, ``xyz``, ``root``,
+    ``loop_offsets``); patch_loops (n, 2): patch j's loops are
+    ``patch_loops[j, 0]`` to ``patch_loops[j, 1] - 1``; errors: (n,) or one.
+    """
+    options.validate()
+    n = len(geometry)
+    errors = np.ascontiguousarray(np.broadcast_to(np.asarray(errors, dtype=np.float64), (n,)))
+    for e in errors:
+        _check_error(e)
+    if not n:
+        return []
+    return _run(_table(geometry), _table(texture), np.array([s.reversed for s in geometry], dtype=np.bool_),
+                np.asarray(loop_uv, dtype=np.float64), np.asarray(loop_offsets, dtype=np.int64),
+                np.asarray(patch_loops, dtype=np.int64).reshape(n, 2), np.asarray(seam_xyz, dtype=np.float64),
+                np.asarray(seam_id, dtype=np.int64), errors, options)
+
+
+_WHY = ("", "offset", "stalled", "passes")
+
+
+def _check_error(error):
+    if not (error > 0 and math.isfinite(error)):
+        raise OptionsError("tessellate: error must be a positive number")
+
+
+def _run(G, X, rev, luv, off, pl, sxyz, sid, errors, o: TessellateOptions) -> list[PatchMesh]:
+    """``tess_begin``, then rounds of the CDT (here: one pythoncdt
+    triangulation per patch going on, as ``_triangulate``) and ``tess_step``
+    until every patch is done; one PatchMesh per patch (its arrays its own)."""
+    active, H, SF, SI, SO, CV, EC = _k.tess_begin(G, X, luv, off, pl, errors, sxyz, sid, o.samples, o.max_depth,
+                                                  o.start_cells, _TANGENTIAL_SHARE, o.refine_passes)
+    elist = errors.tolist()
+    out = [None] * len(elist)
+    p = 0
+    new, ins, cross = cdt.Triangulation, cdt.VertexInsertionOrder.AUTO, cdt.IntersectingConstraintEdges.TRY_RESOLVE
+    while len(active):
+        # the CDT of each patch going on: its triangles (pythoncdt's structured
+        # array: vertices, neighbours) and the vertices it added where
+        # constraints cross (it keeps its input's coordinates and order)
+        tris, extras, n_tri, n_extra = [], [], [], []
+        a = b = 0
+        for _, ca, ea in active.tolist():
+            t = new(ins, cross, 0.0)
+            t.insert_vertices(CV[a:ca])
+            t.insert_edges(EC[b:ea])
+            t.erase_super_triangle()
+            ta = t.triangles_array()
+            tris.append(ta)
+            n_tri.append(len(ta))
+            if t.vertices_count() == ca - a:
+                n_extra.append(0)
+            else:
+                extra = t.vertices_array()[ca - a:]
+                extras.append(extra)
+                n_extra.append(len(extra))
+            a, b = ca, ea
+        TRI6 = np.frombuffer(np.concatenate(tris) if len(tris) > 1 else tris[0], np.uint32).reshape(-1, 6)
+        EXTRA = np.frombuffer(np.concatenate(extras), np.float64).reshape(-1, 2) if extras else _NO_EXTRA
+        meta, merr, TRI, UV, XYZ, NRM, ST, SEAM, active, CV, EC, SF, SI = _k.tess_step(
+            active, p, TRI6, EXTRA, np.array(n_tri), np.array(n_extra), SF, SI, SO, H, G, X, rev, errors,
+            o.refine_passes, _TANGENTIAL_SHARE, SINGULAR_TOL, _STALL_WINDOW, _STALL_GAIN, _STALL_GROWTH)
+        merr = merr.tolist()
+        meta = meta.tolist()
+        if len(meta) == 1 and not meta[0][1]:  # the arrays are that patch's alone
+            d, _, n_cross, folds, why, _, _ = meta[0]
+            out[d] = PatchMesh(UV, XYZ, NRM, ST, TRI, SEAM, merr[0], elist[d], n_cross, folds, _WHY[why])
+        else:
+            a = c = 0
+            for (d, status, n_cross, folds, why, b, dd), err in zip(meta, merr):
+                out[d] = _empty(elist[d]) if status else PatchMesh(
+                    UV[a:b].copy(), XYZ[a:b].copy(), NRM[a:b].copy(), ST[a:b].copy(), TRI[c:dd].copy(),
+                    SEAM[a:b].copy(), err, elist[d], n_cross, folds, _WHY[why])
+                a, c = b, dd
+        p += 1
+    return [m if m is not None else _empty(e) for m, e in zip(out, elist)]
+
+
+_NO_EXTRA = np.zeros((0, 2))
+
+
+def _table_of(s: Surface):
+    """The kernels' view of one surface (``tessellate_kernels.surface_block``:
+    ``Surface._local_nets``, ``rational`` and ``scale()``, without their numpy
+    calls), cached on the surface."""
+    t = s.__dict__.get("_tessellate_block")
+    if t is None:
+        t = s.__dict__["_tessellate_block"] = _k.surface_block(s.Pw, s.knots_u, s.knots_v, s.degree_u, s.degree_v)
+    return t
+
+
+def _table(surfaces):
+    """The kernels' table of many surfaces: their blocks joined."""
+    return np.concatenate([_table_of(s) for s in surfaces])
+
+
+def tessellate_reference(geometry: Surface, texture: Surface, loop_uv: np.ndarray, loop_offsets: np.ndarray,
+               seam_xyz: np.ndarray, seam_id: np.ndarray, error: float,
+               options: TessellateOptions = TessellateOptions()) -> PatchMesh:
+    """``tessellate`` on the numpy steps of this module (the reference the
+    compiled kernels are checked against: same triangles, same bytes on the
+    models measured).  The steps, each arrays in and arrays out: ``_trim_box``, ``_kd_cells``,
     ``_plane`` (the CDT's scaled parameter plane), ``_trim_edges`` (loop
     points merged, loop segments), ``_inner_corners`` (kd corners and cell
     sides as constraints), ``_refine`` (CDT and check passes, with
@@ -526,7 +651,10 @@ def _refine(s: Surface, B, bnd_uv, bnd_xyz, e, inner_uv, constraints, origin, sc
     return tri, uv, xyz, err_t, len(extra), why
 
 
-def _stalled(history, window: int = 4, gain: float = 0.05, growth: float = 6.0) -> bool:
+_STALL_WINDOW, _STALL_GAIN, _STALL_GROWTH = 4, 0.05, 6.0
+
+
+def _stalled(history, window: int = _STALL_WINDOW, gain: float = _STALL_GAIN, growth: float = _STALL_GROWTH) -> bool:
     """Over the last ``window`` passes the triangles grew ``growth``-fold and
     the largest error fell by less than ``gain`` of it: what is left is not
     the interior's (a triangle on a trim segment whose surface image strays

@@ -19,7 +19,7 @@ import pytest
 
 from nmcompile.errors import OptionsError
 
-RUNTIME = ("scene", "lod", "tessellate", "nearest", "view", "render")
+RUNTIME = ("scene", "lod", "tessellate", "tessellate_kernels", "nearest", "view", "render")
 # what the runtime may import of nmcompile: the .nmpack reader and its value checks, NURBS (and its
 # compiled kernels), Patches, the cut
 ALLOWED = {"nmcompile", "nmcompile.artifact", "nmcompile.files", "nmcompile.errors", "nmcompile.nurbs", "nmcompile.nurbs_kernels",
