@@ -7,6 +7,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 OUT    := out
 NODE_STAMP := tools/node/node_modules/.installed
+KERNELS := $(VENV)/.kernels-compiled
 # Debian packages: OCP links libGL/libX11 bits; headless EGL for the previewer;
 # GLX, Xvfb and xdotool for the --window test (tests/test_window.py).
 DEB_PACKAGES := libgl1 libegl1 libegl-mesa0 libgl1-mesa-dri libglib2.0-0 libxrender1 libxext6 libsm6 \
@@ -14,7 +15,7 @@ DEB_PACKAGES := libgl1 libegl1 libegl-mesa0 libgl1-mesa-dri libglib2.0-0 libxren
 
 .PHONY: setup node test test-all demo samples bench clean
 
-setup: $(STAMP) $(NODE_STAMP)
+setup: $(STAMP) $(NODE_STAMP) $(KERNELS)
 
 $(STAMP): pyproject.toml
 	@bash tools/ensure_debs.sh $(DEB_PACKAGES)
@@ -22,6 +23,14 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -e '.[test]'
 	@touch $(STAMP)
+
+# The previewer's compiled tessellation: numba compiles it into its on-disk
+# cache here, once per change of the kernels (about 2 minutes on one core),
+# not in the first frame nor in every test worker at once.
+$(KERNELS): $(STAMP) preview/tessellate_kernels.py tools/warm_kernels.py
+	@echo "compiling the tessellation kernels (numba; once, about 2 minutes)"
+	$(PY) tools/warm_kernels.py
+	@touch $(KERNELS)
 
 # Node tools of the glTF export tests (tools/node/package-lock.json pins them):
 # the Khronos glTF-Validator and three.js, and Debian's chromium for the browser check.
@@ -37,13 +46,13 @@ $(NODE_STAMP): tools/node/package.json tools/node/package-lock.json
 # module fixtures are built once); `-n 0` in PYTEST_ARGS runs in one process.
 PYTEST_ARGS ?= -n auto --dist loadfile
 
-test: $(STAMP) $(NODE_STAMP)
+test: $(STAMP) $(NODE_STAMP) $(KERNELS)
 	$(PY) -m pytest -q -m "not slow" $(PYTEST_ARGS)
 
-test-all: $(STAMP) $(NODE_STAMP)
+test-all: $(STAMP) $(NODE_STAMP) $(KERNELS)
 	$(PY) -m pytest -q $(PYTEST_ARGS)
 
-demo: $(STAMP)
+demo: $(STAMP) $(KERNELS)
 	@mkdir -p $(OUT)
 	$(VENV)/bin/nmcompile sample_models/wheel_rim.step -o $(OUT)/wheel_rim.nmpack -M $(OUT)/wheel_rim.d
 	$(VENV)/bin/nmcompile info $(OUT)/wheel_rim.nmpack
