@@ -200,7 +200,11 @@ def triangle_emulation(scene, r, cam, meshes: dict, t: dict) -> dict:
         w = p0 + lam[:, None] * d - V[:, 2]  # barycentrics of the ray point, in the triangle's plane
         r1, r2 = np.einsum("nd,nd->n", e1, w), np.einsum("nd,nd->n", e2, w)
         c0, c1 = (a22 * r1 - a12 * r2) / det, (a11 * r2 - a12 * r1) / det
-        return np.column_stack([c0, c1, 1 - c0 - c1])
+        db = np.column_stack([c0, c1, 1 - c0 - c1]) - b
+        # the shader's clamp: the shift stops at the triangle's edge
+        with np.errstate(divide="ignore", invalid="ignore"):
+            k = np.clip(np.where(db < 0, b / np.maximum(-db, 1e-30), 1e30).min(axis=1), 0.0, 1.0)
+        return np.maximum(b + k[:, None] * db, 0.0)
 
     B1 = phong_step(B)
     B3 = phong_step(phong_step(B1))

@@ -30,7 +30,11 @@ constants as flat attributes.  Measured with ``nmpreview --compare`` (1024x768,
 auto camera; mean normal error of normal-map over per-vertex shading on the
 same triangles, linear -> p2-parallax): filleted_part 0.76 -> 0.27 at 4 px,
 0.77 -> 0.37 at 0.67 px; car_body 0.87 -> 0.31, 0.85 -> 0.36; wheel_rim
-0.81 -> 0.49, 1.34 -> 0.84; race_car_nose 0.62 -> 0.32, 1.21 -> 0.94.  A
+0.81 -> 0.49, 1.34 -> 0.84; race_car_nose 0.62 -> 0.32, 1.21 -> 0.94.  The
+parallax shift stops at the triangle's edge (grazing rays read flipped
+texels otherwise): wheel_rim 0.45 -> 0.41 at 4 px, 0.57 -> 0.53 at 0.67 px;
+car_body 0.31 -> 0.30, 0.33 -> 0.32; tail_section 0.36 -> 0.36, 0.41 -> 0.35
+(bench/bench_compare.py, ray-hit reference).  A
 cached frame draws in the same time (llvmpipe); a new mesh costs the
 midpoint projection (about 1 ms a patch).  ``lookup="linear"`` keeps the old
 lookup (interpolated st, indexed triangles), for comparison and for
@@ -153,8 +157,14 @@ vec2 p2_parallax_tex() {
     float den = dot(d, nb);
     float lam = abs(den) > 1e-6 ? dot(off, nb) / den : 0.0;
     vec3 D = lam * d;
-    float db0 = dot(g0, D), db1 = dot(g1, D);
-    vec3 c = b + vec3(db0, db1, -db0 - db1);
+    vec3 db = vec3(dot(g0, D), dot(g1, D), 0.0);
+    db.z = -db.x - db.y;
+    // the shift stops at the triangle's edge: beyond it (grazing rays) the
+    // Phong and P2 extrapolations are no surface (flipped lookups)
+    vec3 room = mix(vec3(1e30), b / max(-db, vec3(1e-30)), lessThan(db, vec3(0.0)));
+    float k = clamp(min(room.x, min(room.y, room.z)), 0.0, 1.0);
+    D *= k;
+    vec3 c = max(b + k * db, vec3(0.0));
     vec2 st = v_texel + vec2(dot(js, D), dot(jt, D))
               + 4.0 * (c.x * c.y * d01 + c.y * c.z * d12 + c.z * c.x * d20);
     st = clamp(st, v_t[7].xy, v_t[7].zw);  // never into the gutter or a neighbour

@@ -18,6 +18,11 @@ and ``d`` the unit view ray:
   meets the Phong point's tangent plane at ``p0 + lam d``;
 - the barycentric shift ``db_k = g_k . (lam d)`` (``g_k`` the in-plane
   gradients of the barycentrics, ``g_2 = -g_0 - g_1``);
+- the shift stops at the triangle's edge (``k = min(1, min over db_k < 0 of
+  b_k / -db_k)``, then ``lam d`` and ``db`` scaled by k): beyond it, which
+  grazing rays reach, the Phong and P2 extrapolations are no surface, and
+  unclamped such rays read flipped texels (2-3 % of the pixels of two
+  wheel_rim fillets at 4 px were more than 90 deg off);
 - texture coordinates there, in atlas texels:
   ``st = st_lin(p0) + J (lam d) + 4 sum_{i<j} b1_i b1_j delta_ij``,
   ``J`` the gradient of the linear st, ``delta_ij = st_ij - (st_i + st_j) / 2``
@@ -145,7 +150,12 @@ def lookup_st(const: np.ndarray, st_texel: np.ndarray, b: np.ndarray, d: np.ndar
     lam = np.where(np.abs(den) > 1e-6, np.einsum("nd,nd->n", off, nb) / np.where(den == 0, 1, den), 0.0)
     D = lam[:, None] * d
     db0, db1 = np.einsum("nd,nd->n", const[:, 0:3], D), np.einsum("nd,nd->n", const[:, 3:6], D)
-    b1 = b + np.column_stack([db0, db1, -db0 - db1])
+    db = np.column_stack([db0, db1, -db0 - db1])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        room = np.where(db < 0, b / np.maximum(-db, 1e-30), 1e30)
+    k = np.clip(room.min(axis=1), 0.0, 1.0)
+    D = k[:, None] * D
+    b1 = np.maximum(b + k[:, None] * db, 0.0)
     st = st_texel + np.column_stack([np.einsum("nd,nd->n", const[:, 6:9], D), np.einsum("nd,nd->n", const[:, 9:12], D)])
     st = st + 4 * sum((b1[:, i] * b1[:, j])[:, None] * dl[k] for k, (i, j) in enumerate(EDGES))
     return np.clip(st, const[:, 28:30], const[:, 30:32])

@@ -126,3 +126,38 @@ def test_bad_lookup_is_an_options_error(setup):
     scene = setup[0]
     with pytest.raises(OptionsError, match="^preview: "):
         Renderer(scene, lookup="cubic")
+
+
+def test_grazing_rays_stay_on_the_triangle():
+    """A bent triangle (corner normals 40 deg apart: a tall Phong height) seen
+    at grazing angles: the parallax shift stops at the triangle's edge, so
+    the lookup stays in the triangle's texture (before the clamp, such rays
+    read texels far outside it: 2-3 % of one wheel_rim fillet's pixels were
+    flipped, > 90 deg off)."""
+    from types import SimpleNamespace
+
+    from nmcompile.preview import shading_data as S
+
+    t = np.radians(20.0)
+    n = np.array([[-np.sin(t), 0, np.cos(t)], [np.sin(t), 0, np.cos(t)], [0.0, 0, 1]])
+    m = SimpleNamespace(xyz=np.array([[0.0, 0, 0], [2, 0, 0], [1, 1.5, 0]]), normal=n,
+                        st=np.array([[0.4, 0.4], [0.6, 0.4], [0.5, 0.6]]), triangles=np.array([[0, 1, 2]]))
+    mid = np.array([[[0.5, 0.4], [0.55, 0.5], [0.45, 0.5]]])
+    c = S.triangle_constants(m, mid, (10, 20, 9, 5))  # the triangle covers a part of its patch's texels
+    rng = np.random.default_rng(3)
+    K = 2000
+    b = rng.dirichlet([1, 1, 1], K)
+    p0 = b @ m.xyz
+    st_lin = 10 + (b @ m.st) * [8, 4]
+    st_lin[:, 1] += 10
+    # rays from eyes 1-10 degrees above the plane, all around
+    az = rng.uniform(0, 2 * np.pi, K)
+    el = np.radians(rng.uniform(1, 10, K))
+    d = -np.column_stack([np.cos(az) * np.cos(el), np.sin(az) * np.cos(el), np.sin(el)])
+    nn = b @ n
+    out = S.lookup_st(np.repeat(c, K, 0), st_lin, b, d, nn)
+    corners = 10 + m.st * [8, 4] + [0, 10]
+    mids = 10 + mid[0] * [8, 4] + [0, 10]
+    hull = np.concatenate([corners, mids])
+    lo, hi = hull.min(0) - 0.6, hull.max(0) + 0.6  # the P2 term bulges at most 1/2 of its midpoint offset
+    assert ((out >= lo) & (out <= hi)).all()
