@@ -34,7 +34,11 @@ same triangles, linear -> p2-parallax): filleted_part 0.76 -> 0.27 at 4 px,
 parallax shift stops at the triangle's edge (grazing rays read flipped
 texels otherwise): wheel_rim 0.45 -> 0.41 at 4 px, 0.57 -> 0.53 at 0.67 px;
 car_body 0.31 -> 0.30, 0.33 -> 0.32; tail_section 0.36 -> 0.36, 0.41 -> 0.35
-(bench/bench_compare.py, ray-hit reference).  A
+(bench/bench_compare.py, ray-hit reference).  Triangles whose vertex
+normals are exact to half their patch's normal-map error (at least 0.25 deg)
+are shaded with the vertex normals at the shifted point
+(``shading_data.vertex_normals_suffice``): wheel_rim 0.41 -> 0.37 at 4 px,
+0.53 -> 0.30 at 0.67 px; sunglasses_lens 2.81 -> 1.59 at 0.67 px.  A
 cached frame draws in the same time (llvmpipe); a new mesh costs the
 midpoint projection (about 1 ms a patch).  ``lookup="linear"`` keeps the old
 lookup (interpolated st, indexed triangles), for comparison and for
@@ -145,7 +149,7 @@ float stripes(float x, float w) {
 }
 // The p2-parallax lookup (preview/shading_data.py): one parallax step onto
 // the triangle's Phong tessellation, then st interpolated quadratically (P2).
-vec2 p2_parallax_tex() {
+vec2 p2_parallax_tex(out vec3 shift) {
     vec3 g0 = v_t[0].xyz, g1 = vec3(v_t[0].w, v_t[1].xy);
     vec3 js = vec3(v_t[1].zw, v_t[2].x), jt = v_t[2].yzw;
     vec3 w01 = v_t[3].xyz, w12 = vec3(v_t[3].w, v_t[4].xy), w20 = vec3(v_t[4].zw, v_t[5].x);
@@ -165,6 +169,7 @@ vec2 p2_parallax_tex() {
     float k = clamp(min(room.x, min(room.y, room.z)), 0.0, 1.0);
     D *= k;
     vec3 c = max(b + k * db, vec3(0.0));
+    shift = c - b;
     vec2 st = v_texel + vec2(dot(js, D), dot(jt, D))
               + 4.0 * (c.x * c.y * d01 + c.y * c.z * d12 + c.z * c.x * d20);
     st = clamp(st, v_t[7].xy, v_t[7].zw);  // never into the gutter or a neighbour
@@ -173,6 +178,7 @@ vec2 p2_parallax_tex() {
 void main() {
     vec3 v = normalize(v_view);
     bool two_sided = v_info.w > 0.5;
+    vec3 bx = dFdx(v_bary), by = dFdy(v_bary), nx = dFdx(v_normal), ny = dFdy(v_normal);
     if (u_mode == 13) { f_color = gl_FrontFacing ? vec4(0.0, 1.0, 0.0, 1.0) : vec4(1.0, 0.0, 0.0, 1.0); return; }
     if (u_mode == 12) { f_color = vec4(v_info.x, v_info.y, v_info.z, 1.0); return; }
     if (u_mode == 0) { f_color = vec4(v_lit, 1.0); return; }
@@ -182,7 +188,18 @@ void main() {
         ivec2 t = ivec2(floor(v_tex * u_atlas));
         uint k = texelFetch(u_index, t, 0).r;
         n = texelFetch(u_table, ivec2(int(k % 128u), int(k / 128u)), 0).xyz;
-    } else n = normalize(texture(u_normals, u_lookup == 1 ? p2_parallax_tex() : v_tex).xyz);
+    } else if (u_lookup == 1) {
+        vec3 shift;
+        vec2 tex = p2_parallax_tex(shift);
+        if (v_t[6].w > 0.5) {
+            // the vertex normals interpolated at the shifted point: the normal
+            // is linear in the barycentrics, its change from their screen derivatives
+            float det = bx.x * by.y - by.x * bx.y;
+            vec2 ab = abs(det) > 1e-30 ? vec2(shift.x * by.y - by.x * shift.y, bx.x * shift.y - shift.x * bx.y) / det
+                                       : vec2(0.0);
+            n = normalize(v_normal + ab.x * nx + ab.y * ny);
+        } else n = normalize(texture(u_normals, tex).xyz);
+    } else n = normalize(texture(u_normals, v_tex).xyz);
     if (two_sided && !gl_FrontFacing) n = -n;
     if (u_mode == 10 || u_mode == 11) { f_color = vec4(n, 1.0); return; }
     vec3 albedo = v_color.rgb;
@@ -403,8 +420,10 @@ class Renderer:
         tri = np.asarray(m.triangles, dtype=np.int64)
         T = len(tri)
         s = self.scene
-        mid = shading_data.edge_midpoint_st(s.geometry[i], s.texture[i], m)
-        const = shading_data.triangle_constants(m, mid, self._rect[i])
+        uvm = shading_data.edge_midpoint_uv(s.geometry[i], m)
+        const = shading_data.triangle_constants(m, shading_data.edge_midpoint_st(s.geometry[i], s.texture[i], m, uvm),
+                                                self._rect[i])
+        const[:, 27] = shading_data.vertex_normals_suffice(s.geometry[i], m, float(s.patches["sae_deg"][i]), uvm)
         out = np.empty((3 * T, 13 + shading_data.N_CONST), np.float32)
         out[:, :13] = attrs[tri.ravel()]
         out[:, 13:] = np.repeat(const, 3, axis=0)

@@ -28,18 +28,35 @@ and ``d`` the unit view ray:
   ``J`` the gradient of the linear st, ``delta_ij = st_ij - (st_i + st_j) / 2``
   and ``b1 = b + db``; this is ``sum_i st_i b_i (2 b_i - 1) + sum_{i<j} 4 b_i b_j st_ij``.
 
-This follows ``bench/bench_compare.py``'s ``triangle_emulation``
+Triangles whose vertex normals are good enough (``vertex_normals_suffice``)
+are shaded with them instead, interpolated at the shifted barycentrics
+``b1`` (the shader takes the normal's change from the screen derivatives of
+the barycentrics and of the interpolated normal, both linear in the
+point): ``nmpreview --compare`` NM/V, 4 px and 0.67 px, before -> after:
+wheel_rim 0.41 -> 0.37 and 0.53 -> 0.30; sunglasses_lens 0.67 -> 0.62 and
+2.81 -> 1.59; tail_section 0.36 -> 0.36 and 0.35 -> 0.28; as1, headphone
+and car_body unchanged.
+
+The lookup follows ``bench/bench_compare.py``'s ``triangle_emulation``
 (``phong_parallax+p2_st``) exactly.
 """
 
 from __future__ import annotations
 
 import numpy as np
-from nmcompile.nurbs import surface_derivs, surface_points
+from nmcompile.nurbs import surface_derivs, surface_normals, surface_points
 
 PHONG_ALPHA = 0.5  # Phong tessellation's shape factor: 1/2 is exact to second order on a circle
 EDGES = ((0, 1), (1, 2), (2, 0))
-N_CONST = 32  # floats per triangle (8 vec4; one spare)
+N_CONST = 32  # floats per triangle (8 vec4)
+# a triangle is shaded with its vertex normals (at the parallax-shifted point)
+# where their interpolation misses the surface's normal by at most this share
+# of the patch's normal-map error (its SAE), on patches whose SAE is at least
+# VERTEX_FLOOR_DEG (below it the normal map is the better of the two: measured
+# on as1's cubic cylinders, SAE 0.03 deg, vertex normals exact to 0.02 deg at
+# the edge midpoints still lost 0.48 -> 0.57 of per-vertex error at 4 px)
+VERTEX_SHARE = 0.5
+VERTEX_FLOOR_DEG = 0.25
 
 
 def closest_points(s, u, v, P, iters: int = 8, tol: float = 1e-10):
@@ -93,9 +110,10 @@ def edge_midpoint_uv(geometry, m) -> np.ndarray:
     return np.column_stack([u, v]).reshape(3, T, 2).transpose(1, 0, 2)
 
 
-def edge_midpoint_st(geometry, texture, m) -> np.ndarray:
-    """(T, 3, 2) texture coordinates in [0, 1] at ``edge_midpoint_uv``: t(u, v)."""
-    uv = edge_midpoint_uv(geometry, m).reshape(-1, 2)
+def edge_midpoint_st(geometry, texture, m, uv=None) -> np.ndarray:
+    """(T, 3, 2) texture coordinates in [0, 1] at ``edge_midpoint_uv`` (or
+    at ``uv``, its result): t(u, v)."""
+    uv = (edge_midpoint_uv(geometry, m) if uv is None else uv).reshape(-1, 2)
     if not len(uv):
         return np.zeros((0, 3, 2))
     return surface_points(texture, uv[:, 0], uv[:, 1])[:, :2].reshape(-1, 3, 2)
@@ -104,7 +122,8 @@ def edge_midpoint_st(geometry, texture, m) -> np.ndarray:
 def triangle_constants(m, mid_st: np.ndarray, rect) -> np.ndarray:
     """(T, N_CONST) float64 per-triangle constants of the lookup (module doc):
     g_0, g_1, J_s, J_t (texels per length), w_01, w_12, w_20, delta_01,
-    delta_12, delta_20 (texels), one spare, and the texel-centre box of the
+    delta_12, delta_20 (texels), 0 (``render`` sets it to
+    ``vertex_normals_suffice``), and the texel-centre box of the
     patch's atlas rectangle (x0, y0, x0 + W - 1, y0 + H - 1), which the
     shifted lookup is clamped to.  ``rect``: the patch's atlas
     rectangle (x0, y0, W, H); texel coordinates are ``x0 + s (W - 1)``."""
@@ -136,6 +155,37 @@ def triangle_constants(m, mid_st: np.ndarray, rect) -> np.ndarray:
         out[:, 21 + 2 * k:23 + 2 * k] = MID[:, k] - 0.5 * (ST[:, i] + ST[:, j])
     out[:, 28:32] = (x0, y0, x0 + W - 1, y0 + H - 1)
     return np.nan_to_num(out, nan=0.0, posinf=0.0, neginf=0.0)
+
+
+def vertex_normals_suffice(geometry, m, sae_deg: float, uvm=None) -> np.ndarray:
+    """(T,) 1.0 where triangle t is shaded with its vertex normals instead of
+    the normal map (constant 27): the largest angle between the normalized
+    mean of the corner normals and the surface's normal, at the surface
+    points closest to the edge midpoints and to the centroid, is at most
+    ``VERTEX_SHARE`` x the patch's SAE, and the SAE is at least
+    ``VERTEX_FLOOR_DEG``.  Where the normal map is coarse for its patch (a
+    shallow cone whose normal turns 45 deg on a small circle gets 5 texels,
+    and bilinear filtering cuts the circle: 1.4 deg at the exact st) while
+    the triangles are fine, the vertex normals are the better normals."""
+    tri = np.asarray(m.triangles, dtype=np.int64)
+    T = len(tri)
+    if not T or not sae_deg >= VERTEX_FLOOR_DEG:
+        return np.zeros(T)
+    N = np.asarray(m.normal, dtype=np.float64)[tri]
+    X = np.asarray(m.xyz, dtype=np.float64)[tri]
+    UV = np.asarray(m.uv, dtype=np.float64)[tri]
+    uvm = edge_midpoint_uv(geometry, m) if uvm is None else uvm
+    uc, vc = closest_points(geometry, UV[:, :, 0].mean(axis=1), UV[:, :, 1].mean(axis=1), X.mean(axis=1))
+    u = np.concatenate([uvm[:, :, 0].T.ravel(), uc])
+    v = np.concatenate([uvm[:, :, 1].T.ravel(), vc])
+    exact = surface_normals(geometry, u, v).reshape(4, T, 3)
+    mean = [N[:, a] + N[:, b] for a, b in EDGES] + [N.sum(axis=1)]
+    worst = np.zeros(T)
+    for k in range(4):
+        h = mean[k] / np.maximum(np.linalg.norm(mean[k], axis=1, keepdims=True), 1e-30)
+        c = np.abs(np.einsum("nd,nd->n", h, exact[k]))  # the orientation does not matter here
+        worst = np.maximum(worst, np.degrees(np.arccos(np.clip(c, 0.0, 1.0))))
+    return (worst <= VERTEX_SHARE * sae_deg).astype(np.float64)
 
 
 def lookup_st(const: np.ndarray, st_texel: np.ndarray, b: np.ndarray, d: np.ndarray, n: np.ndarray) -> np.ndarray:
