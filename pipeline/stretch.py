@@ -8,6 +8,10 @@ stretch, restated"):
   a -> b (sum of the angles between normals at ``substeps`` steps), for every
   grid edge: the 16x17 u-edges, the 17x16 v-edges and the two diagonals of
   every cell;
+* the bend of every edge: what linear interpolation between its end
+  normals misses at its middle (``_bend``); an edge whose bend is d needs
+  ``sqrt(d / bend_deg)`` texels, so its signal is raised to
+  ``max(S, r sqrt(d / bend_deg))`` (``bend_deg=0``: the paper's S alone);
 * ``S_umax`` / ``S_vmax`` (largest total S along a grid row / column) and the
   texture size ``max(2, ceil(S/r) + 1)`` texels at ``resolution`` r;
 * the 1D signal-stretch start ``P_ij = (Pu_ij, Pv_ij)``;
@@ -76,6 +80,25 @@ Contributor notes (what was measured, ``bench/bench_normalmaps.py``):
   (``(1-l) start + l uniform``, smallest l of 0, 0.05, 0.1, 0.25, 0.5, 1 that
   is fold-free; the uniform grid always is).  Rows or columns of zero
   total S are uniform; nowhere is a zero S divided by.
+* The bend (not in the paper).  The normal arclength S counts how far the
+  normal travels, not how straight: a shallow cone's normals run on a small
+  circle, a torus's and a sphere's along their parallels too, and bilinear
+  filtering between texels cuts the circle's chord.  Measured on wheel_rim:
+  a conical annulus whose normal turns 44.6 deg (5 texels at 11.25 deg, 90
+  deg of azimuth each) read back 1.44 deg mean at the exact texture
+  coordinates, ten times its neighbours; sunglasses_lens' 16 x 16-pole
+  lenses, 0.45 deg at 5 x 3 texels, worse than per-vertex shading at
+  0.67 px.  With ``bend_deg`` 0.1 (speed and path curvature both, measured
+  at each edge's middle): wheel_rim 13,986 -> 18,584 texels, pack +7.6 %,
+  nmpreview --compare NM/V 0.37 -> 0.30 at 4 px and 0.30 -> 0.26 at 0.67 px;
+  sunglasses_lens 91 -> 810 texels, pack +13 %, 0.62 -> 0.49 and 1.59 ->
+  0.98.  Measured and not kept: 0.25 (wheel_rim 0.32 / 0.28, sunglasses
+  0.54 / 1.13, still worse than per-vertex there); the perpendicular bend
+  alone (off the great circle, not the speed): wheel_rim 16,640 texels but
+  0.37 / 0.35, the uneven speed within an edge being the same kind of
+  error.  The raised targets are not all met by any grid: one more sweep
+  after convergence moved up to 0.18 texel (race car nose, 2 of 51
+  patches; 0.1 on the paper's S).
 * Flat patches (both S_umax and S_vmax below ``flat_deg``) get 2x2 texels and
   the uniform parametrization, 0 sweeps.
 """
@@ -122,6 +145,10 @@ class StretchOptions(StageOptions):
     diagonals: bool = option(True, "Include the cell diagonals in the energy.")
     flat_deg: float = option(0.01, "A patch whose S_umax and S_vmax are both below this (degrees) is flat: "
                              "2x2 texels, uniform parametrization.", ge=0)
+    bend_deg: float = option(0.1, "Largest bend of the normal's path within one texel, degrees: an edge "
+                             "whose normal path leaves the chord of its end normals by d (at its middle) "
+                             "gets at least sqrt(d / bend_deg) texels (a cone's or torus's normals run on a "
+                             "small circle, which bilinear filtering cuts: 0 keeps the plain arclength).", ge=0)
     max_texels: int = option(512, "Cap on the texture width/height, texels.", ge=2, le=1000)
     max_total_texels: int = option(1 << 20, "Refuse (exit 64) a resolution that needs more texels than this in all: "
                                    "the atlas bake grows with them (about 0.2 ms per texel today; 0.001 deg asked "
@@ -156,6 +183,28 @@ def _angles(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.degrees(2.0 * np.arctan2(np.linalg.norm(a - b, axis=-1), np.linalg.norm(a + b, axis=-1)))
 
 
+def _bend(nrm: np.ndarray, m: int, axis: int) -> np.ndarray:
+    """Per edge of ``m`` substeps along ``axis`` of the normal samples: the
+    angle (degrees) between the normal at the edge's middle and the
+    normalized mean of its end normals, what linear interpolation between
+    the ends misses there (0 on a great circle walked at even speed; a
+    small circle bends off the chord, an uneven speed shifts along it, and
+    both errors fall with the square of the texel spacing)."""
+    nrm = np.moveaxis(nrm, axis, 0)
+    a, c, b = nrm[0:-1:m], nrm[m // 2::m], nrm[m::m]
+    h = a + b
+    h = h / np.maximum(np.linalg.norm(h, axis=-1, keepdims=True), 1e-300)
+    return np.moveaxis(_angles(c, h), 0, axis)
+
+
+def _bent(S: np.ndarray, bend: np.ndarray, r: float, bend_deg: float) -> np.ndarray:
+    """The edge signal in degrees, raised where the path's bend needs more
+    texels than its arclength: max(S, r sqrt(bend / bend_deg))."""
+    if bend_deg <= 0:
+        return S
+    return np.maximum(S, r * np.sqrt(np.maximum(bend, 0.0) / bend_deg))
+
+
 def extruded(patches: dict) -> tuple[np.ndarray, np.ndarray]:
     """Per patch: S(u, v) = C(u) + f(v) d (an extrusion along v: cylinders,
     extruded profiles), and the same with u and v swapped.  Its normal then
@@ -185,7 +234,8 @@ def extruded(patches: dict) -> tuple[np.ndarray, np.ndarray]:
     return out[0], out[1]
 
 
-def _extruded_signal(s: Surface, domain, substeps: int, n: int, along_v: bool) -> dict:
+def _extruded_signal(s: Surface, domain, substeps: int, n: int, along_v: bool, r: float = 1.0,
+                     bend_deg: float = 0.0) -> dict:
     """``edge_signal`` of an extrusion: the normal varies along one parameter only,
     so the edges across it carry no signal and the diagonals carry the edges' own."""
     u0, u1, v0, v1 = (float(x) for x in domain)
@@ -195,13 +245,16 @@ def _extruded_signal(s: Surface, domain, substeps: int, n: int, along_v: bool) -
     else:
         nrm = surface_normals_grid(s, [0.5 * (u0 + u1)], np.linspace(v0, v1, n * m + 1))[0]
     line = _angles(nrm[1:], nrm[:-1]).reshape(n, m).sum(axis=1)  # (n,)
+    if m > 1:
+        line = _bent(line, _bend(nrm, m, 0), r, bend_deg)
     diag = np.repeat(line[:, None], n, axis=1) if along_v else np.repeat(line[None, :], n, axis=0)
     if along_v:
         return {"u": np.repeat(line[:, None], n + 1, axis=1), "v": np.zeros((n + 1, n)), "d1": diag, "d2": diag.copy()}
     return {"u": np.zeros((n, n + 1)), "v": np.repeat(line[None, :], n + 1, axis=0), "d1": diag, "d2": diag.copy()}
 
 
-def edge_signal(s: Surface, domain, substeps: int = 8, n: int = N_CELLS) -> dict:
+def edge_signal(s: Surface, domain, substeps: int = 8, n: int = N_CELLS, r: float = 1.0,
+                bend_deg: float = 0.0) -> dict:
     """Normal arclength S (degrees) along every grid edge of one patch.
 
     Returns ``{"u": (n, n+1), "v": (n+1, n), "d1": (n, n), "d2": (n, n)}``:
@@ -229,6 +282,10 @@ def edge_signal(s: Surface, domain, substeps: int = 8, n: int = N_CELLS) -> dict
     nd = surface_normals(s, np.concatenate([uu.ravel(), uu.ravel()]),
                          np.concatenate([vd1.ravel(), vd2.ravel()])).reshape(2, n, n, m + 1, 3)
     Sd = _angles(nd[..., 1:, :], nd[..., :-1, :]).sum(axis=-1)
+    if m > 1 and bend_deg > 0:
+        Su = _bent(Su, _bend(nu_, m, 0), r, bend_deg)
+        Sv = _bent(Sv, _bend(nv_, m, 1), r, bend_deg)
+        Sd = _bent(Sd, _bend(nd, m, 3)[..., 0], r, bend_deg)
     return {"u": Su, "v": Sv, "d1": Sd[0], "d2": Sd[1]}
 
 
@@ -433,9 +490,9 @@ def stretch(patches: dict, options: StretchOptions = StretchOptions()) -> Stretc
     for i in np.flatnonzero(~affine):  # inherent: every patch has its own basis
         s = patch_surface(patches, i)
         if ext_v[i] or ext_u[i]:
-            e = _extruded_signal(s, patches["domain"][i], options.substeps, n, bool(ext_v[i]))
+            e = _extruded_signal(s, patches["domain"][i], options.substeps, n, bool(ext_v[i]), r, options.bend_deg)
         else:
-            e = edge_signal(s, patches["domain"][i], options.substeps, n)
+            e = edge_signal(s, patches["domain"][i], options.substeps, n, r, options.bend_deg)
         for k in sig:
             sig[k][i] = e[k]
     for k in sig:  # round-off of the arclength sums must not flip sizes

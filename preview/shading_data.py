@@ -57,6 +57,14 @@ N_CONST = 32  # floats per triangle (8 vec4)
 # the edge midpoints still lost 0.48 -> 0.57 of per-vertex error at 4 px)
 VERTEX_SHARE = 0.5
 VERTEX_FLOOR_DEG = 0.25
+# ... and whose corner normals spread at most this much (the parallax step
+# onto the Phong surface is only as good as the triangle is small against
+# the curvature; measured with no limit / 20 / 8: filleted_part 0.249 /
+# 0.244 / 0.244 of per-vertex error at 4 px, wheel_rim 0.26 / 0.26 / 0.264
+# at 0.67 px; and with no vertex shading at all: wheel_rim 0.288,
+# sunglasses_lens 1.11 at 0.67 px, against 0.26 and 0.975 with it)
+VERTEX_SPREAD_DEG = 20.0
+CONSTANT_DEG = 1e-4  # vertex normals this close everywhere: a constant normal, exact per vertex
 
 
 def closest_points(s, u, v, P, iters: int = 8, tol: float = 1e-10):
@@ -162,15 +170,17 @@ def vertex_normals_suffice(geometry, m, sae_deg: float, uvm=None) -> np.ndarray:
     the normal map (constant 27): the largest angle between the normalized
     mean of the corner normals and the surface's normal, at the surface
     points closest to the edge midpoints and to the centroid, is at most
-    ``VERTEX_SHARE`` x the patch's SAE, and the SAE is at least
-    ``VERTEX_FLOOR_DEG``.  Where the normal map is coarse for its patch (a
+    ``VERTEX_SHARE`` x the patch's SAE, the SAE is at least
+    ``VERTEX_FLOOR_DEG`` and the corner normals spread at most
+    ``VERTEX_SPREAD_DEG``; or it is at most ``CONSTANT_DEG`` (planes: the
+    normal map could only add its quantization).  Where the normal map is coarse for its patch (a
     shallow cone whose normal turns 45 deg on a small circle gets 5 texels,
     and bilinear filtering cuts the circle: 1.4 deg at the exact st) while
     the triangles are fine, the vertex normals are the better normals."""
     tri = np.asarray(m.triangles, dtype=np.int64)
     T = len(tri)
-    if not T or not sae_deg >= VERTEX_FLOOR_DEG:
-        return np.zeros(T)
+    if not T:
+        return np.zeros(0)
     N = np.asarray(m.normal, dtype=np.float64)[tri]
     X = np.asarray(m.xyz, dtype=np.float64)[tri]
     UV = np.asarray(m.uv, dtype=np.float64)[tri]
@@ -185,7 +195,19 @@ def vertex_normals_suffice(geometry, m, sae_deg: float, uvm=None) -> np.ndarray:
         h = mean[k] / np.maximum(np.linalg.norm(mean[k], axis=1, keepdims=True), 1e-30)
         c = np.abs(np.einsum("nd,nd->n", h, exact[k]))  # the orientation does not matter here
         worst = np.maximum(worst, np.degrees(np.arccos(np.clip(c, 0.0, 1.0))))
-    return (worst <= VERTEX_SHARE * sae_deg).astype(np.float64)
+    # a constant normal (planes: corners and surface alike) is exact per
+    # vertex, whatever the SAE; matching the surface at the measured points is
+    # not enough there (nlerp is exact at a cylinder's radial projections, but
+    # a quarter cylinder in two triangles is no plane)
+    spread = np.max([_angle_deg(N[:, a], N[:, b]) for a, b in EDGES], axis=0)
+    constant = (worst <= CONSTANT_DEG) & (spread <= CONSTANT_DEG)
+    exact_enough = (worst <= VERTEX_SHARE * sae_deg) & (sae_deg >= VERTEX_FLOOR_DEG) & (spread <= VERTEX_SPREAD_DEG)
+    return (exact_enough | constant).astype(np.float64)
+
+
+def _angle_deg(a, b):
+    c = np.einsum("nd,nd->n", a, b) / np.maximum(np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1), 1e-300)
+    return np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
 
 
 def lookup_st(const: np.ndarray, st_texel: np.ndarray, b: np.ndarray, d: np.ndarray, n: np.ndarray) -> np.ndarray:

@@ -165,10 +165,11 @@ def test_grazing_rays_stay_on_the_triangle():
 
 def test_vertex_normals_are_chosen_only_where_they_are_exact(compiled):
     """``vertex_normals_suffice`` on wheel_rim at 0.67 px: it picks triangles
-    (the shallow cones' normal maps are coarse), none on patches whose normal
-    map is finer than ``VERTEX_FLOOR_DEG``, and on the picked ones the vertex
-    normals' interpolation is within the share of the patch's normal-map
-    error at random interior points too, not only where it was measured."""
+    (the shallow cones' normal maps are coarse, and planes), on patches whose
+    normal map is finer than ``VERTEX_FLOOR_DEG`` only constant normals, and
+    on the picked ones the vertex normals' interpolation is within the share
+    of the patch's normal-map error at random interior points too, not only
+    where it was measured."""
     from nmcompile.nurbs import surface_normals
     from nmcompile.preview import shading_data as S
     from nmcompile.preview.lod import Lod, LodOptions
@@ -179,7 +180,7 @@ def test_vertex_normals_are_chosen_only_where_they_are_exact(compiled):
     cam = auto_camera(scene.bounds, SIZE, 35, points=scene.proxy.framing_points)
     meshes, _ = Lod(scene, LodOptions(pixel_error=0.67, normal_mapped=False)).frame(cam)
     rng = np.random.default_rng(5)
-    picked = total = 0
+    picked = total = planar = 0
     worst_share = 0.0
     for i, m in meshes.items():
         if not len(m.triangles):
@@ -187,8 +188,6 @@ def test_vertex_normals_are_chosen_only_where_they_are_exact(compiled):
         sae = float(scene.patches["sae_deg"][i])
         sel = S.vertex_normals_suffice(scene.geometry[i], m, sae).astype(bool)
         total += len(sel)
-        if sae < S.VERTEX_FLOOR_DEG:
-            assert not sel.any(), i
         if not sel.any():
             continue
         picked += int(sel.sum())
@@ -200,7 +199,12 @@ def test_vertex_normals_are_chosen_only_where_they_are_exact(compiled):
         Nl /= np.linalg.norm(Nl, axis=1, keepdims=True)
         u, v = S.closest_points(scene.geometry[i], UV[:, 0], UV[:, 1], X)
         c = np.abs(np.einsum("nd,nd->n", Nl, surface_normals(scene.geometry[i], u, v)))
-        worst_share = max(worst_share, float(np.degrees(np.arccos(np.clip(c, 0, 1))).max()) / sae)
-    assert picked > 50 and picked < total
+        worst = float(np.degrees(np.arccos(np.clip(c, 0, 1))).max())
+        if sae < S.VERTEX_FLOOR_DEG:  # only constant normals (planes) are picked there
+            assert worst <= 10 * S.CONSTANT_DEG, (i, worst)
+            planar += int(sel.sum())
+        else:
+            worst_share = max(worst_share, worst / sae)
+    assert picked - planar > 50 and planar > 50 and picked < total
     # measured 0.5 at most where picked: within 1.5x of the share at the measured points
     assert worst_share <= 1.5 * S.VERTEX_SHARE, worst_share

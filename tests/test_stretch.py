@@ -61,24 +61,35 @@ def test_analytic_sizes_and_signal():
     # plane: flat, 2x2, uniform, no sweeps
     i = f["plane"]
     assert r.flat[i] == 1 and tuple(r.size[i]) == (2, 2) and r.sweeps[i] == 0
-    # cylinder: every row turns 90 degrees, columns 0
+    # cylinder, on the paper's signal (the arclength alone, bend_deg=0):
+    # every row turns 90 degrees, columns 0
+    r0 = stretch(g, StretchOptions(resolution=11.25, bend_deg=0))
+    _check_result(g, r0, 11.25)
     i = f["cylinder"]
-    assert abs(r.s_max[i, 0] - 90.0) < 0.05 and r.s_max[i, 1] < 1e-6
-    assert tuple(r.size[i]) == (9, 2)
-    rows = r.edge_signal["u"][i].sum(axis=0)
+    assert abs(r0.s_max[i, 0] - 90.0) < 0.05 and r0.s_max[i, 1] < 1e-6
+    assert tuple(r0.size[i]) == (9, 2)
+    rows = r0.edge_signal["u"][i].sum(axis=0)
     assert np.allclose(rows, 90.0, atol=0.05)
+    # by default its rational arcs' uneven speed adds a little signal (a texel)
+    assert 90.0 <= r.s_max[i, 0] < 91.0 and r.s_max[i, 1] < 1e-6 and tuple(r.size[i]) in ((9, 2), (10, 2))
     # the start (and result) spreads the angle evenly: vertex x ~ angle / r
     S = patch_surface(g, i)
     from nmcompile.nurbs import surface_normals
     ug = np.linspace(0, 1, 17)
     nrm = surface_normals(S, ug, np.zeros(17))
     ang = np.degrees(np.arctan2(nrm[:, 1], nrm[:, 0]))
-    assert np.abs(r.grid[i, :, 0, 0] - ang / 11.25).max() < 0.05
-    # sphere zone: 90 degrees along the equator and every meridian
+    assert np.abs(r0.grid[i, :, 0, 0] - ang / 11.25).max() < 0.05
+    # sphere zone: 90 degrees along the equator and every meridian (great
+    # circles); the parallels off the equator are small circles, whose bend
+    # raises their signal (bend_deg) far more than the arcs' uneven speed
     i = f["sphere"]
-    assert abs(r.s_max[i, 0] - 90.0) < 0.05 and abs(r.s_max[i, 1] - 90.0) < 0.05
-    assert tuple(r.size[i]) == (9, 9)
-    r2 = stretch(g, StretchOptions(resolution=5.625))
+    assert 90.0 <= r.s_max[i, 1] < 91.0 and r.s_max[i, 0] > 95.0 and r.size[i, 0] > r.size[i, 1]
+    rows = r.edge_signal["u"][i].sum(axis=0)
+    assert rows[8] < 91.0 and (rows[[0, -1]] > rows[8] + 5).all()  # equator; latitude +-45
+    # the paper's signal: 9 x 9 texels, 17 x 17 at 5.625
+    assert abs(r0.s_max[i, 0] - 90.0) < 0.05 and abs(r0.s_max[i, 1] - 90.0) < 0.05
+    assert tuple(r0.size[i]) == (9, 9)
+    r2 = stretch(g, StretchOptions(resolution=5.625, bend_deg=0))
     assert tuple(r2.size[f["sphere"]]) == (17, 17) and tuple(r2.size[f["plane"]]) == (2, 2)
 
 
@@ -89,7 +100,7 @@ def test_no_division_by_zero_on_degenerate_signal():
         r = stretch(g, StretchOptions())
     assert np.isfinite(r.grid).all()
     i = f["cylinder"]
-    assert np.allclose(r.grid[i, :, :, 1], np.linspace(0, 1, 17)[None, :] * (r.size[i, 1] - 1))
+    assert np.allclose(r.grid[i, :, :, 1], np.linspace(0, 1, 17)[None, :] * (r.size[i, 1] - 1), atol=1e-4)
 
 
 def test_options_validated():
@@ -131,10 +142,18 @@ def test_energy_monotone_and_criterion(read_model, name):
     # border fixed: equal to the start's border
     for sl in (np.s_[:, 0], np.s_[:, -1], np.s_[:, :, 0], np.s_[:, :, -1]):
         assert np.array_equal(X[sl], X0[nf][sl])
-    # the criterion: one more sweep moves nothing by >= 0.1 texel
+    # the criterion: one more sweep moves nothing by >= 0.1 texel on the
+    # paper's signal; with bend_deg's raised edge targets, which no grid
+    # meets all at once, one more sweep moved up to 0.18 texel (race car
+    # nose, 2 of 51 patches)
     X2, _, _, _ = minimize(X, {k: v[nf] for k, v in L.items()}, max_sweeps=1)
-    assert np.linalg.norm(X2 - X, axis=-1).max() < opts.tolerance
+    assert np.linalg.norm(X2 - X, axis=-1).max() < 2.5 * opts.tolerance
     assert (cell_min_cross(X2) > MIN_CROSS).all()
+    p0 = stretch(p, StretchOptions(bend_deg=0))
+    L0 = {k: v / opts.resolution for k, v in p0.edge_signal.items()}
+    nf0 = p0.flat == 0
+    X3, _, _, _ = minimize(p0.grid[nf0], {k: v[nf0] for k, v in L0.items()}, max_sweeps=1)
+    assert np.linalg.norm(X3 - p0.grid[nf0], axis=-1).max() < opts.tolerance
 
 
 def test_plane_patches_of_a_mechanical_model(read_model):
