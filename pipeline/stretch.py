@@ -146,7 +146,7 @@ class StretchOptions(StageOptions):
     flat_deg: float = option(0.01, "A patch whose S_umax and S_vmax are both below this (degrees) is flat: "
                              "2x2 texels, uniform parametrization.", ge=0)
     bend_deg: float = option(0.1, "Largest bend of the normal's path within one texel, degrees: an edge "
-                             "whose normal path leaves the chord of its end normals by d (at its middle) "
+                             "whose middle normal misses the interpolation of its end normals by d "
                              "gets at least sqrt(d / bend_deg) texels (a cone's or torus's normals run on a "
                              "small circle, which bilinear filtering cuts: 0 keeps the plain arclength).", ge=0)
     max_texels: int = option(512, "Cap on the texture width/height, texels.", ge=2, le=1000)

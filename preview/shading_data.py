@@ -32,7 +32,8 @@ Triangles whose vertex normals are good enough (``vertex_normals_suffice``)
 are shaded with them instead, interpolated at the shifted barycentrics
 ``b1`` (the shader takes the normal's change from the screen derivatives of
 the barycentrics and of the interpolated normal, both linear in the
-point): ``nmpreview --compare`` NM/V, 4 px and 0.67 px, before -> after:
+point): ``nmpreview --compare`` NM/V, 4 px and 0.67 px, before -> after
+(0.4.2 packs, before stretch's ``bend_deg``):
 wheel_rim 0.41 -> 0.37 and 0.53 -> 0.30; sunglasses_lens 0.67 -> 0.62 and
 2.81 -> 1.59; tail_section 0.36 -> 0.36 and 0.35 -> 0.28; as1, headphone
 and car_body unchanged.
@@ -172,8 +173,9 @@ def vertex_normals_suffice(geometry, m, sae_deg: float, uvm=None) -> np.ndarray:
     points closest to the edge midpoints and to the centroid, is at most
     ``VERTEX_SHARE`` x the patch's SAE, the SAE is at least
     ``VERTEX_FLOOR_DEG`` and the corner normals spread at most
-    ``VERTEX_SPREAD_DEG``; or it is at most ``CONSTANT_DEG`` (planes: the
-    normal map could only add its quantization).  Where the normal map is coarse for its patch (a
+    ``VERTEX_SPREAD_DEG``; or the normal is constant (that angle and the
+    corners' spread at most ``CONSTANT_DEG``: planes, where the normal map
+    could only add its quantization).  Where the normal map is coarse for its patch (a
     shallow cone whose normal turns 45 deg on a small circle gets 5 texels,
     and bilinear filtering cuts the circle: 1.4 deg at the exact st) while
     the triangles are fine, the vertex normals are the better normals."""
