@@ -41,6 +41,7 @@ from nmcompile.preview import compare as C
 from nmcompile.preview.lod import Lod, LodOptions
 from nmcompile.preview.render import Renderer
 from nmcompile.preview.scene import load_scene
+from nmcompile.preview.shading_data import PHONG_ALPHA, shift_share
 from nmcompile.preview.view import auto_camera
 
 
@@ -110,9 +111,6 @@ def parallax(scene, t: dict, eye, steps: int = 1) -> tuple[np.ndarray, np.ndarra
 
     out = C._per_patch(pid, step, 5)
     return out[:, :3], C._bilinear(scene.atlas_normals, scene, pid, out[:, 3], out[:, 4])
-
-
-PHONG_ALPHA = 0.5  # Phong tessellation's shape factor: 1/2 is exact to second order on a circle
 
 
 def triangle_emulation(scene, r, cam, meshes: dict, t: dict) -> dict:
@@ -201,9 +199,7 @@ def triangle_emulation(scene, r, cam, meshes: dict, t: dict) -> dict:
         r1, r2 = np.einsum("nd,nd->n", e1, w), np.einsum("nd,nd->n", e2, w)
         c0, c1 = (a22 * r1 - a12 * r2) / det, (a11 * r2 - a12 * r1) / det
         db = np.column_stack([c0, c1, 1 - c0 - c1]) - b
-        # the shader's clamp: the shift stops at the triangle's edge
-        with np.errstate(divide="ignore", invalid="ignore"):
-            k = np.clip(np.where(db < 0, b / np.maximum(-db, 1e-30), 1e30).min(axis=1), 0.0, 1.0)
+        k = shift_share(b, db)  # the shader's clamp: the shift stops at the triangle's edge
         return np.maximum(b + k[:, None] * db, 0.0)
 
     B1 = phong_step(B)

@@ -245,7 +245,7 @@ def _extruded_signal(s: Surface, domain, substeps: int, n: int, along_v: bool, r
     else:
         nrm = surface_normals_grid(s, [0.5 * (u0 + u1)], np.linspace(v0, v1, n * m + 1))[0]
     line = _angles(nrm[1:], nrm[:-1]).reshape(n, m).sum(axis=1)  # (n,)
-    if m > 1:
+    if m > 1 and bend_deg > 0:
         line = _bent(line, _bend(nrm, m, 0), r, bend_deg)
     diag = np.repeat(line[:, None], n, axis=1) if along_v else np.repeat(line[None, :], n, axis=0)
     if along_v:

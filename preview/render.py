@@ -178,7 +178,6 @@ vec2 p2_parallax_tex(out vec3 shift) {
 void main() {
     vec3 v = normalize(v_view);
     bool two_sided = v_info.w > 0.5;
-    vec3 bx = dFdx(v_bary), by = dFdy(v_bary), nx = dFdx(v_normal), ny = dFdy(v_normal);
     if (u_mode == 13) { f_color = gl_FrontFacing ? vec4(0.0, 1.0, 0.0, 1.0) : vec4(1.0, 0.0, 0.0, 1.0); return; }
     if (u_mode == 12) { f_color = vec4(v_info.x, v_info.y, v_info.z, 1.0); return; }
     if (u_mode == 0) { f_color = vec4(v_lit, 1.0); return; }
@@ -189,6 +188,8 @@ void main() {
         uint k = texelFetch(u_index, t, 0).r;
         n = texelFetch(u_table, ivec2(int(k % 128u), int(k / 128u)), 0).xyz;
     } else if (u_lookup == 1) {
+        // derivatives here: control flow so far depends on uniforms only
+        vec3 bx = dFdx(v_bary), by = dFdy(v_bary), nx = dFdx(v_normal), ny = dFdy(v_normal);
         vec3 shift;
         vec2 tex = p2_parallax_tex(shift);
         if (v_t[6].w > 0.5) {

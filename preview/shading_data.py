@@ -212,6 +212,14 @@ def _angle_deg(a, b):
     return np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
 
 
+def shift_share(b: np.ndarray, db: np.ndarray) -> np.ndarray:
+    """(K,) the share k in [0, 1] of a barycentric shift db (K, 3) from b (K, 3)
+    that stays on the triangle (the shader's clamp: b + k db >= 0)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        room = np.where(db < 0, b / np.maximum(-db, 1e-30), 1e30)
+    return np.clip(room.min(axis=1), 0.0, 1.0)
+
+
 def lookup_st(const: np.ndarray, st_texel: np.ndarray, b: np.ndarray, d: np.ndarray, n: np.ndarray) -> np.ndarray:
     """The shader's lookup in numpy (for tests): per pixel the triangle's
     constants (K, N_CONST), the linearly interpolated st in texels (K, 2),
@@ -225,9 +233,7 @@ def lookup_st(const: np.ndarray, st_texel: np.ndarray, b: np.ndarray, d: np.ndar
     D = lam[:, None] * d
     db0, db1 = np.einsum("nd,nd->n", const[:, 0:3], D), np.einsum("nd,nd->n", const[:, 3:6], D)
     db = np.column_stack([db0, db1, -db0 - db1])
-    with np.errstate(divide="ignore", invalid="ignore"):
-        room = np.where(db < 0, b / np.maximum(-db, 1e-30), 1e30)
-    k = np.clip(room.min(axis=1), 0.0, 1.0)
+    k = shift_share(b, db)
     D = k[:, None] * D
     b1 = np.maximum(b + k[:, None] * db, 0.0)
     st = st_texel + np.column_stack([np.einsum("nd,nd->n", const[:, 6:9], D), np.einsum("nd,nd->n", const[:, 9:12], D)])

@@ -416,10 +416,9 @@ def tessellate_many(geometry, texture, loop_uv, loop_offsets, patch_loops, seam_
     options.validate()
     n = len(geometry)
     errors = np.ascontiguousarray(np.broadcast_to(np.asarray(errors, dtype=np.float64), (n,)))
-    for e in errors:
-        _check_error(e)
     if not n:
         return []
+    _check_error(errors.min() if np.isfinite(errors).all() else np.nan)
     return _run(_table(geometry), _table(texture), np.array([s.reversed for s in geometry], dtype=np.bool_),
                 np.asarray(loop_uv, dtype=np.float64), np.asarray(loop_offsets, dtype=np.int64),
                 np.asarray(patch_loops, dtype=np.int64).reshape(n, 2), np.asarray(seam_xyz, dtype=np.float64),
