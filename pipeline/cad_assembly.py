@@ -68,6 +68,7 @@ class Leaf:
     transform: np.ndarray  # 3x4
     color: tuple | None
     face_colors: object  # _FaceColors of the part's faces
+    part: int = 0  # index of the first leaf placing the same part (itself if it is the first)
 
 
 class _FaceColors:
@@ -127,9 +128,13 @@ def _xcaf_leaves(doc):
     from OCP.TopLoc import TopLoc_Location
     from OCP.XCAFDoc import XCAFDoc_DocumentTool, XCAFDoc_ShapeTool
 
+    from OCP.TopTools import TopTools_IndexedMapOfShape
+
     shape_tool = XCAFDoc_DocumentTool.ShapeTool_s(doc.Main())
     color_tool = XCAFDoc_DocumentTool.ColorTool_s(doc.Main())
     leaves: list[Leaf] = []
+    parts = TopTools_IndexedMapOfShape()  # unlocated part shapes, in first-placed order
+    first_leaf: list[int] = []
 
     def face_colors(label):
         subs = TDF_LabelSequence()
@@ -170,7 +175,13 @@ def _xcaf_leaves(doc):
             return
         part_path = path if path else [name]
         located = shape.Moved(loc)
-        leaves.append(Leaf("/".join(part_path), located, _trsf_matrix(loc), color, face_colors(label)))
+        # the same TShape placed again is the same part (instancing in the export)
+        k = parts.FindIndex(shape.Located(TopLoc_Location()))
+        if k == 0:
+            k = parts.Add(shape.Located(TopLoc_Location()))
+            first_leaf.append(len(leaves))
+        leaves.append(Leaf("/".join(part_path), located, _trsf_matrix(loc), color, face_colors(label),
+                           first_leaf[k - 1]))
 
     roots = TDF_LabelSequence()
     shape_tool.GetFreeShapes(roots)

@@ -120,8 +120,21 @@ def carried_forward(groups: dict) -> dict:
     """The groups every stage after read carries forward unchanged: materials and instances."""
     m = groups["materials"]
     return {"materials": {"name": [str(x) for x in m["name"]], "rgba": m["rgba"]},
-            # the placed instances' name paths (product / part), carried to the .nmpack
-            "instances": {"name": [str(x) for x in groups["instances"]["name"]]}}
+            # the placed instances (name paths, placements, which place the same part), carried to
+            # the .nmpack for the glTF export's instancing
+            "instances": instances(groups)}
+
+
+def instances(groups: dict) -> dict:
+    """The ``instances`` group with its placements and parts; artifacts from before read 1.3 (no
+    ``part``) or stretch 1.1 (no ``transform``) get identity placements and one part per instance."""
+    g = groups["instances"]
+    names = [str(x) for x in g["name"]]
+    n = len(names)
+    ident = np.broadcast_to(np.hstack([np.eye(3), np.zeros((3, 1))]), (n, 3, 4))
+    return {"name": names,
+            "transform": np.array(g["transform"] if "transform" in g else ident, np.float64).reshape(n, 3, 4),
+            "part": np.array(g["part"] if "part" in g else np.arange(n), np.int32)}
 
 
 def patch_surface(patches: dict, i: int) -> Surface:

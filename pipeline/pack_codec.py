@@ -87,7 +87,8 @@ import numpy as np
 from .artifact import Artifact, ArtifactError, read_artifact
 
 __all__ = ["POSITION_STEP_OF_TOL", "UV_MOVE_OF_TOL", "ERROR_MANTISSA_BITS", "TEX_TEXEL_BITS", "COMPACT_MAJOR",
-           "VERSION", "encode", "decode", "read_pack", "round_up_float32", "position_grid", "tex_step_log2"]
+           "VERSION", "encode", "decode", "layout_1_1", "read_pack", "round_up_float32", "position_grid",
+           "tex_step_log2"]
 
 #: the position grid step is the largest power of two <= chord_tol times this
 POSITION_STEP_OF_TOL = 1.0 / 64
@@ -110,8 +111,9 @@ Q_BITS = 29
 K_RANGE = (-100, 60)
 #: packs of this major version and later are stored compactly
 COMPACT_MAJOR = 2
-#: the layout :func:`encode` writes (2.0 packs, float32 control points, still decode)
-VERSION = "2.1"
+#: the layout :func:`encode` writes (2.0 packs, float32 control points, and 2.1 packs, without
+#: instances/transform and part, still decode)
+VERSION = "2.2"
 #: texture coordinates of the control points on a grid of 2^-this texel of the patch's texture
 TEX_TEXEL_BITS = 12
 
@@ -121,6 +123,8 @@ SHARED_PATCH_KEYS = ("face_id", "instance", "reversed", "two_sided", "domain")
 # int64 in the 1.1 layout, int32 in 2.0
 INDEX_KEYS = (("seamgraph/loops", "row"), ("seamgraph/loops", "row_point"), ("seamgraph/points", "parent"),
               ("seamgraph/chains", "point"))
+# what 2.2 adds to the 1.1 layout (decoded as they are; a 1.x writer leaves them out)
+ADDED_2_2 = (("instances", "transform"), ("instances", "part"))
 STEP_ATTR = "seamgraph/points/position_step_mm"
 ORIGIN_ATTR = "seamgraph/points/position_origin_mm"
 POLE_STEP_ATTR = "patches/pole_step_mm"
@@ -458,6 +462,14 @@ def decode(groups: dict, attrs: dict, version: str) -> tuple[dict, list[str]]:
         inc["uv"] = np.zeros((len(z), 2))
     sp.pop("uv_step_log2")
     return out, problems
+
+
+def layout_1_1(groups: dict) -> dict:
+    """``groups`` in the 1.1 layout without what 2.2 added (``instances/transform`` and
+    ``part``), for a 1.x writer; a copy of the touched group only."""
+    out = dict(groups)
+    out["instances"] = {k: v for k, v in groups["instances"].items() if (("instances", k) not in ADDED_2_2)}
+    return out
 
 
 def _attr(key: str) -> str:

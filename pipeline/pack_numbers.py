@@ -19,6 +19,7 @@ points and rows; the checks, for schema ``nmcompile.pack`` 1.0 and 1.1:
 - domains (``patches`` and ``seamgraph/patches``) finite with min < max,
   and inside the patch's knot span (relative slack ``DOMAIN_TOL``);
 - every index in range and non-negative: ``patches/instance``,
+  ``instances/part`` (2.2; also the first instance of its part),
   ``material``, ``atlas_rect`` (inside the atlas, width and height >= 1),
   ``atlas/index_map`` (into the normal table), the Seam Graph's loop
   patches, loop rows (into ``incidences/uv``), row points, chain points,
@@ -406,6 +407,13 @@ def numeric_problems(groups: dict, attrs: dict | None = None) -> list[str]:
             _flag(problems, f"{gname}/{dname}", np.asarray(g[gname][dname]) > 1, "not 0 or 1", values=g[gname][dname])
     _flag(problems, "patches/face_id", np.asarray(p["face_id"]) < 0, "negative", values=p["face_id"])
     _index(problems, "patches/instance", p["instance"], len(g["instances"]["name"]), "instances/name")
+    if "part" in g["instances"]:  # 2.2: the first instance of the same part, which is its own
+        part = np.asarray(g["instances"]["part"], np.int64)
+        k = np.arange(len(part))
+        if _index(problems, "instances/part", part, len(part), "instances/name"):
+            _flag(problems, "instances/part", (part > k) | (part[part] != part),
+                  "not the first instance of its part (part[k] <= k and part[part[k]] == part[k])",
+                  unit=("index", "indices"), values=part)
     _index(problems, "patches/material", p["material"], len(g["materials"]["name"]), "materials/name")
     sp = g["seamgraph/patches"]
     _patch_checks(p, problems, {"seamgraph/patches/domain": np.asarray(sp["domain"], np.float64)}

@@ -272,6 +272,7 @@ def _assemble(patches, topo, leaves, materials: _Materials, skipped):
     g["instances"] = dict(
         name=[l.name_path for l in leaves],
         transform=np.array([l.transform for l in leaves], np.float64).reshape(-1, 3, 4),
+        part=np.array([l.part for l in leaves], np.int32),
     )
     rgba = sorted(materials.index, key=materials.index.get)
     g["materials"] = dict(name=list(materials.names), rgba=np.array(rgba, np.float32).reshape(-1, 4))

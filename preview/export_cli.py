@@ -38,12 +38,14 @@ def _errors(text: str) -> tuple:
               help="Normal-map texels per side per texel of the pack's atlas (1, 2, 4 or 8).")
 @click.option("--up", type=click.Choice(["z", "y"]), default=ExportOptions.up, show_default=True,
               help="The model's up axis; z is turned into glTF's +Y up by the root node.")
+@click.option("--instancing/--no-instancing", default=ExportOptions.instancing, show_default=True,
+              help="Instances that place the same part share one mesh per level (nodes carry the placements).")
 @click.option("--json", "as_json", is_flag=True, help="Print the levels (error, triangles, bytes) as JSON.")
-def command(model, output, errors, resolution, up, as_json):
+def command(model, output, errors, resolution, up, instancing, as_json):
     """Export MODEL.nmpack as glTF 2.0: crack-free LOD levels (MSFT_lod) with tangent-space normal maps."""
     from .scene import load_scene
 
-    opts = ExportOptions(errors=_errors(errors), resolution=resolution, up=up)
+    opts = ExportOptions(errors=_errors(errors), resolution=resolution, up=up, instancing=instancing)
     opts.validate()  # before the pack is read
     out = Path(output)
     if out.suffix.lower() not in (".glb", ".gltf"):
@@ -61,8 +63,9 @@ def command(model, output, errors, resolution, up, as_json):
     files = ex.write(out)
     sizes = {str(p): p.stat().st_size for p in files}
     for lev in ex.levels:
-        log.info("level %d: error %.4g mm (%.3gx), %d triangles, measured %.4g mm", lev["level"], lev["error_mm"],
-                 lev["error_rel"], lev["triangles"], lev["max_error_mm"])
+        shared = f" ({lev['stored_triangles']} stored)" if lev["stored_triangles"] != lev["triangles"] else ""
+        log.info("level %d: error %.4g mm (%.3gx), %d triangles%s, measured %.4g mm", lev["level"], lev["error_mm"],
+                 lev["error_rel"], lev["triangles"], shared, lev["max_error_mm"])
     log.info("export %s -> %s (%d bytes%s, %.1f s)", src.name, out, sum(sizes.values()),
              f" in {len(files)} files" if len(files) > 1 else "", time.perf_counter() - t)
     if as_json:

@@ -20,11 +20,16 @@ What the file holds:
 * Scene structure: per level a root node named after the model (rotated
   from the CAD's +Z up to glTF's +Y up unless ``up="y"``), beneath it one
   node per element of the instances' name paths (``"asm/sub/part"``), the
-  part node with the instance's mesh.  The ``.nmpack`` stores its patches
-  already placed (world coordinates, no per-instance placement), so the
-  meshes are in model coordinates and every node has the identity
-  transform: repeated parts are not instanced (that needs the placements
-  and a prototype per part in the pack format; see issue 15).
+  part node with the instance's mesh.  Placements and instancing
+  (``preview.instancing``, pack 2.2): a part node carries its instance's
+  placement (translation in metres, unit rotation quaternion) and the mesh
+  is in the part's own frame; instances of one part share one mesh per
+  level (as1: 18 part nodes, 5 meshes; GLB 0.40x the un-instanced one).
+  A node that draws another instance's mesh lists, in its ``extras``, its
+  own patches and face ids in the order of each primitive's ``patch`` list.
+  Instances whose seams are sewn to another instance's, mirrored or
+  non-rigid placements, and packs before 2.2 keep world coordinates under
+  an identity node, one mesh each.
 * Units: positions in metres (the pack's millimetres x 0.001).
 * Materials: one per pack material, two-sided flag and level:
   ``baseColorFactor`` the material's sRGB colour converted to linear (glTF
@@ -98,6 +103,8 @@ from nmcompile.files import atomic_write
 from nmcompile.nurbs import surface_derivs, surface_normals
 from nmcompile.scale import parse_length, recorded_extent
 
+from .instancing import placements
+
 __all__ = ["MAX_LEVELS", "Export", "ExportOptions", "accessor", "export_gltf", "read_glb"]
 
 MAX_LEVELS = 8
@@ -124,6 +131,9 @@ class ExportOptions:
     coverage_pixels / coverage_screen: the MSFT_screencoverage hints keep a
         level's error below this many pixels on a screen this many pixels high.
     roughness / metallic: the materials' PBR factors.
+    instancing: instances that place the same part share one mesh per level
+        (``preview.instancing``); False writes one mesh per instance (each
+        still in its part's frame, with its placement on its node).
     """
 
     errors: tuple = ("1e-2x", "1e-3x", "1e-4x")
@@ -133,6 +143,7 @@ class ExportOptions:
     coverage_screen: int = 1080
     roughness: float = 0.5
     metallic: float = 0.0
+    instancing: bool = True
 
     def validate(self) -> None:
         if not isinstance(self.errors, (tuple, list)) or not (1 <= len(self.errors) <= MAX_LEVELS):
@@ -150,6 +161,8 @@ class ExportOptions:
             raise OptionsError("export: coverage_screen must be a whole number of pixels >= 1")
         if not (0 <= self.roughness <= 1 and 0 <= self.metallic <= 1):
             raise OptionsError("export: roughness and metallic must be in [0, 1]")
+        if not isinstance(self.instancing, bool):
+            raise OptionsError(f"export: instancing must be True or False, not {self.instancing!r}")
 
     def level_errors(self, extent_mm: float, chord_tol_mm: float = 0.0) -> np.ndarray:
         """The levels' errors in mm, finest first (checked: >= 1e-6x, distinct)."""
@@ -369,11 +382,15 @@ def _closest_on_triangles(q, P, tri, chunk=1 << 21):
     return best_k, best_b
 
 
-def build_level(scene, error_mm: float, r: int) -> _Level:
-    """Tessellate every patch at ``error_mm`` against one cut, its frames and its normal map."""
+def build_level(scene, error_mm: float, r: int, patches=None) -> _Level:
+    """Tessellate every patch (or ``patches``: a bool mask; the others' blocks stay gutter)
+    at ``error_mm`` against one cut, its frames and its normal map."""
     from .lod import tessellate_cut
 
-    meshes, _ = tessellate_cut(scene, np.full(scene.n_patches, float(error_mm)))
+    e = np.full(scene.n_patches, float(error_mm))
+    if patches is not None:
+        e[~np.asarray(patches, bool)] = np.inf
+    meshes, _ = tessellate_cut(scene, e)
     meshes = {i: m for i, m in meshes.items() if len(m.triangles)}
     tangent = {i: vertex_frames(scene.geometry[i], scene.texture[i], m.uv, m.normal) for i, m in meshes.items()}
     txy = _texel_xy(scene, meshes, r)
@@ -531,7 +548,10 @@ def export_gltf(scene, options: ExportOptions = ExportOptions(), name: str | Non
     fid = np.asarray(scene.patches["face_id"], np.int64)
     two = np.asarray(scene.two_sided, bool)
     mnames = list(scene.material_names if material_names is None else material_names)
-    levels = [build_level(scene, e, r) for e in errors]
+    pl = placements(scene, options.instancing)
+    by_inst = [np.nonzero(inst == k)[0] for k in range(n_inst)]
+    own = pl.prototype[inst] == inst if P else np.zeros(0, bool)  # patches whose meshes are written
+    levels = [build_level(scene, e, r, own) for e in errors]
 
     buf = _Buffer()
     doc = {"asset": {"version": "2.0", "generator": _generator()}, "scene": 0, "scenes": [], "nodes": [],
@@ -558,17 +578,34 @@ def export_gltf(scene, options: ExportOptions = ExportOptions(), name: str | Non
             node_of[key] = len(doc["nodes"]) - 1
             parent = doc["nodes"][node_of[key[:-1]]] if len(key) > 1 else root
             parent["children"].append(node_of[key])
-        tri_total = vert_total = 0
+        tri_total = vert_total = stored_tri = 0
         max_err = 0.0
+        mesh_of = {}  # instance -> mesh index in this level
         for k in range(n_inst):
-            patches = [i for i in np.nonzero(inst == k)[0].tolist() if i in lev.meshes]
+            j = int(pl.prototype[k])
+            if j != k:  # draws its part's first instance's mesh, placed by its own node
+                extras = {"instance": k, "mesh_of_instance": j}
+                if j in mesh_of:
+                    mesh_of[k] = mesh_of[j]
+                    drawn = doc["meshes"][mesh_of[j]]
+                    tri_total += drawn["extras"]["nmcompile"]["triangles"]
+                    vert_total += drawn["extras"]["nmcompile"]["vertices"]
+                    # this instance's patches (and faces) in the order of each primitive's "patch" list
+                    mine = dict(zip(by_inst[j].tolist(), by_inst[k].tolist()))
+                    extras["patch"] = [[mine[q] for q in pr["extras"]["nmcompile"]["patch"]]
+                                       for pr in drawn["primitives"]]
+                    extras["face_id"] = [[int(fid[q]) for q in x] for x in extras["patch"]]
+                _place_node(doc, root, node_of, leaf[k], k, pl, mesh_of.get(k), extras)
+                continue
+            patches = [i for i in by_inst[k].tolist() if i in lev.meshes]
             groups = {}
             for i in patches:
                 groups.setdefault((int(mat[i]), bool(two[i])), []).append(i)
             prims = []
-            for (mi, ts), pl in sorted(groups.items()):
+            n_tri = n_vert = 0
+            for (mi, ts), group in sorted(groups.items()):
                 if (mi, ts) not in mat_index:
-                    rgba = np.asarray(scene.patch_rgba[pl[0]], np.float64)
+                    rgba = np.asarray(scene.patch_rgba[group[0]], np.float64)
                     lin = [round(float(x), 6) for x in srgb_to_linear(rgba[:3])] + [round(float(rgba[3]), 6)]
                     mname = mnames[mi] if 0 <= mi < len(mnames) else "default"
                     m = {"name": f"{mname}{' two-sided' if ts else ''} lod{L}",
@@ -584,12 +621,12 @@ def export_gltf(scene, options: ExportOptions = ExportOptions(), name: str | Non
                 xyz, nrm, tan, tex, tri = [], [], [], [], []
                 base = 0
                 first_v, first_t = [], []
-                for i in pl:
+                for i in group:
                     m = lev.meshes[i]
                     T, w = lev.tangent[i]
-                    xyz.append(m.xyz * 1e-3)
-                    nrm.append(m.normal)
-                    tan.append(np.column_stack([T, w]))
+                    xyz.append(pl.patch_local(k, m.xyz) * 1e-3)
+                    nrm.append(pl.vector_local(k, m.normal))
+                    tan.append(np.column_stack([pl.vector_local(k, T), w]))
                     tex.append((lev.texel[i] + 0.5) / [IW, IH])  # texel centres -> [0, 1]
                     first_v.append(base)
                     first_t.append(sum(len(x) for x in tri))
@@ -610,20 +647,21 @@ def export_gltf(scene, options: ExportOptions = ExportOptions(), name: str | Non
                               "material": mat_index[(mi, ts)], "mode": 4,
                               # where each patch (and its CAD face) lies in the primitive, for tools that
                               # map triangles back to faces (and for the tests' trimmed-face oracle)
-                              "extras": {"nmcompile": {"patch": pl, "face_id": [int(fid[i]) for i in pl],
+                              "extras": {"nmcompile": {"patch": group, "face_id": [int(fid[i]) for i in group],
                                                        "first_vertex": first_v, "first_triangle": first_t}}})
-                tri_total += len(tri)
-                vert_total += base
-            key = leaf[k]
-            nd = {"name": key[-1]}
+                n_tri += len(tri)
+                n_vert += base
+            tri_total += n_tri
+            vert_total += n_vert
+            stored_tri += n_tri
             if prims:
-                doc["meshes"].append({"name": f"{key[-1]} lod{L}", "primitives": prims})
-                nd["mesh"] = len(doc["meshes"]) - 1
-            doc["nodes"].append(nd)
-            parent = doc["nodes"][node_of[key[:-1]]] if len(key) > 1 else root
-            parent["children"].append(len(doc["nodes"]) - 1)
+                doc["meshes"].append({"name": f"{leaf[k][-1]} lod{L}", "primitives": prims,
+                                      "extras": {"nmcompile": {"triangles": n_tri, "vertices": n_vert}}})
+                mesh_of[k] = len(doc["meshes"]) - 1
+            _place_node(doc, root, node_of, leaf[k], k, pl, mesh_of.get(k), {"instance": k})
         info = {"level": L, "error_mm": float(errors[L]), "error_rel": float(errors[L] / extent),
-                "triangles": int(tri_total), "vertices": int(vert_total), "max_error_mm": max_err}
+                "triangles": int(tri_total), "vertices": int(vert_total), "stored_triangles": int(stored_tri),
+                "max_error_mm": max_err}
         root["extras"] = {"nmcompile": info}
         stats.append(dict(info))
         doc["scenes"].append({"name": f"{name} lod{L}", "nodes": [root_id]})
@@ -650,6 +688,45 @@ def export_gltf(scene, options: ExportOptions = ExportOptions(), name: str | Non
     if not doc["meshes"]:
         raise OptionsError("export: the model has no triangles at these errors")
     return Export(doc=doc, bin=data, images=[png_bytes(lev.image) for lev in levels], levels=stats)
+
+
+def _quaternion(R: np.ndarray) -> list:
+    """Unit quaternion [x, y, z, w] of a rotation matrix (Shepperd's method: the largest
+    of the four squared components first, so no division by a small number)."""
+    t = np.trace(R)
+    d = np.array([R[0, 0], R[1, 1], R[2, 2], t])
+    k = int(np.argmax(d))
+    if k == 3:
+        w = np.sqrt(1.0 + t) / 2
+        q = [(R[2, 1] - R[1, 2]) / (4 * w), (R[0, 2] - R[2, 0]) / (4 * w), (R[1, 0] - R[0, 1]) / (4 * w), w]
+    else:
+        i, j, m = k, (k + 1) % 3, (k + 2) % 3
+        a = np.sqrt(max(1.0 + R[i, i] - R[j, j] - R[m, m], 0.0)) / 2
+        q = [0.0, 0.0, 0.0, (R[m, j] - R[j, m]) / (4 * a)]
+        q[i], q[j], q[m] = a, (R[j, i] + R[i, j]) / (4 * a), (R[m, i] + R[i, m]) / (4 * a)
+    q = np.asarray(q, np.float64)
+    q /= np.linalg.norm(q)
+    if q[3] < 0:
+        q = -q
+    return [float(x) for x in q]
+
+
+def _place_node(doc, root, node_of, key, k, pl, mesh, extras) -> None:
+    """The part node of instance k under its name path: its mesh and, if its mesh is in
+    part-local coordinates, its placement (metres)."""
+    nd = {"name": key[-1]}
+    if pl.placed[k]:
+        R, t = pl.rotation[k], pl.translation_mm[k] * 1e-3
+        if np.any(t != 0):
+            nd["translation"] = [float(x) for x in t]
+        if not np.array_equal(R, np.eye(3)):
+            nd["rotation"] = _quaternion(R)
+    if mesh is not None:
+        nd["mesh"] = mesh
+    nd["extras"] = {"nmcompile": extras}
+    doc["nodes"].append(nd)
+    parent = doc["nodes"][node_of[key[:-1]]] if len(key) > 1 else root
+    parent["children"].append(len(doc["nodes"]) - 1)
 
 
 def _renorm(v):

@@ -31,7 +31,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from nmcompile.artifact import ArtifactError
-from nmcompile.model import Patches
+from nmcompile.model import Patches, instances
 from nmcompile.nurbs import Surface
 from nmcompile.pack_codec import read_pack
 from nmcompile.pack_numbers import pack_problems
@@ -52,6 +52,10 @@ class Scene:
     patch_rgba: np.ndarray  # (P, 4) float32, the patch's material colour
     attrs: dict = field(default_factory=dict)
     instance_names: list = field(default_factory=list)  # per instance, its name path ("asm/sub/part")
+    # per instance, its placement (3x4) and the first instance placing the same part (pack 2.2;
+    # identity and itself for older packs)
+    instance_transforms: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 4)))
+    instance_parts: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
     material_names: list = field(default_factory=list)
 
     @property
@@ -134,6 +138,7 @@ def load_scene(path) -> Scene:
     if problems:
         raise ArtifactError.from_problems(path, problems)
     g = art.groups
+    inst = instances(g)
     mat = g["patches"]["material"]
     rgba = g["materials"]["rgba"]
     default = np.array([0.75, 0.76, 0.78, 1.0], np.float32)
@@ -142,5 +147,5 @@ def load_scene(path) -> Scene:
     return Scene(path=str(path), patches=Patches(g["patches"]), seam={k: g[f"seamgraph/{k}"] for k in SEAM_GROUPS},
                  atlas_normals=g["atlas"]["normals"], index_map=g["atlas"]["index_map"],
                  table=g["atlas"]["table"], patch_rgba=patch_rgba, attrs=art.attrs,
-                 instance_names=[str(x) for x in g["instances"]["name"]],
+                 instance_names=inst["name"], instance_transforms=inst["transform"], instance_parts=inst["part"],
                  material_names=[str(x) for x in g["materials"]["name"]])

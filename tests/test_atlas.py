@@ -12,6 +12,7 @@ import pytest
 from _normalmaps import DEFAULT_MODELS, SLOW_MODELS, analytic_patches, run_analysis, run_atlas
 from conftest import model_path
 from nmcompile.analysis import NAMES, baselines
+from nmcompile.artifact import known_schemas
 from nmcompile.atlas import SAE_NAMES, AtlasOptions, atlas, bake_patch, pack_rects
 from nmcompile.errors import OptionsError
 from nmcompile.nurbs import surface_derivs, surface_normals
@@ -267,7 +268,7 @@ def test_cli_chain_deterministic_and_export(tmp_path):
     pa = art.groups["patches_atlas"]
     assert pa["control_points"].dtype == np.float32 and pa["control_points"].shape[1] == 5
     assert art.groups["atlas"]["table"].shape == (8192, 3)
-    assert art.version == "1.1" and set(art.attrs["sae_deg"]) == set(SAE_NAMES)
+    assert art.version == known_schemas()["nmcompile.atlas"][-1] and set(art.attrs["sae_deg"]) == set(SAE_NAMES)
     assert {f"sae_{k}" for k in SAE_NAMES} <= set(pa) and not any(
         k.startswith(("sae_grid", "sae_uniform")) for k in pa)            # baselines: nmcompile.analysis
     assert not any(k.startswith(("sae_grid", "sae_uniform")) or k == "stretch_over_uniform"

@@ -93,7 +93,7 @@ def test_check_thresholds_and_damage(built, tmp_path):
     # schema-valid but inconsistent: an index out of range, a texture leaving its rectangle
     # (written in the decoded 1.1 layout, which check reads as it reads any pack)
     from nmcompile.artifact import write_artifact
-    from nmcompile.pack_codec import read_pack
+    from nmcompile.pack_codec import layout_1_1, read_pack
 
     art = read_pack(out)
     for what in ("material", "texture"):
@@ -106,7 +106,8 @@ def test_check_thresholds_and_damage(built, tmp_path):
             p["control_points"] = p["control_points"].copy()
             p["control_points"][p["poles_offsets"][2]:p["poles_offsets"][3], 3] += 5.0
         f = tmp_path / f"{what}.nmpack"
-        write_artifact(f, "nmcompile.pack", g, params=art.params, inputs=art.inputs, attrs=art.attrs, version="1.1")
+        write_artifact(f, "nmcompile.pack", layout_1_1(g), params=art.params, inputs=art.inputs, attrs=art.attrs,
+                       version="1.1")
         res = run("check", f, "--json")
         rep = json.loads(res.stdout)
         assert res.returncode == 65 and len(rep["problems"]) == 1, rep

@@ -26,10 +26,11 @@ import json
 import shutil
 import subprocess
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import pytest
-from conftest import ROOT
+from conftest import GOOD_SHARED, ROOT
 from nmcompile.preview.gltf import (
     ExportOptions,
     accessor,
@@ -73,21 +74,60 @@ def run_cli(*args) -> int:
     return exc.value.code
 
 
-def levels_of(doc, buf):
-    """Per level (scene): [(positions (n, 3) float64 m, triangles (m, 3), normals, tangents, primitive)]."""
+def node_matrix(nd) -> np.ndarray:
+    """4x4 of a node's translation / rotation (what the export writes; no scale or matrix)."""
+    assert "matrix" not in nd and "scale" not in nd
+    M = np.eye(4)
+    x, y, z, w = nd.get("rotation", [0.0, 0.0, 0.0, 1.0])
+    M[:3, :3] = [[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                 [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                 [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]]
+    M[:3, 3] = nd.get("translation", [0.0, 0.0, 0.0])
+    return M
+
+
+class Prim(NamedTuple):
+    """One primitive as a part node draws it (world positions in m, CAD axes)."""
+
+    xyz: np.ndarray  # (n, 3) float64
+    tri: np.ndarray  # (m, 3) int64
+    normal: np.ndarray
+    tangent: np.ndarray  # (n, 4)
+    primitive: dict  # the glTF primitive
+    patches: list  # the node's instance's patches, in the primitive's order
+    faces: list  # their face ids
+    instance: int
+
+
+def levels_of(doc, buf) -> list[list[Prim]]:
+    """Per level (scene): every part node's primitives, positions and vectors moved by the node
+    transforms below the root (CAD axes, not the root's +Y up turn)."""
     out = []
     for sc in doc["scenes"]:
         prims = []
-        stack = list(sc["nodes"])
+        root = doc["nodes"][sc["nodes"][0]]
+        stack = [(c, np.eye(4)) for c in root.get("children", [])]
         while stack:
-            nd = doc["nodes"][stack.pop(0)]
-            stack.extend(nd.get("children", []))
+            i, parent = stack.pop(0)
+            nd = doc["nodes"][i]
+            M = parent @ node_matrix(nd)
+            stack.extend((c, M) for c in nd.get("children", []))
             if "mesh" in nd:
+                own = nd.get("extras", {}).get("nmcompile", {})
                 for p in doc["meshes"][nd["mesh"]]["primitives"]:
                     a = p["attributes"]
-                    prims.append((accessor(doc, buf, a["POSITION"]).astype(np.float64),
-                                  accessor(doc, buf, p["indices"]).reshape(-1, 3).astype(np.int64),
-                                  accessor(doc, buf, a["NORMAL"]), accessor(doc, buf, a["TANGENT"]), p))
+                    xyz = accessor(doc, buf, a["POSITION"]).astype(np.float64) @ M[:3, :3].T + M[:3, 3]
+                    n = accessor(doc, buf, a["NORMAL"]).astype(np.float64) @ M[:3, :3].T
+                    t = accessor(doc, buf, a["TANGENT"]).astype(np.float64)
+                    t[:, :3] = t[:, :3] @ M[:3, :3].T
+                    # a shared mesh: the node lists this instance's patches, primitive by primitive
+                    x = p["extras"]["nmcompile"]
+                    patches, faces = x["patch"], x["face_id"]
+                    if "mesh_of_instance" in own:
+                        k = doc["meshes"][nd["mesh"]]["primitives"].index(p)
+                        patches, faces = own["patch"][k], own["face_id"][k]
+                    prims.append(Prim(xyz, accessor(doc, buf, p["indices"]).reshape(-1, 3).astype(np.int64), n, t,
+                                      p, patches, faces, own.get("instance", -1)))
         out.append(prims)
     return out
 
@@ -151,7 +191,7 @@ def check_wheel(pack, out, rel):
         # by 0.17 mm; a mm export would be 1000x off)
         tol = max(1e-3 * float(np.linalg.norm(bbox[1] - bbox[0])), 1e-3 * lv[k]["error_mm"])
         assert np.allclose(xyz.min(0), bbox[0], atol=tol) and np.allclose(xyz.max(0), bbox[1], atol=tol), k
-        for _, _, n, t, _ in prims:
+        for n, t in ((p.normal, p.tangent) for p in prims):
             assert np.abs(np.linalg.norm(n, axis=1) - 1).max() < 1e-6
             assert np.abs(np.linalg.norm(t[:, :3], axis=1) - 1).max() < 1e-6
             assert np.abs(np.einsum("ij,ij->i", n, t[:, :3])).max() < 1e-6
@@ -263,14 +303,19 @@ def test_levels_within_error_of_trimmed_face(compiled, tmp_path):
     triangles, taken for all), at the centroid and edge midpoints of the
     triangles of a seeded third of the patches, read back from the GLB
     (float32 metres)."""
+    name = "filleted_part.step"
+    out = tmp_path / "f.glb"
+    assert run_cli("export", compiled(name), "-o", out, "-q") == 0
+    assert_within_trimmed_faces(name, compiled(name), out)
+
+
+def assert_within_trimmed_faces(name, pack, out, share=0.34, slack_mm=0.0):
+    """Every level of ``out`` within e + chord_tol + gap (+ ``slack_mm``) of the trimmed OCCT
+    faces of each node's instance, on a seeded ``share`` of the patches."""
     from nmcompile.preview.scene import load_scene
     from occt_oracle import sample_triangles
     from test_trimmed_error import faces_of
 
-    name = "filleted_part.step"
-    pack = compiled(name)
-    out = tmp_path / "f.glb"
-    assert run_cli("export", pack, "-o", out, "-q") == 0
     doc, buf = read_glb(out.read_bytes())
     scene = load_scene(pack)
     faces = faces_of(name)
@@ -278,27 +323,73 @@ def test_levels_within_error_of_trimmed_face(compiled, tmp_path):
     gap = np.zeros(scene.n_patches)
     np.maximum.at(gap, scene.seam["incidences"]["patch"], scene.seam["incidences"]["gap_mm"])
     rng = np.random.default_rng(7)
-    pick = set(np.nonzero(rng.random(scene.n_patches) < 0.34)[0].tolist())
+    pick = set(np.nonzero(rng.random(scene.n_patches) < share)[0].tolist())
     lv = doc["extras"]["nmcompile"]["levels"]
     for k, prims in enumerate(levels_of(doc, buf)):
         e = lv[k]["error_mm"]
         worst = 0.0
         n_pts = 0
-        for xyz, tri, _, _, p in prims:
+        for xyz, tri, _, _, p, patches, fids, _ in prims:
             x = p["extras"]["nmcompile"]
             fv = x["first_vertex"] + [len(xyz)]
             ft = x["first_triangle"] + [len(tri)]
-            for j, (patch, fid) in enumerate(zip(x["patch"], x["face_id"])):
+            for j, (patch, fid) in enumerate(zip(patches, fids)):
                 if patch not in pick:
                     continue
                 t = tri[ft[j]:ft[j + 1]] - fv[j]
                 pts, _, _ = sample_triangles(xyz[fv[j]:fv[j + 1]] * 1000.0, t, 0, rng)
                 d, _ = faces.distances(int(fid), pts, instance=int(scene.patches["instance"][patch]))
-                bound = e + chord + gap[patch] + 1e-6 * 1000.0 * np.abs(xyz).max()  # + float32 metres
+                bound = e + chord + gap[patch] + slack_mm + 1e-6 * 1000.0 * np.abs(xyz).max()  # + float32 metres
                 worst = max(worst, float((d / bound).max()))
                 n_pts += len(pts)
         print(f"level {k} (e {e:.4g} mm): {n_pts} samples, max distance / bound {worst:.3f}")
         assert n_pts > 0 and worst <= 1.0
+
+
+ASSEMBLY = [m for m in ("as1_assembly_pythonocc.stp",) if m in GOOD_SHARED]
+
+
+@pytest.mark.parametrize("name", ASSEMBLY)
+def test_instances_share_their_part_mesh(compiled, tmp_path, name):
+    """as1 places 5 parts 18 times: each level writes 5 meshes, every part node carries its
+    instance's placement (the pack's transform, as translation + unit rotation), and each
+    instance, drawn through its node from the shared mesh, is within its level's error of its
+    own trimmed OCCT faces and welds closed; the GLB is well under the un-instanced one's bytes."""
+    from nmcompile.preview.scene import load_scene
+
+    pack = compiled(name)
+    out, flat = tmp_path / "a.glb", tmp_path / "flat.glb"
+    assert run_cli("export", pack, "-o", out, "--errors", "1e-2x,1e-3x", "-q") == 0
+    assert_valid(out)
+    scene = load_scene(pack)
+    parts = np.unique(scene.instance_parts)
+    n_inst = len(scene.instance_names)
+    assert len(parts) < n_inst
+    doc, buf = read_glb(out.read_bytes())
+    assert len(doc["meshes"]) == 2 * len(parts)
+    for L, prims in enumerate(levels_of(doc, buf)):
+        assert sorted({p.instance for p in prims}) == list(range(n_inst))
+        for k in range(n_inst):
+            mine = [p for p in prims if p.instance == k]
+            assert sorted(q for p in mine for q in p.patches) == np.nonzero(scene.patches["instance"] == k)[0].tolist()
+            c = welded(mine)
+            assert c["boundary"] == 0 and c["non_manifold"] == 0 and c["inconsistent"] == 0, (L, k, c)
+    for nd in doc["nodes"]:
+        k = nd.get("extras", {}).get("nmcompile", {}).get("instance")
+        if k is None:
+            continue
+        assert abs(np.linalg.norm(nd.get("rotation", [0, 0, 0, 1])) - 1) < 1e-9
+        M = node_matrix(nd)
+        T = scene.instance_transforms[k]
+        assert np.allclose(M[:3, :3], T[:, :3], atol=1e-12) and np.allclose(M[:3, 3], T[:, 3] * 1e-3, atol=1e-12)
+    # the shared mesh moves by rigid placements: the bound gains the pack's pole tolerance (chord_tol / 8)
+    assert_within_trimmed_faces(name, pack, out, share=0.5, slack_mm=float(scene.attrs["chord_tol_mm"]) / 8)
+    assert run_cli("export", pack, "-o", flat, "--errors", "1e-2x,1e-3x", "--no-instancing", "-q") == 0
+    assert_valid(flat)
+    fdoc, _ = read_glb(flat.read_bytes())
+    assert len(fdoc["meshes"]) == 2 * n_inst
+    print(f"{name}: {out.stat().st_size} bytes instanced, {flat.stat().st_size} not")
+    assert out.stat().st_size < 0.6 * flat.stat().st_size
 
 
 def test_bad_input_exit_codes(compiled, tmp_path, capsys):
@@ -347,7 +438,8 @@ def test_wheel_rim_default_levels(compiled, tmp_path):
 # --------------------------------------------------------------------------
 # a real browser: three.js's GLTFLoader in headless Chromium against nmpreview (tests/browser.py)
 
-def test_browser_frame_matches_nmpreview(compiled, tmp_path):
+@pytest.mark.parametrize("name", ["wheel_rim.step"] + ASSEMBLY)
+def test_browser_frame_matches_nmpreview(compiled, tmp_path, name):
     """The coarse level (1e-2x) of the wheel rim in three.js (headless
     Chromium, SwiftShader WebGL), view-space normals with the normal map,
     against nmpreview's frame of the same triangles and camera: the covered
@@ -357,7 +449,9 @@ def test_browser_frame_matches_nmpreview(compiled, tmp_path):
     1.5 deg: the 8-bit map (mean 0.3-0.4 deg, test_normal_map_shading) plus
     the 8-bit frame (a step of 1/255 in n * 0.5 + 0.5 is 0.45 deg per
     component).  Without the map the same pixels are worse by more than 2x
-    (the map matters, and the frames line up)."""
+    (the map matters, and the frames line up). The assembly (as1) checks that three.js
+    places the shared meshes where nmpreview draws the pack's placed patches; its planes and
+    cylinders gain little from a map, so only the overlap and the 1.5 deg are asserted there."""
     from browser import browser_frame, exact_normals, normal_error
     from nmcompile.preview.lod import tessellate_cut
     from nmcompile.preview.scene import load_scene
@@ -365,7 +459,7 @@ def test_browser_frame_matches_nmpreview(compiled, tmp_path):
     from nmcompile.scale import recorded_extent
     from scipy.ndimage import binary_erosion
 
-    pack = compiled("wheel_rim.step")
+    pack = compiled(name)
     glb = tmp_path / "w.glb"
     assert run_cli("export", pack, "-o", glb, "--errors", "1e-2x", "-q") == 0
     scene = load_scene(pack)
@@ -383,4 +477,5 @@ def test_browser_frame_matches_nmpreview(compiled, tmp_path):
               f"{np.quantile(ang, 0.95):.3f} deg over {both.sum()} pixels")
         assert iou >= 0.98
     assert errs["normals"].mean() < 1.5
-    assert errs["normals"].mean() < 0.5 * errs["nomap"].mean()
+    if name == "wheel_rim.step":
+        assert errs["normals"].mean() < 0.5 * errs["nomap"].mean()

@@ -32,7 +32,7 @@ from conftest import model_path
 from nmcompile.artifact import read_artifact, write_artifact
 from nmcompile.nurbs import surface_points
 from nmcompile.pack_codec import (ERROR_MANTISSA_BITS, POSITION_STEP_OF_TOL, TEX_TEXEL_BITS, UV_MOVE_OF_TOL, VERSION,
-                                  read_pack)
+                                  layout_1_1, read_pack)
 
 NMCOMPILE = [sys.executable, "-m", "nmcompile.cli.main"]
 NMPREVIEW = [sys.executable, "-m", "nmcompile.preview.cli"]
@@ -54,10 +54,11 @@ def stage_atlas(pack):
 
 
 def as_2_0(pack, path):
-    """``pack`` (2.1) written as a 2.0 pack: its stored groups with the decoded float32 control points
-    in place of the coded ones (the 2.0 writer: the 2.0 schema as it is)."""
+    """``pack`` (2.2) written as a 2.0 pack: its stored groups with the decoded float32 control points
+    in place of the coded ones, without 2.2's instance placements (the 2.0 writer: the 2.0 schema
+    as it is)."""
     raw, dec = read_artifact(pack), read_pack(pack)
-    groups = {g: dict(ds) for g, ds in raw.groups.items()}
+    groups = {g: dict(ds) for g, ds in layout_1_1(raw.groups).items()}
     del groups["patches"]["control_points_delta"]
     groups["patches"]["control_points"] = dec.groups["patches"]["control_points"]
     attrs = {k: v for k, v in raw.attrs.items() if not k.startswith("patches/")}
@@ -67,8 +68,8 @@ def as_2_0(pack, path):
 
 def as_1_1(art, path):
     """The decoded arrays of ``art`` written as a 1.1 pack (the 1.x writer: the 1.1 schema as it is)."""
-    write_artifact(path, "nmcompile.pack", art.groups, params=art.params, inputs=art.inputs, attrs=art.attrs,
-                   version="1.1")
+    write_artifact(path, "nmcompile.pack", layout_1_1(art.groups), params=art.params, inputs=art.inputs,
+                   attrs=art.attrs, version="1.1")
     return path
 
 
@@ -199,13 +200,14 @@ def test_the_compact_pack_is_smaller_than_1_1(built, tmp_path):
 
 
 def test_a_1_1_pack_still_reads_everywhere(built, tmp_path):
-    """The 1.1 layout of the same arrays: read_pack gives them back unchanged; check, info and
-    the previewer take it and say what they say of the 2.1 pack."""
+    """The 1.1 layout of the same arrays (less 2.2's instance placements and parts): read_pack
+    gives them back unchanged; check, info and the previewer take it and say what they say of
+    the 2.2 pack."""
     pack, art, _ = built
     old = as_1_1(art, tmp_path / "old.nmpack")
     back = read_pack(old)
     assert back.version == "1.1"
-    for g, ds in art.groups.items():
+    for g, ds in layout_1_1(art.groups).items():
         for k, v in ds.items():
             assert np.array_equal(back.groups[g][k], v), (g, k)
 
@@ -348,14 +350,14 @@ def test_the_net_residuals_round_trip():
 
 
 def test_a_2_0_pack_still_reads_everywhere(built, tmp_path):
-    """The 2.0 layout (float32 control points) of the same pack: read_pack gives the same arrays;
-    check and info say what they say of the 2.1 pack."""
+    """The 2.0 layout (float32 control points) of the same pack: read_pack gives the same arrays
+    (less 2.2's instance placements); check and info say what they say of the 2.2 pack."""
     pack, art, _ = built
     old = as_2_0(pack, tmp_path / "old-2.0.nmpack")
     back = read_pack(old)
     assert back.version == "2.0" and art.version == VERSION
     assert back.attrs == art.attrs
-    for g, ds in art.groups.items():
+    for g, ds in layout_1_1(art.groups).items():
         assert set(back.groups[g]) == set(ds), g
         for k, v in ds.items():
             assert np.array_equal(back.groups[g][k], v), (g, k)

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from nmcompile.artifact import read_artifact, write_artifact
-from nmcompile.pack_codec import read_pack
+from nmcompile.pack_codec import layout_1_1, read_pack
 from nmcompile.pack_numbers import numeric_problems, pack_problems
 
 NMCOMPILE = [sys.executable, "-m", "nmcompile.cli.main"]
@@ -162,7 +162,8 @@ def damaged(art, case: str, path):
         damage(g, attrs)
     else:
         damage(g)
-    write_artifact(path, "nmcompile.pack", g, params=art.params, inputs=art.inputs, attrs=attrs, version="1.1")
+    write_artifact(path, "nmcompile.pack", layout_1_1(g), params=art.params, inputs=art.inputs, attrs=attrs,
+                   version="1.1")
     return path
 
 
@@ -197,12 +198,27 @@ def test_the_real_pack_passes(art, pack, tmp_path):
     assert png.stat().st_size > 0
 
 
+def test_instance_parts_must_name_their_first_instance(art):
+    """pack 2.2's instances/part: each instance names the first instance of its part (checked on
+    the decoded groups: 1.x files have no part)."""
+    g = {k: dict(v) for k, v in art.groups.items()}
+    n = len(g["instances"]["name"])
+    assert "part" in g["instances"] and numeric_problems(g, art.attrs) == []
+    for bad, what in ((np.full(n, n, np.int32), "outside"), (np.arange(n, dtype=np.int32) + 1, "outside")):
+        g["instances"] = dict(art.groups["instances"], part=bad)
+        assert any(p.startswith("instances/part") and what in p for p in numeric_problems(g, art.attrs))
+    g["instances"] = dict(art.groups["instances"], part=np.array([1] * n, np.int32) if n > 1 else np.array([0]))
+    if n > 1:  # instance 0 cannot place the part of instance 1
+        assert any("not the first instance" in p for p in numeric_problems(g, art.attrs))
+
+
 def test_the_real_pack_as_schema_1_0_passes(art, tmp_path):
     """A 1.0 pack (no two_sided, no flipped) is checked the same way."""
     g = {k: dict(v) for k, v in art.groups.items()}
     del g["patches"]["two_sided"], g["seamgraph/patches"]["flipped"], g["seamgraph/patches"]["two_sided"]
     f = tmp_path / "old.nmpack"
-    write_artifact(f, "nmcompile.pack", g, params=art.params, inputs=art.inputs, attrs=art.attrs, version="1.0")
+    write_artifact(f, "nmcompile.pack", layout_1_1(g), params=art.params, inputs=art.inputs, attrs=art.attrs,
+                   version="1.0")
     old = read_artifact(f)
     assert old.version == "1.0" and pack_problems(old.groups, old.attrs) == []
     old.groups["patches"]["weights"][3] = 0

@@ -343,6 +343,19 @@ def test_assembly_instances_and_colours(read_model):
     c1 = g["patches"]["poles"][g["patches"]["poles_offsets"][np.flatnonzero(inst == nuts[1])[0]]]
     assert not np.allclose(c0, c1)
     assert len(g["materials"]["name"]) >= 2, "AS1 carries part colours"
+    # which instances place the same part (OCCT's TShape): 5 parts; the nuts all name the first nut
+    part = g["instances"]["part"]
+    assert len(np.unique(part)) == 5 and np.all(part <= np.arange(18)) and np.all(part[part] == part)
+    assert len({int(part[i]) for i in nuts}) == 1
+    # an instance's patches are its part's first instance's, moved by the relative placement
+    j = int(part[nuts[1]])
+    M = np.vstack([t[nuts[1]], [0, 0, 0, 1]]) @ np.linalg.inv(np.vstack([t[j], [0, 0, 0, 1]]))
+    pa, pb = np.flatnonzero(inst == j), np.flatnonzero(inst == nuts[1])
+    off = g["patches"]["poles_offsets"]
+    for a, b in zip(pa, pb):
+        pw_a, pw_b = g["patches"]["poles"][off[a]:off[a + 1]], g["patches"]["poles"][off[b]:off[b + 1]]
+        xyz_a = pw_a[:, :3] / pw_a[:, 3:]
+        assert np.allclose(xyz_a @ M[:3, :3].T + M[:3, 3], pw_b[:, :3] / pw_b[:, 3:], atol=1e-7)
 
 
 def test_declared_units_recorded(read_model):
