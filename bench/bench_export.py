@@ -26,7 +26,11 @@ At the coarsest level, in the browser (three.js in headless Chromium,
 per-pixel normal error of ours (its normal map) and of gltfpack's mesh at
 equal triangles (simplified from the fine BRepMesh with OCCT's exact
 normals at its nodes, drawn with them), both against the exact normal of
-the surface point seen at the pixel.
+the surface point seen at the pixel; over all pixels, and over those where
+both show the CAD face that the exact surface shows there (three.js's
+"face-id" frames): the first is dominated by the pixels where a coarse level
+shows another face (silhouettes and fillet edges), a geometric error that no
+shading can mend, the second measures the shading.
 
 Issue 15's target: at equal triangles, lower error than gltfpack's
 simplification and at most 1/3 of its per-pixel normal error at the
@@ -163,24 +167,32 @@ def face_normals(faces, items) -> list:
     return out
 
 
-def browser_normal_errors(scene, cam, ours_glb: bytes, gp_glb: bytes, e_ref: float, workdir: Path):
-    """Mean per-pixel normal error (deg) of ours (normal-mapped) and of gltfpack's mesh (vertex
+def browser_normal_errors(scene, cam, ours_glb: bytes, ids_glb: bytes, gp_glb: bytes, e_ref: float, workdir: Path):
+    """Per-pixel normal error (deg) of ours (normal-mapped) and of gltfpack's mesh (vertex
     normals) in three.js, against the exact normal of the surface point seen there (nmpreview's
-    surface-id frame of a tessellation at ``e_ref``), on the pixels all three cover."""
-    from browser import browser_frame, exact_normals, normal_error
+    surface-id frame of a tessellation at ``e_ref``), on the pixels all three cover: the means
+    over all of them and over those where both show the exact frame's CAD face (``ids_glb``:
+    ours without instancing, whose primitives name every triangle's face), and the pixel counts."""
+    from browser import browser_frame, exact_frame, frame_faces, normal_error
     from scipy.ndimage import binary_erosion
 
     from nmcompile.preview.lod import tessellate_cut
 
-    mask, exact = exact_normals(scene, tessellate_cut(scene, e_ref)[0], cam)
-    (workdir / "ours.glb").write_bytes(ours_glb)
-    (workdir / "gltfpack.glb").write_bytes(gp_glb)
+    mask, exact, face = exact_frame(scene, tessellate_cut(scene, e_ref)[0], cam)
+    for name, data in (("ours.glb", ours_glb), ("ours-ids.glb", ids_glb), ("gltfpack.glb", gp_glb)):
+        (workdir / name).write_bytes(data)
     a = browser_frame(workdir / "ours.glb", cam, 0, "normals", workdir)
     b = browser_frame(workdir / "gltfpack.glb", cam, 0, "nomap", workdir)
     both = binary_erosion(mask & (a[..., 3] > 0) & (b[..., 3] > 0), iterations=1)
+    # the pixels where a coarse level shows another face than the exact surface carry a
+    # geometric error (silhouettes, fillet edges) that no shading can mend
+    same = (both & (frame_faces(browser_frame(workdir / "ours-ids.glb", cam, 0, "face-id", workdir)) == face)
+            & (frame_faces(browser_frame(workdir / "gltfpack.glb", cam, 0, "face-id", workdir)) == face))
     # either side: open shells are two-sided, and three.js turns their normals towards the eye
-    return (float(normal_error(a, exact, both, cam, unoriented=True).mean()),
-            float(normal_error(b, exact, both, cam, unoriented=True).mean()), int(both.sum()))
+    ea, eb = (normal_error(x, exact, both, cam, unoriented=True) for x in (a, b))
+    sa, sb = (normal_error(x, exact, same, cam, unoriented=True) for x in (a, b))
+    return dict(ours_deg=float(ea.mean()), gp_deg=float(eb.mean()), pixels=int(both.sum()),
+                ours_same_deg=float(sa.mean()), gp_same_deg=float(sb.mean()), same_pixels=int(same.sum()))
 
 
 def simplify(pack, fine_glb: bytes, ratio: float, faces, area: float):
@@ -232,7 +244,8 @@ def main(argv=None):
             items, n_ours, _ = L.ours(scene, e)
             area = L.mean_area(items)
             m_ours, _ = L.measured_max(faces, items, 1, area_ref=area)
-            _, _, cq_bytes, cq_tris = occt_mesh(model, e)
+            with tempfile.TemporaryDirectory() as d:
+                _, _, cq_bytes, cq_tris, _ = occt_mesh(model, e, Path(d) / "cadquery.glb")
             occt_items, n_occt, _ = L.brepmesh(faces, face_ids, e, 0.5)
             m_occt, _ = L.measured_max(faces, occt_items, 1, area_ref=area)
             fine, n_fine, _ = L.brepmesh(faces, face_ids, e / 10, 0.5)
@@ -258,9 +271,10 @@ def main(argv=None):
                 cam = auto_camera(scene.bounds, (320, 240), 35.0)
                 viewer_glb = gltfpack(pack, faces_glb(fine, face_normals(faces, fine), viewer=True), ratio)
                 with tempfile.TemporaryDirectory() as d:
-                    row["ours_deg"], row["gp_deg"], row["pixels"] = browser_normal_errors(
+                    row.update(browser_normal_errors(
                         scene, cam, export_gltf(scene, ExportOptions(errors=(f"{r}x",)), name="ours").glb_bytes(),
-                        viewer_glb, e / 10, Path(d))
+                        export_gltf(scene, ExportOptions(errors=(f"{r}x",), instancing=False)).glb_bytes(),
+                        viewer_glb, e / 10, Path(d)))
             rows.append(row)
             eq = (f" | {row['gp_eq']:,}, {row['gp_eq_err']:.3f}{'' if row['gp_eq_matched'] else ' (not matched)'} | "
                   f"{n_ours / max(row['gp_eq'], 1):.2f}" if a.equal_error else "")
@@ -269,9 +283,11 @@ def main(argv=None):
                   f"{n_gp:,}, {row['gp_err']:.3f}, {gp_bytes:,} | {row['gp_err'] / row['ours_err']:.2f}{eq} |",
                   flush=True)
             if "ours_deg" in row:
-                print(f"<!-- browser, per-pixel normal error at the coarsest level over {row['pixels']} pixels: ours "
-                      f"(normal map) {row['ours_deg']:.3f} deg, gltfpack (vertex normals) {row['gp_deg']:.3f} deg, "
-                      f"ratio {row['ours_deg'] / row['gp_deg']:.2f} -->", flush=True)
+                print(f"<!-- browser, per-pixel normal error at the coarsest level, ours (normal map) and gltfpack "
+                      f"(vertex normals): over {row['pixels']} pixels {row['ours_deg']:.3f} and {row['gp_deg']:.3f} "
+                      f"deg, ratio {row['ours_deg'] / row['gp_deg']:.2f}; over the {row['same_pixels']} where both "
+                      f"show the exact face {row['ours_same_deg']:.3f} and {row['gp_same_deg']:.3f} deg, ratio "
+                      f"{row['ours_same_deg'] / row['gp_same_deg']:.2f} -->", flush=True)
             if a.equal_error:
                 print(f"<!-- gltfpack tries (ratio, triangles, max err / e): {row['gp_tries']} -->", flush=True)
     return rows

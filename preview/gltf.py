@@ -134,6 +134,12 @@ class ExportOptions:
     instancing: instances that place the same part share one mesh per level
         (``preview.instancing``); False writes one mesh per instance (each
         still in its part's frame, with its placement on its node).
+    vertex_deg: a triangle whose interpolated vertex normals are within this
+        many degrees of the exact normal (at the surface points closest to its
+        edge midpoints and centroid; corner normals spread <= 20 deg), or whose
+        normal is constant, is drawn with its vertex normals, in a primitive
+        whose material has no normal map: there the 8-bit map could only add
+        its own error (0.2-0.45 deg). 0: only constant normals.
     """
 
     errors: tuple = ("1e-2x", "1e-3x", "1e-4x")
@@ -144,6 +150,7 @@ class ExportOptions:
     roughness: float = 0.5
     metallic: float = 0.0
     instancing: bool = True
+    vertex_deg: float = 0.25
 
     def validate(self) -> None:
         if not isinstance(self.errors, (tuple, list)) or not (1 <= len(self.errors) <= MAX_LEVELS):
@@ -163,6 +170,9 @@ class ExportOptions:
             raise OptionsError("export: roughness and metallic must be in [0, 1]")
         if not isinstance(self.instancing, bool):
             raise OptionsError(f"export: instancing must be True or False, not {self.instancing!r}")
+        if isinstance(self.vertex_deg, bool) or not (isinstance(self.vertex_deg, (int, float))
+                                                     and 0 <= self.vertex_deg <= 5):
+            raise OptionsError(f"export: vertex_deg must be a number of degrees in [0, 5], not {self.vertex_deg!r}")
 
     def level_errors(self, extent_mm: float, chord_tol_mm: float = 0.0) -> np.ndarray:
         """The levels' errors in mm, finest first (checked: >= 1e-6x, distinct)."""
@@ -237,6 +247,7 @@ class _Level:
     tangent: dict  # {patch: (T (n, 3), w (n,))}
     texel: dict  # {patch: (n, 2) texel-centre coordinates of the vertices in the level's image}
     image: np.ndarray  # (AH*r, AW*r, 3) uint8, tangent-space normals
+    mapped: dict  # {patch: (T,) bool: the triangle is drawn with the normal map, not its vertex normals}
 
 
 def _texel_xy(scene, meshes, r):
@@ -382,10 +393,12 @@ def _closest_on_triangles(q, P, tri, chunk=1 << 21):
     return best_k, best_b
 
 
-def build_level(scene, error_mm: float, r: int, patches=None) -> _Level:
+def build_level(scene, error_mm: float, r: int, patches=None, vertex_deg: float = 0.25) -> _Level:
     """Tessellate every patch (or ``patches``: a bool mask; the others' blocks stay gutter)
-    at ``error_mm`` against one cut, its frames and its normal map."""
+    at ``error_mm`` against one cut, its frames, which triangles need the normal map
+    (``ExportOptions.vertex_deg``) and the map (blocks of patches that need none stay gutter)."""
     from .lod import tessellate_cut
+    from .shading_data import CONSTANT_DEG, VERTEX_SPREAD_DEG, vertex_normal_deviation
 
     e = np.full(scene.n_patches, float(error_mm))
     if patches is not None:
@@ -394,7 +407,13 @@ def build_level(scene, error_mm: float, r: int, patches=None) -> _Level:
     meshes = {i: m for i, m in meshes.items() if len(m.triangles)}
     tangent = {i: vertex_frames(scene.geometry[i], scene.texture[i], m.uv, m.normal) for i, m in meshes.items()}
     txy = _texel_xy(scene, meshes, r)
-    return _Level(float(error_mm), meshes, tangent, txy, _bake(scene, meshes, tangent, txy, r))
+    mapped = {}
+    for i, m in meshes.items():
+        worst, spread = vertex_normal_deviation(scene.geometry[i], m)
+        constant = (worst <= CONSTANT_DEG) & (spread <= CONSTANT_DEG)
+        mapped[i] = ~(constant | ((worst <= vertex_deg) & (spread <= VERTEX_SPREAD_DEG)))
+    baked = {i: m for i, m in meshes.items() if mapped[i].any()}
+    return _Level(float(error_mm), meshes, tangent, txy, _bake(scene, baked, tangent, txy, r), mapped)
 
 
 # --------------------------------------------------------------------------
@@ -551,7 +570,7 @@ def export_gltf(scene, options: ExportOptions = ExportOptions(), name: str | Non
     pl = placements(scene, options.instancing)
     by_inst = [np.nonzero(inst == k)[0] for k in range(n_inst)]
     own = pl.prototype[inst] == inst if P else np.zeros(0, bool)  # patches whose meshes are written
-    levels = [build_level(scene, e, r, own) for e in errors]
+    levels = [build_level(scene, e, r, own, float(options.vertex_deg)) for e in errors]
 
     buf = _Buffer()
     doc = {"asset": {"version": "2.0", "generator": _generator()}, "scene": 0, "scenes": [], "nodes": [],
@@ -578,7 +597,7 @@ def export_gltf(scene, options: ExportOptions = ExportOptions(), name: str | Non
             node_of[key] = len(doc["nodes"]) - 1
             parent = doc["nodes"][node_of[key[:-1]]] if len(key) > 1 else root
             parent["children"].append(node_of[key])
-        tri_total = vert_total = stored_tri = 0
+        tri_total = vert_total = stored_tri = stored_vertex_tri = 0
         max_err = 0.0
         mesh_of = {}  # instance -> mesh index in this level
         for k in range(n_inst):
@@ -599,58 +618,66 @@ def export_gltf(scene, options: ExportOptions = ExportOptions(), name: str | Non
                 continue
             patches = [i for i in by_inst[k].tolist() if i in lev.meshes]
             groups = {}
-            for i in patches:
-                groups.setdefault((int(mat[i]), bool(two[i])), []).append(i)
+            for i in patches:  # mapped triangles first: a patch's primitives in a fixed order
+                for mapped in (True, False):
+                    if (lev.mapped[i] == mapped).any():
+                        groups.setdefault((int(mat[i]), bool(two[i]), not mapped), []).append(i)
             prims = []
             n_tri = n_vert = 0
-            for (mi, ts), group in sorted(groups.items()):
-                if (mi, ts) not in mat_index:
+            for (mi, ts, vertex), group in sorted(groups.items()):
+                if (mi, ts, vertex) not in mat_index:
                     rgba = np.asarray(scene.patch_rgba[group[0]], np.float64)
                     lin = [round(float(x), 6) for x in srgb_to_linear(rgba[:3])] + [round(float(rgba[3]), 6)]
                     mname = mnames[mi] if 0 <= mi < len(mnames) else "default"
-                    m = {"name": f"{mname}{' two-sided' if ts else ''} lod{L}",
+                    m = {"name": f"{mname}{' two-sided' if ts else ''}{' vertex-normals' if vertex else ''} lod{L}",
                          "pbrMetallicRoughness": {"baseColorFactor": lin, "metallicFactor": float(options.metallic),
-                                                  "roughnessFactor": float(options.roughness)},
-                         "normalTexture": {"index": L}}
+                                                  "roughnessFactor": float(options.roughness)}}
+                    if not vertex:
+                        m["normalTexture"] = {"index": L}
                     if ts:
                         m["doubleSided"] = True
                     if lin[3] < 1:
                         m["alphaMode"] = "BLEND"
                     doc["materials"].append(m)
-                    mat_index[(mi, ts)] = len(doc["materials"]) - 1
+                    mat_index[(mi, ts, vertex)] = len(doc["materials"]) - 1
                 xyz, nrm, tan, tex, tri = [], [], [], [], []
                 base = 0
                 first_v, first_t = [], []
                 for i in group:
                     m = lev.meshes[i]
                     T, w = lev.tangent[i]
-                    xyz.append(pl.patch_local(k, m.xyz) * 1e-3)
-                    nrm.append(pl.vector_local(k, m.normal))
-                    tan.append(np.column_stack([pl.vector_local(k, T), w]))
-                    tex.append((lev.texel[i] + 0.5) / [IW, IH])  # texel centres -> [0, 1]
+                    # this primitive's triangles of the patch, and the vertices they use
+                    t_i = m.triangles.astype(np.int64)[lev.mapped[i] != vertex]
+                    used, t_i = np.unique(t_i, return_inverse=True)
+                    xyz.append(pl.patch_local(k, m.xyz[used]) * 1e-3)
+                    nrm.append(pl.vector_local(k, m.normal[used]))
+                    tan.append(np.column_stack([pl.vector_local(k, T[used]), w[used]]))
+                    tex.append((lev.texel[i][used] + 0.5) / [IW, IH])  # texel centres -> [0, 1]
                     first_v.append(base)
                     first_t.append(sum(len(x) for x in tri))
-                    tri.append(m.triangles.astype(np.int64) + base)
-                    base += len(m.xyz)
+                    tri.append(t_i.reshape(-1, 3) + base)
+                    base += len(used)
                     max_err = max(max_err, float(m.error))
                 xyz = np.concatenate(xyz).astype("<f4")
                 nrm = _renorm(np.concatenate(nrm))
-                tan = np.concatenate(tan)
-                tan = np.column_stack([_renorm(tan[:, :3]), tan[:, 3]]).astype("<f4")
                 tri = np.concatenate(tri)
                 idx = tri.astype("<u2" if base < 65536 else "<u4").reshape(-1)
                 attrs_ = {"POSITION": buf.accessor(xyz, "VEC3", _ARRAY, minmax=True),
-                          "NORMAL": buf.accessor(nrm, "VEC3", _ARRAY),
-                          "TANGENT": buf.accessor(tan, "VEC4", _ARRAY),
-                          "TEXCOORD_0": buf.accessor(np.concatenate(tex).astype("<f4"), "VEC2", _ARRAY)}
+                          "NORMAL": buf.accessor(nrm, "VEC3", _ARRAY)}
+                if not vertex:
+                    tan = np.concatenate(tan)
+                    tan = np.column_stack([_renorm(tan[:, :3]), tan[:, 3]]).astype("<f4")
+                    attrs_["TANGENT"] = buf.accessor(tan, "VEC4", _ARRAY)
+                    attrs_["TEXCOORD_0"] = buf.accessor(np.concatenate(tex).astype("<f4"), "VEC2", _ARRAY)
                 prims.append({"attributes": attrs_, "indices": buf.accessor(idx, "SCALAR", _ELEMENT),
-                              "material": mat_index[(mi, ts)], "mode": 4,
+                              "material": mat_index[(mi, ts, vertex)], "mode": 4,
                               # where each patch (and its CAD face) lies in the primitive, for tools that
                               # map triangles back to faces (and for the tests' trimmed-face oracle)
                               "extras": {"nmcompile": {"patch": group, "face_id": [int(fid[i]) for i in group],
                                                        "first_vertex": first_v, "first_triangle": first_t}}})
                 n_tri += len(tri)
                 n_vert += base
+                stored_vertex_tri += len(tri) if vertex else 0
             tri_total += n_tri
             vert_total += n_vert
             stored_tri += n_tri
@@ -661,6 +688,7 @@ def export_gltf(scene, options: ExportOptions = ExportOptions(), name: str | Non
             _place_node(doc, root, node_of, leaf[k], k, pl, mesh_of.get(k), {"instance": k})
         info = {"level": L, "error_mm": float(errors[L]), "error_rel": float(errors[L] / extent),
                 "triangles": int(tri_total), "vertices": int(vert_total), "stored_triangles": int(stored_tri),
+                "stored_vertex_normal_triangles": int(stored_vertex_tri),
                 "max_error_mm": max_err}
         root["extras"] = {"nmcompile": info}
         stats.append(dict(info))

@@ -179,10 +179,27 @@ def vertex_normals_suffice(geometry, m, sae_deg: float, uvm=None) -> np.ndarray:
     shallow cone whose normal turns 45 deg on a small circle gets 5 texels,
     and bilinear filtering cuts the circle: 1.4 deg at the exact st) while
     the triangles are fine, the vertex normals are the better normals."""
+    if not len(m.triangles):
+        return np.zeros(0)
+    worst, spread = vertex_normal_deviation(geometry, m, uvm)
+    # a constant normal (planes: corners and surface alike) is exact per
+    # vertex, whatever the SAE; matching the surface at the measured points is
+    # not enough there (nlerp is exact at a cylinder's radial projections, but
+    # a quarter cylinder in two triangles is no plane)
+    constant = (worst <= CONSTANT_DEG) & (spread <= CONSTANT_DEG)
+    exact_enough = (worst <= VERTEX_SHARE * sae_deg) & (sae_deg >= VERTEX_FLOOR_DEG) & (spread <= VERTEX_SPREAD_DEG)
+    return (exact_enough | constant).astype(np.float64)
+
+
+def vertex_normal_deviation(geometry, m, uvm=None) -> tuple[np.ndarray, np.ndarray]:
+    """Per triangle of patch mesh ``m``: (the largest angle in degrees between the
+    normalized mean of its corner normals and the surface's normal, at the surface
+    points closest to the edge midpoints and to the centroid; the largest angle
+    between two of its corner normals)."""
     tri = np.asarray(m.triangles, dtype=np.int64)
     T = len(tri)
     if not T:
-        return np.zeros(0)
+        return np.zeros(0), np.zeros(0)
     N = np.asarray(m.normal, dtype=np.float64)[tri]
     X = np.asarray(m.xyz, dtype=np.float64)[tri]
     UV = np.asarray(m.uv, dtype=np.float64)[tri]
@@ -197,14 +214,7 @@ def vertex_normals_suffice(geometry, m, sae_deg: float, uvm=None) -> np.ndarray:
         h = mean[k] / np.maximum(np.linalg.norm(mean[k], axis=1, keepdims=True), 1e-30)
         c = np.abs(np.einsum("nd,nd->n", h, exact[k]))  # the orientation does not matter here
         worst = np.maximum(worst, np.degrees(np.arccos(np.clip(c, 0.0, 1.0))))
-    # a constant normal (planes: corners and surface alike) is exact per
-    # vertex, whatever the SAE; matching the surface at the measured points is
-    # not enough there (nlerp is exact at a cylinder's radial projections, but
-    # a quarter cylinder in two triangles is no plane)
-    spread = np.max([_angle_deg(N[:, a], N[:, b]) for a, b in EDGES], axis=0)
-    constant = (worst <= CONSTANT_DEG) & (spread <= CONSTANT_DEG)
-    exact_enough = (worst <= VERTEX_SHARE * sae_deg) & (sae_deg >= VERTEX_FLOOR_DEG) & (spread <= VERTEX_SPREAD_DEG)
-    return (exact_enough | constant).astype(np.float64)
+    return worst, np.max([_angle_deg(N[:, a], N[:, b]) for a, b in EDGES], axis=0)
 
 
 def _angle_deg(a, b):

@@ -4,7 +4,8 @@ bench/bench_export.py).
 
 ``browser_frame(glb, cam, scene_index, mode, workdir)`` serves ``tools/node/render.html``
 and the file on localhost and returns the RGBA frame; ``mode`` "normals" (view-space
-normals with the normal map), "nomap" (without), "shaded", "shaded-nomap".
+normals with the normal map), "nomap" (without), "shaded", "shaded-nomap", "face-id"
+(read with ``frame_faces``).
 ``exact_normals(scene, meshes, cam)``: per pixel, the exact normal of the surface
 point nmpreview sees there (its ``surface-id`` frame); ``normal_error(img, exact,
 mask, cam)``: the angle in degrees between a "normals" frame and those.
@@ -28,9 +29,10 @@ CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--enable-unsaf
 _Y_UP = np.array([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]])  # CAD (z up) -> glTF (y up), the root node's rotation
 
 
-def browser_frame(glb: Path, cam, level: int, mode: str, workdir: Path) -> np.ndarray:
+def browser_frame(glb: Path, cam, level: int, mode: str, workdir: Path, light=None) -> np.ndarray:
     """(H, W, 4) uint8 frame of ``glb``'s scene ``level`` rendered by three.js in headless
-    Chromium (tools/node/render.html) at nmpreview's camera ``cam`` (mm, z up)."""
+    Chromium (tools/node/render.html) at nmpreview's camera ``cam`` (mm, z up); ``light``:
+    the point (mm) the shaded modes' light shines from, the eye by default."""
     import base64
     import functools
     import http.server
@@ -56,7 +58,8 @@ def browser_frame(glb: Path, cam, level: int, mode: str, workdir: Path) -> np.nd
         g = lambda p: ",".join(repr(float(x)) for x in _Y_UP @ np.asarray(p, float))
         q = urlencode(dict(model=glb.name, w=cam.width, h=cam.height, fov=cam.fov_deg, eye=g(np.asarray(cam.eye) / 1e3),
                            target=g(np.asarray(cam.target) / 1e3), up=g(cam.up), near=cam.near / 1e3,
-                           far=cam.far / 1e3, mode=mode, scene=level))
+                           far=cam.far / 1e3, mode=mode, scene=level,
+                           **({} if light is None else {"light": g(np.asarray(light) / 1e3)})))
         # on a loaded machine the page can still be loading three.js when
         # chromium dumps the DOM ("pending"): try again, with a fresh profile
         for attempt in range(3):
@@ -81,6 +84,12 @@ class _QuietHandler(__import__("http.server").server.SimpleHTTPRequestHandler):
 
 def exact_normals(scene, meshes, cam):
     """(covered mask (H, W), exact unit normals (H, W, 3)) of the surface nmpreview draws from ``meshes``."""
+    mask, exact, _ = exact_frame(scene, meshes, cam)
+    return mask, exact
+
+
+def exact_frame(scene, meshes, cam):
+    """``exact_normals`` and the CAD face id seen at each pixel (H, W), -1 where none."""
     from nmcompile.nurbs import surface_normals
     from nmcompile.preview.render import Renderer
 
@@ -94,7 +103,16 @@ def exact_normals(scene, meshes, cam):
     for p in np.unique(pid):
         k = pid == p
         exact[ys[k], xs[k]] = surface_normals(scene.geometry[p], sid[ys[k], xs[k], 1], sid[ys[k], xs[k], 2])
-    return mask, exact
+    face = np.full(mask.shape, -1, np.int64)
+    face[ys, xs] = np.asarray(scene.patches["face_id"], np.int64)[pid]
+    return mask, exact, face
+
+
+def frame_faces(img) -> np.ndarray:
+    """The CAD face id (H, W) of each pixel of a "face-id" frame, -1 where none."""
+    rgb = img[..., :3].astype(np.int64)
+    face = rgb[..., 0] + 256 * rgb[..., 1] + 65536 * rgb[..., 2] - 1
+    return np.where(img[..., 3] > 0, face, -1)
 
 
 def frame_normals(img, cam) -> np.ndarray:

@@ -92,7 +92,7 @@ class Prim(NamedTuple):
     xyz: np.ndarray  # (n, 3) float64
     tri: np.ndarray  # (m, 3) int64
     normal: np.ndarray
-    tangent: np.ndarray  # (n, 4)
+    tangent: np.ndarray | None  # (n, 4); None in a primitive drawn with its vertex normals
     primitive: dict  # the glTF primitive
     patches: list  # the node's instance's patches, in the primitive's order
     faces: list  # their face ids
@@ -118,8 +118,10 @@ def levels_of(doc, buf) -> list[list[Prim]]:
                     a = p["attributes"]
                     xyz = accessor(doc, buf, a["POSITION"]).astype(np.float64) @ M[:3, :3].T + M[:3, 3]
                     n = accessor(doc, buf, a["NORMAL"]).astype(np.float64) @ M[:3, :3].T
-                    t = accessor(doc, buf, a["TANGENT"]).astype(np.float64)
-                    t[:, :3] = t[:, :3] @ M[:3, :3].T
+                    t = None
+                    if "TANGENT" in a:
+                        t = accessor(doc, buf, a["TANGENT"]).astype(np.float64)
+                        t[:, :3] = t[:, :3] @ M[:3, :3].T
                     # a shared mesh: the node lists this instance's patches, primitive by primitive
                     x = p["extras"]["nmcompile"]
                     patches, faces = x["patch"], x["face_id"]
@@ -191,8 +193,12 @@ def check_wheel(pack, out, rel):
         # by 0.17 mm; a mm export would be 1000x off)
         tol = max(1e-3 * float(np.linalg.norm(bbox[1] - bbox[0])), 1e-3 * lv[k]["error_mm"])
         assert np.allclose(xyz.min(0), bbox[0], atol=tol) and np.allclose(xyz.max(0), bbox[1], atol=tol), k
-        for n, t in ((p.normal, p.tangent) for p in prims):
+        for p in prims:  # a normal-mapped primitive has TANGENT and TEXCOORD_0, a vertex-normal one neither
+            n, t, mt = p.normal, p.tangent, doc["materials"][p.primitive["material"]]
             assert np.abs(np.linalg.norm(n, axis=1) - 1).max() < 1e-6
+            assert (t is None) == ("normalTexture" not in mt) == ("TEXCOORD_0" not in p.primitive["attributes"])
+            if t is None:
+                continue
             assert np.abs(np.linalg.norm(t[:, :3], axis=1) - 1).max() < 1e-6
             assert np.abs(np.einsum("ij,ij->i", n, t[:, :3])).max() < 1e-6
             assert set(np.unique(t[:, 3]).tolist()) <= {-1.0, 1.0}
@@ -257,9 +263,11 @@ def _unit(a):
 def test_normal_map_shading(compiled):
     """At the coarse level (1e-2x) of the wheel rim: at a random point of every
     triangle, the normal a viewer reconstructs (bilinear lookup of the 8-bit map,
-    T, B = cross(N, T) w and N interpolated and normalized) against the exact
-    normal at the parameter drawn there. Measured: mean 0.41 deg, p95 1.2 deg;
-    the interpolated vertex normals alone: mean 1.64, p95 5.2."""
+    T, B = cross(N, T) w and N interpolated and normalized; the interpolated
+    vertex normals on the triangles drawn without the map) against the exact
+    normal at the parameter drawn there. Measured: mean 0.39 deg, p95 1.2 deg
+    (0.41 and 1.2 with every triangle mapped); the interpolated vertex normals
+    alone: mean 1.64, p95 5.2."""
     from nmcompile.nurbs import surface_normals
     from nmcompile.scale import recorded_extent
     from nmcompile.preview.scene import load_scene
@@ -288,6 +296,7 @@ def test_normal_map_shading(compiled):
         t = at(tex)
         c = _bilinear(img, t[:, 0], t[:, 1])
         seen = _unit(_unit(at(T)) * c[:, :1] + _unit(at(B)) * c[:, 1:2] + _unit(at(N)) * c[:, 2:3])
+        seen[~lev.mapped[i]] = _unit(at(N))[~lev.mapped[i]]
         err_map.append(np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", seen, exact), -1, 1))))
         err_vertex.append(np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", _unit(at(N)), exact), -1, 1))))
     em, ev = np.concatenate(err_map), np.concatenate(err_vertex)
@@ -371,7 +380,8 @@ def test_instances_share_their_part_mesh(compiled, tmp_path, name):
         assert sorted({p.instance for p in prims}) == list(range(n_inst))
         for k in range(n_inst):
             mine = [p for p in prims if p.instance == k]
-            assert sorted(q for p in mine for q in p.patches) == np.nonzero(scene.patches["instance"] == k)[0].tolist()
+            # a patch is in one primitive or two (its normal-mapped and vertex-normal triangles)
+            assert sorted({q for p in mine for q in p.patches}) == np.nonzero(scene.patches["instance"] == k)[0].tolist()
             c = welded(mine)
             assert c["boundary"] == 0 and c["non_manifold"] == 0 and c["inconsistent"] == 0, (L, k, c)
     for nd in doc["nodes"]:
