@@ -25,8 +25,9 @@ At the coarsest level, in the browser (three.js in headless Chromium,
 ``tests/browser.py``, at nmpreview's automatic camera, 320 x 240): the mean
 per-pixel normal error of ours (its normal map) and of gltfpack's mesh at
 equal triangles (simplified from the fine BRepMesh with OCCT's exact
-normals at its nodes, drawn with them), both against the exact normal of
-the surface point seen at the pixel; over all pixels, and over those where
+normals at its nodes, drawn with them; both read back as float32, without
+the 8-bit step), both against the exact normal of the surface point seen at
+the pixel; over all pixels, and over those where
 both show the CAD face that the exact surface shows there (three.js's
 "face-id" frames): the first is dominated by the pixels where a coarse level
 shows another face (silhouettes and fillet edges), a geometric error that no
@@ -181,8 +182,8 @@ def browser_normal_errors(scene, cam, ours_glb: bytes, ids_glb: bytes, gp_glb: b
     mask, exact, face = exact_frame(scene, tessellate_cut(scene, e_ref)[0], cam)
     for name, data in (("ours.glb", ours_glb), ("ours-ids.glb", ids_glb), ("gltfpack.glb", gp_glb)):
         (workdir / name).write_bytes(data)
-    a = browser_frame(workdir / "ours.glb", cam, 0, "normals", workdir)
-    b = browser_frame(workdir / "gltfpack.glb", cam, 0, "nomap", workdir)
+    a = browser_frame(workdir / "ours.glb", cam, 0, "normals", workdir, precise=True)
+    b = browser_frame(workdir / "gltfpack.glb", cam, 0, "nomap", workdir, precise=True)
     both = binary_erosion(mask & (a[..., 3] > 0) & (b[..., 3] > 0), iterations=1)
     # the pixels where a coarse level shows another face than the exact surface carry a
     # geometric error (silhouettes, fillet edges) that no shading can mend

@@ -40,12 +40,16 @@ def _errors(text: str) -> tuple:
               help="The model's up axis; z is turned into glTF's +Y up by the root node.")
 @click.option("--instancing/--no-instancing", default=ExportOptions.instancing, show_default=True,
               help="Instances that place the same part share one mesh per level (nodes carry the placements).")
+@click.option("--vertex-normals", "vertex_deg", type=float, default=ExportOptions.vertex_deg, show_default=True,
+              metavar="DEG", help="Triangles whose vertex normals are within DEG of the surface (or constant) are "
+                                  "drawn without the normal map; 0: only constant normals.")
 @click.option("--json", "as_json", is_flag=True, help="Print the levels (error, triangles, bytes) as JSON.")
-def command(model, output, errors, resolution, up, instancing, as_json):
+def command(model, output, errors, resolution, up, instancing, vertex_deg, as_json):
     """Export MODEL.nmpack as glTF 2.0: crack-free LOD levels (MSFT_lod) with tangent-space normal maps."""
     from .scene import load_scene
 
-    opts = ExportOptions(errors=_errors(errors), resolution=resolution, up=up, instancing=instancing)
+    opts = ExportOptions(errors=_errors(errors), resolution=resolution, up=up, instancing=instancing,
+                         vertex_deg=vertex_deg)
     opts.validate()  # before the pack is read
     out = Path(output)
     if out.suffix.lower() not in (".glb", ".gltf"):

@@ -79,6 +79,21 @@ Contributor notes:
   step of a near-(0, 0, 1) normal is 0.45 deg): on flat-ish fine levels the
   map is no better than the vertex normals (filleted part at 1e-3x, 0.28
   against 0.19 deg), so the gain is at the coarse levels, where it matters.
+* Vertex-normal primitives (``vertex_deg``): where the interpolated vertex
+  normals are within 0.25 deg of the surface, or constant, the triangles
+  go into a primitive whose material has no normal map; the 8-bit map would
+  add 0.3-0.45 deg there. Threshold 0.25, 0.5 and 1.0 deg measured the same
+  on the wheel rim and the filleted part (the 20 deg corner-spread rule
+  decides); filleted part at 1e-2x: GLB 27.9 -> 24.2 KB, browser normal
+  error where the face matches 0.74 -> 0.69 deg.
+* An angular bound per level (re-tessellating patches whose corner normals
+  spread more than A deg at (A / spread)^2 of the error, in the same cut) was
+  measured and left out: at A = 60 deg as1's coarse level went from 792 to
+  1,792 triangles and its rod from 17 deg to the read-back floor in the
+  browser, but the race car nose went from 451 to 3,470 (its degenerate
+  patches keep their spread at the poles) and the wheel rim from 2,926 to
+  6,634; a coarse level is drawn where its error is under a pixel, and a
+  user who wants round rods there asks for a smaller error.
 * Texels that no triangle covers: copying the nearest covered texel failed
   where a patch covers no texel centre at all (slivers: every texel of
   the block then came from a neighbour); the closest point of the patch's
@@ -172,7 +187,7 @@ class ExportOptions:
             raise OptionsError(f"export: instancing must be True or False, not {self.instancing!r}")
         if isinstance(self.vertex_deg, bool) or not (isinstance(self.vertex_deg, (int, float))
                                                      and 0 <= self.vertex_deg <= 5):
-            raise OptionsError(f"export: vertex_deg must be a number of degrees in [0, 5], not {self.vertex_deg!r}")
+            raise OptionsError(f"export: --vertex-normals must be a number of degrees in [0, 5], not {self.vertex_deg!r}")
 
     def level_errors(self, extent_mm: float, chord_tol_mm: float = 0.0) -> np.ndarray:
         """The levels' errors in mm, finest first (checked: >= 1e-6x, distinct)."""

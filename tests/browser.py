@@ -29,10 +29,11 @@ CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--enable-unsaf
 _Y_UP = np.array([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]])  # CAD (z up) -> glTF (y up), the root node's rotation
 
 
-def browser_frame(glb: Path, cam, level: int, mode: str, workdir: Path, light=None) -> np.ndarray:
+def browser_frame(glb: Path, cam, level: int, mode: str, workdir: Path, light=None, precise: bool = False) -> np.ndarray:
     """(H, W, 4) uint8 frame of ``glb``'s scene ``level`` rendered by three.js in headless
     Chromium (tools/node/render.html) at nmpreview's camera ``cam`` (mm, z up); ``light``:
-    the point (mm) the shaded modes' light shines from, the eye by default."""
+    the point (mm) the shaded modes' light shines from, the eye by default; ``precise``:
+    float32 in [0, 1] read from a float render target instead (no 8-bit step)."""
     import base64
     import functools
     import http.server
@@ -59,7 +60,8 @@ def browser_frame(glb: Path, cam, level: int, mode: str, workdir: Path, light=No
         q = urlencode(dict(model=glb.name, w=cam.width, h=cam.height, fov=cam.fov_deg, eye=g(np.asarray(cam.eye) / 1e3),
                            target=g(np.asarray(cam.target) / 1e3), up=g(cam.up), near=cam.near / 1e3,
                            far=cam.far / 1e3, mode=mode, scene=level,
-                           **({} if light is None else {"light": g(np.asarray(light) / 1e3)})))
+                           **({} if light is None else {"light": g(np.asarray(light) / 1e3)}),
+                           **({"float": 1} if precise else {})))
         # on a loaded machine the page can still be loading three.js when
         # chromium dumps the DOM ("pending"): try again, with a fresh profile
         for attempt in range(3):
@@ -68,10 +70,13 @@ def browser_frame(glb: Path, cam, level: int, mode: str, workdir: Path, light=No
                                 f"http://127.0.0.1:{srv.server_address[1]}/render.html?{q}"],
                                capture_output=True, text=True, timeout=120)
             text = r.stdout.split('<pre id="out">', 1)[-1].split("</pre>", 1)[0]
-            if text.startswith("data:image/png;base64,"):
+            if text.startswith(("data:image/png;base64,", "data:application/octet-stream;base64,")):
                 break
     finally:
         srv.shutdown()
+    if text.startswith("data:application/octet-stream;base64,"):
+        px = np.frombuffer(base64.b64decode(text.split(",", 1)[1]), "<f4").reshape(cam.height, cam.width, 4)
+        return px[::-1].copy()  # GL rows run bottom to top
     if not text.startswith("data:image/png;base64,"):
         raise RuntimeError(f"the page gave no frame: {text[:300]!r} {r.stderr[-500:]}")
     return np.asarray(Image.open(io.BytesIO(base64.b64decode(text.split(",", 1)[1]))).convert("RGBA"))
@@ -118,7 +123,7 @@ def frame_faces(img) -> np.ndarray:
 def frame_normals(img, cam) -> np.ndarray:
     """World-space unit normals (H, W, 3) of a "normals" frame (view space: x right, y up, z to the eye)."""
     R, U, F = cam.basis()
-    nv = img[..., :3].astype(np.float64) / 255.0 * 2 - 1
+    nv = img[..., :3].astype(np.float64) * (1.0 if img.dtype.kind == "f" else 1 / 255.0) * 2 - 1
     world = nv[..., :1] * R + nv[..., 1:2] * U - nv[..., 2:3] * F
     return world / np.maximum(np.linalg.norm(world, axis=-1, keepdims=True), 1e-12)
 

@@ -39,6 +39,7 @@ from nmcompile.preview.gltf import (
     image_size,
     read_glb,
 )
+from nmcompile.errors import OptionsError
 from nmcompile.preview.meshio import edge_counts, weld
 
 NODE_TOOLS = ROOT / "tools" / "node"
@@ -265,9 +266,9 @@ def test_normal_map_shading(compiled):
     triangle, the normal a viewer reconstructs (bilinear lookup of the 8-bit map,
     T, B = cross(N, T) w and N interpolated and normalized; the interpolated
     vertex normals on the triangles drawn without the map) against the exact
-    normal at the parameter drawn there. Measured: mean 0.39 deg, p95 1.2 deg
+    normal at the parameter drawn there. Measured: mean 0.29 deg, p95 0.76 deg
     (0.41 and 1.2 with every triangle mapped); the interpolated vertex normals
-    alone: mean 1.64, p95 5.2."""
+    alone: mean 1.76, p95 5.7."""
     from nmcompile.nurbs import surface_normals
     from nmcompile.scale import recorded_extent
     from nmcompile.preview.scene import load_scene
@@ -279,7 +280,7 @@ def test_normal_map_shading(compiled):
     assert img.shape[:2] == (IH, IW) and IH & (IH - 1) == 0
     rect = scene.patches["atlas_rect"].astype(np.float64)
     rng = np.random.default_rng(3)
-    err_map, err_vertex = [], []
+    err_map, err_vertex, err_drawn_vertex = [], [], []
     for i, m in sorted(lev.meshes.items()):
         T, w = lev.tangent[i]
         N = m.normal
@@ -297,12 +298,18 @@ def test_normal_map_shading(compiled):
         c = _bilinear(img, t[:, 0], t[:, 1])
         seen = _unit(_unit(at(T)) * c[:, :1] + _unit(at(B)) * c[:, 1:2] + _unit(at(N)) * c[:, 2:3])
         seen[~lev.mapped[i]] = _unit(at(N))[~lev.mapped[i]]
+        err_drawn_vertex.append(np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", seen, exact), -1, 1)))[~lev.mapped[i]])
         err_map.append(np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", seen, exact), -1, 1))))
         err_vertex.append(np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", _unit(at(N)), exact), -1, 1))))
     em, ev = np.concatenate(err_map), np.concatenate(err_vertex)
     print(f"\nnormal map: mean {em.mean():.3f} p95 {np.quantile(em, 0.95):.3f} deg; vertex normals: mean "
           f"{ev.mean():.3f} p95 {np.quantile(ev, 0.95):.3f} deg over {len(em)} points")
     assert em.mean() < 0.6 and np.quantile(em, 0.95) < 1.5
+    # the triangles drawn with their vertex normals (a third of them) stay near the 0.25 deg of
+    # the rule (measured at the edge midpoints and centroid) at random points: mean 0.07, max 0.33
+    ed = np.concatenate(err_drawn_vertex)
+    print(f"vertex-normal triangles: {len(ed)}, mean {ed.mean():.3f} max {ed.max():.3f} deg")
+    assert len(ed) > 0.1 * len(em) and ed.mean() < 0.1 and ed.max() < 0.5
     assert em.mean() < 0.4 * ev.mean()
 
 
@@ -431,6 +438,9 @@ def test_options_validate():
         ExportOptions(errors=()).validate()
     with pytest.raises(Exception, match="export"):
         ExportOptions(up="x").validate()
+    for bad in (-0.1, 6.0, True, "0.25"):
+        with pytest.raises(OptionsError, match="export: --vertex-normals"):
+            ExportOptions(vertex_deg=bad).validate()
     e = ExportOptions(errors=("0.5", "1e-3x")).level_errors(1000.0, 0.01)
     assert e.tolist() == [0.5, 1.0]
     assert ExportOptions(errors=("1e-5x",)).level_errors(1000.0, 0.07).tolist() == [0.07]  # chord floor
