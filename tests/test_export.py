@@ -32,6 +32,7 @@ import numpy as np
 import pytest
 from conftest import GOOD_SHARED, ROOT
 from nmcompile.preview.gltf import (
+    CLOSEST_DEG,
     ExportOptions,
     accessor,
     build_level,
@@ -266,12 +267,14 @@ def test_normal_map_shading(compiled):
     triangle, the normal a viewer reconstructs (bilinear lookup of the 8-bit map,
     T, B = cross(N, T) w and N interpolated and normalized; the interpolated
     vertex normals on the triangles drawn without the map) against the exact
-    normal at the parameter drawn there. Measured: mean 0.29 deg, p95 0.76 deg
-    (0.41 and 1.2 with every triangle mapped); the interpolated vertex normals
-    alone: mean 1.76, p95 5.7."""
+    normal the map means to give there: at the surface point closest to the
+    drawn point (Newton from the interpolated parameter), or at that parameter
+    where the two normals part by more than CLOSEST_DEG. Measured: mean
+    0.36 deg, p95 1.3; the interpolated vertex normals alone: mean 1.76, p95 5.8."""
     from nmcompile.nurbs import surface_normals
-    from nmcompile.scale import recorded_extent
     from nmcompile.preview.scene import load_scene
+    from nmcompile.preview.shading_data import closest_points
+    from nmcompile.scale import recorded_extent
 
     scene = load_scene(compiled("wheel_rim.step"))
     lev = build_level(scene, 1e-2 * recorded_extent(scene.attrs), 1)
@@ -294,23 +297,29 @@ def test_normal_map_shading(compiled):
 
         uv = at(m.uv)
         exact = surface_normals(scene.geometry[i], uv[:, 0], uv[:, 1])
+        close = surface_normals(scene.geometry[i], *closest_points(scene.geometry[i], uv[:, 0], uv[:, 1], at(m.xyz)))
+        near = np.einsum("ij,ij->i", close, exact) >= np.cos(np.radians(CLOSEST_DEG))
+        exact[near] = close[near]
         t = at(tex)
         c = _bilinear(img, t[:, 0], t[:, 1])
         seen = _unit(_unit(at(T)) * c[:, :1] + _unit(at(B)) * c[:, 1:2] + _unit(at(N)) * c[:, 2:3])
         seen[~lev.mapped[i]] = _unit(at(N))[~lev.mapped[i]]
-        err_drawn_vertex.append(np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", seen, exact), -1, 1)))[~lev.mapped[i]])
-        err_map.append(np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", seen, exact), -1, 1))))
-        err_vertex.append(np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", _unit(at(N)), exact), -1, 1))))
+
+        def deg(a):
+            return np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", a, exact), -1, 1)))
+        err_drawn_vertex.append(deg(seen)[~lev.mapped[i]])
+        err_map.append(deg(seen))
+        err_vertex.append(deg(_unit(at(N))))
     em, ev = np.concatenate(err_map), np.concatenate(err_vertex)
-    print(f"\nnormal map: mean {em.mean():.3f} p95 {np.quantile(em, 0.95):.3f} deg; vertex normals: mean "
-          f"{ev.mean():.3f} p95 {np.quantile(ev, 0.95):.3f} deg over {len(em)} points")
-    assert em.mean() < 0.6 and np.quantile(em, 0.95) < 1.5
+    print(f"\nnormal map: mean {em.mean():.3f} median {np.median(em):.3f} p95 {np.quantile(em, 0.95):.3f} deg; "
+          f"vertex normals: mean {ev.mean():.3f} median {np.median(ev):.3f} p95 {np.quantile(ev, 0.95):.3f} deg "
+          f"over {len(em)} points")
+    assert em.mean() < 0.6 and np.quantile(em, 0.95) < 1.5 and em.mean() < 0.4 * ev.mean()
     # the triangles drawn with their vertex normals (a third of them) stay near the 0.25 deg of
     # the rule (measured at the edge midpoints and centroid) at random points: mean 0.07, max 0.33
     ed = np.concatenate(err_drawn_vertex)
     print(f"vertex-normal triangles: {len(ed)}, mean {ed.mean():.3f} max {ed.max():.3f} deg")
     assert len(ed) > 0.1 * len(em) and ed.mean() < 0.1 and ed.max() < 0.5
-    assert em.mean() < 0.4 * ev.mean()
 
 
 def test_levels_within_error_of_trimmed_face(compiled, tmp_path):
