@@ -131,5 +131,6 @@ def frame_normals(img, cam) -> np.ndarray:
 def normal_error(img, exact, mask, cam, unoriented: bool = False) -> np.ndarray:
     """Degrees between the frame's normals and ``exact`` on ``mask``; ``unoriented``: either
     side of the surface (a two-sided material turns the normal towards the eye)."""
-    c = np.einsum("ijk,ijk->ij", frame_normals(img, cam), exact)[mask]
+    # a NaN normal (a degenerate vertex normal, seen in a float read-back) counts as 90 deg off
+    c = np.nan_to_num(np.einsum("ijk,ijk->ij", frame_normals(img, cam), exact)[mask], nan=0.0)
     return np.degrees(np.arccos(np.clip(np.abs(c) if unoriented else c, -1, 1)))
