@@ -81,6 +81,16 @@ def faces_glb(items, normals=None, viewer=False) -> bytes:
             continue
         xyz = np.asarray(xyz, np.float64)
         n = None if normals is None else np.asarray(normals[k], np.float64)
+        if n is not None and len(tri):
+            # OCCT gives no normal at a pole or an apex: there the adjacent triangles' mean
+            t = np.asarray(tri, np.int64)
+            fn = np.cross(xyz[t[:, 1]] - xyz[t[:, 0]], xyz[t[:, 2]] - xyz[t[:, 0]])
+            fn *= np.sign(np.einsum("ij,ij->i", fn, n[t].sum(1)))[:, None]  # the face's side
+            mean = np.zeros_like(n)
+            for c in range(3):
+                np.add.at(mean, t[:, c], fn)
+            bad = np.linalg.norm(n, axis=1) < 1e-9
+            n[bad] = mean[bad]
         if viewer:
             xyz = xyz @ _Y_UP.T * 1e-3
             n = None if n is None else n @ _Y_UP.T

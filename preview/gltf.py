@@ -336,7 +336,7 @@ def _bake(scene, meshes, tangent, txy, r):
         with np.errstate(divide="ignore", invalid="ignore"):
             b1 = (q[:, 0] * e2[:, 1] - q[:, 1] * e2[:, 0]) / den
             b2 = (e1[:, 0] * q[:, 1] - e1[:, 1] * q[:, 0]) / den
-        b0 = 1 - b1 - b2
+            b0 = 1 - b1 - b2  # NaN where den is 0 (a degenerate UV triangle): never inside
         eps = 1e-9
         inside = (den != 0) & (b0 >= -eps) & (b1 >= -eps) & (b2 >= -eps)
         code = (ty - by0) * bw + (tx - bx0)
