@@ -71,11 +71,14 @@ _Y_UP = np.array([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]])
 
 def faces_glb(items, normals=None, viewer=False) -> bytes:
     """A GLB of (face_id, _, xyz, triangles, _) items: one node and mesh per face, named by its face id;
-    with ``normals`` (per item, (n, 3)) a NORMAL attribute; ``viewer``: in metres, y up (for the browser)."""
+    with ``normals`` (per item, (n, 3)) a NORMAL attribute; ``viewer``: in metres, y up, two-sided
+    (for the browser)."""
     from nmcompile.preview.gltf import _Buffer, _renorm
 
     buf = _Buffer()
     doc = {"asset": {"version": "2.0"}, "scene": 0, "scenes": [{"nodes": []}], "nodes": [], "meshes": []}
+    if viewer:  # two-sided: the triangles gltfpack's simplification flips still show (drawn unoriented)
+        doc["materials"] = [{"doubleSided": True}]
     for k, (fid, _, xyz, tri, _) in enumerate(items):
         if not len(tri):
             continue
@@ -103,7 +106,8 @@ def faces_glb(items, normals=None, viewer=False) -> bytes:
             if np.einsum("ij,ij->", np.cross(X[:, 1] - X[:, 0], X[:, 2] - X[:, 0]), n[tri].sum(1)) < 0:
                 tri = tri[:, ::-1]
         idx = buf.accessor(np.asarray(tri, "<u4").reshape(-1), "SCALAR", 34963)
-        doc["meshes"].append({"name": f"face {fid}", "primitives": [{"attributes": attrs, "indices": idx}]})
+        prim = {"attributes": attrs, "indices": idx, **({"material": 0} if viewer else {})}
+        doc["meshes"].append({"name": f"face {fid}", "primitives": [prim]})
         doc["nodes"].append({"name": f"face {fid}", "mesh": len(doc["meshes"]) - 1})
         doc["scenes"][0]["nodes"].append(len(doc["nodes"]) - 1)
     data = buf.data()
