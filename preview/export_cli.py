@@ -21,10 +21,10 @@ from .gltf import ExportOptions, export_gltf
 log = logging.getLogger("nmcompile")
 
 
-def _errors(text: str) -> tuple:
+def _errors(text: str, flag: str) -> tuple:
     items = tuple(x.strip() for x in str(text).split(",") if x.strip())
     if not items:
-        raise OptionsError("export: --errors needs at least one error (mm, or a multiple of the size like 1e-3x)")
+        raise OptionsError(f"export: {flag} needs at least one value (mm, or a multiple of the size like 1e-3x)")
     return items
 
 
@@ -32,8 +32,17 @@ def _errors(text: str) -> tuple:
 @click.argument("model", type=click.Path(dir_okay=False))
 @click.option("-o", "--output", required=True, type=click.Path(dir_okay=False),
               help="MODEL.glb (one file) or MODEL.gltf (+ MODEL.bin and MODEL_lodK.png beside it).")
-@click.option("--errors", default=",".join(ExportOptions.errors), show_default=True, metavar="E1,E2,...",
-              help="Geometric error of each LOD level: mm, or a multiple of the model's size ('1e-3x').")
+@click.option("--errors", default=None, metavar="E1,E2,...",
+              help="Geometric error of each LOD level: mm, or a multiple of the model's size ('1e-3x'). "
+                   f"[default: {','.join(ExportOptions.errors)}]")
+@click.option("--distances", default=None, metavar="D1,D2,...",
+              help="Instead of --errors: the viewing distance of each level (mm, or a multiple of the model's "
+                   "size, '3x'); its error is --pixel-error pixels there on a 1080-pixel-high screen at --fov.")
+@click.option("--pixel-error", type=float, default=ExportOptions.coverage_pixels, show_default=True, metavar="P",
+              help="Pixels of error a level may show: sets the levels' errors with --distances, and the "
+                   "MSFT_screencoverage hints either way.")
+@click.option("--fov", "fov_deg", type=float, default=ExportOptions.fov_deg, show_default=True, metavar="DEG",
+              help="Vertical field of view, degrees, for --distances.")
 @click.option("--resolution", type=int, default=ExportOptions.resolution, show_default=True,
               help="Normal-map texels per side per texel of the pack's atlas (1, 2, 4 or 8).")
 @click.option("--up", type=click.Choice(["z", "y"]), default=ExportOptions.up, show_default=True,
@@ -44,12 +53,16 @@ def _errors(text: str) -> tuple:
               metavar="DEG", help="Triangles whose vertex normals are within DEG of the surface (or constant) are "
                                   "drawn without the normal map; 0: only constant normals.")
 @click.option("--json", "as_json", is_flag=True, help="Print the levels (error, triangles, bytes) as JSON.")
-def command(model, output, errors, resolution, up, instancing, vertex_deg, as_json):
+def command(model, output, errors, distances, pixel_error, fov_deg, resolution, up, instancing, vertex_deg, as_json):
     """Export MODEL.nmpack as glTF 2.0: crack-free LOD levels (MSFT_lod) with tangent-space normal maps."""
     from .scene import load_scene
 
-    opts = ExportOptions(errors=_errors(errors), resolution=resolution, up=up, instancing=instancing,
-                         vertex_deg=vertex_deg)
+    if errors is not None and distances is not None:
+        raise OptionsError("export: give --errors or --distances, not both")
+    opts = ExportOptions(errors=ExportOptions.errors if errors is None else _errors(errors, "--errors"),
+                         distances=() if distances is None else _errors(distances, "--distances"),
+                         coverage_pixels=pixel_error, fov_deg=fov_deg, resolution=resolution, up=up,
+                         instancing=instancing, vertex_deg=vertex_deg)
     opts.validate()  # before the pack is read
     out = Path(output)
     if out.suffix.lower() not in (".glb", ".gltf"):
@@ -57,7 +70,7 @@ def command(model, output, errors, resolution, up, instancing, vertex_deg, as_js
     src = require_input(model)
     check_output(out)
     stem = out.stem
-    side = [out.with_name(f"{stem}.bin")] + [out.with_name(f"{stem}_lod{k}.png") for k in range(len(opts.errors))] \
+    side = [out.with_name(f"{stem}.bin")] + [out.with_name(f"{stem}_lod{k}.png") for k in range(opts.n_levels)] \
         if out.suffix.lower() == ".gltf" else []
     for p in [out] + side:
         refuse_overwrite(p, [src])

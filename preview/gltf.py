@@ -157,7 +157,14 @@ class ExportOptions:
         (1, 2, 4 or 8); 2 or 4 also widen the pack's 1-texel gutters to 2 or 4 texels.
     up: "z" (CAD convention; the root node turns it into glTF's +Y up) or "y".
     coverage_pixels / coverage_screen: the MSFT_screencoverage hints keep a
-        level's error below this many pixels on a screen this many pixels high.
+        level's error below this many pixels on a screen this many pixels high
+        (``--pixel-error``; 1080 px).
+    distances: instead of ``errors``, one viewing distance per level (mm or a
+        multiple of the extent, ``"3x"``): each level's error is
+        ``coverage_pixels`` pixels at that distance, on a ``coverage_screen``
+        pixel high screen with a vertical field of view of ``fov_deg``
+        (nmpreview's 35 deg): e = P * 2 d tan(fov / 2) / H. The coverage hints
+        then switch levels at those distances.
     roughness / metallic: the materials' PBR factors.
     instancing: instances that place the same part share one mesh per level
         (``preview.instancing``); False writes one mesh per instance (each
@@ -179,19 +186,34 @@ class ExportOptions:
     metallic: float = 0.0
     instancing: bool = True
     vertex_deg: float = 0.25
+    distances: tuple = ()
+    fov_deg: float = 35.0
+
+    @property
+    def n_levels(self) -> int:
+        return len(self.distances) if self.distances else len(self.errors)
 
     def validate(self) -> None:
         if not isinstance(self.errors, (tuple, list)) or not (1 <= len(self.errors) <= MAX_LEVELS):
             raise OptionsError(f"export: --errors needs 1 to {MAX_LEVELS} errors, comma separated")
         for e in self.errors:
             parse_length(e, "export", "--errors")
+        if not isinstance(self.distances, (tuple, list)) or len(self.distances) > MAX_LEVELS:
+            raise OptionsError(f"export: --distances needs 1 to {MAX_LEVELS} distances, comma separated")
+        for d in self.distances:
+            if parse_length(d, "export", "--distances")[0] <= 0:
+                raise OptionsError(f"export: --distances {d}: a distance must be > 0")
+        if isinstance(self.fov_deg, bool) or not (isinstance(self.fov_deg, (int, float)) and 1 <= self.fov_deg <= 170):
+            raise OptionsError(f"export: --fov must be 1 to 170 degrees, not {self.fov_deg!r}")
         if self.resolution not in RESOLUTIONS or isinstance(self.resolution, bool):
             raise OptionsError(f"export: --resolution must be {', '.join(map(str, RESOLUTIONS))} texels per "
                                f"pack texel, not {self.resolution!r}")
         if self.up not in ("z", "y"):
             raise OptionsError(f"export: --up must be 'z' or 'y', not {self.up!r}")
-        if not (np.isfinite(self.coverage_pixels) and self.coverage_pixels > 0):
-            raise OptionsError("export: coverage_pixels must be > 0")
+        if isinstance(self.coverage_pixels, bool) or not (isinstance(self.coverage_pixels, (int, float))
+                                                          and np.isfinite(self.coverage_pixels)
+                                                          and self.coverage_pixels > 0):
+            raise OptionsError(f"export: --pixel-error must be > 0 pixels, not {self.coverage_pixels!r}")
         if not (isinstance(self.coverage_screen, int) and self.coverage_screen >= 1):
             raise OptionsError("export: coverage_screen must be a whole number of pixels >= 1")
         if not (0 <= self.roughness <= 1 and 0 <= self.metallic <= 1):
@@ -205,19 +227,22 @@ class ExportOptions:
     def level_errors(self, extent_mm: float, chord_tol_mm: float = 0.0) -> np.ndarray:
         """The levels' errors in mm, finest first (checked: >= 1e-6x, distinct)."""
         self.validate()
+        flag, given = ("--distances", self.distances) if self.distances else ("--errors", self.errors)
+        # mm per pixel at distance 1 mm, on the screen the coverage hints assume
+        per_px = 2 * np.tan(np.radians(self.fov_deg) / 2) / self.coverage_screen
         mm = []
-        for e in self.errors:
-            x, rel = parse_length(e, "export", "--errors")
-            if rel and x < MIN_RELATIVE_ERROR:
-                raise OptionsError(f"export: --errors {e}: below {MIN_RELATIVE_ERROR:g}x the model's size")
+        for e in given:
+            x, rel = parse_length(e, "export", flag)
             v = x * extent_mm if rel else x
+            if self.distances:
+                v = float(self.coverage_pixels) * per_px * v
             if v < MIN_RELATIVE_ERROR * extent_mm:
-                raise OptionsError(f"export: --errors {e}: {v:.3g} mm is below {MIN_RELATIVE_ERROR:g}x the "
+                raise OptionsError(f"export: {flag} {e}: {v:.3g} mm is below {MIN_RELATIVE_ERROR:g}x the "
                                    f"model's size ({extent_mm:.4g} mm)")
             mm.append(max(v, chord_tol_mm))
         mm = np.sort(np.array(mm, np.float64))
         if len(np.unique(mm)) != len(mm):
-            raise OptionsError(f"export: --errors {','.join(map(str, self.errors))}: two levels have the same "
+            raise OptionsError(f"export: {flag} {','.join(map(str, given))}: two levels have the same "
                                f"error ({', '.join(f'{v:.4g}' for v in mm)} mm, chord tolerance {chord_tol_mm:.4g} mm)")
         return mm
 

@@ -435,11 +435,35 @@ def test_bad_input_exit_codes(compiled, tmp_path, capsys):
     for bad in ("1e-2x,abc", "", "0", "1e-2x,1e-2x", "1e-9x"):
         assert run_cli("export", pack, "-o", tmp_path / "b.glb", "--errors", bad) == 64, bad
     assert run_cli("export", pack, "-o", tmp_path / "b.glb", "--resolution", "3") == 64
+    for bad in (("--errors", "1e-2x", "--distances", "3x"), ("--distances", "0"), ("--distances", "abc"),
+                ("--distances", "3x", "--pixel-error", "0"), ("--distances", "3x", "--fov", "0")):
+        assert run_cli("export", pack, "-o", tmp_path / "b.glb", *bad) == 64, bad
     assert run_cli("export", pack, "-o", tmp_path / "nofolder" / "b.glb") == 73
     err = capsys.readouterr().err
     lines = [ln for ln in err.splitlines() if ln.strip()]
     assert lines and all(ln.startswith("nmcompile: error:") for ln in lines), lines
     assert "export" in err and not (tmp_path / "b.glb").exists()
+
+
+def test_levels_at_viewing_distances(compiled, tmp_path):
+    """--distances: each level's error is --pixel-error pixels at its distance on a
+    1080-pixel-high screen at --fov, and the MSFT_screencoverage hints switch levels
+    at those distances (the screen-height share the extent covers there)."""
+    from nmcompile.preview.scene import load_scene
+    from nmcompile.scale import recorded_extent
+
+    pack = compiled("surface_soup.iges")
+    out = tmp_path / "d.glb"
+    assert run_cli("export", pack, "-o", out, "--distances", "10x,2x", "--pixel-error", "2", "--fov", "40", "-q") == 0
+    assert_valid(out)
+    extent = recorded_extent(load_scene(pack).attrs)
+    doc, _ = read_glb(out.read_bytes())
+    lv = doc["extras"]["nmcompile"]["levels"]
+    height = 2 * np.tan(np.radians(20.0))  # the screen's height in mm per mm of distance
+    want = [2 * height * d * extent / 1080 for d in (2, 10)]  # finest (nearest) first
+    assert np.allclose([x["error_mm"] for x in lv], want, rtol=1e-12)
+    cov = doc["nodes"][doc["scenes"][0]["nodes"][0]]["extras"]["MSFT_screencoverage"]
+    assert np.isclose(cov[0], min(1.0, 1 / (height * 10)), rtol=1e-5) and cov[1] == 0.0
 
 
 def test_options_validate():
