@@ -31,7 +31,8 @@ the pixel; over all pixels, and over those where
 both show the CAD face that the exact surface shows there (three.js's
 "face-id" frames): the first is dominated by the pixels where a coarse level
 shows another face (silhouettes and fillet edges), a geometric error that no
-shading can mend, the second measures the shading.
+shading can mend, the second measures the shading. A table of these follows
+the main one.
 
 Issue 15's target: at equal triangles, lower error than gltfpack's
 simplification and at most 1/3 of its per-pixel normal error at the
@@ -305,6 +306,15 @@ def main(argv=None):
                       f"{row['ours_same_deg'] / row['gp_same_deg']:.2f} -->", flush=True)
             if a.equal_error:
                 print(f"<!-- gltfpack tries (ratio, triangles, max err / e): {row['gp_tries']} -->", flush=True)
+    seen = [r for r in rows if "ours_deg" in r]
+    if seen:
+        print("\n| model | ours deg | gltfpack deg | ratio | same-face ours | same-face gltfpack | ratio (pixels) |")
+        print("|---|---|---|---|---|---|---|")
+        for r in seen:
+            same = (f"{r['ours_same_deg'] / r['gp_same_deg']:.2f}" if r["gp_same_deg"] > 1e-3 else "-") \
+                if r["same_pixels"] else "n/a"
+            print(f"| {r['model']} | {r['ours_deg']:.3f} | {r['gp_deg']:.3f} | {r['ours_deg'] / r['gp_deg']:.2f} | "
+                  f"{r['ours_same_deg']:.3f} | {r['gp_same_deg']:.3f} | {same} ({r['same_pixels']:,}) |")
     return rows
 
 
