@@ -284,7 +284,7 @@ def main(argv=None):
             if a.normals and r == max(float(x) for x in a.levels.split(",")):  # the coarsest level
                 from nmcompile.preview.view import auto_camera
 
-                cam = auto_camera(scene.bounds, (320, 240), 35.0)
+                cam = auto_camera(scene.bounds, (320, 240), 35.0, points=scene.proxy.framing_points)
                 viewer_glb = gltfpack(pack, faces_glb(fine, face_normals(faces, fine), viewer=True), ratio)
                 with tempfile.TemporaryDirectory() as d:
                     row.update(browser_normal_errors(
