@@ -21,7 +21,7 @@ from .gltf import ExportOptions, export_gltf
 log = logging.getLogger("nmcompile")
 
 
-def _errors(text: str, flag: str) -> tuple:
+def _values(text: str, flag: str) -> tuple:
     items = tuple(x.strip() for x in str(text).split(",") if x.strip())
     if not items:
         raise OptionsError(f"export: {flag} needs at least one value (mm, or a multiple of the size like 1e-3x)")
@@ -59,8 +59,8 @@ def command(model, output, errors, distances, pixel_error, fov_deg, resolution, 
 
     if errors is not None and distances is not None:
         raise OptionsError("export: give --errors or --distances, not both")
-    opts = ExportOptions(errors=ExportOptions.errors if errors is None else _errors(errors, "--errors"),
-                         distances=() if distances is None else _errors(distances, "--distances"),
+    opts = ExportOptions(errors=ExportOptions.errors if errors is None else _values(errors, "--errors"),
+                         distances=() if distances is None else _values(distances, "--distances"),
                          coverage_pixels=pixel_error, fov_deg=fov_deg, resolution=resolution, up=up,
                          instancing=instancing, vertex_deg=vertex_deg)
     opts.validate()  # before the pack is read

@@ -130,9 +130,9 @@ from nmcompile.nurbs import surface_derivs, surface_normals
 from nmcompile.scale import parse_length, recorded_extent
 
 from .instancing import placements
-from .shading_data import closest_points
+from .shading_data import CONSTANT_DEG, VERTEX_SPREAD_DEG, closest_points, vertex_normal_deviation
 
-__all__ = ["CLOSEST_DEG", "MAX_LEVELS", "Export", "ExportOptions", "accessor", "export_gltf", "read_glb"]
+__all__ = ["CLOSEST_DEG", "MAX_LEVELS", "Export", "ExportOptions", "accessor", "drawn_normals", "export_gltf", "read_glb"]
 
 MAX_LEVELS = 8
 CLOSEST_DEG = 2.0  # the bake takes the closest surface point's normal where it is this close to the parameter's
@@ -389,16 +389,7 @@ def _bake(scene, meshes, tangent, txy, r):
         def interp(a):
             return np.einsum("nj,njd->nd", bary, a[corners])
 
-        # the surface point closest to the drawn point (Newton from the interpolated
-        # parameter) is nearer to where a view ray meets the surface than that parameter's
-        # own point, unless their normals part by more than CLOSEST_DEG: a coarse chord
-        # near a fillet's axis, where the closest point runs round the tube
-        uvp = interp(m.uv)
-        n_exact = surface_normals(scene.geometry[i], uvp[:, 0], uvp[:, 1])
-        uc, vc = closest_points(scene.geometry[i], uvp[:, 0], uvp[:, 1], interp(m.xyz))
-        n_close = surface_normals(scene.geometry[i], uc, vc)
-        near = np.einsum("ij,ij->i", n_close, n_exact) >= np.cos(np.radians(CLOSEST_DEG))
-        n_exact[near] = n_close[near]
+        n_exact = drawn_normals(scene.geometry[i], interp(m.uv), interp(m.xyz))
         Ti, _ = _unit(interp(T))
         Bi, _ = _unit(interp(B))
         Ni, _ = _unit(interp(N))
@@ -454,12 +445,24 @@ def _closest_on_triangles(q, P, tri, chunk=1 << 21):
     return best_k, best_b
 
 
+def drawn_normals(geometry, uv: np.ndarray, xyz: np.ndarray) -> np.ndarray:
+    """The exact normal (n, 3) a texel holds for the drawn points ``xyz`` (n, 3) of a triangle,
+    whose interpolated parameters are ``uv`` (n, 2): at the surface point closest to the drawn
+    point (Newton from ``uv``), nearer than ``uv``'s own point to where a view ray meets the
+    surface, unless the two normals part by more than CLOSEST_DEG (a coarse chord near a
+    fillet's axis, where the closest point runs round the tube); then at ``uv``."""
+    n = surface_normals(geometry, uv[:, 0], uv[:, 1])
+    close = surface_normals(geometry, *closest_points(geometry, uv[:, 0], uv[:, 1], xyz))
+    near = np.einsum("ij,ij->i", close, n) >= np.cos(np.radians(CLOSEST_DEG))
+    n[near] = close[near]
+    return n
+
+
 def build_level(scene, error_mm: float, r: int, patches=None, vertex_deg: float = 0.25) -> _Level:
     """Tessellate every patch (or ``patches``: a bool mask; the others' blocks stay gutter)
     at ``error_mm`` against one cut, its frames, which triangles need the normal map
     (``ExportOptions.vertex_deg``) and the map (blocks of patches that need none stay gutter)."""
     from .lod import tessellate_cut
-    from .shading_data import CONSTANT_DEG, VERTEX_SPREAD_DEG, vertex_normal_deviation
 
     e = np.full(scene.n_patches, float(error_mm))
     if patches is not None:

@@ -32,10 +32,10 @@ import numpy as np
 import pytest
 from conftest import GOOD_SHARED, ROOT
 from nmcompile.preview.gltf import (
-    CLOSEST_DEG,
     ExportOptions,
     accessor,
     build_level,
+    drawn_normals,
     export_gltf,
     image_size,
     read_glb,
@@ -269,11 +269,9 @@ def test_normal_map_shading(compiled):
     vertex normals on the triangles drawn without the map) against the exact
     normal the map means to give there: at the surface point closest to the
     drawn point (Newton from the interpolated parameter), or at that parameter
-    where the two normals part by more than CLOSEST_DEG. Measured: mean
+    where the two normals part by more than CLOSEST_DEG (``drawn_normals``). Measured: mean
     0.36 deg, p95 1.3; the interpolated vertex normals alone: mean 1.76, p95 5.8."""
-    from nmcompile.nurbs import surface_normals
     from nmcompile.preview.scene import load_scene
-    from nmcompile.preview.shading_data import closest_points
     from nmcompile.scale import recorded_extent
 
     scene = load_scene(compiled("wheel_rim.step"))
@@ -295,11 +293,7 @@ def test_normal_map_shading(compiled):
         def at(a):
             return np.einsum("nj,njd->nd", b, a[m.triangles])
 
-        uv = at(m.uv)
-        exact = surface_normals(scene.geometry[i], uv[:, 0], uv[:, 1])
-        close = surface_normals(scene.geometry[i], *closest_points(scene.geometry[i], uv[:, 0], uv[:, 1], at(m.xyz)))
-        near = np.einsum("ij,ij->i", close, exact) >= np.cos(np.radians(CLOSEST_DEG))
-        exact[near] = close[near]
+        exact = drawn_normals(scene.geometry[i], at(m.uv), at(m.xyz))
         t = at(tex)
         c = _bilinear(img, t[:, 0], t[:, 1])
         seen = _unit(_unit(at(T)) * c[:, :1] + _unit(at(B)) * c[:, 1:2] + _unit(at(N)) * c[:, 2:3])
