@@ -350,6 +350,21 @@ def _inside_regions(tri, V, trim, seg_a, seg_b):
     return keep
 
 
+def _trim_pieces(t, trim) -> np.ndarray:
+    """(k, 2) the pieces the CDT split trim edges into where constraints
+    cross or overlap: walls as much as the trim edges themselves (without
+    them a region leaks through the crossing, and a self-crossing loop's
+    outside is voted in with the inside)."""
+    if not t.piece_to_originals_count():
+        return np.zeros((0, 2), np.int64)
+    n = int(max(t.vertices_count(), 1))
+    ts = np.sort(trim, axis=1)
+    walls = set((ts[:, 0] * n + ts[:, 1]).tolist())
+    out = [(k.v1, k.v2) for k, originals in t.piece_to_originals.items()
+           if any(min(o.v1, o.v2) * n + max(o.v1, o.v2) in walls for o in originals)]
+    return np.array(out, np.int64).reshape(-1, 2)
+
+
 def _triangulate(verts, edges, seg_a, seg_b, n_trim):
     """CDT of verts (n, 2) with constraint edges, kept where the trim segments
     seg_a -> seg_b say inside (even-odd at each centroid: the CDT's own hole
@@ -374,7 +389,7 @@ def _triangulate(verts, edges, seg_a, seg_b, n_trim):
     v = t.vertices_array()
     V = np.column_stack([v["x"], v["y"]])
     if len(tri):
-        tri = tri[_inside_regions(tri, V, e[is_trim], seg_a, seg_b)]
+        tri = tri[_inside_regions(tri, V, np.concatenate([e[is_trim], _trim_pieces(t, e[is_trim])]), seg_a, seg_b)]
     # back to the caller's indices; crossing vertices follow the input ones
     back = np.concatenate([rep, len(verts) + np.arange(len(V) - len(rep))])
     return back[tri], np.concatenate([verts, V[len(rep):]])
@@ -447,7 +462,7 @@ def _run(G, X, rev, luv, off, pl, sxyz, sid, errors, o: TessellateOptions) -> li
         # the CDT of each patch going on: its triangles (pythoncdt's structured
         # array: vertices, neighbours) and the vertices it added where
         # constraints cross (it keeps its input's coordinates and order)
-        tris, extras, n_tri, n_extra = [], [], [], []
+        tris, extras, n_tri, n_extra, pieces, n_piece = [], [], [], [], [], []
         a = b = 0
         for _, ca, ea in active.tolist():
             t = new(ins, cross, 0.0)
@@ -463,11 +478,19 @@ def _run(G, X, rev, luv, off, pl, sxyz, sid, errors, o: TessellateOptions) -> li
                 extra = t.vertices_array()[ca - a:]
                 extras.append(extra)
                 n_extra.append(len(extra))
+            if t.piece_to_originals_count():  # constraints crossed or overlapped: trim_with_pieces
+                pc = [(k.v1, k.v2, o.v1, o.v2) for k, originals in t.piece_to_originals.items() for o in originals]
+                pieces.append(np.array(pc, np.int64))
+                n_piece.append(len(pc))
+            else:
+                n_piece.append(0)
             a, b = ca, ea
         TRI6 = np.frombuffer(np.concatenate(tris) if len(tris) > 1 else tris[0], np.uint32).reshape(-1, 6)
         EXTRA = np.frombuffer(np.concatenate(extras), np.float64).reshape(-1, 2) if extras else _NO_EXTRA
+        PIECES = np.concatenate(pieces) if pieces else _NO_PIECES
         meta, merr, TRI, UV, XYZ, NRM, ST, SEAM, active, CV, EC, SF, SI = _k.tess_step(
-            active, p, TRI6, EXTRA, np.array(n_tri), np.array(n_extra), SF, SI, SO, H, G, X, rev, errors,
+            active, p, TRI6, EXTRA, np.array(n_tri), np.array(n_extra), PIECES, np.array(n_piece, np.int64),
+            SF, SI, SO, H, G, X, rev, errors,
             o.refine_passes, _TANGENTIAL_SHARE, SINGULAR_TOL, _STALL_WINDOW, _STALL_GAIN, _STALL_GROWTH)
         merr = merr.tolist()
         meta = meta.tolist()
@@ -486,6 +509,7 @@ def _run(G, X, rev, luv, off, pl, sxyz, sid, errors, o: TessellateOptions) -> li
 
 
 _NO_EXTRA = np.zeros((0, 2))
+_NO_PIECES = np.zeros((0, 4), np.int64)
 
 
 def _table_of(s: Surface):

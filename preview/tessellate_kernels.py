@@ -2197,12 +2197,38 @@ def tess_begin(G, X, LUV, OFF, PL, ERR, SXYZ, SID, samples, max_depth, start_cel
 
 
 @njit(cache=True, error_model="numpy")
-def tess_step(active, p, TRI6, EXTRA, n_tri, n_extra, SF, SI, SO, H, G, X, REV, ERR, passes, share, singular_tol,
-              window, gain, growth):
+def trim_with_pieces(trim, pieces, n):
+    """``tessellate._trim_pieces``: trim edges (k, 2) plus the CDT's pieces of
+    them (rows of ``pieces``: piece v1, v2, one original edge's v1, v2) over
+    n vertices: where constraints cross, the pieces are the walls."""
+    if pieces.shape[0] == 0:
+        return trim
+    tc = np.empty(trim.shape[0], np.int64)
+    for i in range(trim.shape[0]):
+        tc[i] = min(trim[i, 0], trim[i, 1]) * n + max(trim[i, 0], trim[i, 1])
+    tc = _sort(tc)
+    keep = np.zeros(pieces.shape[0], np.bool_)
+    for i in range(pieces.shape[0]):
+        keep[i] = _contains(tc, min(pieces[i, 2], pieces[i, 3]) * n + max(pieces[i, 2], pieces[i, 3]))
+    out = np.empty((trim.shape[0] + keep.sum(), 2), np.int64)
+    out[:trim.shape[0]] = trim
+    m = trim.shape[0]
+    for i in range(pieces.shape[0]):
+        if keep[i]:
+            out[m, 0] = pieces[i, 0]
+            out[m, 1] = pieces[i, 1]
+            m += 1
+    return out
+
+
+@njit(cache=True, error_model="numpy")
+def tess_step(active, p, TRI6, EXTRA, n_tri, n_extra, PIECES, n_piece, SF, SI, SO, H, G, X, REV, ERR, passes, share,
+              singular_tol, window, gain, growth):
     """Pass p of the patches ``active`` (rows as ``tess_begin``'s; the i-th
     patch's CDT gave n_tri[i] triangles of TRI6 (t, 6: vertices, then
     neighbours) over its input vertices and the n_extra[i] crossing vertices
-    of EXTRA, each after the previous patch's): the check pass, then the next
+    of EXTRA, and split constraints into the n_piece[i] rows of PIECES (as
+    ``trim_with_pieces``), each after the previous patch's): the check pass, then the next
     CDT input (``split``; its state goes to new buffers, SO[j] is updated) or
     ``finish`` and the limit normals.  Returns the finished patches' rows (patch id, status: 0 a mesh,
     1 empty; crossings, folds, why: 0 "", 1 "offset", 2 "stalled", 3 "passes";
@@ -2225,6 +2251,7 @@ def tess_step(active, p, TRI6, EXTRA, n_tri, n_extra, SF, SI, SO, H, G, X, REV, 
     nd = 0
     t_at = 0
     x_at = 0
+    pc_at = 0
     SF2 = np.empty(1024)
     SI2 = np.empty(1024, np.int64)
     nsf = np.int64(0)
@@ -2242,8 +2269,10 @@ def tess_step(active, p, TRI6, EXTRA, n_tri, n_extra, SF, SI, SO, H, G, X, REV, 
         error = ERR[j]
         tri6 = TRI6[t_at:t_at + n_tri[i]]
         extra = EXTRA[x_at:x_at + n_extra[i]]
+        pieces = PIECES[pc_at:pc_at + n_piece[i]]
         t_at += n_tri[i]
         x_at += n_extra[i]
+        pc_at += n_piece[i]
         (origin, scale, B, e, inner_uv, cons, bnd_uv, bnd_xyz, bnd_id, bnd_off, bnd_d1, bnd_st, rep, cverts,
          trim) = _unpack(SF, SI, SO, j)
         ku, kv, pu, pv, nu, nv, L, ref, rational, D = _surface(G, j)
@@ -2252,7 +2281,7 @@ def tess_step(active, p, TRI6, EXTRA, n_tri, n_extra, SF, SI, SO, H, G, X, REV, 
         vx, vy = V[:, 0], V[:, 1]
         n_in = B.shape[0] + inner_uv.shape[0]
         tri, uv, xyz, d1, st_v, err_t, fixable, worst_uv, inner_side, n_cross, fmax, bad = check(
-            tri6[:, :3], vx, vy, rep, n_in, trim, B, e, ku, kv, pu, pv, nu, nv, L, ref, rational,
+            tri6[:, :3], vx, vy, rep, n_in, trim_with_pieces(trim, pieces, V.shape[0] + 1), B, e, ku, kv, pu, pv, nu, nv, L, ref, rational,
             tku, tkv, tpu, tpv, tnu, tnv, tL, tref, trational, bnd_uv, inner_uv, bnd_xyz, bnd_off, bnd_d1, bnd_st,
             origin, scale, error, share, W)
         if tri.shape[0] == 0:

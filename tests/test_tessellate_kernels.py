@@ -79,3 +79,44 @@ def test_many_keeps_patches_apart(compiled):
     assert len(got[1].triangles) == 0
     got[0].xyz[:] = 0  # its own arrays
     assert got[2].xyz.any()
+
+
+def _even_odd(points, loop):
+    """Inside a closed polygon by the even-odd rule (a ray along +u), for the oracle."""
+    a, b = loop, np.roll(loop, -1, axis=0)
+    u, v = points[:, None, 0], points[:, None, 1]
+    straddle = (a[None, :, 1] > v) != (b[None, :, 1] > v)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x = a[None, :, 0] + (v - a[None, :, 1]) * (b[None, :, 0] - a[None, :, 0]) / (b[None, :, 1] - a[None, :, 1])
+    return (straddle & (x > u)).sum(1) % 2 == 1
+
+
+def test_a_self_crossing_loop_keeps_only_its_inside():
+    """A trim loop whose segments cross (a face of the headband has two such
+    spikes): the CDT splits the crossing segments, and the pieces must stay
+    walls, or the outside leaks into the inside's region and is kept with
+    it (the headband's plane 260 had triangles 2.9 mm off the face)."""
+    from nmcompile.nurbs import Surface
+
+    grid = np.array([[[100.0 * u, 100.0 * v, 0.0, 1.0] for v in (0, 1)] for u in (0, 1)])
+    plane = Surface(1, 1, np.array([0.0, 0, 1, 1]), np.array([0.0, 0, 1, 1]), grid)
+    # a U (the notch between u = 0.4 and 0.6 is outside) whose right side
+    # doubles back across itself at (0.9, 0.5)
+    loop = np.array([[0.1, 0.1], [0.9, 0.1], [0.9, 0.6], [0.97, 0.5], [0.85, 0.5], [0.9, 0.9], [0.6, 0.9],
+                     [0.6, 0.3], [0.4, 0.3], [0.4, 0.9], [0.1, 0.9]])
+    xyz = np.column_stack([100 * loop, np.zeros(len(loop))])
+    args = (plane, plane, loop, np.array([0, len(loop)]), xyz, np.arange(len(loop)), 0.01)
+    rng = np.random.default_rng(3)
+    for m in (tessellate(*args), tessellate_reference(*args)):
+        assert m.crossings >= 1 and len(m.triangles)
+        P = m.uv[m.triangles]
+        d1, d2 = P[:, 1] - P[:, 0], P[:, 2] - P[:, 0]
+        area = 0.5 * np.abs(d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0])
+        # every triangle inside: random points of each, by the even-odd rule
+        w = rng.dirichlet(np.ones(3), size=(len(P), 16))
+        pts = np.einsum("tsk,tkd->tsd", w, P).reshape(-1, 2)
+        assert _even_odd(pts, loop).all(), "triangles outside the loop"
+        # and the whole inside covered: the kept area is the even-odd area
+        g = (np.arange(1000) + 0.5) / 1000
+        cells = np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
+        assert abs(area.sum() - _even_odd(cells, loop).mean()) < 2e-3

@@ -130,6 +130,27 @@ def test_triangles_within_bound_of_trimmed_face(compiled, name, rel, per_triangl
     assert r["over_bound"] <= 1.0 + 1e-9, r["worst"]
 
 
+
+@pytest.mark.slow
+def test_self_crossing_trim_loops_stay_on_the_face(compiled):
+    """The headband's planes 243 and 260 are trimmed by a loop whose edges
+    cross (a spike doubling back on itself, 5 crossings each): the CDT splits
+    the crossing segments, and where their pieces were not walls the notch
+    outside the face was voted in with the inside, 16e off the face at
+    1e-3x (BRepMesh gave 243 no triangles and 260 the same overhang)."""
+    from nmcompile.preview.scene import load_scene
+
+    name = "headphone_headband_ploopy.step"
+    scene = load_scene(compiled(name))
+    errors = np.full(scene.n_patches, np.inf)
+    planes = np.isin(scene.patches["face_id"], [243, 260])
+    assert planes.sum() == 2
+    errors[planes] = 1e-3 * recorded_extent(scene.attrs)
+    r = measure(scene, faces_of(name), errors, 8)
+    print(f"\n{name} planes 243, 260 at 1e-3x: {r['triangles']} triangles, max {r['max']:.3f}e, "
+          f"worst / bound {r['over_bound']:.3f}; {r['worst']}")
+    assert r["over_bound"] <= 1.0 + 1e-9, r["worst"]
+
 MIXED = [
     pytest.param("filleted_part.step", 1e-3, 2, id="filleted_part-seed2"),
     pytest.param("filleted_part.step", 1e-3, 3, id="filleted_part-seed3", marks=pytest.mark.slow),
