@@ -21,8 +21,10 @@ them) are measured the same way, each triangle against its own patch's
 error (``test_mixed_cut_triangles_within_bound_of_trimmed_face``).
 
 Each case prints max and p99 distance / e (seam and interior triangles
-apart) and the worst patches; ``-s`` shows them.  Failing cases at the time
-of writing are ``xfail(strict=False)`` with their measured numbers.
+apart) and the worst patches; ``-s`` shows them.  No case is marked xfail:
+the last three (race car at 1e-4x, tail section at 1e-3x and 1e-4x) pass
+since the polyline bounds the surface image of UV chords and the size comes
+from the trimmed faces.
 """
 
 from __future__ import annotations
@@ -96,24 +98,17 @@ def measure(scene, faces: TrimmedFaces, errors: np.ndarray, per_triangle: int, s
                 seam_bound=(e + chord) / e, worst=[(p, round(a, 3), round(b, 3), round(c, 3)) for p, a, b, c in worst])
 
 
-def _xfail(reason):
-    return pytest.mark.xfail(strict=False, reason=reason)
-
-
 CASES = [
     pytest.param("wheel_rim.step", 1e-3, 2, 1.0, id="wheel_rim-1e-3"),
     pytest.param("wheel_rim.step", 1e-4, 2, 0.12, id="wheel_rim-1e-4-subset"),
     pytest.param("wheel_rim.step", 1e-4, 1, 1.0, id="wheel_rim-1e-4", marks=pytest.mark.slow),
     # was 3.26e (patch 6) before the polyline and seamgraph bounded the surface image of UV chords
     pytest.param("race_car_nose_ansys.stp", 1e-3, 1, 1.0, id="race_car_nose-1e-3", marks=pytest.mark.slow),
-    pytest.param("race_car_nose_ansys.stp", 1e-4, 1, 1.0, id="race_car_nose-1e-4", marks=[pytest.mark.slow, _xfail(
-        "issue 11: patch 6 at 12.2e (check pass 9.7e), patch 135 at 2.3e, measured at HEAD 9f4e50f")]),
-    pytest.param("tail_section_asm_analysissitus.stp", 1e-3, 1, 1.0, id="tail_section-1e-3",
-                 marks=[pytest.mark.slow, _xfail("issue 11 reported 2.4e; measured 0.96e at HEAD 9f4e50f, where the "
-                                                 "size is OCCT's control-point box (2,391 mm, 2.9x the geometry)")]),
-    pytest.param("tail_section_asm_analysissitus.stp", 1e-4, 1, 1.0, id="tail_section-1e-4",
-                 marks=[pytest.mark.slow, _xfail("issue 11: patches 6, 8, 59, 335 at 6.9e (check pass 5.4e), measured "
-                                                 "at HEAD 9f4e50f (size 2,391 mm)")]),
+    # issue 11 measured 12.3e (patch 6); 1.117e on seam triangles (bound 2e), 0.998e inside, at 151d38b
+    pytest.param("race_car_nose_ansys.stp", 1e-4, 1, 1.0, id="race_car_nose-1e-4", marks=pytest.mark.slow),
+    # issue 11 measured 2.4e and 10.2e; at 151d38b 1e-4x is 1.038e on seam triangles, 0.991e inside
+    pytest.param("tail_section_asm_analysissitus.stp", 1e-3, 1, 1.0, id="tail_section-1e-3", marks=pytest.mark.slow),
+    pytest.param("tail_section_asm_analysissitus.stp", 1e-4, 1, 1.0, id="tail_section-1e-4", marks=pytest.mark.slow),
 ]
 
 
