@@ -12,7 +12,10 @@
    loop points of the current Seam Graph cut, go into a constrained Delaunay
    triangulation (``pythoncdt``) with the loop segments and the sides of the
    kd cells clear of the trim as constraints; triangles whose centroid is
-   outside the region (even-odd over the trim segments) are dropped.
+   outside the region (even-odd over the trim segments) are dropped.  Where
+   trim segments cross (a file's loop doubling back on itself, as on two
+   planes of the headband), the CDT splits them, and the pieces stay walls
+   between regions (``_trim_pieces``).
 3. A check pass samples every triangle (centroid, three inner points, the
    midpoints of inner edges) against the surface at the same barycentric
    parameters; triangles still above the error get their worst sample as a

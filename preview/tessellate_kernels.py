@@ -8,8 +8,8 @@ positions, the check pass's samples and errors), ``split`` between passes
 (new points, split constraints, the next CDT input), and ``finish`` (folds,
 orientation, compaction, normals, texture coordinates).  The numpy steps
 of ``tessellate.py`` (``_kd_cells``, ``_inner_corners``, ``_triangulate``,
-``_inside_regions``, ``_triangle_errors``, ``_split_failing``,
-``_cancel_folds``, ``_finish``) are the reference: these kernels run the
+``_inside_regions``, ``_trim_pieces``, ``_triangle_errors``,
+``_split_failing``, ``_cancel_folds``, ``_finish``) are the reference: these kernels run the
 same algorithms point by point, cell by cell, triangle by triangle.
 
 Same bytes as the reference, where it can be had: the surface evaluator is
@@ -37,7 +37,7 @@ from numba import njit
 
 __all__ = ["surface_nets", "kd_cells", "prepare", "cdt_input", "check", "split", "finish", "inside",
            "inside_regions", "triangle_errors", "cancel_folds", "surface_d1", "limit_normal", "surface_block",
-           "vertices_eval", "work", "tess_begin", "tess_step"]
+           "vertices_eval", "work", "tess_begin", "tess_step", "trim_with_pieces"]
 
 
 # --------------------------------------------------------------------------
@@ -2280,8 +2280,9 @@ def tess_step(active, p, TRI6, EXTRA, n_tri, n_extra, PIECES, n_piece, SF, SI, S
         V = cverts if extra.shape[0] == 0 else np.concatenate((cverts, extra))
         vx, vy = V[:, 0], V[:, 1]
         n_in = B.shape[0] + inner_uv.shape[0]
+        walls = trim_with_pieces(trim, pieces, V.shape[0] + 1)
         tri, uv, xyz, d1, st_v, err_t, fixable, worst_uv, inner_side, n_cross, fmax, bad = check(
-            tri6[:, :3], vx, vy, rep, n_in, trim_with_pieces(trim, pieces, V.shape[0] + 1), B, e, ku, kv, pu, pv, nu, nv, L, ref, rational,
+            tri6[:, :3], vx, vy, rep, n_in, walls, B, e, ku, kv, pu, pv, nu, nv, L, ref, rational,
             tku, tkv, tpu, tpv, tnu, tnv, tL, tref, trational, bnd_uv, inner_uv, bnd_xyz, bnd_off, bnd_d1, bnd_st,
             origin, scale, error, share, W)
         if tri.shape[0] == 0:
