@@ -22,9 +22,8 @@ error (``test_mixed_cut_triangles_within_bound_of_trimmed_face``).
 
 Each case prints max and p99 distance / e (seam and interior triangles
 apart) and the worst patches; ``-s`` shows them.  No case is marked xfail:
-the last three (race car at 1e-4x, tail section at 1e-3x and 1e-4x) pass
-since the polyline bounds the surface image of UV chords and the size comes
-from the trimmed faces.
+the last three (race car at 1e-4x, tail section at 1e-3x and 1e-4x) were
+measured passing at 151d38b (their numbers are in the comments of CASES).
 """
 
 from __future__ import annotations
@@ -125,7 +124,6 @@ def test_triangles_within_bound_of_trimmed_face(compiled, name, rel, per_triangl
     assert r["over_bound"] <= 1.0 + 1e-9, r["worst"]
 
 
-
 @pytest.mark.slow
 def test_self_crossing_trim_loops_stay_on_the_face(compiled):
     """The headband's planes 243 and 260 are trimmed by a loop whose edges
@@ -145,6 +143,7 @@ def test_self_crossing_trim_loops_stay_on_the_face(compiled):
     print(f"\n{name} planes 243, 260 at 1e-3x: {r['triangles']} triangles, max {r['max']:.3f}e, "
           f"worst / bound {r['over_bound']:.3f}; {r['worst']}")
     assert r["over_bound"] <= 1.0 + 1e-9, r["worst"]
+
 
 MIXED = [
     pytest.param("filleted_part.step", 1e-3, 2, id="filleted_part-seed2"),
