@@ -103,17 +103,22 @@ class Patches(dict):
             if k in CSR_KEYS.values() or k.endswith("_offsets"):
                 continue
             if k in CSR_KEYS:
-                off = self[CSR_KEYS[k]]
-                parts = [v[off[i]:off[i + 1]] for i in idx]
-                out[k] = np.concatenate(parts) if parts else v[:0]
-                o = np.zeros(len(idx) + 1, np.int64)
-                np.cumsum([len(q) for q in parts], out=o[1:])
-                out[CSR_KEYS[k]] = o
+                out[k], out[CSR_KEYS[k]] = csr_rows(v, self[CSR_KEYS[k]], idx)
             elif isinstance(v, list):
                 out[k] = [v[i] for i in idx]
             else:
                 out[k] = v[idx]
         return out
+
+
+def csr_rows(values, offsets, idx) -> tuple[np.ndarray, np.ndarray]:
+    """Rows ``idx`` (in that order) of a CSR array: their values concatenated, and their offsets."""
+    off = np.asarray(offsets, np.int64)
+    idx = np.asarray(idx, np.int64)
+    n = off[idx + 1] - off[idx]
+    out_off = np.zeros(len(idx) + 1, np.int64)
+    np.cumsum(n, out=out_off[1:])
+    return np.asarray(values)[np.repeat(off[idx] - out_off[:-1], n) + np.arange(out_off[-1])], out_off
 
 
 def carried_forward(groups: dict) -> dict:

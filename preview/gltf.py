@@ -129,8 +129,8 @@ from nmcompile.files import atomic_write
 from nmcompile.nurbs import surface_derivs, surface_normals
 from nmcompile.scale import parse_length, recorded_extent
 
-from .instancing import placements
-from .shading_data import CONSTANT_DEG, VERTEX_SPREAD_DEG, closest_points, vertex_normal_deviation
+from .instancing import patches_of_instances, placements
+from .shading_data import closest_points, vertex_normal_deviation, vertex_normals_within
 
 __all__ = ["CLOSEST_DEG", "MAX_LEVELS", "Export", "ExportOptions", "accessor", "drawn_normals", "export_gltf", "read_glb"]
 
@@ -473,9 +473,7 @@ def build_level(scene, error_mm: float, r: int, patches=None, vertex_deg: float 
     txy = _texel_xy(scene, meshes, r)
     mapped = {}
     for i, m in meshes.items():
-        worst, spread = vertex_normal_deviation(scene.geometry[i], m)
-        constant = (worst <= CONSTANT_DEG) & (spread <= CONSTANT_DEG)
-        mapped[i] = ~(constant | ((worst <= vertex_deg) & (spread <= VERTEX_SPREAD_DEG)))
+        mapped[i] = ~vertex_normals_within(*vertex_normal_deviation(scene.geometry[i], m), vertex_deg)
     baked = {i: m for i, m in meshes.items() if mapped[i].any()}
     return _Level(float(error_mm), meshes, tangent, txy, _bake(scene, baked, tangent, txy, r), mapped)
 
@@ -632,7 +630,7 @@ def export_gltf(scene, options: ExportOptions = ExportOptions(), name: str | Non
     two = np.asarray(scene.two_sided, bool)
     mnames = list(scene.material_names if material_names is None else material_names)
     pl = placements(scene, options.instancing)
-    by_inst = [np.nonzero(inst == k)[0] for k in range(n_inst)]
+    by_inst = patches_of_instances(inst, n_inst)
     own = pl.prototype[inst] == inst if P else np.zeros(0, bool)  # patches whose meshes are written
     levels = [build_level(scene, e, r, own, float(options.vertex_deg)) for e in errors]
 

@@ -45,9 +45,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from nmcompile.model import CSR_KEYS
+from nmcompile.model import CSR_KEYS, csr_rows
 
-__all__ = ["Placements", "placements"]
+__all__ = ["Placements", "patches_of_instances", "placements"]
 
 ORTHONORMAL_TOL = 1e-9  # |R R^T - I| of a placement that counts as a rotation
 
@@ -108,12 +108,16 @@ def _shared_instances(seam: dict, patch_instance: np.ndarray, n_inst: int) -> np
     return shared
 
 
+def patches_of_instances(inst: np.ndarray, n_inst: int) -> list[np.ndarray]:
+    """Per instance, its patch ids in ascending order (``inst``: each patch's instance), one sort."""
+    order = np.argsort(inst, kind="stable")
+    return np.split(order, np.searchsorted(inst[order], np.arange(1, n_inst)))
+
+
 def _csr(patches, key: str, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(lengths, concatenated values) of the CSR rows ``idx`` of a patches dataset."""
-    off = np.asarray(patches[CSR_KEYS[key]], np.int64)
-    n = off[idx + 1] - off[idx]
-    start = np.repeat(off[idx] - np.concatenate([[0], np.cumsum(n)[:-1]]), n)
-    return n, np.asarray(patches[key])[start + np.arange(int(n.sum()))]
+    values, off = csr_rows(patches[key], patches[CSR_KEYS[key]], idx)
+    return np.diff(off), values
 
 
 def _same_part(scene, a: np.ndarray, b: np.ndarray, M: np.ndarray, tol_mm: float) -> bool:
@@ -165,7 +169,7 @@ def placements(scene, instancing: bool = True, tol_mm: float | None = None) -> P
     proto = np.arange(n_inst)
     if instancing:
         tol = float(scene.attrs.get("chord_tol_mm", 0.0)) / 8 if tol_mm is None else float(tol_mm)
-        by_inst = [np.nonzero(inst == k)[0] for k in range(n_inst)]
+        by_inst = patches_of_instances(inst, n_inst)
         for k in range(n_inst):
             j = int(part[k])
             if j == k or not (0 <= j < k) or not (placed[j] and placed[k]) or proto[j] != j:

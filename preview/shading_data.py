@@ -182,13 +182,22 @@ def vertex_normals_suffice(geometry, m, sae_deg: float, uvm=None) -> np.ndarray:
     if not len(m.triangles):
         return np.zeros(0)
     worst, spread = vertex_normal_deviation(geometry, m, uvm)
+    deg = VERTEX_SHARE * sae_deg if sae_deg >= VERTEX_FLOOR_DEG else -np.inf  # below the floor: constant only
+    return vertex_normals_within(worst, spread, deg).astype(np.float64)
+
+
+def vertex_normals_within(worst, spread, deg) -> np.ndarray:
+    """(T,) bool: triangles whose vertex normals do (``vertex_normal_deviation``'s
+    ``worst`` and ``spread``): within ``deg`` of the surface with corner normals
+    spread at most ``VERTEX_SPREAD_DEG``, or a constant normal (both at most
+    ``CONSTANT_DEG``). The previewer (``vertex_normals_suffice``) and the glTF
+    export (``ExportOptions.vertex_deg``) differ only in ``deg``."""
     # a constant normal (planes: corners and surface alike) is exact per
-    # vertex, whatever the SAE; matching the surface at the measured points is
+    # vertex, whatever deg; matching the surface at the measured points is
     # not enough there (nlerp is exact at a cylinder's radial projections, but
     # a quarter cylinder in two triangles is no plane)
     constant = (worst <= CONSTANT_DEG) & (spread <= CONSTANT_DEG)
-    exact_enough = (worst <= VERTEX_SHARE * sae_deg) & (sae_deg >= VERTEX_FLOOR_DEG) & (spread <= VERTEX_SPREAD_DEG)
-    return (exact_enough | constant).astype(np.float64)
+    return constant | ((worst <= deg) & (spread <= VERTEX_SPREAD_DEG))
 
 
 def vertex_normal_deviation(geometry, m, uvm=None) -> tuple[np.ndarray, np.ndarray]:
