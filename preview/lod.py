@@ -47,7 +47,7 @@ from nmcompile.errors import OptionsError
 from nmcompile.seamcut import cut
 
 from .nearest import nearest_visible
-from .tessellate import PatchMesh, TessellateOptions, tessellate_many
+from .tessellate import PatchMesh, TessellateOptions, cancel_fins, tessellate_many
 from .view import Camera, view_errors
 
 
@@ -105,6 +105,7 @@ def tessellate_cut(scene, errors, options: TessellateOptions = TessellateOptions
     cu = cut(scene.seam, errors)
     first, last = _patch_loops(cu, scene.n_patches)
     meshes = _tessellate_patches(scene, cu, first, last, np.nonzero(last > first)[0], e, options)
+    meshes, cu["fins"] = cancel_fins(meshes, scene.patches["instance"])
     return meshes, cu
 
 
@@ -141,6 +142,7 @@ class Lod:
         self.keys: dict[int, tuple] = {}
         self.frame_index = 0
         self.cuts = 0  # Seam Graph cuts computed, all frames
+        self._finless: dict[int, tuple] = {}  # patch: (its mesh, that mesh without fins)
 
     # -- the cut and per-patch boundaries ---------------------------------
     def _cut(self, visible):
@@ -256,7 +258,8 @@ class Lod:
                 self.applied[:] = old
             stats["deferred"] = int(len(cand) - n)
         t3 = time.perf_counter()
-        meshes = {int(i): self.meshes[int(i)] for i in np.nonzero(visible)[0] if int(i) in self.meshes}
+        meshes, fins = self._without_fins({int(i): self.meshes[int(i)] for i in np.nonzero(visible)[0]
+                                           if int(i) in self.meshes})
         tri = sum(len(m.triangles) for m in meshes.values())
         vis_err = [m.error / vt.pixel_size[i] * vt.sin_alpha[i] for i, m in meshes.items() if len(m.triangles)]
         # the patches whose measured error is above what they were made for,
@@ -269,10 +272,23 @@ class Lod:
                      mean_error_px=float(np.mean(vis_err)) if vis_err else 0.0,
                      over_target=[(int(i), round(meshes[i].error / meshes[i].target, 3),
                                    meshes[i].short_of_target) for i in over],
-                     cuts=self.cuts - cuts0,
+                     cuts=self.cuts - cuts0, fins=fins,
                      ms_view=(t1 - t0) * 1e3, ms_cut=(t2 - t1) * 1e3, ms_tessellate=(t3 - t2) * 1e3)
         self.frame_index += 1
         return meshes, stats
+
+    def _without_fins(self, meshes):
+        """``cancel_fins`` over the frame's meshes; a patch whose mesh and fins
+        are as last frame keeps last frame's copy (the renderer caches by mesh)."""
+        out, n = cancel_fins(meshes, self.scene.patches["instance"])
+        for i, m in out.items():
+            if m is not meshes[i]:
+                hit = self._finless.get(i)
+                if hit is not None and hit[0] is meshes[i] and np.array_equal(hit[1].triangles, m.triangles):
+                    out[i] = hit[1]
+                else:
+                    self._finless[i] = (meshes[i], m)
+        return out, n
 
     def _commit(self, done, had, stats, forced=False):
         for i, (k, m) in done.items():

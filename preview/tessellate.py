@@ -73,7 +73,7 @@ Contributor notes:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pythoncdt as cdt
@@ -139,6 +139,7 @@ class PatchMesh:
     # a collapsed seam), "stalled" (the check pass stopped gaining, see
     # ``_stalled``) or "passes" (``refine_passes`` ran out)
     short_of_target: str = ""
+    fins: int = 0  # triangles dropped as fins with another patch (see ``cancel_fins``)
 
 
 def _span_cuts(knots, lo, hi, n_max):
@@ -777,6 +778,73 @@ def _cancel_folds(tri, bnd_id):
     n_even = np.bincount(inv, even & distinct, len(cnt))
     fold = distinct & (cnt[inv] == 2) & (n_even[inv] == 1)
     return tri[~fold]
+
+
+def cancel_fins(meshes: dict, group=None) -> tuple[dict, int]:
+    """The meshes without fins: two triangles of different patches on the
+    same three Seam Graph points.  The patches' seams stay shared, but both
+    span the same chord to the same third seam point, so together they are a
+    sheet with no inside; welded by position, its chords had four triangles.
+    Two patches on either side of a seam, both pinched at one of its ends
+    (a narrow ring and a short cylinder whose seam lines collapsed onto the
+    same point, both drawing the ear of the seam there; wheel rim, branch
+    issue11-folds, errors in [1e-2, 1e-1]x, seed 105: patches 210 and 214
+    at point 283, 211 and 215 at point 280). ``_cancel_folds`` is the same
+    within one patch. Dropping both leaves the chords with two triangles
+    each and the seam segment between them with none.
+
+    The flat rectangle of a cylinder hole at 1e-2x is the common case: its
+    two half-cylinders, their semicircles down to a diameter each, both draw
+    it (nist_ctc_02: 128 such triangles, 32 of the 36 non-manifold edges of
+    its uniform cut; the headband's 16 and the pcb board's 4 are all fins).
+
+    ``meshes``: {patch: PatchMesh}; ``group`` (optional, per patch id): only
+    patches of one group pair up (the instances of an assembly: each keeps
+    its own closed mesh). Returns the meshes (a patch without fins keeps its
+    PatchMesh object; one with fins gets a copy without them, its unused
+    vertices dropped, ``fins`` counting them) and the triangles dropped."""
+    keys, owner, index = [], [], []
+    for i, m in meshes.items():
+        if not len(m.triangles):
+            continue
+        sp = m.seam_point[m.triangles]
+        k = np.sort(sp, axis=1)
+        ok = (k[:, 0] >= 0) & (k[:, 0] != k[:, 1]) & (k[:, 1] != k[:, 2])
+        if ok.any():
+            keys.append(k[ok])
+            owner.append(np.full(int(ok.sum()), i, np.int64))
+            index.append(np.nonzero(ok)[0])
+    if not keys:
+        return meshes, 0
+    K, O, I = np.concatenate(keys), np.concatenate(owner), np.concatenate(index)
+    _, inv, cnt = np.unique(K, axis=0, return_inverse=True, return_counts=True)
+    inv = inv.ravel()
+    pair = cnt[inv] == 2
+    if not pair.any():
+        return meshes, 0
+    # the two of a pair in different patches (of one group): the owners differ
+    lo = np.full(len(cnt), np.iinfo(np.int64).max)
+    hi = np.full(len(cnt), -1)
+    np.minimum.at(lo, inv, O)
+    np.maximum.at(hi, inv, O)
+    fin = pair & (lo[inv] != hi[inv])
+    if group is not None:
+        g = np.asarray(group)
+        fin &= g[lo[inv].clip(0, len(g) - 1)] == g[hi[inv].clip(0, len(g) - 1)]
+    if not fin.any():
+        return meshes, 0
+    out = dict(meshes)
+    for i in np.unique(O[fin]).tolist():
+        m = meshes[i]
+        keep = np.ones(len(m.triangles), bool)
+        keep[I[fin & (O == i)]] = False
+        used = np.zeros(len(m.xyz), bool)
+        used[m.triangles[keep].ravel()] = True
+        new_index = (np.cumsum(used) - 1).astype(m.triangles.dtype)
+        out[i] = replace(m, uv=m.uv[used], xyz=m.xyz[used], normal=m.normal[used], st=m.st[used],
+                         triangles=new_index[m.triangles[keep]], seam_point=m.seam_point[used],
+                         fins=int((~keep).sum()))
+    return out, int(fin.sum())
 
 
 def _triangle_errors(s: Surface, uv, xyz, tri, boundary_edges, offset):

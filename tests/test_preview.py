@@ -10,6 +10,7 @@ import sys
 
 import numpy as np
 import pytest
+from conftest import GOOD_SHARED
 
 NMPREVIEW = [sys.executable, "-m", "nmcompile.preview.cli"]
 CLOSED = ("filleted_part.step", "wheel_rim.step")
@@ -120,7 +121,8 @@ def _mixed_cut_welds(scene, e0, seeds):
         vanished = set(np.nonzero(cu["vanished"])[0].tolist())
         # a patch folded flat (every triangle with its mirror: closed seams down
         # to two points and its surface within its error of them) draws nothing
-        empty = {i for i, m in meshes.items() if not len(m.triangles) and not m.folds}
+        # (or all its triangles were fins with a neighbour: ``cancel_fins``)
+        empty = {i for i, m in meshes.items() if not len(m.triangles) and not m.folds and not m.fins}
         missing = set(range(scene.n_patches)) - set(meshes) - vanished
         assert not missing, (seed, missing)
         assert not empty - vanished, (seed, empty - vanished)
@@ -156,17 +158,86 @@ def test_coarse_cuts_are_watertight(scenes, name):
     refined patches running a segment more often than it has sides, wheel
     rim had 1, 1 and 3 non-manifold edges at those single errors (a circle
     down to a diameter run by both its patches; the slot faces of the rim's
-    top and bottom meeting at their corners) and 2-10 in the mixed cuts."""
+    top and bottom meeting at their corners) and 2-10 in the mixed cuts.
+    20 seeds: seeds 101 and 103 had one non-manifold edge each until two
+    patches' fins were cancelled (``cancel_fins``)."""
     from nmcompile.preview.lod import tessellate_cut
     from nmcompile.scale import model_extent
 
     scene = scenes[name]
     size = model_extent(scene.attrs["bbox_mm"])
-    rows = _mixed_cut_welds(scene, 1e-2 * size, range(100, 106))
+    rows = _mixed_cut_welds(scene, 1e-2 * size, range(100, 120))
     uniform = [weld(tessellate_cut(scene, r * size)[0]) for r in (1e-2, 2e-2, 5e-2)]
     print(name, "coarse: boundary, non-manifold, triangles, untangled:", rows, "uniform:", uniform)
     assert all(b == 0 and nm == 0 for b, nm, _, _ in rows), rows
     assert all(b == 0 and nm == 0 for b, nm, _ in uniform), uniform
+
+
+def _per_instance_welds(scene, meshes):
+    """(boundary, non-manifold) edges summed over the instances, each welded alone."""
+    inst = np.asarray(scene.patches["instance"])
+    out = np.zeros(2, int)
+    for q in np.unique(inst):
+        part = {i: m for i, m in meshes.items() if inst[i] == q and len(m.triangles)}
+        if part:
+            out += weld(part)[:2]
+    return out
+
+
+@pytest.mark.parametrize("name", [m for m in ("as1_assembly_pythonocc.stp",) if m in GOOD_SHARED])
+def test_two_patches_never_draw_one_triangle(compiled, name):
+    """Coarse mixed cuts of the as1 assembly (errors in [1e-2, 1e-1] x size, 6
+    seeds): every instance's closed solids weld with 0 boundary and 0
+    non-manifold edges. Its cylinder holes are two half-cylinders; with
+    their semicircles down to a diameter, both drew the same flat
+    rectangle, a fin with no inside (up to 10 non-manifold edges per cut
+    before ``cancel_fins``; measured here on the uncancelled meshes too, so
+    the test cannot pass without fins to cancel). A patch whose triangles
+    were all fins draws nothing and says so (``PatchMesh.fins``)."""
+    from nmcompile.preview.lod import _patch_loops, _tessellate_patches, tessellate_cut
+    from nmcompile.preview.scene import load_scene
+    from nmcompile.preview.tessellate import TessellateOptions
+    from nmcompile.scale import model_extent
+    from nmcompile.seamcut import cut
+
+    scene = load_scene(compiled(name))
+    size = model_extent(scene.attrs["bbox_mm"])
+    raw_nm, rows = 0, []
+    for seed in range(6):
+        e = 1e-2 * size * 10 ** np.random.default_rng(seed).uniform(0, 1, scene.n_patches)
+        meshes, cu = tessellate_cut(scene, e)
+        first, last = _patch_loops(cu, scene.n_patches)
+        raw = _tessellate_patches(scene, cu, first, last, np.nonzero(last > first)[0], e, TessellateOptions())
+        raw_nm += int(_per_instance_welds(scene, raw)[1])
+        rows.append((seed, cu["fins"], *_per_instance_welds(scene, meshes).tolist()))
+        vanished = set(np.nonzero(cut(scene.seam, e)["vanished"])[0].tolist())
+        empty = {i for i, m in meshes.items() if not len(m.triangles)}
+        assert all(meshes[i].fins or meshes[i].folds for i in empty - vanished), (seed, empty - vanished)
+        assert sum(m.fins for m in meshes.values()) == cu["fins"]
+    print("as1 seed, fins, boundary, non-manifold:", rows, "non-manifold before cancelling:", raw_nm)
+    assert raw_nm > 0
+    assert all(b == 0 and nm == 0 for _, _, b, nm in rows), rows
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", [m for m in ("nist_ctc_02_ap242.stp", "headphone_headband_ploopy.step",
+                                              "pcb_tutorial_board_ansys.stp") if m in GOOD_SHARED])
+def test_collapsed_holes_leave_no_fins(compiled, name):
+    """One error for all at 1e-2 and 1e-3 x size: no non-manifold edge inside
+    an instance. At 1e-2x these models' small holes are down to a diameter,
+    and both half-cylinders drew the flat rectangle across it: per instance,
+    nist_ctc_02 had 32 non-manifold edges (128 fin triangles), the headband
+    16 (32), the pcb board 4 (16), all gone with ``cancel_fins``."""
+    from nmcompile.preview.lod import tessellate_cut
+    from nmcompile.preview.scene import load_scene
+    from nmcompile.scale import recorded_extent
+
+    scene = load_scene(compiled(name))
+    for rel in (1e-2, 1e-3):
+        meshes, cu = tessellate_cut(scene, rel * recorded_extent(scene.attrs))
+        b, nm = _per_instance_welds(scene, meshes)
+        print(name, rel, "fins", cu["fins"], "boundary", b, "non-manifold", nm)
+        assert nm == 0, (rel, nm)
 
 
 @pytest.mark.parametrize("name", CLOSED)
