@@ -94,6 +94,22 @@ vanished at those errors: 50/100/164 before, 43/78/147 after, triangles
 +0.1 % at 1e-2). The checks run only where a new segment lands on an
 existing one or the collapse joins patches that were apart.
 
+Folds: a removal is also refused (``_fold_ok``, ``seamgraph_kernels.fold_in_lens``)
+when the new chord a-b would turn a patch over: a point q of the patch on
+its side of the chord, within half the chord's length of it in 3D, with
+the triangle (a, b, q) counter-clockwise in (u, v) but facing away from
+the surface normal (Su x Sv at a, b and q) in 3D by more than a cosine of
+0.1. A narrow torus or fillet band whose seam chord sags more than the band
+is wide is that case: every triangle the tessellator can span across it
+faces backwards, and no diagonal choice helps (edge flips fixed 1 of 71 on
+the wheel rim). Triangles facing away from their vertex normals in uniform
+cuts, before -> after, wheel rim: 71 -> 16 of 2,926 -> 3,230 at 1e-2x
+(the 16 left are edge-on, cosines -0.15 to -0.01), 2 -> 0 of 9,708 ->
+9,722 at 1e-3x. Points far from the chord in (u, v) (over 4 chord lengths)
+but near in 3D are across a periodic seam or a pole and are not tested;
+nor are points nearly on the chord's (u, v) line (under 0.05), whose side
+is noise.
+
 A loop with fewer than 3 points left is dropped from the cut (a hole closed);
 a patch vanishes when its outer loop drops or all its outer loop's points
 collapse onto one 3D point; ``patches/vanish_error`` records that error.
@@ -137,11 +153,11 @@ from typing import ClassVar
 import numpy as np
 
 from .model import Patches
-from .nurbs import surface_points
+from .nurbs import surface_normals, surface_points
 from .options import StageOptions, option
 from .polyline import linear_patches
 from .seamcut import cut  # noqa: F401  (the runtime's half of the Seam Graph)
-from .seamgraph_kernels import point_in_triangle, seg_dist
+from .seamgraph_kernels import fold_in_lens, point_in_triangle, seg_dist
 from .scale import resolve_length
 from .stage import Stage, StageData
 
@@ -291,6 +307,7 @@ class SimplifyState:
         self.inc_chain = inc["chain"].astype(np.int64)
         self.inc_patch = inc["patch"].astype(np.int64)
         self.inc_loop = inc["loop"].astype(np.int64)
+        self.inc_reversed = inc["reversed"].astype(bool)
         self.ioff = inc["uv_offsets"]
         self.uv = inc["uv"]
         self.chain_incs = [[] for _ in range(C)]
@@ -343,7 +360,7 @@ class SimplifyState:
         if self.geo is not None:
             self._surfaces: dict = {}
             self.affine, self.lin_u, self.lin_v = linear_patches(self.geo)
-            self.row_gap = self._row_gaps()
+            self.row_gap, self.row_normal = self._row_gaps()
             # chains all of whose patches are affine maps of (u, v)
             self.chain_affine = np.ones(C, bool)
             np.logical_and.at(self.chain_affine, self.inc_chain, self.affine[self.inc_patch])
@@ -353,16 +370,21 @@ class SimplifyState:
             self._surfaces[P] = self.geo.surface(P)
         return self._surfaces[P]
 
-    def _row_gaps(self) -> np.ndarray:
+    def _row_gaps(self) -> tuple[np.ndarray, np.ndarray]:
         """Per incidence row: |S(uv) - position| of its original point (the file's and the sewing's gap
-        between a patch's surface image and the seam it shares), one evaluation per patch."""
+        between a patch's surface image and the seam it shares), and the unit normal Su x Sv there (the
+        limit normal at poles; not flipped by the face's orientation), one evaluation per patch."""
         gap = np.zeros(len(self.row_inc))
+        normal = np.zeros((len(self.row_inc), 3))
         for P in range(len(self.poff) - 1):
             rows = self.prow[self.poff[P]:self.poff[P + 1]]
             if len(rows):
-                X = surface_points(self.surface(P), self.uv[rows, 0], self.uv[rows, 1])
+                s = self.surface(P)
+                X = surface_points(s, self.uv[rows, 0], self.uv[rows, 1])
                 gap[rows] = np.linalg.norm(X - self.pos[self.row_point[rows]], axis=1)
-        return gap
+                n = surface_normals(s, self.uv[rows, 0], self.uv[rows, 1])
+                normal[rows] = np.nan_to_num(-n if s.reversed else n)
+        return gap, normal
 
     def cur(self, s):
         """Current position of slot s (its point, or the graph vertex it moved onto)."""
@@ -501,7 +523,8 @@ def _try_remove(st: SimplifyState, heap: list, bound, s, ver, is_exact) -> bool:
     if _requeue(heap, exact, bound, is_exact, _REMOVE, s, ver):
         st.queued_uv[(s, ver)] = uvc
         return False
-    if not _uv_ok(st, s, a, b) or not _doubles_ok(st, [(_seg_key(st, a, b), [a])], gone_slot=s):
+    if (not _uv_ok(st, s, a, b) or not _fold_ok(st, s, a, b)
+            or not _doubles_ok(st, [(_seg_key(st, a, b), [a])], gone_slot=s)):
         return False
     apply_remove(st, heap, s, exact, uvc)
     return True
@@ -801,6 +824,25 @@ def _uv_ok(st: SimplifyState, s, a, b) -> bool:
         base = int(st.ioff[i]) - int(st.coff[c])
         if point_in_triangle(st.uv, st.prow[st.poff[P]:st.poff[P + 1]], st.alive, st.row_slot, st.row_point,
                              excl, st.uv[base + a], st.uv[base + s], st.uv[base + b]):
+            return False
+    return True
+
+
+def _fold_ok(st: SimplifyState, s, a, b) -> bool:
+    """No live patch on the chain folded by the new chord a-b (``seamgraph_kernels.fold_in_lens``)."""
+    if st.geo is None:
+        return True
+    c = int(st.slot_chain[s])
+    excl = np.array([st.slot_point[a], st.slot_point[s], st.slot_point[b]], dtype=np.int64)
+    A, B = st.cur(a), st.cur(b)
+    for i in st.chain_incs[c]:
+        P = int(st.inc_patch[i])
+        if st.vanished[P]:
+            continue
+        base = int(st.ioff[i]) - int(st.coff[c])
+        if fold_in_lens(st.uv, st.prow[st.poff[P]:st.poff[P + 1]], st.alive, st.row_slot, st.row_point, st.rep,
+                        st.pos, st.row_normal, excl, st.uv[base + a], st.uv[base + b], A, B,
+                        st.row_normal[base + a], st.row_normal[base + b], -1.0 if st.inc_reversed[i] else 1.0):
             return False
     return True
 

@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["seg_dist", "point_in_triangle"]
+__all__ = ["seg_dist", "point_in_triangle", "fold_in_lens"]
 
 
 @njit(cache=True, error_model="numpy")
@@ -73,5 +73,63 @@ def point_in_triangle(uv, rows, alive, row_slot, row_point, excl, ta, ts, tb):
         if (sg * ((ts[0] - ta[0]) * (x1 - ta[1]) - (ts[1] - ta[1]) * (x0 - ta[0])) >= -eps
                 and sg * ((tb[0] - ts[0]) * (x1 - ts[1]) - (tb[1] - ts[1]) * (x0 - ts[0])) >= -eps
                 and sg * ((ta[0] - tb[0]) * (x1 - tb[1]) - (ta[1] - tb[1]) * (x0 - tb[0])) >= -eps):
+            return True
+    return False
+
+
+# the points a fold test looks at (``fold_in_lens``): off the chord's line in
+# (u, v) by more than FOLD_UV_SPREAD and less than FOLD_UV_REACH chord
+# lengths, and facing away by more than FOLD_FACING (the cosine)
+FOLD_UV_SPREAD = 0.05
+FOLD_UV_REACH = 4.0
+FOLD_FACING = 0.1
+
+
+@njit(cache=True, error_model="numpy")
+def fold_in_lens(uv, rows, alive, row_slot, row_point, rep, pos, nrm, excl, ua, ub, A, B, Na, Nb, side):
+    """Whether the chord a-b would fold the patch somewhere: a live UV point
+    q = ``uv[rows]`` (its point not in ``excl``) on the patch's side of the
+    chord (``side`` +1: left of a -> b in (u, v), -1: right; farther from
+    its line than ``FOLD_UV_SPREAD`` of its length) and within half the
+    chord's length of it in 3D, for which the triangle (a, b, q) turns one way in (u, v) and the other way
+    in 3D (positions ``pos[rep[point]]``) about the surface normal (the sum
+    of ``nrm`` at a, b and q, all Su x Sv).  A narrow band whose seam chord
+    sags more than the band is wide is such a fold: every triangle the
+    tessellator can span across it faces backwards."""
+    e0, e1 = ub[0] - ua[0], ub[1] - ua[1]
+    L2 = e0 * e0 + e1 * e1
+    d0, d1, d2 = B[0] - A[0], B[1] - A[1], B[2] - A[2]
+    D2 = d0 * d0 + d1 * d1 + d2 * d2
+    if D2 == 0.0 or L2 == 0.0:
+        return False
+    for r in rows:
+        if not alive[row_slot[r]]:
+            continue
+        pt = row_point[r]
+        if pt == excl[0] or pt == excl[1] or pt == excl[2]:
+            continue
+        w0, w1 = uv[r, 0] - ua[0], uv[r, 1] - ua[1]
+        c = e0 * w1 - e1 * w0  # twice the signed (u, v) area
+        if c * side < FOLD_UV_SPREAD * L2:  # outside, or nearly on the chord's line in (u, v)
+            continue
+        if c * side > FOLD_UV_REACH * L2:  # far in (u, v), near in 3D: across a periodic seam or a pole
+            continue
+        Q = pos[rep[pt]]
+        q0, q1, q2 = Q[0] - A[0], Q[1] - A[1], Q[2] - A[2]
+        # near the chord in 3D (the parametrization's scale says nothing: a
+        # torus band 3 % of its chords wide spans 0.7-1.3 chords in (u, v))
+        t = min(max((q0 * d0 + q1 * d1 + q2 * d2) / D2, 0.0), 1.0)
+        g0, g1, g2 = q0 - t * d0, q1 - t * d1, q2 - t * d2
+        if g0 * g0 + g1 * g1 + g2 * g2 > 0.25 * D2:
+            continue
+        n0 = d1 * q2 - d2 * q1
+        n1 = d2 * q0 - d0 * q2
+        n2 = d0 * q1 - d1 * q0
+        if n0 * n0 + n1 * n1 + n2 * n2 <= 1e-24 * D2 * D2:
+            continue
+        m0, m1, m2 = Na[0] + Nb[0] + nrm[r, 0], Na[1] + Nb[1] + nrm[r, 1], Na[2] + Nb[2] + nrm[r, 2]
+        s = n0 * m0 + n1 * m1 + n2 * m2
+        # facing away, clearly: a fold lies in the tangent plane, turned over
+        if s * side < -FOLD_FACING * np.sqrt((n0 * n0 + n1 * n1 + n2 * n2) * (m0 * m0 + m1 * m1 + m2 * m2)):
             return True
     return False

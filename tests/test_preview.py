@@ -240,6 +240,37 @@ def test_collapsed_holes_leave_no_fins(compiled, name):
         assert nm == 0, (rel, nm)
 
 
+def _facing_away(meshes) -> np.ndarray:
+    """Per triangle facing away from its vertex normals: the cosine between
+    its 3D normal and their sum, only where negative."""
+    out = []
+    for m in meshes.values():
+        if len(m.triangles):
+            P = m.xyz[m.triangles]
+            n = np.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0])
+            vn = m.normal[m.triangles].sum(1)
+            c = (n * vn).sum(1) / np.maximum(np.linalg.norm(n, axis=1) * np.linalg.norm(vn, axis=1), 1e-300)
+            out.append(c[c < 0])
+    return np.concatenate(out) if out else np.zeros(0)
+
+
+@pytest.mark.parametrize("name", CLOSED)
+def test_no_band_is_turned_over(scenes, name):
+    """One error for all at 1e-2 and 1e-3 x size: no triangle faces away from
+    its surface by more than a cosine of 0.2. Before the seamgraph stage
+    refused chords that turn a patch over (``_fold_ok``), the wheel rim's
+    narrow torus bands had 71 triangles facing away at 1e-2x, down to a
+    cosine of -0.85 (dark or culled in a frame); the few left are edge-on."""
+    from nmcompile.preview.lod import tessellate_cut
+    from nmcompile.scale import recorded_extent
+
+    scene = scenes[name]
+    for rel in (1e-2, 1e-3):
+        away = _facing_away(tessellate_cut(scene, rel * recorded_extent(scene.attrs))[0])
+        print(name, rel, "triangles facing away:", len(away), "cosines", np.round(np.sort(away)[:5], 3))
+        assert len(away) == 0 or away.min() > -0.2, (rel, len(away), float(away.min()))
+
+
 @pytest.mark.parametrize("name", CLOSED)
 def test_no_cracks_in_images(scenes, renderer_of, name):
     """From six views of a closed model no back face shows: a crack would show
