@@ -247,17 +247,31 @@ def _inside(pts, seg_a, seg_b):
     return inside
 
 
-def _seg_distance(pts, seg_a, seg_b):
-    """Distance of every point to the nearest segment."""
-    out = np.full(len(pts), np.inf)
+def _clear_of_segments(pts, seg_a, seg_b, gaps):
+    """(n,) bool: every point farther than ``gaps[s]`` from every segment s."""
+    out = np.ones(len(pts), bool)
     d = seg_b - seg_a
     dd = np.maximum(np.einsum("ij,ij->i", d, d), 1e-300)
     for lo in range(0, len(pts), 2048):
         p = pts[lo:lo + 2048, None, :]
         t = np.clip(np.einsum("nij,ij->ni", p - seg_a[None], d) / dd, 0, 1)
         q = seg_a[None] + t[..., None] * d[None]
-        out[lo:lo + 2048] = np.linalg.norm(p - q, axis=2).min(1)
+        out[lo:lo + 2048] = (np.linalg.norm(p - q, axis=2) > gaps[None]).all(1)
     return out
+
+
+def _corner_gaps(seg_a, seg_b, xyz_a, xyz_b, error, gap):
+    """Per trim segment, how near a kd corner may come to it (plane units):
+    the error converted by the segment's own plane-per-mm length (at most a
+    quarter of its length, at least ``gap``). A corner within the sag of
+    the trim curve from its 3D chord lands across the chord in 3D, and its
+    sliver to the chord faces away (nist_ctc_02 at 1e-3x: corners on the
+    domain side v = 1, 3e-6 inside the loop's points there but 0.49e
+    outside their chord in 3D: 15 triangles facing away, cosine -1)."""
+    luv = np.linalg.norm(seg_b - seg_a, axis=1)
+    l3 = np.linalg.norm(xyz_b - xyz_a, axis=1)
+    sag = np.where(l3 > 0, np.minimum(0.25 * luv, error * luv / np.where(l3 > 0, l3, 1.0)), 0.0)
+    return np.maximum(sag, gap)
 
 
 def _cell_edges(corners, usable, cells):
@@ -558,7 +572,8 @@ def tessellate_reference(geometry: Surface, texture: Surface, loop_uv: np.ndarra
     B = P[keep_v]
     if len(e) < 3:
         return _empty(error)
-    inner_uv, constraints = _inner_corners(cells, origin, scale, B, e)
+    inner_uv, constraints = _inner_corners(cells, origin, scale, B, e,
+                                           np.asarray(seam_xyz, dtype=np.float64)[keep_v], error)
     res = _refine(geometry, B, loop_uv[keep_v], np.asarray(seam_xyz, dtype=np.float64)[keep_v], e, inner_uv,
                   constraints, origin, scale, error, options.refine_passes)
     if res is None:
@@ -615,9 +630,9 @@ def _trim_edges(P, loop_offsets):
     return keep_v, e
 
 
-def _inner_corners(cells, origin, scale, B, e):
+def _inner_corners(cells, origin, scale, B, e, bnd_xyz, error):
     """The kd corners inside the trim region and away from its segments
-    (their (u, v)), and the constraints: the loop segments ``e`` followed by
+    (their (u, v); ``_corner_gaps``), and the constraints: the loop segments ``e`` followed by
     the sides of the cells clear of every trim segment, as indices into the
     CDT's vertices (B, then the inner corners).  Delaunay over the bare
     corners ties thin cells across columns; their sides keep them."""
@@ -628,7 +643,8 @@ def _inner_corners(cells, origin, scale, B, e):
     C = _to_plane(corners, origin, scale)
     gap = 1e-7 * float((B.max(0) - B.min(0)).max())
     ok = _inside(C, seg_a, seg_b)
-    ok[ok] = _seg_distance(C[ok], seg_a, seg_b) > gap
+    ok[ok] = _clear_of_segments(C[ok], seg_a, seg_b,
+                                _corner_gaps(seg_a, seg_b, bnd_xyz[e[:, 0]], bnd_xyz[e[:, 1]], error, gap))
     lo_c = _to_plane(cells[:, [0, 2]], origin, scale) - gap
     hi_c = _to_plane(cells[:, [1, 3]], origin, scale) + gap
     clear = ok[cid].all(1) & ~_hits_rect(lo_c, hi_c, seg_a, seg_b)

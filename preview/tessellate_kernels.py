@@ -1111,15 +1111,15 @@ def inside(pts, seg_a, seg_b):
 
 
 @njit(cache=True, error_model="numpy")
-def _far_from_segments(px, py, ax, ay, dx, dy, dd, gap):
-    """Distance to the nearest segment > gap (``tessellate._seg_distance``)."""
+def _far_from_segments(px, py, ax, ay, dx, dy, dd, gaps):
+    """Farther than gaps[s] from every segment s (``tessellate._clear_of_segments``)."""
     for s in range(ax.shape[0]):
         t = ((px - ax[s]) * dx[s] + (py - ay[s]) * dy[s]) / dd[s]
         t = min(max(t, 0.0), 1.0)
         qx = ax[s] + t * dx[s]
         qy = ay[s] + t * dy[s]
         ex, ey = px - qx, py - qy
-        if not np.sqrt(ex * ex + ey * ey) > gap:
+        if not np.sqrt(ex * ex + ey * ey) > gaps[s]:
             return False
     return True
 
@@ -1165,8 +1165,9 @@ def _emit(lst, pa, pb, codes, n_codes, base):
 
 
 @njit(cache=True, error_model="numpy")
-def _inner_corners(cells, origin, scale, B, e):
-    """``tessellate._inner_corners``: (u, v) of the usable kd corners and the
+def _inner_corners(cells, origin, scale, B, e, bxyz, error):
+    """``tessellate._inner_corners``: (u, v) of the usable kd corners (clear
+    of each trim segment by ``tessellate._corner_gaps``) and the
     constraints (the loop segments, then the clear cells' sides)."""
     ns = e.shape[0]
     ax, ay = np.empty(ns), np.empty(ns)
@@ -1206,11 +1207,20 @@ def _inner_corners(cells, origin, scale, B, e):
         bmin0, bmax0 = min(bmin0, B[i, 0]), max(bmax0, B[i, 0])
         bmin1, bmax1 = min(bmin1, B[i, 1]), max(bmax1, B[i, 1])
     gap = 1e-7 * max(bmax0 - bmin0, bmax1 - bmin1)
+    gaps = np.empty(ns)
+    for s in range(ns):
+        luv = np.sqrt(dx[s] * dx[s] + dy[s] * dy[s])
+        g0 = bxyz[e[s, 1], 0] - bxyz[e[s, 0], 0]
+        g1 = bxyz[e[s, 1], 1] - bxyz[e[s, 0], 1]
+        g2 = bxyz[e[s, 1], 2] - bxyz[e[s, 0], 2]
+        l3 = np.sqrt(g0 * g0 + g1 * g1 + g2 * g2)
+        sag = min(0.25 * luv, error * luv / l3) if l3 > 0 else 0.0
+        gaps[s] = max(sag, gap)
     C = _to_plane(corners, origin, scale)
     ok = np.empty(nc, np.bool_)
     for i in range(nc):
         ok[i] = _inside1(C[i, 0], C[i, 1], ax, ay, bx, by) and \
-            _far_from_segments(C[i, 0], C[i, 1], ax, ay, dx, dy, dd, gap)
+            _far_from_segments(C[i, 0], C[i, 1], ax, ay, dx, dy, dd, gaps)
     n_ok = 0
     index = np.empty(nc, np.int64)
     for i in range(nc):
@@ -1341,10 +1351,10 @@ def prepare(ku, kv, pu, pv, nu, nv, L, ref, rational, tku, tkv, tpu, tpv, tnu, t
     if e.shape[0] < 3:
         return (2,) + empty
     B = P[keep_v]
-    inner_uv, cons = _inner_corners(cells, origin, scale, B, e)
+    bnd_xyz = seam_xyz[keep_v]
+    inner_uv, cons = _inner_corners(cells, origin, scale, B, e, bnd_xyz, error)
     nb = keep_v.shape[0]
     bnd_uv = loop_uv[keep_v]
-    bnd_xyz = seam_xyz[keep_v]
     bnd_id = np.empty(nb, np.int64)
     for i in range(nb):
         bnd_id[i] = seam_id[keep_v[i]]
