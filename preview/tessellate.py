@@ -15,7 +15,12 @@
    outside the region (even-odd over the trim segments) are dropped.  Where
    trim segments cross (a file's loop doubling back on itself, as on two
    planes of the headband), the CDT splits them, and the pieces stay walls
-   between regions (``_trim_pieces``).
+   between regions (``_trim_pieces``).  A kd corner nearer a trim segment
+   than the error (converted by the segment's own (u, v)-per-mm length:
+   ``_corner_gaps``) is left out: it may lie across the segment's 3D chord.
+   On a plane whose loop points the Seam Graph moved, the loops are taken
+   where the points are in 3D when that turns fewer triangles over
+   (``_plane_uv``).
 3. A check pass samples every triangle (centroid, three inner points, the
    midpoints of inner edges) against the surface at the same barycentric
    parameters; triangles still above the error get their worst sample as a
@@ -24,6 +29,8 @@
 
 Boundary vertices take their 3D position from the Seam Graph (``seam_xyz``),
 so both patches along a seam use the same points and no crack opens.
+Across patches, two triangles on the same three Seam Graph points are a fin
+with no inside and both go (``cancel_fins``, run on a whole cut or frame).
 Texture coordinates come from the texture NURBS (same knots and weights as
 the geometry), normals from the exact surface normal.
 
@@ -68,6 +75,16 @@ Contributor notes:
   8 knot-aligned cells to 2 x 2 at the same time (the lens's untrimmed
   B-splines had 128 triangles each at any error: 924 at 1e-2x against
   BRepMesh's 120; now 78-126).
+* Triangles facing away from the face, uniform cuts at 1e-2x / 1e-3x over
+  the 15 development and sample models. Corner gaps: headband 1e-3x 78 ->
+  16, nist_ctc_02 15 -> 0, repatch 9 -> 0, race car 9 -> 4, with 0-2.6 %
+  fewer triangles. Moved plane loops: laptop case planes 24 -> 3 and 3 ->
+  0, pcb board 4 -> 0, with 1-3.5 % fewer triangles. Tried and rejected:
+  moved loops on every plane (the wheel rim's coarse mixed seed 110 opened
+  a zero-area hole on plane 15, where a moved point lay on its neighbours'
+  chord and the CDT's sliver there was peeled); flipping a pinched patch's
+  ear in the CDT instead of ``cancel_fins`` (it made 3D-doubled edges
+  elsewhere: a vertex joined to both (u, v) copies of a pinch).
 """
 
 from __future__ import annotations
@@ -80,6 +97,7 @@ import pythoncdt as cdt
 
 from nmcompile.errors import OptionsError
 from nmcompile.nurbs import SINGULAR_TOL, Surface, surface_derivs, surface_normals, surface_points
+from nmcompile.seamcut import crossing_patches
 
 from . import tessellate_kernels as _k
 
@@ -413,6 +431,110 @@ def _triangulate(verts, edges, seg_a, seg_b, n_trim):
     return back[tri], np.concatenate([verts, V[len(rep):]])
 
 
+def _plane_uv(geometry, loop_uv, loop_offsets, patch_loops, seam_xyz):
+    """loop_uv, with the points of planar patches (bilinear, equal weights,
+    a parallelogram of poles) that the Seam Graph moved off their (u, v)
+    image put where their 3D point is. A collapse moves a point in 3D and
+    keeps its (u, v) corner; on a plane a triangle the CDT spans from it
+    can then face away in 3D although it turns the right way in (u, v)
+    (laptop case at 1e-2x: 29 triangles of planes facing away, cosine -1,
+    at tabs and slots narrower than the error). On a plane the map is
+    affine and exact both ways, so the CDT then works on the 3D loop.
+    Returns the (u, v) and which patches changed; the callers use the
+    moved loops only for a plane whose mesh on its own loops turns
+    triangles over, and only where that turns fewer over (``_better``):
+    on every plane, the wheel rim's coarse mixed cut seed 110 opened a
+    zero-area hole on plane 15 (a moved point on the chord of its two
+    neighbours, its sliver peeled)."""
+    n = len(geometry)
+    aff = np.zeros(n, bool)
+    E00, A, B, lo, span = (np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 2)),
+                           np.ones((n, 2)))
+    for j, g in enumerate(geometry):  # per patch: a few scalars, no arrays
+        if g.degree_u == 1 and g.degree_v == 1 and g.Pw.shape[:2] == (2, 2):
+            w = g.Pw[:, :, 3]
+            if (w == w[0, 0]).all():
+                E = g.Pw[:, :, :3] / w[..., None]
+                skew = np.linalg.norm(E[0, 0] + E[1, 1] - E[1, 0] - E[0, 1])
+                if skew <= 1e-12 * (np.linalg.norm(E[1, 1] - E[0, 0]) + np.linalg.norm(E[0, 1] - E[1, 0])):
+                    aff[j] = True
+                    E00[j], A[j], B[j] = E[0, 0], E[1, 0] - E[0, 0], E[0, 1] - E[0, 0]
+                    lo[j] = g.knots_u[1], g.knots_v[1]
+                    span[j] = g.knots_u[2] - g.knots_u[1], g.knots_v[2] - g.knots_v[1]
+    none = np.zeros(n, bool)
+    if not aff.any():
+        return loop_uv, none
+    start = loop_offsets[patch_loops[:, 0]]
+    count = loop_offsets[patch_loops[:, 1]] - start
+    j = np.repeat(np.arange(n), np.where(aff, count, 0))
+    rows = _ranges(start[aff], count[aff])
+    ab = (loop_uv[rows] - lo[j]) / span[j]
+    S = E00[j] + ab[:, :1] * A[j] + ab[:, 1:] * B[j]
+    d = seam_xyz[rows] - E00[j]
+    size = np.linalg.norm(A[j], axis=1) + np.linalg.norm(B[j], axis=1)
+    moved = np.linalg.norm(seam_xyz[rows] - S, axis=1) > 1e-9 * size
+    if not moved.any():
+        return loop_uv, none
+    rows, j, d = rows[moved], j[moved], d[moved]
+    aa, bb = np.einsum("ij,ij->i", A[j], A[j]), np.einsum("ij,ij->i", B[j], B[j])
+    ab_, da, db = np.einsum("ij,ij->i", A[j], B[j]), np.einsum("ij,ij->i", d, A[j]), np.einsum("ij,ij->i", d, B[j])
+    det = aa * bb - ab_ * ab_
+    out = np.array(loop_uv, dtype=np.float64, copy=True)
+    out[rows, 0] = lo[j, 0] + (bb * da - ab_ * db) / det * span[j, 0]
+    out[rows, 1] = lo[j, 1] + (aa * db - ab_ * da) / det * span[j, 1]
+    # where the moved loops cross or touch (a slot closed to a slit), the
+    # CDT's regions are not the face's: those patches keep their (u, v)
+    # (laptop case at 1e-2x: 4 planes went empty and 46 seam edges opened)
+    changed = np.unique(j)
+    n_loops = patch_loops[changed, 1] - patch_loops[changed, 0]
+    loops = _ranges(patch_loops[changed, 0], n_loops)
+    lens = loop_offsets[loops + 1] - loop_offsets[loops]
+    at = _ranges(loop_offsets[loops], lens)
+    lp = np.repeat(np.arange(len(changed)), n_loops)
+    off = np.concatenate([[0], np.cumsum(lens)])
+    q = out[at]
+    crossed = crossing_patches(dict(loop_offsets=off, uv=q, loop_patch=lp), len(changed))
+    # a point met again further along (a spike, a pinch: the CDT's regions
+    # leak through it; laptop case at 1e-2x: plane 1055 went empty)
+    nxt = np.arange(1, len(q) + 1)
+    nxt[off[1:] - 1] = off[:-1]
+    keep = (q != q[nxt]).any(1)
+    owner = np.repeat(lp, lens)[keep]
+    _, first_at, counts = np.unique(np.column_stack([owner, q[keep]]), axis=0, return_index=True,
+                                    return_counts=True)
+    np.logical_or.at(crossed, owner[first_at[counts > 1]], True)
+    # or moved off the patch's domain (onto another face's corner: plane 1055 again)
+    k = np.searchsorted(changed, j)
+    t = (out[rows] - lo[j]) / span[j]
+    np.logical_or.at(crossed, k[((t < -1e-9) | (t > 1 + 1e-9)).any(1)], True)
+    if crossed.any():
+        back = np.isin(j, changed[crossed])
+        out[rows[back]] = loop_uv[rows[back]]
+    mask = np.zeros(n, bool)
+    mask[changed[~crossed]] = True
+    return out, mask
+
+
+def _ranges(start, count) -> np.ndarray:
+    """The concatenated ranges start[i] .. start[i] + count[i] - 1."""
+    return np.repeat(start, count) + np.arange(int(np.sum(count))) - np.repeat(np.cumsum(count) - count, count)
+
+
+def _turned_over(m: "PatchMesh") -> int:
+    """Triangles facing away from their vertex normals (a cosine below -0.2)."""
+    if not len(m.triangles):
+        return 0
+    P = m.xyz[m.triangles]
+    f = np.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0])
+    v = m.normal[m.triangles].sum(1)
+    return int((np.einsum("ij,ij->i", f, v) < -0.2 * np.linalg.norm(f, axis=1) * np.linalg.norm(v, axis=1)).sum())
+
+
+def _better(first: "PatchMesh", second: "PatchMesh") -> "PatchMesh":
+    """The mesh of the plane's moved loops where it turns fewer triangles over and draws something."""
+    return second if len(second.triangles) and _turned_over(second) < _turned_over(first) else first
+
+
 def tessellate(geometry: Surface, texture: Surface, loop_uv: np.ndarray, loop_offsets: np.ndarray,
                seam_xyz: np.ndarray, seam_id: np.ndarray, error: float,
                options: TessellateOptions = TessellateOptions()) -> PatchMesh:
@@ -429,9 +551,8 @@ def tessellate(geometry: Surface, texture: Surface, loop_uv: np.ndarray, loop_of
     if len(loop_uv) < 3:
         return _empty(error)
     loop_offsets = np.asarray(loop_offsets, dtype=np.int64)
-    return _run(_table_of(geometry), _table_of(texture), np.array([geometry.reversed]), loop_uv, loop_offsets,
-                np.array([[0, len(loop_offsets) - 1]]), np.asarray(seam_xyz, dtype=np.float64),
-                np.asarray(seam_id, dtype=np.int64), np.array([float(error)]), options)[0]
+    return tessellate_many([geometry], [texture], loop_uv, loop_offsets, np.array([[0, len(loop_offsets) - 1]]),
+                           seam_xyz, seam_id, np.array([float(error)]), options)[0]
 
 
 def tessellate_many(geometry, texture, loop_uv, loop_offsets, patch_loops, seam_xyz, seam_id, errors,
@@ -452,10 +573,22 @@ def tessellate_many(geometry, texture, loop_uv, loop_offsets, patch_loops, seam_
     if not n:
         return []
     _check_error(errors.min() if np.isfinite(errors).all() else np.nan)
-    return _run(_table(geometry), _table(texture), np.array([s.reversed for s in geometry], dtype=np.bool_),
-                np.asarray(loop_uv, dtype=np.float64), np.asarray(loop_offsets, dtype=np.int64),
-                np.asarray(patch_loops, dtype=np.int64).reshape(n, 2), np.asarray(seam_xyz, dtype=np.float64),
-                np.asarray(seam_id, dtype=np.int64), errors, options)
+    loop_offsets = np.asarray(loop_offsets, dtype=np.int64)
+    patch_loops = np.asarray(patch_loops, dtype=np.int64).reshape(n, 2)
+    seam_xyz = np.asarray(seam_xyz, dtype=np.float64)
+    loop_uv = np.asarray(loop_uv, dtype=np.float64)
+    seam_id = np.asarray(seam_id, dtype=np.int64)
+    rev = np.array([s.reversed for s in geometry], dtype=np.bool_)
+    meshes = _run(_table(geometry), _table(texture), rev, loop_uv, loop_offsets, patch_loops, seam_xyz, seam_id,
+                  errors, options)
+    moved, changed = _plane_uv(geometry, loop_uv, loop_offsets, patch_loops, seam_xyz)
+    redo = [j for j in np.nonzero(changed)[0].tolist() if _turned_over(meshes[j])]
+    if redo:
+        again = _run(_table([geometry[j] for j in redo]), _table([texture[j] for j in redo]), rev[redo], moved,
+                     loop_offsets, patch_loops[redo], seam_xyz, seam_id, errors[redo], options)
+        for j, m in zip(redo, again):
+            meshes[j] = _better(meshes[j], m)
+    return meshes
 
 
 _WHY = ("", "offset", "stalled", "passes")
@@ -562,6 +695,17 @@ def tessellate_reference(geometry: Surface, texture: Surface, loop_uv: np.ndarra
     loop_uv = np.asarray(loop_uv, dtype=np.float64)
     if len(loop_uv) < 3:
         return _empty(error)
+    loop_offsets = np.asarray(loop_offsets, dtype=np.int64)
+    mesh = _reference(geometry, texture, loop_uv, loop_offsets, seam_xyz, seam_id, error, options)
+    moved, changed = _plane_uv([geometry], loop_uv, loop_offsets, np.array([[0, len(loop_offsets) - 1]]),
+                               np.asarray(seam_xyz, dtype=np.float64))
+    if changed[0] and _turned_over(mesh):
+        mesh = _better(mesh, _reference(geometry, texture, moved, loop_offsets, seam_xyz, seam_id, error, options))
+    return mesh
+
+
+def _reference(geometry, texture, loop_uv, loop_offsets, seam_xyz, seam_id, error, options) -> PatchMesh:
+    """``tessellate_reference`` on the given loops."""
     box = _trim_box(geometry, loop_uv)
     if box is None:
         return _empty(error)

@@ -271,6 +271,46 @@ def test_no_band_is_turned_over(scenes, name):
         assert len(away) == 0 or away.min() > -0.2, (rel, len(away), float(away.min()))
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("name", [m for m in ("laptop_case_framework.stp", "pcb_tutorial_board_ansys.stp")
+                                  if m in GOOD_SHARED])
+def test_planes_are_not_turned_over_by_moved_points(compiled, name, monkeypatch):
+    """One error for all at 1e-2 and 1e-3 x size: on planes, triangles facing
+    away from the face (a cosine below -0.2) where the Seam Graph moved loop
+    points by collapses. Without the moved loops (``tessellate._plane_uv``)
+    the laptop case had 24 at 1e-2x and 3 at 1e-3x (now 3 and 0), the pcb
+    board 4 at 1e-2x (now 0); measured here both ways, with the welds: the
+    moved loops turn at most half as many over, none on the pcb board, and
+    open no seam."""
+    import nmcompile.preview.tessellate as tess
+    from nmcompile.preview.lod import tessellate_cut
+    from nmcompile.preview.scene import load_scene
+    from nmcompile.scale import recorded_extent
+
+    scene = load_scene(compiled(name))
+    planes = {i for i, g in enumerate(scene.geometry)
+              if g.degree_u == 1 and g.degree_v == 1 and g.Pw.shape[:2] == (2, 2)}
+
+    def measure():
+        rows = []
+        for rel in (1e-2, 1e-3):
+            meshes = tessellate_cut(scene, rel * recorded_extent(scene.attrs))[0]
+            away = _facing_away({i: m for i, m in meshes.items() if i in planes})
+            rows.append((int((away < -0.2).sum()), *_per_instance_welds(scene, meshes).tolist()))
+        return rows
+
+    now = measure()
+    monkeypatch.setattr(tess, "_plane_uv", lambda g, uv, *a: (uv, np.zeros(len(g), bool)))
+    before = measure()
+    print(name, "planes turned over, boundary, non-manifold per level, now:", now, "without moved loops:", before)
+    for (n, b, nm), (n0, b0, nm0) in zip(now, before):
+        assert b <= b0 and nm <= nm0
+        assert n <= n0 // 2
+    assert sum(n0 for n0, _, _ in before) > 0
+    if name.startswith("pcb"):
+        assert all(n == 0 for n, _, _ in now), now
+
+
 @pytest.mark.parametrize("name", CLOSED)
 def test_no_cracks_in_images(scenes, renderer_of, name):
     """From six views of a closed model no back face shows: a crack would show
