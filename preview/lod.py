@@ -16,7 +16,10 @@ patches' meshes and the frame's statistics:
    and counts against the budget.
 
 Crack-freeness does not depend on the budget: every drawn patch is
-triangulated against the current cut, whose points both sides share.
+triangulated against the current cut, whose points both sides share. The
+frame's meshes go out without fins (``tessellate.cancel_fins``: two
+patches' triangles on the same three Seam Graph points), ``stats["fins"]``
+counting the triangles dropped.
 
 Budgets: a patch that is visible and has no triangulation yet is always
 tessellated (a hole is worse than a late frame), and so is every patch whose
@@ -99,7 +102,8 @@ def tessellate_cut(scene, errors, options: TessellateOptions = TessellateOptions
     at those errors (one error in mm per patch, ``inf`` skips a patch; or one
     error for all): no camera, no culling, no budget. The mesh of a closed
     solid welds by position into a closed surface whatever the errors.
-    Returns ({patch: PatchMesh}, the cut)."""
+    Returns ({patch: PatchMesh}, the cut); fins are cancelled per instance
+    (``tessellate.cancel_fins``), ``cut["fins"]`` counting the triangles."""
     options.validate()
     e = np.broadcast_to(np.asarray(errors, dtype=np.float64), (scene.n_patches,))
     cu = cut(scene.seam, errors)
