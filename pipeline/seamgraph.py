@@ -108,7 +108,12 @@ cuts, before -> after, wheel rim: 71 -> 16 of 2,926 -> 3,230 at 1e-2x
 9,722 at 1e-3x. Points far from the chord in (u, v) (over 4 chord lengths)
 but near in 3D are across a periodic seam or a pole and are not tested;
 nor are points nearly on the chord's (u, v) line (under 0.05), whose side
-is noise.
+is noise. Tried: 0.001 instead of 0.05, for the headband's strips 0.002
+wide in u; no model got better, and the headband went from 16 to 20
+triangles facing away at 1e-3x and from 2,156 to 2,408 triangles at 1e-2x.
+The coarse mixed cut that the rule's removal order made non-manifold
+(wheel rim seed 105: two pinched patches drawing one ear) is cleaned up by
+the tessellator's ``cancel_fins``.
 
 A loop with fewer than 3 points left is dropped from the cut (a hole closed);
 a patch vanishes when its outer loop drops or all its outer loop's points

@@ -947,9 +947,9 @@ def cancel_fins(meshes: dict, group=None) -> tuple[dict, int]:
     sheet with no inside; welded by position, its chords had four triangles.
     Two patches on either side of a seam, both pinched at one of its ends
     (a narrow ring and a short cylinder whose seam lines collapsed onto the
-    same point, both drawing the ear of the seam there; wheel rim, branch
-    issue11-folds, errors in [1e-2, 1e-1]x, seed 105: patches 210 and 214
-    at point 283, 211 and 215 at point 280). ``_cancel_folds`` is the same
+    same point, both drawing the ear of the seam there; wheel rim with the
+    seamgraph stage's fold rule, errors in [1e-2, 1e-1]x, seed 105:
+    patches 210 and 214 at point 283). ``_cancel_folds`` is the same
     within one patch. Dropping both leaves the chords with two triangles
     each and the seam segment between them with none.
 
