@@ -41,6 +41,15 @@ def seg_dist(X, A, B):
     return out
 
 
+@njit(cache=True, error_model="numpy", inline="always")
+def _other_live(r, alive, row_slot, row_point, excl):
+    """Row r's slot is alive and its point is none of the three in ``excl``."""
+    if not alive[row_slot[r]]:
+        return False
+    pt = row_point[r]
+    return pt != excl[0] and pt != excl[1] and pt != excl[2]
+
+
 @njit(cache=True, error_model="numpy")
 def point_in_triangle(uv, rows, alive, row_slot, row_point, excl, ta, ts, tb):
     """Whether a live UV point ``uv[rows]`` (its point not in ``excl``) lies in
@@ -62,10 +71,7 @@ def point_in_triangle(uv, rows, alive, row_slot, row_point, excl, ta, ts, tb):
     hi1 = max(ta[1], ts[1], tb[1]) + m
     sg = 1.0 if area > 0 else -1.0
     for r in rows:
-        if not alive[row_slot[r]]:
-            continue
-        pt = row_point[r]
-        if pt == excl[0] or pt == excl[1] or pt == excl[2]:
+        if not _other_live(r, alive, row_slot, row_point, excl):
             continue
         x0, x1 = uv[r, 0], uv[r, 1]
         if not (x0 >= lo0 and x0 <= hi0 and x1 >= lo1 and x1 <= hi1):
@@ -103,10 +109,7 @@ def fold_in_lens(uv, rows, alive, row_slot, row_point, rep, pos, nrm, excl, ua, 
     if D2 == 0.0 or L2 == 0.0:
         return False
     for r in rows:
-        if not alive[row_slot[r]]:
-            continue
-        pt = row_point[r]
-        if pt == excl[0] or pt == excl[1] or pt == excl[2]:
+        if not _other_live(r, alive, row_slot, row_point, excl):
             continue
         w0, w1 = uv[r, 0] - ua[0], uv[r, 1] - ua[1]
         c = e0 * w1 - e1 * w0  # twice the signed (u, v) area
@@ -114,7 +117,7 @@ def fold_in_lens(uv, rows, alive, row_slot, row_point, rep, pos, nrm, excl, ua, 
             continue
         if c * side > FOLD_UV_REACH * L2:  # far in (u, v), near in 3D: across a periodic seam or a pole
             continue
-        Q = pos[rep[pt]]
+        Q = pos[rep[row_point[r]]]
         q0, q1, q2 = Q[0] - A[0], Q[1] - A[1], Q[2] - A[2]
         # near the chord in 3D (the parametrization's scale says nothing: a
         # torus band 3 % of its chords wide spans 0.7-1.3 chords in (u, v))

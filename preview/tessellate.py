@@ -434,36 +434,28 @@ def _triangulate(verts, edges, seg_a, seg_b, n_trim):
 def _plane_uv(geometry, loop_uv, loop_offsets, patch_loops, seam_xyz):
     """loop_uv, with the points of planar patches (bilinear, equal weights,
     a parallelogram of poles) that the Seam Graph moved off their (u, v)
-    image put where their 3D point is. A collapse moves a point in 3D and
-    keeps its (u, v) corner; on a plane a triangle the CDT spans from it
-    can then face away in 3D although it turns the right way in (u, v)
-    (laptop case at 1e-2x: 29 triangles of planes facing away, cosine -1,
-    at tabs and slots narrower than the error). On a plane the map is
-    affine and exact both ways, so the CDT then works on the 3D loop.
-    Returns the (u, v) and which patches changed; the callers use the
-    moved loops only for a plane whose mesh on its own loops turns
-    triangles over, and only where that turns fewer over (``_better``):
-    on every plane, the wheel rim's coarse mixed cut seed 110 opened a
-    zero-area hole on plane 15 (a moved point on the chord of its two
-    neighbours, its sliver peeled)."""
+    image put where their 3D point is, and which patches changed. A
+    collapse moves a point in 3D and keeps its (u, v) corner; on a plane a
+    triangle the CDT spans from it can then face away in 3D although it
+    turns the right way in (u, v) (laptop case at 1e-2x: 24 plane
+    triangles facing away, cosine -1, at tabs and slots narrower than the
+    error). On a plane the map is affine and exact both ways, so the CDT
+    then works on the 3D loop. The callers use the moved loops only for a
+    plane whose mesh on its own loops turns triangles over, whose moved
+    loops are usable (``_usable_moves``), and only where that turns fewer
+    over (``_better``): on every plane, the wheel rim's coarse mixed cut
+    seed 110 opened a zero-area hole on plane 15 (a moved point on the
+    chord of its two neighbours, its sliver peeled)."""
     n = len(geometry)
-    aff = np.zeros(n, bool)
-    E00, A, B, lo, span = (np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 2)),
-                           np.ones((n, 2)))
-    for j, g in enumerate(geometry):  # per patch: a few scalars, no arrays
-        if g.degree_u == 1 and g.degree_v == 1 and g.Pw.shape[:2] == (2, 2):
-            w = g.Pw[:, :, 3]
-            if (w == w[0, 0]).all():
-                E = g.Pw[:, :, :3] / w[..., None]
-                skew = np.linalg.norm(E[0, 0] + E[1, 1] - E[1, 0] - E[0, 1])
-                if skew <= 1e-12 * (np.linalg.norm(E[1, 1] - E[0, 0]) + np.linalg.norm(E[0, 1] - E[1, 0])):
-                    aff[j] = True
-                    E00[j], A[j], B[j] = E[0, 0], E[1, 0] - E[0, 0], E[0, 1] - E[0, 0]
-                    lo[j] = g.knots_u[1], g.knots_v[1]
-                    span[j] = g.knots_u[2] - g.knots_u[1], g.knots_v[2] - g.knots_v[1]
+    frames = [_plane_frame(g) for g in geometry]  # cached on each surface
+    aff = np.array([f is not None for f in frames], bool)
     none = np.zeros(n, bool)
     if not aff.any():
         return loop_uv, none
+    F = np.zeros((n, 13))
+    F[:, 11:] = 1.0
+    F[aff] = np.stack([f for f in frames if f is not None])
+    E00, A, B, lo, span = F[:, 0:3], F[:, 3:6], F[:, 6:9], F[:, 9:11], F[:, 11:13]
     start = loop_offsets[patch_loops[:, 0]]
     count = loop_offsets[patch_loops[:, 1]] - start
     j = np.repeat(np.arange(n), np.where(aff, count, 0))
@@ -482,37 +474,57 @@ def _plane_uv(geometry, loop_uv, loop_offsets, patch_loops, seam_xyz):
     out = np.array(loop_uv, dtype=np.float64, copy=True)
     out[rows, 0] = lo[j, 0] + (bb * da - ab_ * db) / det * span[j, 0]
     out[rows, 1] = lo[j, 1] + (aa * db - ab_ * da) / det * span[j, 1]
-    # where the moved loops cross or touch (a slot closed to a slit), the
-    # CDT's regions are not the face's: those patches keep their (u, v)
-    # (laptop case at 1e-2x: 4 planes went empty and 46 seam edges opened)
-    changed = np.unique(j)
-    n_loops = patch_loops[changed, 1] - patch_loops[changed, 0]
-    loops = _ranges(patch_loops[changed, 0], n_loops)
+    changed = np.zeros(n, bool)
+    changed[j] = True
+    return out, changed
+
+
+def _usable_moves(geometry, moved_uv, loop_offsets, patch_loops, patches) -> np.ndarray:
+    """(k,) bool per patch of ``patches``: its moved loops (``_plane_uv``)
+    neither cross nor touch (a slot closed to a slit), meet no point again
+    further along (a spike, a pinch), and stay on the patch's domain (a
+    point moved onto another face's corner). Where they do, the CDT's
+    regions are not the face's (laptop case at 1e-2x, without this: 4 planes
+    went empty and 46 seam edges opened)."""
+    patches = np.asarray(patches, dtype=np.int64)
+    n_loops = patch_loops[patches, 1] - patch_loops[patches, 0]
+    loops = _ranges(patch_loops[patches, 0], n_loops)
     lens = loop_offsets[loops + 1] - loop_offsets[loops]
-    at = _ranges(loop_offsets[loops], lens)
-    lp = np.repeat(np.arange(len(changed)), n_loops)
+    q = moved_uv[_ranges(loop_offsets[loops], lens)]
+    lp = np.repeat(np.arange(len(patches)), n_loops)
     off = np.concatenate([[0], np.cumsum(lens)])
-    q = out[at]
-    crossed = crossing_patches(dict(loop_offsets=off, uv=q, loop_patch=lp), len(changed))
-    # a point met again further along (a spike, a pinch: the CDT's regions
-    # leak through it; laptop case at 1e-2x: plane 1055 went empty)
+    bad = crossing_patches(dict(loop_offsets=off, uv=q, loop_patch=lp), len(patches))
+    owner = np.repeat(lp, lens)
     nxt = np.arange(1, len(q) + 1)
     nxt[off[1:] - 1] = off[:-1]
     keep = (q != q[nxt]).any(1)
-    owner = np.repeat(lp, lens)[keep]
-    _, first_at, counts = np.unique(np.column_stack([owner, q[keep]]), axis=0, return_index=True,
+    _, first_at, counts = np.unique(np.column_stack([owner[keep], q[keep]]), axis=0, return_index=True,
                                     return_counts=True)
-    np.logical_or.at(crossed, owner[first_at[counts > 1]], True)
-    # or moved off the patch's domain (onto another face's corner: plane 1055 again)
-    k = np.searchsorted(changed, j)
-    t = (out[rows] - lo[j]) / span[j]
-    np.logical_or.at(crossed, k[((t < -1e-9) | (t > 1 + 1e-9)).any(1)], True)
-    if crossed.any():
-        back = np.isin(j, changed[crossed])
-        out[rows[back]] = loop_uv[rows[back]]
-    mask = np.zeros(n, bool)
-    mask[changed[~crossed]] = True
-    return out, mask
+    np.logical_or.at(bad, owner[keep][first_at[counts > 1]], True)
+    F = np.stack([_plane_frame(geometry[k]) for k in patches.tolist()])
+    t = (q - F[owner, 9:11]) / F[owner, 11:13]
+    np.logical_or.at(bad, owner[((t < -1e-9) | (t > 1 + 1e-9)).any(1)], True)
+    return ~bad
+
+
+def _plane_frame(s: Surface):
+    """A planar patch's map as 13 numbers (origin, u and v edge vectors of
+    its parallelogram of poles, the parameters' start and span), or None
+    where the surface is not one (bilinear, equal weights, a
+    parallelogram); cached on the surface, as ``_table_of``."""
+    if "_plane_frame" not in s.__dict__:
+        f = None
+        if s.degree_u == 1 and s.degree_v == 1 and s.Pw.shape[:2] == (2, 2):
+            w = s.Pw[:, :, 3]
+            if (w == w[0, 0]).all():
+                E = s.Pw[:, :, :3] / w[..., None]
+                skew = np.linalg.norm(E[0, 0] + E[1, 1] - E[1, 0] - E[0, 1])
+                if skew <= 1e-12 * (np.linalg.norm(E[1, 1] - E[0, 0]) + np.linalg.norm(E[0, 1] - E[1, 0])):
+                    f = np.concatenate([E[0, 0], E[1, 0] - E[0, 0], E[0, 1] - E[0, 0],
+                                        [s.knots_u[1], s.knots_v[1]],
+                                        [s.knots_u[2] - s.knots_u[1], s.knots_v[2] - s.knots_v[1]]])
+        s.__dict__["_plane_frame"] = f
+    return s.__dict__["_plane_frame"]
 
 
 def _ranges(start, count) -> np.ndarray:
@@ -520,19 +532,36 @@ def _ranges(start, count) -> np.ndarray:
     return np.repeat(start, count) + np.arange(int(np.sum(count))) - np.repeat(np.cumsum(count) - count, count)
 
 
-def _turned_over(m: "PatchMesh") -> int:
-    """Triangles facing away from their vertex normals (a cosine below -0.2)."""
-    if not len(m.triangles):
-        return 0
-    P = m.xyz[m.triangles]
+def _turned_over(meshes) -> np.ndarray:
+    """Per mesh, its triangles facing away from their vertex normals (a cosine below -0.2)."""
+    n_tri = np.array([len(m.triangles) for m in meshes], np.int64)
+    if not n_tri.sum():
+        return n_tri
+    n_vert = np.array([len(m.xyz) for m in meshes])
+    tri = np.concatenate([m.triangles for m in meshes]).astype(np.int64)
+    tri += np.repeat(np.cumsum(n_vert) - n_vert, n_tri)[:, None]
+    P = np.concatenate([m.xyz for m in meshes])[tri]
     f = np.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0])
-    v = m.normal[m.triangles].sum(1)
-    return int((np.einsum("ij,ij->i", f, v) < -0.2 * np.linalg.norm(f, axis=1) * np.linalg.norm(v, axis=1)).sum())
+    v = np.concatenate([m.normal for m in meshes])[tri].sum(1)
+    away = np.einsum("ij,ij->i", f, v) < -0.2 * np.linalg.norm(f, axis=1) * np.linalg.norm(v, axis=1)
+    return np.bincount(np.repeat(np.arange(len(meshes)), n_tri), away, len(meshes)).astype(np.int64)
 
 
 def _better(first: "PatchMesh", second: "PatchMesh") -> "PatchMesh":
     """The mesh of the plane's moved loops where it turns fewer triangles over and draws something."""
-    return second if len(second.triangles) and _turned_over(second) < _turned_over(first) else first
+    before, after = _turned_over([first, second])
+    return second if len(second.triangles) and after < before else first
+
+
+def _planes_to_redo(geometry, meshes, moved_uv, changed, loop_offsets, patch_loops) -> list:
+    """The patches to tessellate again on their moved loops (``_plane_uv``):
+    changed, turning triangles over on their own loops, usable moved loops."""
+    cand = np.nonzero(changed)[0]
+    if len(cand):
+        cand = cand[_turned_over([meshes[j] for j in cand.tolist()]) > 0]
+    if len(cand):
+        cand = cand[_usable_moves(geometry, moved_uv, loop_offsets, patch_loops, cand)]
+    return cand.tolist()
 
 
 def tessellate(geometry: Surface, texture: Surface, loop_uv: np.ndarray, loop_offsets: np.ndarray,
@@ -582,7 +611,7 @@ def tessellate_many(geometry, texture, loop_uv, loop_offsets, patch_loops, seam_
     meshes = _run(_table(geometry), _table(texture), rev, loop_uv, loop_offsets, patch_loops, seam_xyz, seam_id,
                   errors, options)
     moved, changed = _plane_uv(geometry, loop_uv, loop_offsets, patch_loops, seam_xyz)
-    redo = [j for j in np.nonzero(changed)[0].tolist() if _turned_over(meshes[j])]
+    redo = _planes_to_redo(geometry, meshes, moved, changed, loop_offsets, patch_loops)
     if redo:
         again = _run(_table([geometry[j] for j in redo]), _table([texture[j] for j in redo]), rev[redo], moved,
                      loop_offsets, patch_loops[redo], seam_xyz, seam_id, errors[redo], options)
@@ -697,9 +726,9 @@ def tessellate_reference(geometry: Surface, texture: Surface, loop_uv: np.ndarra
         return _empty(error)
     loop_offsets = np.asarray(loop_offsets, dtype=np.int64)
     mesh = _reference(geometry, texture, loop_uv, loop_offsets, seam_xyz, seam_id, error, options)
-    moved, changed = _plane_uv([geometry], loop_uv, loop_offsets, np.array([[0, len(loop_offsets) - 1]]),
-                               np.asarray(seam_xyz, dtype=np.float64))
-    if changed[0] and _turned_over(mesh):
+    pl = np.array([[0, len(loop_offsets) - 1]])
+    moved, changed = _plane_uv([geometry], loop_uv, loop_offsets, pl, np.asarray(seam_xyz, dtype=np.float64))
+    if _planes_to_redo([geometry], [mesh], moved, changed, loop_offsets, pl):
         mesh = _better(mesh, _reference(geometry, texture, moved, loop_offsets, seam_xyz, seam_id, error, options))
     return mesh
 
@@ -963,20 +992,21 @@ def cancel_fins(meshes: dict, group=None) -> tuple[dict, int]:
     its own closed mesh). Returns the meshes (a patch without fins keeps its
     PatchMesh object; one with fins gets a copy without them, its unused
     vertices dropped, ``fins`` counting them) and the triangles dropped."""
-    keys, owner, index = [], [], []
-    for i, m in meshes.items():
-        if not len(m.triangles):
-            continue
-        sp = m.seam_point[m.triangles]
-        k = np.sort(sp, axis=1)
-        ok = (k[:, 0] >= 0) & (k[:, 0] != k[:, 1]) & (k[:, 1] != k[:, 2])
-        if ok.any():
-            keys.append(k[ok])
-            owner.append(np.full(int(ok.sum()), i, np.int64))
-            index.append(np.nonzero(ok)[0])
-    if not keys:
+    drawn = [(i, m) for i, m in meshes.items() if len(m.triangles)]
+    if not drawn:
         return meshes, 0
-    K, O, I = np.concatenate(keys), np.concatenate(owner), np.concatenate(index)
+    # every drawn triangle's Seam Graph points, all patches in one array
+    n_tri = np.array([len(m.triangles) for _, m in drawn])
+    n_vert = np.array([len(m.seam_point) for _, m in drawn])
+    tri = np.concatenate([m.triangles for _, m in drawn]).astype(np.int64)
+    tri += np.repeat(np.cumsum(n_vert) - n_vert, n_tri)[:, None]
+    k = np.sort(np.concatenate([m.seam_point for _, m in drawn])[tri], axis=1)
+    ok = (k[:, 0] >= 0) & (k[:, 0] != k[:, 1]) & (k[:, 1] != k[:, 2])
+    if not ok.any():
+        return meshes, 0
+    K = k[ok]
+    O = np.repeat(np.array([i for i, _ in drawn], np.int64), n_tri)[ok]
+    I = (np.arange(len(tri)) - np.repeat(np.cumsum(n_tri) - n_tri, n_tri))[ok]
     _, inv, cnt = np.unique(K, axis=0, return_inverse=True, return_counts=True)
     inv = inv.ravel()
     pair = cnt[inv] == 2
@@ -990,7 +1020,7 @@ def cancel_fins(meshes: dict, group=None) -> tuple[dict, int]:
     fin = pair & (lo[inv] != hi[inv])
     if group is not None:
         g = np.asarray(group)
-        fin &= g[lo[inv].clip(0, len(g) - 1)] == g[hi[inv].clip(0, len(g) - 1)]
+        fin &= g[lo[inv]] == g[hi[inv]]
     if not fin.any():
         return meshes, 0
     out = dict(meshes)
