@@ -83,12 +83,14 @@ from typing import ClassVar
 
 import numpy as np
 
+from .atlas_kernels import invert_cells
 from .errors import OptionsError
 from .options import StageOptions, option
 from .nurbs import surface_derivs, surface_derivs_grid, surface_normals
 from .nurbs_kernels import newton_texels
 from .polyline import linear_patches
-from .sae import angle_deg, area_rms, normal_table, pad, patch_samples, quantize, sample_count, texture_sq
+from .sae import (angle_deg, area_rms, normal_table, pad, patch_samples, quantize, sample_axes, sample_count,
+                  texture_sq)
 from .model import GRID_BYTES, Patches, carried_forward, patch_surface
 from .patchwork import map_patches
 from .stage import Stage, StageData
@@ -176,58 +178,16 @@ def pack_rects(size: np.ndarray, width: int, gutter: int, method: str = "skyline
 def invert_grid(grid: np.ndarray, domain, px: np.ndarray, py: np.ndarray):
     """Parameters (u, v) whose piecewise bilinear grid image is (px, py).
 
-    grid (n+1, n+1, 2) must be fold-free (stretch guarantees it).  Points
-    not inside any cell (outside the rectangle) take the nearest vertex."""
+    grid (n+1, n+1, 2) must be fold-free (stretch guarantees it).  Each
+    point takes the lowest-index cell whose box holds it and where clipped
+    Newton on the cell's bilinear map lands inside; points not inside any
+    cell (outside the rectangle) take the nearest vertex.  Compiled
+    (``atlas_kernels.invert_cells``): the numpy version paired every texel
+    with every cell whose box held it, 1.5 s of the wheel rim's 6 s stage."""
     n = grid.shape[0] - 1
     u0, u1, v0, v1 = (float(x) for x in domain)
-    pts = np.stack([np.ravel(px), np.ravel(py)], axis=-1).astype(np.float64)
-    M = len(pts)
-    c00, c10 = grid[:-1, :-1].reshape(-1, 2), grid[1:, :-1].reshape(-1, 2)
-    c11, c01 = grid[1:, 1:].reshape(-1, 2), grid[:-1, 1:].reshape(-1, 2)
-    lo = np.minimum(np.minimum(c00, c10), np.minimum(c11, c01)) - 1e-9
-    hi = np.maximum(np.maximum(c00, c10), np.maximum(c11, c01)) + 1e-9
-    inside = ((pts[:, None, :] >= lo[None]) & (pts[:, None, :] <= hi[None])).all(axis=-1)
-    pi, ci = np.nonzero(inside)                     # candidate (point, cell) pairs
-    q = pts[pi]
-    A, B, C, D = c00[ci], c10[ci], c11[ci], c01[ci]
-    a = np.full(len(pi), 0.5)
-    b = np.full(len(pi), 0.5)
-    for _ in range(20):
-        f = (1 - a)[:, None] * (1 - b)[:, None] * A + a[:, None] * (1 - b)[:, None] * B \
-            + a[:, None] * b[:, None] * C + (1 - a)[:, None] * b[:, None] * D - q
-        fa = (1 - b)[:, None] * (B - A) + b[:, None] * (C - D)
-        fb = (1 - a)[:, None] * (D - A) + a[:, None] * (C - B)
-        det = fa[:, 0] * fb[:, 1] - fa[:, 1] * fb[:, 0]
-        det = np.where(np.abs(det) > 1e-300, det, 1e-300)
-        da = (f[:, 0] * fb[:, 1] - f[:, 1] * fb[:, 0]) / det
-        db = (fa[:, 0] * f[:, 1] - fa[:, 1] * f[:, 0]) / det
-        a = np.clip(a - da, -0.5, 1.5)
-        b = np.clip(b - db, -0.5, 1.5)
-    f = (1 - a)[:, None] * (1 - b)[:, None] * A + a[:, None] * (1 - b)[:, None] * B \
-        + a[:, None] * b[:, None] * C + (1 - a)[:, None] * b[:, None] * D - q
-    eps = 1e-7
-    ok = (a >= -eps) & (a <= 1 + eps) & (b >= -eps) & (b <= 1 + eps) & (np.abs(f).max(axis=-1) < 1e-7)
-    # first accepted cell per point (lowest cell index: deterministic)
-    found = np.full(M, -1, dtype=np.int64)
-    sel = np.nonzero(ok)[0]
-    order = np.lexsort((ci[sel], pi[sel]))
-    sel = sel[order]
-    first = np.unique(pi[sel], return_index=True)[1]
-    chosen = sel[first]
-    found[pi[chosen]] = chosen
-    ga = np.empty(M)
-    gb = np.empty(M)
-    hit = found >= 0
-    k = found[hit]
-    cell = ci[k]
-    ga[hit] = cell // n + np.clip(a[k], 0, 1)
-    gb[hit] = cell % n + np.clip(b[k], 0, 1)
-    if (~hit).any():  # nearest vertex
-        V = grid.reshape(-1, 2)
-        d = ((pts[~hit][:, None, :] - V[None]) ** 2).sum(-1)
-        nv = np.argmin(d, axis=1)
-        ga[~hit] = nv // (n + 1)
-        gb[~hit] = nv % (n + 1)
+    pts = np.ascontiguousarray(np.stack([np.ravel(px), np.ravel(py)], axis=-1), dtype=np.float64)
+    ga, gb = invert_cells(np.ascontiguousarray(grid, dtype=np.float64), pts)
     u = u0 + ga / n * (u1 - u0)
     v = v0 + gb / n * (v1 - v0)
     return u, v
@@ -316,9 +276,11 @@ def bake_patches(geometry: dict, grid: np.ndarray, size: np.ndarray, tex_poles: 
                 continue
         tex = tex_poles[off[i]:off[i + 1]].astype(np.float64).reshape(s.shape[0], s.shape[1], 2)
         nn, _, _, res = bake_patch(s, d, grid[i], size[i], tex, options)
-        U, V, exact, w = patch_samples(s, d, sample_count(W, H, options.sae_samples, options.sae_max_samples))
+        n = sample_count(W, H, options.sae_samples, options.sae_max_samples)
+        U, V, exact, w = patch_samples(s, d, n)
         scale = np.array([max(W - 1, 1), max(H - 1, 1)], dtype=np.float64)
-        tc = surface_derivs(texture_surface(s, tex), U, V, 0)[0, 0][:, :2] * scale
+        # on the samples' grid: the scattered evaluation's bits, the basis computed once per axis
+        tc = surface_derivs_grid(texture_surface(s, tex), *sample_axes(d, n), 0)[0, 0].reshape(-1, 3)[:, :2] * scale
         sq = texture_sq(exact, w, tc, nn, options.gutter, table)
         out.append({"nurbs": nn, "residual": np.float64(res.max()), "sae_area": np.float64(w.sum()),
                     **{f"sae_sq_{k}": np.float64(v) for k, v in zip(SAE_NAMES, sq)}})

@@ -88,6 +88,7 @@ __all__ = [
     "surface_points_grid",
     "surface_normals",
     "surface_normals_grid",
+    "normals_from_derivs",
 ]
 
 SINGULAR_TOL = 1e-8
@@ -464,7 +465,7 @@ def _limit_normals(s: Surface, u, v) -> np.ndarray:
     return out
 
 
-def _normals_from_derivs(s: Surface, u, v, Su, Sv) -> np.ndarray:
+def normals_from_derivs(s: Surface, u, v, Su, Sv) -> np.ndarray:
     """Unit oriented normals ``(N, 3)`` from first derivatives (flat arrays)."""
     N = np.cross(Su, Sv)
     sing = _singular_mask(s, Su, Sv, N)
@@ -488,7 +489,7 @@ def surface_normals(s: Surface, u, v, chunk: int = 8192) -> np.ndarray:
     u = np.clip(u, u0, u1)
     v = np.clip(v, v0, v1)
     SKL = surface_derivs(s, u, v, 1, chunk)
-    return _normals_from_derivs(s, u, v, SKL[1, 0], SKL[0, 1])
+    return normals_from_derivs(s, u, v, SKL[1, 0], SKL[0, 1])
 
 
 def surface_normals_grid(s: Surface, u, v) -> np.ndarray:
@@ -502,5 +503,5 @@ def surface_normals_grid(s: Surface, u, v) -> np.ndarray:
     Nu, Nv = u.shape[0], v.shape[0]
     uu = np.repeat(u, Nv)
     vv = np.tile(v, Nu)
-    n = _normals_from_derivs(s, uu, vv, SKL[1, 0].reshape(-1, 3), SKL[0, 1].reshape(-1, 3))
+    n = normals_from_derivs(s, uu, vv, SKL[1, 0].reshape(-1, 3), SKL[0, 1].reshape(-1, 3))
     return n.reshape(Nu, Nv, 3)

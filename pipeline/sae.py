@@ -36,10 +36,11 @@ import math
 
 import numpy as np
 
-from .nurbs import surface_derivs_grid, surface_normals
+from .atlas_kernels import readback_angles
+from .nurbs import normals_from_derivs, surface_derivs_grid, surface_normals
 
 __all__ = ["N_AZIMUTH", "N_ELEVATION", "STEP_DEG", "QUANT_BOUND_DEG", "normal_table", "quantize",
-           "bilinear", "angle_deg", "rms", "sample_count", "patch_samples", "pad", "read_back",
+           "bilinear", "angle_deg", "rms", "sample_count", "sample_axes", "patch_samples", "pad", "read_back",
            "texture_sq", "area_rms"]
 
 N_AZIMUTH = 128
@@ -115,18 +116,30 @@ def sample_count(W: int, H: int, least: int, cap: int) -> int:
     return int(min(cap, max(least, 4 * max(W, H))))
 
 
+def sample_axes(domain, n: int):
+    """The u and v values of ``patch_samples``' grid (flat samples are u-major)."""
+    u0, u1, v0, v1 = (float(x) for x in domain)
+    return u0 + (np.arange(n) + 0.5) / n * (u1 - u0), v0 + (np.arange(n) + 0.5) / n * (v1 - v0)
+
+
 def patch_samples(s, domain, n: int):
     """The SAE samples of one patch: cell midpoints of ``n x n`` cells over
     its domain rectangle.  Returns flat (U, V), the exact unit normals
     there (N, 3) and the area weights ``|Su x Sv| du dv`` (N,)."""
     u0, u1, v0, v1 = (float(x) for x in domain)
-    us = u0 + (np.arange(n) + 0.5) / n * (u1 - u0)
-    vs = v0 + (np.arange(n) + 0.5) / n * (v1 - v0)
+    us, vs = sample_axes(domain, n)
     D = surface_derivs_grid(s, us, vs, 1)
     area = np.linalg.norm(np.cross(D[1, 0], D[0, 1]), axis=-1) * ((u1 - u0) / n) * ((v1 - v0) / n)
     U, V = np.meshgrid(us, vs, indexing="ij")
     U, V = U.ravel(), V.ravel()
-    return U, V, surface_normals(s, U, V), area.ravel()
+    a0, a1, b0, b1 = s.domain
+    if a0 <= us[0] and us[-1] <= a1 and b0 <= vs[0] and vs[-1] <= b1:
+        # the grid's own derivatives: the same bits as surface_normals' scattered
+        # evaluation (which would clip nothing here) at half the cost of the stage's samples
+        normals = normals_from_derivs(s, U, V, D[1, 0].reshape(-1, 3), D[0, 1].reshape(-1, 3))
+    else:
+        normals = surface_normals(s, U, V)
+    return U, V, normals, area.ravel()
 
 
 def pad(tex: np.ndarray, gutter: int) -> np.ndarray:
@@ -139,10 +152,15 @@ def read_back(padded: np.ndarray, tc: np.ndarray, gutter: int) -> np.ndarray:
     coordinates ``tc`` (N, 2) of the texture proper.  Coordinates are
     clamped into the gutter (t may overshoot the rectangle slightly); there
     the lookup reads exactly the texels it reads on the packed atlas."""
+    return bilinear(padded, *_gutter_coords(padded, tc, gutter))
+
+
+def _gutter_coords(padded: np.ndarray, tc: np.ndarray, gutter: int):
+    """``read_back``'s coordinates on the padded texture, clamped into the gutter."""
     H, W = padded.shape[0] - 2 * gutter, padded.shape[1] - 2 * gutter
     x = gutter + np.clip(tc[:, 0], -gutter, W - 1 + gutter - 1e-9)
     y = gutter + np.clip(tc[:, 1], -gutter, H - 1 + gutter - 1e-9)
-    return bilinear(padded, x, y)
+    return x, y
 
 
 def texture_sq(exact: np.ndarray, w: np.ndarray, tc: np.ndarray, tex: np.ndarray, gutter: int,
@@ -152,7 +170,11 @@ def texture_sq(exact: np.ndarray, w: np.ndarray, tc: np.ndarray, tex: np.ndarray
     back as the atlas ships it: float16 (hardware filtering) and through the
     index map's ``table`` (software shading)."""
     padded = pad(tex, gutter)
-    return tuple(float(np.sum(w * angle_deg(exact, read_back(t, tc, gutter)) ** 2))
+    x, y = _gutter_coords(padded, tc, gutter)
+    exact = np.ascontiguousarray(exact, dtype=np.float64)
+    # compiled: the same per-sample bits as angle_deg(exact, read_back(t, tc, gutter))
+    return tuple(float(np.sum(w * np.degrees(readback_angles(np.ascontiguousarray(t, dtype=np.float64),
+                                                             x, y, exact)) ** 2))
                  for t in (padded.astype(np.float16), table[quantize(padded)]))
 
 

@@ -293,3 +293,98 @@ def test_cli_bad_option(tmp_path):
 def test_all_models_full(read_model, name, resolution):
     c = run_atlas(read_model, name, resolution, full=True)
     _check(c["patches"], c["stretch"], c["texfit"], c["atlas"], dense_patches=20)
+
+
+# --------------------------------------------------------------------------
+# the compiled bake and read-back against their numpy versions (the reference)
+
+
+def _invert_grid_numpy(grid, px, py):
+    """The numpy ``invert_grid`` the kernel replaced: grid coordinates (ga, gb)."""
+    n = grid.shape[0] - 1
+    pts = np.stack([np.ravel(px), np.ravel(py)], axis=-1).astype(np.float64)
+    M = len(pts)
+    c00, c10 = grid[:-1, :-1].reshape(-1, 2), grid[1:, :-1].reshape(-1, 2)
+    c11, c01 = grid[1:, 1:].reshape(-1, 2), grid[:-1, 1:].reshape(-1, 2)
+    lo = np.minimum(np.minimum(c00, c10), np.minimum(c11, c01)) - 1e-9
+    hi = np.maximum(np.maximum(c00, c10), np.maximum(c11, c01)) + 1e-9
+    pi, ci = np.nonzero(((pts[:, None, :] >= lo[None]) & (pts[:, None, :] <= hi[None])).all(axis=-1))
+    q = pts[pi]
+    A, B, C, D = c00[ci], c10[ci], c11[ci], c01[ci]
+    a = np.full(len(pi), 0.5)
+    b = np.full(len(pi), 0.5)
+
+    def image(a, b):
+        return ((1 - a)[:, None] * (1 - b)[:, None] * A + a[:, None] * (1 - b)[:, None] * B
+                + a[:, None] * b[:, None] * C + (1 - a)[:, None] * b[:, None] * D - q)
+
+    for _ in range(20):
+        f = image(a, b)
+        fa = (1 - b)[:, None] * (B - A) + b[:, None] * (C - D)
+        fb = (1 - a)[:, None] * (D - A) + a[:, None] * (C - B)
+        det = fa[:, 0] * fb[:, 1] - fa[:, 1] * fb[:, 0]
+        det = np.where(np.abs(det) > 1e-300, det, 1e-300)
+        a = np.clip(a - (f[:, 0] * fb[:, 1] - f[:, 1] * fb[:, 0]) / det, -0.5, 1.5)
+        b = np.clip(b - (fa[:, 0] * f[:, 1] - fa[:, 1] * f[:, 0]) / det, -0.5, 1.5)
+    f = image(a, b)
+    eps = 1e-7
+    ok = (a >= -eps) & (a <= 1 + eps) & (b >= -eps) & (b <= 1 + eps) & (np.abs(f).max(axis=-1) < 1e-7)
+    found = np.full(M, -1, dtype=np.int64)
+    sel = np.nonzero(ok)[0]
+    sel = sel[np.lexsort((ci[sel], pi[sel]))]
+    chosen = sel[np.unique(pi[sel], return_index=True)[1]]
+    found[pi[chosen]] = chosen
+    ga, gb = np.empty(M), np.empty(M)
+    hit = found >= 0
+    k = found[hit]
+    ga[hit] = ci[k] // n + np.clip(a[k], 0, 1)
+    gb[hit] = ci[k] % n + np.clip(b[k], 0, 1)
+    if (~hit).any():
+        V = grid.reshape(-1, 2)
+        nv = np.argmin(((pts[~hit][:, None, :] - V[None]) ** 2).sum(-1), axis=1)
+        ga[~hit], gb[~hit] = nv // (n + 1), nv % (n + 1)
+    return ga, gb
+
+
+def test_compiled_bake_is_the_numpy_bake(read_model):
+    """``atlas_kernels`` give the numpy code's bits on real patches: the
+    inversion of t's bilinear image at every texel (and at points outside
+    it, which take the nearest vertex), and the SAE read-back angles of
+    both shipped encodings."""
+    from nmcompile.atlas import invert_grid
+    from nmcompile.atlas_kernels import readback_angles
+    from nmcompile.nurbs import surface_derivs_grid
+    from nmcompile.sae import _gutter_coords, pad, read_back
+
+    c = run_atlas(read_model, "race_car_nose_ansys.stp")
+    geo, st, tf = c["patches"], c["stretch"], c["texfit"]
+    off = geo["poles_offsets"]
+    table = normal_table()
+    checked = outside = 0
+    for i in range(0, len(geo["degree_u"]), 7):
+        s = patch_surface(geo, i)
+        W, H = (int(x) for x in st.size[i])
+        tex = tf.tex_poles[off[i]:off[i + 1]].astype(np.float64).reshape(s.shape[0], s.shape[1], 2)
+        t = texture_surface(s, tex)
+        u0, u1, v0, v1 = (float(x) for x in geo["domain"][i])
+        m = 2 * (st.grid[i].shape[0] - 1)
+        scale = np.array([max(W - 1, 1), max(H - 1, 1)], dtype=np.float64)
+        tg = surface_derivs_grid(t, np.linspace(u0, u1, m + 1), np.linspace(v0, v1, m + 1), 0)[0, 0][..., :2] * scale
+        Y, X = np.mgrid[-1:H + 1, -1:W + 1].astype(np.float64)   # a ring of points outside the texture
+        px, py = X.ravel() + 0.01, Y.ravel() - 0.01
+        ga, gb = _invert_grid_numpy(tg, px, py)
+        u, v = invert_grid(tg, (u0, u1, v0, v1), px, py)
+        assert np.array_equal(u, u0 + ga / m * (u1 - u0)) and np.array_equal(v, v0 + gb / m * (v1 - v0)), i
+        outside += int(((ga % 1 == 0) & (gb % 1 == 0)).sum())
+        n = sample_count(W, H, 32, 256)
+        U, V, exact, w = patch_samples(s, geo["domain"][i], n)
+        nn = bake_patch(s, geo["domain"][i], st.grid[i], st.size[i], tex, AtlasOptions())[0]
+        tc = surface_derivs(t, U, V, 0)[0, 0][:, :2] * scale
+        padded = pad(nn, 1)
+        for enc in (padded.astype(np.float16), table[quantize(padded)]):
+            ref = angle_deg(exact, read_back(enc, tc, 1))
+            x, y = _gutter_coords(enc, tc, 1)
+            got = np.degrees(readback_angles(np.ascontiguousarray(enc, dtype=np.float64), x, y, exact))
+            assert np.array_equal(got, ref), i
+        checked += 1
+    assert checked >= 5 and outside > 0
