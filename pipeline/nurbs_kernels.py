@@ -150,6 +150,13 @@ def _binomials(K):
 @njit(cache=True, error_model="numpy")
 def _contract(L, ref, pair, pu, pv, K, bu, bv, rational, binom, T, Aw, out, i):
     """out[:, :, i] = derivatives at one point from its local net and bases."""
+    _contract_v(L, pair, pu, pv, K, bv, T)
+    _contract_u(ref, pair, pu, K, bu, rational, binom, T, Aw, out, i)
+
+
+@njit(cache=True, error_model="numpy")
+def _contract_v(L, pair, pu, pv, K, bv, T):
+    """T[a, l, :] = the v-basis (derivative l) applied to row a of the local net."""
     nb = pv + 1
     for aa in range(pu + 1):
         for l in range(K):
@@ -158,6 +165,12 @@ def _contract(L, ref, pair, pu, pv, K, bu, bv, rational, binom, T, Aw, out, i):
                 for b in range(nb):
                     acc += bv[l, b] * L[pair, aa * nb + b, c]
                 T[aa, l, c] = acc
+
+
+@njit(cache=True, error_model="numpy")
+def _contract_u(ref, pair, pu, K, bu, rational, binom, T, Aw, out, i):
+    """out[:, :, i] from T (``_contract_v``) and the u-basis: the homogeneous
+    derivatives, then the rational quotient rule, then the net's reference point."""
     for k in range(K):
         for l in range(K):
             for c in range(4):
@@ -170,6 +183,19 @@ def _contract(L, ref, pair, pu, pv, K, bu, bv, rational, binom, T, Aw, out, i):
             for l in range(K):
                 for c in range(3):
                     out[k, l, i, c] = Aw[k, l, c]
+    elif K == 2:
+        # the loop below for first derivatives, written out (binomials of 1
+        # are exact factors): the same bits at twice the speed
+        inv_w0 = 1.0 / Aw[0, 0, 3]
+        w01, w10, w11 = Aw[0, 1, 3], Aw[1, 0, 3], Aw[1, 1, 3]
+        for c in range(3):
+            o00 = Aw[0, 0, c] * inv_w0
+            o01 = (Aw[0, 1, c] - w01 * o00) * inv_w0
+            o10 = (Aw[1, 0, c] - w10 * o00) * inv_w0
+            out[1, 1, i, c] = (((Aw[1, 1, c] - w01 * o10) - w10 * o01) - w11 * o00) * inv_w0
+            out[0, 0, i, c] = o00
+            out[0, 1, i, c] = o01
+            out[1, 0, i, c] = o10
     else:
         inv_w0 = 1.0 / Aw[0, 0, 3]
         for k in range(K):
@@ -224,10 +250,17 @@ def surface_derivs_grid(ku, kv, pu, pv, nu, nv, L, ref, rational, u, v, nder):
     T = np.empty((pu + 1, K, 4))
     Aw = np.empty((K, K, 4))
     binom = _binomials(K)
-    for iu in range(Nu):
-        for iv in range(Nv):
+    # The v contraction depends on the point's v and on its u only through the
+    # u span: it is made once per (v, run of points in one u span) and reused,
+    # with the same sums in the same order as the scattered kernel's.
+    for iv in range(Nv):
+        last = -1
+        for iu in range(Nu):
             pair = (spu[iu] - pu) * (nv - pv) + (spv[iv] - pv)
-            _contract(L, ref, pair, pu, pv, K, BU[iu], BV[iv], rational, binom, T, Aw, out, iu * Nv + iv)
+            if pair != last:
+                _contract_v(L, pair, pu, pv, K, BV[iv], T)
+                last = pair
+            _contract_u(ref, pair, pu, K, BU[iu], rational, binom, T, Aw, out, iu * Nv + iv)
     return out
 
 
