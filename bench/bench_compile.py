@@ -7,7 +7,14 @@ Per model, side by side in one run, each measurement in its own process
 - seconds per stage of `nmcompile compile` (fresh work folder, `-j 1`);
 - total compile time against OCCT's read + BRepMesh_IncrementalMesh at the
   same chordal tolerance (the polyline stage's), as a ratio, and the
-  geometric mean of the ratios;
+  geometric mean of the ratios (``ratio_time``: the build call against the
+  read and mesh calls; the build's read child pays its own interpreter and
+  OCP import, about 1.5 s, while OCCT's side has OCP imported before its
+  clock starts);
+- the same from each side's first import (``ratio_command``: our driver's
+  import + the build against OCP's import + the read and mesh), as a user
+  timing ``nmcompile model.step`` against a script that meshes with OCCT
+  sees it;
 - peak RSS of the compile (the process and its supervised read child)
   against OCCT's read + mesh;
 - .nmpack bytes against that mesh (float32 positions + normals, uint32
@@ -42,8 +49,9 @@ DEFAULT = [ROOT / "sample_models" / "filleted_part.step", ROOT / "sample_models"
 
 def occt_mesh(path: Path, deflection: float, glb: Path):
     """Seconds, mesh bytes (f32 pos+normal, u32 index), GLB bytes (written to ``glb``),
-    triangles and the peak RSS (MB) once meshed (before the GLB export)."""
-    import cadquery as cq
+    triangles, the peak RSS (MB) once meshed (before the GLB export) and the
+    seconds of importing OCP's modules that the read and mesh need."""
+    t_imp = time.perf_counter()
     from OCP.BRep import BRep_Tool
     from OCP.BRepMesh import BRepMesh_IncrementalMesh
     from OCP.BRepTools import BRepTools
@@ -55,6 +63,7 @@ def occt_mesh(path: Path, deflection: float, glb: Path):
     from OCP.TopoDS import TopoDS
 
     t0 = time.perf_counter()
+    import_s = t0 - t_imp
     r = STEPControl_Reader() if path.suffix.lower() in (".stp", ".step") else IGESControl_Reader()
     r.ReadFile(str(path))
     r.TransferRoots()
@@ -73,22 +82,26 @@ def occt_mesh(path: Path, deflection: float, glb: Path):
     mesh_bytes = nodes * 24 + tris * 12
     peak = sum(peak_mb())
     try:
+        import cadquery as cq
+
         asm = cq.Assembly(cq.Shape.cast(shape))
         asm.save(str(glb), tolerance=deflection, angularTolerance=0.5)
         glb_bytes = glb.stat().st_size
     except Exception as exc:  # cadquery's exporter is not ours to fix
         print(f"  (GLB export failed: {type(exc).__name__}: {exc})", file=sys.stderr)
         glb_bytes = None
-    return seconds, mesh_bytes, glb_bytes, tris, peak
+    return seconds, mesh_bytes, glb_bytes, tris, peak, import_s
 
 
 def compile_once(model: Path, out: Path, work: Path, jobs: int = 1):
+    """Seconds of the build, its result and the seconds of importing the driver before it."""
+    t_imp = time.perf_counter()
     from nmcompile.build import build
     from nmcompile.stage import RunContext
 
     t0 = time.perf_counter()
     res = build(model, out, {}, work_dir=work, ctx=RunContext(jobs=jobs))
-    return time.perf_counter() - t0, res
+    return time.perf_counter() - t0, res, t0 - t_imp
 
 
 def copies(model: Path, n: int, out: Path) -> Path:
@@ -137,8 +150,8 @@ def incremental(tmp: Path, n_faces: int = 200):
 
     a, b = _soup_with_one_face_changed(tmp, n_faces)
     compile_once(a, tmp / "a.nmpack", tmp / "winc")
-    t_inc, res = compile_once(b, tmp / "b.nmpack", tmp / "winc")
-    t_full, _ = compile_once(b, tmp / "b_full.nmpack", tmp / "wfull")
+    t_inc, res, _ = compile_once(b, tmp / "b.nmpack", tmp / "winc")
+    t_full, _, _ = compile_once(b, tmp / "b_full.nmpack", tmp / "wfull")
     same = (tmp / "b.nmpack").read_bytes() == (tmp / "b_full.nmpack").read_bytes()
     print(json.dumps(dict(model=f"car_body {n_faces} faces, one scaled", incremental_s=round(t_inc, 2),
                           full_s=round(t_full, 2), ratio=round(t_inc / t_full, 2), patch_reuse=res.patch_reuse,
@@ -157,15 +170,17 @@ def child(args) -> int:
     logging.basicConfig(level=logging.ERROR)
     if args[0] == "compile":
         model, out, work, jobs = Path(args[1]), Path(args[2]), Path(args[3]), int(args[4])
-        secs, res = compile_once(model, out, work, jobs)
+        secs, res, import_s = compile_once(model, out, work, jobs)
         from nmcompile.artifact import read_artifact
 
         art = read_artifact(out)
         row = dict(seconds=secs, stages={st.name: st.seconds for st in res.stages},
-                   patches=int(len(art.groups["patches"]["face_id"])), chord_tol_mm=float(art.attrs["chord_tol_mm"]))
+                   patches=int(len(art.groups["patches"]["face_id"])), chord_tol_mm=float(art.attrs["chord_tol_mm"]),
+                   import_s=import_s)
     else:
-        secs, mesh_bytes, glb_bytes, tris, peak = occt_mesh(Path(args[1]), float(args[2]), Path(args[3]))
-        row = dict(seconds=secs, mesh_bytes=mesh_bytes, glb_bytes=glb_bytes, triangles=tris, peak_mb=peak)
+        secs, mesh_bytes, glb_bytes, tris, peak, import_s = occt_mesh(Path(args[1]), float(args[2]), Path(args[3]))
+        row = dict(seconds=secs, mesh_bytes=mesh_bytes, glb_bytes=glb_bytes, triangles=tris, peak_mb=peak,
+                   import_s=import_s)
         print("BENCH " + json.dumps(row), flush=True)
         return 0
     row["peak_mb"] = sum(peak_mb())
@@ -198,17 +213,22 @@ def gltfpack_default(glb: Path) -> int | None:
 
 def compare(models: list[Path], tmp: Path) -> None:
     """The per-model table, then the geometric mean of the time ratios."""
-    ratios = []
+    ratios, commands = [], []
     for m in models:
         out = tmp / f"{m.stem}.nmpack"
         ours = in_process("compile", m, out, tmp / f"w-{m.stem}", 1)
         occt = in_process("occt", m, ours["chord_tol_mm"], tmp / f"{m.stem}.glb")
         gp = gltfpack_default(tmp / f"{m.stem}.glb") if occt["glb_bytes"] else None
         nb = out.stat().st_size
+        # as a user times the two commands: each side from its first import (ours: the
+        # driver, whose read child imports OCP itself; OCCT's: OCP's modules)
+        command = (ours["import_s"] + ours["seconds"]) / (occt["import_s"] + occt["seconds"])
+        commands.append(command)
         ours_mb, occt_mb = ours["peak_mb"], occt["peak_mb"]
         row = dict(model=m.name, patches=ours["patches"], chord_tol_mm=round(ours["chord_tol_mm"], 6),
                    compile_s=round(ours["seconds"], 2), stages={k: round(v, 2) for k, v in ours["stages"].items()},
                    occt_read_mesh_s=round(occt["seconds"], 2), ratio_time=round(ours["seconds"] / occt["seconds"], 2),
+                   ratio_command=round(command, 2),
                    compile_peak_mb=round(ours_mb), occt_peak_mb=round(occt_mb), ratio_memory=round(ours_mb / occt_mb, 2),
                    nmpack_bytes=nb, mesh_bytes=occt["mesh_bytes"], mesh_triangles=occt["triangles"],
                    ratio_bytes_mesh=round(nb / occt["mesh_bytes"], 3),
@@ -222,7 +242,9 @@ def compare(models: list[Path], tmp: Path) -> None:
         print(json.dumps(row), flush=True)
     if ratios:
         print(json.dumps(dict(models=len(ratios), geomean_ratio_time=round(math.exp(sum(map(math.log, ratios)) / len(ratios)), 2),
-                              max_ratio_time=max(ratios))), flush=True)
+                              max_ratio_time=max(ratios),
+                              geomean_ratio_command=round(math.exp(sum(map(math.log, commands)) / len(commands)), 2),
+                              max_ratio_command=round(max(commands), 2))), flush=True)
 
 
 def main():
