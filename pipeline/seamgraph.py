@@ -162,7 +162,7 @@ from .nurbs import surface_normals, surface_points
 from .options import StageOptions, option
 from .polyline import linear_patches
 from .seamcut import cut  # noqa: F401  (the runtime's half of the Seam Graph)
-from .seamgraph_kernels import fold_in_lens, point_in_triangle, seg_dist
+from .seamgraph_kernels import fold_free, on_one_point, seg_dist, slot_dist, uv_clear
 from .scale import resolve_length
 from .stage import Stage, StageData
 
@@ -443,8 +443,7 @@ def seamgraph(groups: dict, options: SeamGraphOptions, extent_mm: float, patches
 def bound_remove(st: SimplifyState, s: int) -> float:
     """Upper bound of removing slot s: the worse neighbouring segment error plus s's distance to [a, b]."""
     a, b = st.prv[s], st.nxt[s]
-    d = _seg_dist(st.pos[st.slot_point[s]][None], st.cur(a), st.cur(b))[0]
-    return max(st.seg_err[a], st.seg_err[s]) + d
+    return max(st.seg_err[a], st.seg_err[s]) + slot_dist(st.pos, st.rep, st.slot_point, s, a, b)
 
 
 def bound_collapse(st: SimplifyState, c: int, flip: int) -> float:
@@ -820,36 +819,19 @@ def _requeue(heap, exact, key, is_exact, kind, ident, ver) -> bool:
 
 def _uv_ok(st: SimplifyState, s, a, b) -> bool:
     """No other current UV point of any live patch on the chain inside triangle (a, s, b)."""
-    c = int(st.slot_chain[s])
     excl = np.array([st.slot_point[a], st.slot_point[s], st.slot_point[b]], dtype=np.int64)
-    for i in st.chain_incs[c]:
-        P = int(st.inc_patch[i])
-        if st.vanished[P]:
-            continue
-        base = int(st.ioff[i]) - int(st.coff[c])
-        if point_in_triangle(st.uv, st.prow[st.poff[P]:st.poff[P + 1]], st.alive, st.row_slot, st.row_point,
-                             excl, st.uv[base + a], st.uv[base + s], st.uv[base + b]):
-            return False
-    return True
+    return uv_clear(st.cinc, st.cinc_off, int(st.slot_chain[s]), st.inc_patch, st.vanished, st.ioff, st.coff,
+                    st.prow, st.poff, st.uv, st.alive, st.row_slot, st.row_point, excl, a, s, b)
 
 
 def _fold_ok(st: SimplifyState, s, a, b) -> bool:
     """No live patch on the chain folded by the new chord a-b (``seamgraph_kernels.fold_in_lens``)."""
     if st.geo is None:
         return True
-    c = int(st.slot_chain[s])
     excl = np.array([st.slot_point[a], st.slot_point[s], st.slot_point[b]], dtype=np.int64)
-    A, B = st.cur(a), st.cur(b)
-    for i in st.chain_incs[c]:
-        P = int(st.inc_patch[i])
-        if st.vanished[P]:
-            continue
-        base = int(st.ioff[i]) - int(st.coff[c])
-        if fold_in_lens(st.uv, st.prow[st.poff[P]:st.poff[P + 1]], st.alive, st.row_slot, st.row_point, st.rep,
-                        st.pos, st.row_normal, excl, st.uv[base + a], st.uv[base + b], A, B,
-                        st.row_normal[base + a], st.row_normal[base + b], -1.0 if st.inc_reversed[i] else 1.0):
-            return False
-    return True
+    return fold_free(st.cinc, st.cinc_off, int(st.slot_chain[s]), st.inc_patch, st.vanished, st.ioff, st.coff,
+                     st.prow, st.poff, st.inc_reversed, st.uv, st.alive, st.row_slot, st.row_point, st.rep, st.pos,
+                     st.row_normal, excl, a, b, st.cur(a), st.cur(b))
 
 
 def _check_vanish(st: SimplifyState, patches) -> None:
@@ -862,12 +844,9 @@ def _check_vanish(st: SimplifyState, patches) -> None:
             continue
         if st.loop_alive[outer] < 3:
             st.vanished[P] = True
-        else:
-            rows = st.loop_rows[st.loop_roff[outer]:st.loop_roff[outer + 1]]
-            rows = rows[st.alive[st.row_slot[rows]]]
-            r = st.rep[st.row_point[rows]]
-            if (r == r[0]).all():
-                st.vanished[P] = True
+        elif on_one_point(st.loop_rows[st.loop_roff[outer]:st.loop_roff[outer + 1]], st.alive, st.row_slot,
+                          st.rep, st.row_point):
+            st.vanished[P] = True
         if st.vanished[P]:
             st.vanish_err[P] = st.running
 

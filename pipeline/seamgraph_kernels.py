@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["seg_dist", "point_in_triangle", "fold_in_lens"]
+__all__ = ["seg_dist", "slot_dist", "on_one_point", "point_in_triangle", "fold_in_lens", "uv_clear", "fold_free"]
 
 
 @njit(cache=True, error_model="numpy")
@@ -39,6 +39,40 @@ def seg_dist(X, A, B):
         e2 = X[i, 2] - (A[2] + t * d2)
         out[i] = np.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
     return out
+
+
+@njit(cache=True, error_model="numpy")
+def slot_dist(pos, rep, slot_point, s, a, b):
+    """``seg_dist`` of slot s's original point to the segment between the current
+    points of slots a and b (the removal bound: one point, no arrays)."""
+    X = pos[slot_point[s]]
+    A = pos[rep[slot_point[a]]]
+    B = pos[rep[slot_point[b]]]
+    d0, d1, d2 = B[0] - A[0], B[1] - A[1], B[2] - A[2]
+    dd = d0 * d0 + d1 * d1 + d2 * d2
+    w0, w1, w2 = X[0] - A[0], X[1] - A[1], X[2] - A[2]
+    if dd <= 0:
+        return np.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+    t = (w0 * d0 + w1 * d1 + w2 * d2) / dd
+    t = min(max(t, 0.0), 1.0)
+    e0 = X[0] - (A[0] + t * d0)
+    e1 = X[1] - (A[1] + t * d1)
+    e2 = X[2] - (A[2] + t * d2)
+    return np.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+
+
+@njit(cache=True, error_model="numpy")
+def on_one_point(rows, alive, row_slot, rep, row_point):
+    """Whether the live rows of a loop all sit on one current 3D point (true when none is live)."""
+    first = -1
+    for r in rows:
+        if alive[row_slot[r]]:
+            p = rep[row_point[r]]
+            if first < 0:
+                first = p
+            elif p != first:
+                return False
+    return True
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -136,3 +170,39 @@ def fold_in_lens(uv, rows, alive, row_slot, row_point, rep, pos, nrm, excl, ua, 
         if s * side < -FOLD_FACING * np.sqrt((n0 * n0 + n1 * n1 + n2 * n2) * (m0 * m0 + m1 * m1 + m2 * m2)):
             return True
     return False
+
+
+@njit(cache=True, error_model="numpy")
+def uv_clear(cinc, cinc_off, c, inc_patch, vanished, ioff, coff, prow, poff, uv, alive, row_slot, row_point,
+             excl, a, s, b):
+    """``point_in_triangle`` on every live patch of chain c (its incidences
+    ``cinc[cinc_off[c]:cinc_off[c + 1]]``), each with its own (u, v) of the
+    slots a, s, b: true when no patch has another point in its triangle."""
+    for k in range(cinc_off[c], cinc_off[c + 1]):
+        i = cinc[k]
+        P = inc_patch[i]
+        if vanished[P]:
+            continue
+        base = ioff[i] - coff[c]
+        if point_in_triangle(uv, prow[poff[P]:poff[P + 1]], alive, row_slot, row_point, excl,
+                             uv[base + a], uv[base + s], uv[base + b]):
+            return False
+    return True
+
+
+@njit(cache=True, error_model="numpy")
+def fold_free(cinc, cinc_off, c, inc_patch, vanished, ioff, coff, prow, poff, inc_reversed, uv, alive, row_slot,
+              row_point, rep, pos, nrm, excl, a, b, A, B):
+    """``fold_in_lens`` of the chord a-b on every live patch of chain c: true
+    when the chord folds none of them."""
+    for k in range(cinc_off[c], cinc_off[c + 1]):
+        i = cinc[k]
+        P = inc_patch[i]
+        if vanished[P]:
+            continue
+        base = ioff[i] - coff[c]
+        if fold_in_lens(uv, prow[poff[P]:poff[P + 1]], alive, row_slot, row_point, rep, pos, nrm, excl,
+                        uv[base + a], uv[base + b], A, B, nrm[base + a], nrm[base + b],
+                        -1.0 if inc_reversed[i] else 1.0):
+            return False
+    return True
