@@ -84,7 +84,7 @@ def map_patches(stage: str, fn, patches: dict, extra: dict, opts, ctx, split, me
     if cache and not getattr(ctx, "force", False):
         rejected = 0
         for i, k in enumerate(keys):
-            f = cache / f"{k}.npz"
+            f = cache / f"{k}{ENTRY_SUFFIX}"
             if f.is_file():
                 per_patch[i] = _load(f, k)
                 rejected += per_patch[i] is None
@@ -105,7 +105,7 @@ def map_patches(stage: str, fn, patches: dict, extra: dict, opts, ctx, split, me
             for i, d in zip(c, split(r, psub)):
                 per_patch[i] = d
                 if cache:
-                    _store(cache / f"{keys[i]}.npz", d)
+                    _store(cache / f"{keys[i]}{ENTRY_SUFFIX}", d)
     if cache is not None:
         log.debug("%s: %d of %d patches from the patch cache", stage, P - len(todo), P)
     if ctx is not None:
@@ -158,28 +158,63 @@ def _entry_digest(key: str, d: dict) -> str:
     return h.hexdigest()
 
 
+# A patch-cache entry: this line, the header's length (8 bytes, little-endian),
+# the header (JSON: key, sha256 of the arrays, [name, dtype, shape] per array)
+# and the arrays' C-order bytes one after another.  np.savez's zip container
+# cost 0.8 ms per entry (the laptop case writes 5,625 of them per compile,
+# about 4 s); this costs 0.2 ms, mostly the file's own open and rename.
+ENTRY_MAGIC = b"nmcompile patch-cache entry 1\n"
+ENTRY_SUFFIX = ".entry"
+
+
+def encode_entry(key: str, d: dict, sha256: str | None = None) -> bytes:
+    """An entry's bytes: the arrays of ``d`` under ``key``, with the sha256 of
+    its arrays (``sha256`` given: recorded as it is, for tests of damaged entries)."""
+    arrays = [(n, np.asarray(d[n])) for n in sorted(d)]  # tobytes() writes C order
+    head = json.dumps({"key": key, "sha256": _entry_digest(key, d) if sha256 is None else sha256,
+                       "arrays": [[n, a.dtype.str, list(a.shape)] for n, a in arrays]}).encode()
+    return b"".join([ENTRY_MAGIC, len(head).to_bytes(8, "little"), head] + [a.tobytes() for _, a in arrays])
+
+
+def decode_entry(buf: bytes) -> tuple[str, str, dict]:
+    """(key, recorded sha256, arrays) of an entry's bytes; ValueError if it is not a whole entry."""
+    m = len(ENTRY_MAGIC)
+    if buf[:m] != ENTRY_MAGIC or len(buf) < m + 8:
+        raise ValueError("not a patch-cache entry")
+    n = int.from_bytes(buf[m:m + 8], "little")
+    head = json.loads(bytes(buf[m + 8:m + 8 + n]))
+    data = bytearray(buf[m + 8 + n:])  # writable arrays, as np.load gave them
+    d, at = {}, 0
+    for name, dt, shape in head["arrays"]:
+        dtype = np.dtype(dt)
+        if dtype.hasobject or not all(isinstance(x, int) and x >= 0 for x in shape):
+            raise ValueError("bad array record")
+        count = int(np.prod(shape, dtype=np.int64))
+        size = count * dtype.itemsize
+        if at + size > len(data):
+            raise ValueError("truncated")
+        d[str(name)] = np.frombuffer(data, dtype=dtype, count=count, offset=at).reshape(shape)
+        at += size
+    if at != len(data):
+        raise ValueError("trailing bytes")
+    return str(head["key"]), str(head["sha256"]), d
+
+
 def _store(path: Path, d: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    key = path.stem
-
-    def write(tmp):
-        with open(tmp, "wb") as f:
-            np.savez(f, __key__=np.array(key), __sha256__=np.array(_entry_digest(key, d)), **d)
-
-    atomic_write(path, write, durable=False)
+    buf = encode_entry(path.stem, d)
+    atomic_write(path, lambda tmp: tmp.write_bytes(buf), durable=False)
 
 
 def _load(path: Path, key: str) -> dict | None:
     """The entry's arrays when it is intact and is the entry of ``key``, else None."""
     try:
-        with np.load(path, allow_pickle=False) as z:
-            d = {n: z[n] for n in z.files}
-    except Exception:  # bad zip, truncated, not an npz at all
+        recorded_key, recorded_sha, d = decode_entry(path.read_bytes())
+    except Exception:  # truncated, damaged, not an entry at all
         return None
-    recorded_key, recorded_sha = d.pop("__key__", None), d.pop("__sha256__", None)
-    if recorded_key is None or recorded_sha is None or str(recorded_key) != key:
+    if recorded_key != key:
         return None
-    return d if str(recorded_sha) == _entry_digest(key, d) else None
+    return d if recorded_sha == _entry_digest(key, d) else None
 
 
 def _asdict(opts) -> dict:

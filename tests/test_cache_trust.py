@@ -23,6 +23,7 @@ import pytest
 from conftest import SAMPLE_MODELS
 
 from nmcompile.artifact import check_artifact, read_artifact
+from nmcompile.patchwork import ENTRY_SUFFIX, decode_entry, encode_entry
 
 NMCOMPILE = [sys.executable, "-m", "nmcompile.cli.main"]
 MODEL = SAMPLE_MODELS / "filleted_part.step"
@@ -123,17 +124,17 @@ def test_damaged_edited_and_foreign_patch_cache_entries_are_recomputed(build_cop
     for p in work.glob("*.h5"):  # the stages that use the patch cache must run again
         if ".stretch." in p.name or ".texfit." in p.name:
             p.unlink()
-    entries = sorted((work / "patch-cache" / "stretch").glob("*.npz"))
+    entries = sorted((work / "patch-cache" / "stretch").glob("*" + ENTRY_SUFFIX))
     assert len(entries) >= 3
-    entries[0].write_bytes(b"not a zip")                         # damaged
-    z = dict(np.load(entries[1]))
-    name = next(n for n in z if not n.startswith("__"))
-    z[name] = z[name][..., :1] if z[name].ndim else z[name]     # wrong shape, hash kept
-    np.savez(entries[1], **z)
-    z = dict(np.load(entries[2]))
-    z[name] = z[name] * 2                                        # edited values
-    np.savez(entries[2], **z)
-    tex = sorted((work / "patch-cache" / "texfit").glob("*.npz"))
+    entries[0].write_bytes(b"not an entry")                      # damaged
+    key, digest, z = decode_entry(entries[1].read_bytes())
+    name = next(n for n in z if z[n].ndim)
+    z[name] = z[name][..., :1]                                   # wrong shape, hash kept
+    entries[1].write_bytes(encode_entry(key, z, sha256=digest))
+    key, digest, z = decode_entry(entries[2].read_bytes())
+    z[name] = z[name] * 2                                        # edited values, hash kept
+    entries[2].write_bytes(encode_entry(key, z, sha256=digest))
+    tex = sorted((work / "patch-cache" / "texfit").glob("*" + ENTRY_SUFFIX))
     tex[0].write_bytes(tex[0].read_bytes()[:100])                 # truncated
     shutil.copy(tex[1], tex[2])                                     # another patch's entry
     res = recompile(out)
