@@ -24,11 +24,12 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q -e '.[test]'
 	@touch $(STAMP)
 
-# The previewer's compiled tessellation: numba compiles it into its on-disk
-# cache here, once per change of the kernels (about 2 minutes on one core),
-# not in the first frame nor in every test worker at once.
-$(KERNELS): $(STAMP) preview/tessellate_kernels.py tools/warm_kernels.py
-	@echo "compiling the tessellation kernels (numba; once, about 2 minutes)"
+# The compiled kernels (the previewer's tessellation, the compiler's stages):
+# numba compiles them into its on-disk cache here, once per change of a
+# kernels file (about 3 minutes on one core), not in the first frame or
+# compile nor in every test worker at once.
+$(KERNELS): $(STAMP) preview/tessellate_kernels.py $(wildcard pipeline/*_kernels.py) tools/warm_kernels.py
+	@echo "compiling the numba kernels (once, about 3 minutes)"
 	$(PY) tools/warm_kernels.py
 	@touch $(KERNELS)
 

@@ -1,25 +1,34 @@
-"""Compile the previewer's tessellation kernels into numba's on-disk cache.
+"""Compile the numba kernels into numba's on-disk cache: the previewer's and the compiler's.
 
     .venv/bin/python tools/warm_kernels.py
 
-``make setup`` runs it once per change of ``preview/tessellate_kernels.py``:
-compiling them takes about two minutes on one core, which would otherwise
-fall on the first ``nmpreview`` frame (and on every test worker at once).
-Later processes load the compiled code from the cache in well under a second.
-The patch tessellated here is a made-up one: a rational bicubic dome trimmed
-by a square, tessellated through both entry points with the argument types
-the previewer passes (float64 / int64, C-contiguous), so that no later call
-needs a new specialization.
+``make setup`` runs it once per change of a kernels file: compiling the
+tessellation kernels takes about two minutes on one core and the compiler's
+(``pipeline/*_kernels.py``) about 40 s, which would otherwise fall on the
+first ``nmpreview`` frame and the first compile (and on every test worker at
+once). Later processes load the compiled code from the cache in well under a
+second. The patch tessellated here is a made-up one: a rational bicubic dome
+trimmed by a square, tessellated through both entry points with the argument
+types the previewer passes (float64 / int64, C-contiguous), so that no later
+call needs a new specialization. The compiler's kernels are warmed by
+compiling the sample filleted part, which calls each with the types every
+compile passes (the read stage's in its own child process, as always).
 """
 
 from __future__ import annotations
 
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
+from nmcompile.build import build
 from nmcompile.nurbs import Surface, surface_points
 from nmcompile.preview.tessellate import tessellate, tessellate_many
+from nmcompile.stage import RunContext
+
+ROOT = Path(__file__).resolve().parent.parent
 
 
 def _dome() -> tuple[Surface, Surface]:
@@ -48,6 +57,11 @@ def main() -> None:
     many = tessellate_many([geo, geo], [tex, tex], uv, off, np.array([[0, 1], [0, 1]]), xyz, ids, np.array([0.05, 0.01]))
     assert len(m.triangles) and all(len(x.triangles) for x in many)
     print(f"tessellation kernels compiled or loaded in {time.perf_counter() - t:.1f} s")
+    t = time.perf_counter()
+    with tempfile.TemporaryDirectory() as tmp:
+        build(ROOT / "sample_models" / "filleted_part.step", Path(tmp) / "warm.nmpack", {}, work_dir=Path(tmp) / "w",
+              ctx=RunContext(jobs=1))
+    print(f"compiler kernels compiled or loaded in {time.perf_counter() - t:.1f} s")
 
 
 if __name__ == "__main__":
