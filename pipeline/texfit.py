@@ -70,10 +70,11 @@ from .patchwork import map_patches
 from .polyline import linear_patches
 from .stage import Stage, StageData
 from .stretch import uniform_grid
+from .texfit_kernels import grid_lookup_outer
 
 FIT_BLENDS = (0.0, 0.05, 0.1, 0.2, 0.35, 0.5, 0.75, 1.0)
 
-__all__ = ["TexfitOptions", "TexfitResult", "texfit", "texture_surface", "grid_lookup",
+__all__ = ["TexfitOptions", "TexfitResult", "texfit", "texture_surface", "grid_lookup", "grid_lookup_grid",
            "sample_params"]
 
 
@@ -104,6 +105,15 @@ class TexfitResult:
     min_jacobian: np.ndarray   # (P,) min det(ds/du, dt/dv) * (u1-u0)(v1-v0), normalized (> 0: no fold)
     bytes_nurbs: np.ndarray    # (P,) bytes of the float32 (s, t) control points
     blend: np.ndarray          # (P,) blend towards the fitted uniform map (0: pure fit)
+
+
+def grid_lookup_grid(grid: np.ndarray, domain, us, vs) -> np.ndarray:
+    """``grid_lookup(grid, domain, us[:, None], vs[None, :])``, compiled (the same bits)."""
+    n = grid.shape[0] - 1
+    u0, u1, v0, v1 = (float(x) for x in domain)
+    a = np.clip((np.asarray(us, dtype=np.float64) - u0) / (u1 - u0) * n, 0.0, n)
+    b = np.clip((np.asarray(vs, dtype=np.float64) - v0) / (v1 - v0) * n, 0.0, n)
+    return grid_lookup_outer(np.ascontiguousarray(grid, dtype=np.float64), a, b)
 
 
 def grid_lookup(grid: np.ndarray, domain, u, v) -> np.ndarray:
@@ -220,7 +230,7 @@ def _fit_one(s: Surface, domain, grid, size, options: TexfitOptions):
     nu, nv = s.shape
     us, vs = sample_params(s, domain, options)
     cu, cv = len(us), len(vs)
-    G = grid_lookup(grid, domain, us[:, None], vs[None, :])       # (cu, cv, 2) texels
+    G = grid_lookup_grid(grid, domain, us, vs)                     # (cu, cv, 2) texels
     scale = np.maximum(size.astype(np.float64) - 1.0, 1.0)
     G = G / scale                                                  # normalized
     Gu = np.empty_like(G)                                          # uniform, normalized
@@ -290,7 +300,7 @@ def _check_one(s: Surface, domain, grid, size, T32, options: TexfitOptions):
     D = surface_derivs_grid(st, us, vs, 1)
     scale = np.maximum(size.astype(np.float64) - 1.0, 1.0)
     t = D[0, 0][..., :2] * scale
-    G = grid_lookup(grid, domain, us[:, None], vs[None, :])
+    G = grid_lookup_grid(grid, domain, us, vs)
     err = np.linalg.norm(t - G, axis=-1)
     n = grid.shape[0] - 1
     ug = np.linspace(u0, u1, n + 1)

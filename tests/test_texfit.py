@@ -121,3 +121,21 @@ def test_options_validated():
 def test_all_models_full(read_model, name, resolution):
     c = run_texfit(read_model, name, resolution, full=True)
     _check(c["patches"], c["stretch"], c["texfit"], resolution)
+
+
+def test_compiled_grid_lookup_is_the_numpy_one(read_model):
+    """``grid_lookup_grid`` (compiled, on a tensor grid of parameters) gives
+    ``grid_lookup``'s bits on real stretch grids, at the fit's and the
+    check's parameters and at parameters past the domain (clamped)."""
+    from nmcompile.texfit import _check_params, grid_lookup_grid, sample_params
+
+    c = run_texfit(read_model, DEFAULT_MODELS[0])
+    p, r = c["patches"], c["stretch"]
+    for i in range(0, len(p["degree_u"]), 5):
+        d = p["domain"][i]
+        s = patch_surface(p, i)
+        us, vs = sample_params(s, d, TexfitOptions())
+        for a, b in ((us, vs), (_check_params(d[0], d[1], 65), _check_params(d[2], d[3], 65)),
+                     (np.linspace(d[0] - 1, d[1] + 1, 9), np.linspace(d[2] - 1, d[3] + 1, 7))):
+            ref = grid_lookup(r.grid[i], d, a[:, None], b[None, :])
+            assert np.array_equal(grid_lookup_grid(r.grid[i], d, a, b), ref), i
