@@ -162,7 +162,7 @@ from .nurbs import surface_normals, surface_points
 from .options import StageOptions, option
 from .polyline import linear_patches
 from .seamcut import cut  # noqa: F401  (the runtime's half of the Seam Graph)
-from .seamgraph_kernels import fold_free, on_one_point, seg_dist, slot_dist, uv_clear
+from .seamgraph_kernels import fold_free, on_one_point, patch_touch, seg_dist, slot_dist, touch_apart, uv_clear
 from .scale import resolve_length
 from .stage import Stage, StageData
 
@@ -702,36 +702,18 @@ def _contacts_ok(st: SimplifyState, v, w) -> bool:
     if not pairs:
         return True
     touch = {P: _patch_touch(st, P, (v, w)) for P in {x for pr in pairs for x in pr}}
-    for a, b in pairs:
-        shared = touch[a][0] & touch[b][0]
-        if len(shared) < 2:
-            continue
-        on_seam = {x for k in touch[a][1] & touch[b][1] for x in k}
-        if shared - on_seam:
-            return False
-    return True
+    N = len(st.rep)
+    return not any(touch_apart(*touch[a], *touch[b], N) for a, b in pairs)
 
 
 def _patch_touch(st: SimplifyState, P: int, moved):
-    """Patch P's live 3D points and 3D segments (sorted pairs), v on w where ``moved`` = (v, w).
-    Loops with fewer than 3 live points draw nothing and do not count.  All loops at once:
-    this runs for every collapse that brings two patches near each other."""
-    l0, l1 = int(st.patch_loff[P]), int(st.patch_loff[P + 1])
-    roff = st.loop_roff[l0:l1 + 1]
-    rows = st.loop_rows[roff[0]:roff[-1]]  # the patch's loops are consecutive
-    lid = np.repeat(np.arange(l1 - l0), np.diff(roff))
-    keep = st.alive[st.row_slot[rows]]
-    rows, lid = rows[keep], lid[keep]
-    drawn = (np.bincount(lid, minlength=l1 - l0) >= 3)[lid]
-    r, lid = _reps(st, st.row_point[rows[drawn]], moved), lid[drawn]
-    if not len(r):
-        return set(), set()
-    # the next point along each (cyclic) loop
-    last = np.append(lid[1:] != lid[:-1], True)
-    nxt = np.where(last, np.searchsorted(lid, lid, side="left"), np.arange(1, len(r) + 1) % len(r))
-    nx = r[nxt]
-    k = r != nx
-    return set(r.tolist()), set(zip(np.minimum(r, nx)[k].tolist(), np.maximum(r, nx)[k].tolist()))
+    """Patch P's live 3D points and 3D segments (``seamgraph_kernels.patch_touch``:
+    sorted arrays, segments as keys), v on w where ``moved`` = (v, w).  Loops
+    with fewer than 3 live points draw nothing and do not count.  All loops at
+    once: this runs for every collapse that brings two patches near each other."""
+    v, w = moved
+    return patch_touch(st.loop_roff, st.loop_rows, int(st.patch_loff[P]), int(st.patch_loff[P + 1]), st.alive,
+                       st.row_slot, st.row_point, st.rep, int(v), int(w))
 
 
 def collapse_cost(st: SimplifyState, v, w) -> float:

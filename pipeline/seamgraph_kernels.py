@@ -206,3 +206,78 @@ def fold_free(cinc, cinc_off, c, inc_patch, vanished, ioff, coff, prow, poff, in
                         -1.0 if inc_reversed[i] else 1.0):
             return False
     return True
+
+
+@njit(cache=True, error_model="numpy")
+def patch_touch(loop_roff, loop_rows, l0, l1, alive, row_slot, row_point, rep, mv, mw):
+    """A patch's live 3D points and 3D segments after graph vertex mv moves
+    onto mw (mv < 0: nothing moves), over its loops l0..l1-1: sorted unique
+    point ids, and sorted unique segment keys x * len(rep) + y (x < y) of
+    consecutive points along each cyclic loop. Loops with fewer than 3 live
+    rows draw nothing and do not count."""
+    N = rep.shape[0]
+    tot = loop_roff[l1] - loop_roff[l0]
+    pts = np.empty(tot, np.int64)
+    segs = np.empty(tot, np.int64)
+    buf = np.empty(tot, np.int64)
+    n_p = 0
+    n_s = 0
+    for lp in range(l0, l1):
+        m = 0
+        for k in range(loop_roff[lp], loop_roff[lp + 1]):
+            r = loop_rows[k]
+            if alive[row_slot[r]]:
+                p = rep[row_point[r]]
+                buf[m] = mw if p == mv else p
+                m += 1
+        if m < 3:
+            continue
+        for t in range(m):
+            x, y = buf[t], buf[(t + 1) % m]
+            pts[n_p] = x
+            n_p += 1
+            if x != y:
+                segs[n_s] = min(x, y) * N + max(x, y)
+                n_s += 1
+    return np.unique(pts[:n_p]), np.unique(segs[:n_s])
+
+
+@njit(cache=True, error_model="numpy")
+def touch_apart(pa, sa, pb, sb, N):
+    """Whether two patches (``patch_touch`` of each) share at least two
+    points and one of those is on no segment that both of them run."""
+    shared = np.empty(min(pa.shape[0], pb.shape[0]), np.int64)
+    n = 0
+    i = j = 0
+    while i < pa.shape[0] and j < pb.shape[0]:
+        if pa[i] == pb[j]:
+            shared[n] = pa[i]
+            n += 1
+            i += 1
+            j += 1
+        elif pa[i] < pb[j]:
+            i += 1
+        else:
+            j += 1
+    if n < 2:
+        return False
+    on = np.empty(2 * min(sa.shape[0], sb.shape[0]), np.int64)
+    m = 0
+    i = j = 0
+    while i < sa.shape[0] and j < sb.shape[0]:
+        if sa[i] == sb[j]:
+            on[m] = sa[i] // N
+            on[m + 1] = sa[i] % N
+            m += 2
+            i += 1
+            j += 1
+        elif sa[i] < sb[j]:
+            i += 1
+        else:
+            j += 1
+    on = np.sort(on[:m])
+    for k in range(n):
+        q = np.searchsorted(on, shared[k])
+        if q >= m or on[q] != shared[k]:
+            return True
+    return False
