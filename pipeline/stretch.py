@@ -115,7 +115,7 @@ from .model import Patches, carried_forward, patch_surface
 from .options import StageOptions, option
 from .patchwork import map_patches
 from .stage import Stage, StageData
-from .nurbs import Surface, surface_normals, surface_normals_grid
+from .nurbs import Surface, surface_normals_grid
 from .polyline import linear_patches
 
 __all__ = ["StretchOptions", "StretchResult", "stretch", "edge_signal", "start_parametrization",
@@ -275,12 +275,15 @@ def edge_signal(s: Surface, domain, substeps: int = 8, n: int = N_CELLS, r: floa
     # diagonals: parameters (n, n, m+1)
     t = np.linspace(0.0, 1.0, m + 1)
     du, dv = (u1 - u0) / n, (v1 - v0) / n
-    I, J = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
-    uu = (u0 + (I[..., None] + t) * du)
-    vd1 = (v0 + (J[..., None] + t) * dv)
-    vd2 = (v0 + (J[..., None] + 1 - t) * dv)
-    nd = surface_normals(s, np.concatenate([uu.ravel(), uu.ravel()]),
-                         np.concatenate([vd1.ravel(), vd2.ravel()])).reshape(2, n, n, m + 1, 3)
+    # the diagonals' k-th substep points are a tensor grid (u of cell i, v of cell
+    # j at that substep): one grid evaluation per substep and direction gives the
+    # scattered evaluation's bits at a third of its cost
+    ks = np.arange(n)
+    nd = np.empty((2, n, n, m + 1, 3))
+    for k in range(m + 1):  # substeps (9), each a whole grid
+        uk = u0 + (ks + t[k]) * du
+        nd[0, :, :, k] = surface_normals_grid(s, uk, v0 + (ks + t[k]) * dv)
+        nd[1, :, :, k] = surface_normals_grid(s, uk, v0 + (ks + 1 - t[k]) * dv)
     Sd = _angles(nd[..., 1:, :], nd[..., :-1, :]).sum(axis=-1)
     if m > 1 and bend_deg > 0:
         Su = _bent(Su, _bend(nu_, m, 0), r, bend_deg)
