@@ -16,7 +16,9 @@ Per model, side by side in one run, each measurement in its own process
   timing ``nmcompile model.step`` against a script that meshes with OCCT
   sees it;
 - peak RSS of the compile (the process and its supervised read child)
-  against OCCT's read + mesh;
+  against OCCT's read + mesh: ``ratio_memory`` from the sum of the two
+  processes' own peaks (a bound), ``ratio_memory_tree`` from their sum
+  sampled every 10 ms (what the machine held at once);
 - .nmpack bytes against that mesh (float32 positions + normals, uint32
   indices), against cadquery's GLB export at the same tolerance and against
   gltfpack at its defaults on that GLB;
@@ -158,6 +160,39 @@ def incremental(tmp: Path, n_faces: int = 200):
                           identical=same)), flush=True)
 
 
+class TreePeak:
+    """The largest resident memory (MB) of this process and all its children
+    at once, sampled every 10 ms on a thread (psutil): the compile's parent
+    and its read child overlap only while the read runs, so the sum of their
+    own peaks (``peak_mb``) bounds this from above."""
+
+    def __enter__(self):
+        import psutil
+        import threading
+
+        me = psutil.Process()
+        self.mb, self._stop = 0.0, threading.Event()
+
+        def sample():
+            while not self._stop.is_set():
+                total = 0
+                for p in [me, *me.children(recursive=True)]:
+                    try:
+                        total += p.memory_info().rss
+                    except psutil.Error:  # a child that just exited
+                        pass
+                self.mb = max(self.mb, total / 2**20)
+                self._stop.wait(0.01)
+
+        self._thread = threading.Thread(target=sample, daemon=True)
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._thread.join()
+
+
 def peak_mb() -> tuple[float, float]:
     """Peak RSS (MB) of this process and of its largest finished child (the read stage's);
     their sum bounds the job's peak from above."""
@@ -170,7 +205,8 @@ def child(args) -> int:
     logging.basicConfig(level=logging.ERROR)
     if args[0] == "compile":
         model, out, work, jobs = Path(args[1]), Path(args[2]), Path(args[3]), int(args[4])
-        secs, res, import_s = compile_once(model, out, work, jobs)
+        with TreePeak() as tree:
+            secs, res, import_s = compile_once(model, out, work, jobs)
         from nmcompile.artifact import read_artifact
 
         art = read_artifact(out)
@@ -184,6 +220,7 @@ def child(args) -> int:
         print("BENCH " + json.dumps(row), flush=True)
         return 0
     row["peak_mb"] = sum(peak_mb())
+    row["tree_peak_mb"] = tree.mb
     print("BENCH " + json.dumps(row), flush=True)
     return 0
 
@@ -230,6 +267,8 @@ def compare(models: list[Path], tmp: Path) -> None:
                    occt_read_mesh_s=round(occt["seconds"], 2), ratio_time=round(ours["seconds"] / occt["seconds"], 2),
                    ratio_command=round(command, 2),
                    compile_peak_mb=round(ours_mb), occt_peak_mb=round(occt_mb), ratio_memory=round(ours_mb / occt_mb, 2),
+                   compile_tree_peak_mb=round(ours["tree_peak_mb"]),
+                   ratio_memory_tree=round(ours["tree_peak_mb"] / occt_mb, 2),
                    nmpack_bytes=nb, mesh_bytes=occt["mesh_bytes"], mesh_triangles=occt["triangles"],
                    ratio_bytes_mesh=round(nb / occt["mesh_bytes"], 3),
                    ratio_bytes_glb=round(nb / occt["glb_bytes"], 3) if occt["glb_bytes"] else None,
