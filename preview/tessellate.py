@@ -650,7 +650,7 @@ def _run(G, X, rev, luv, off, pl, sxyz, sid, errors, o: TessellateOptions) -> li
             t.insert_edges(EC[b:ea])
             t.erase_super_triangle()
             ta = t.triangles_array()
-            tris.append(ta)
+            tris.append(ta.view(np.uint32))  # its raw words: concatenating structured arrays costs more
             n_tri.append(len(ta))
             if t.vertices_count() == ca - a:
                 n_extra.append(0)
@@ -665,7 +665,7 @@ def _run(G, X, rev, luv, off, pl, sxyz, sid, errors, o: TessellateOptions) -> li
             else:
                 n_piece.append(0)
             a, b = ca, ea
-        TRI6 = np.frombuffer(np.concatenate(tris) if len(tris) > 1 else tris[0], np.uint32).reshape(-1, 6)
+        TRI6 = (np.concatenate(tris) if len(tris) > 1 else tris[0]).reshape(-1, 6)
         EXTRA = np.frombuffer(np.concatenate(extras), np.float64).reshape(-1, 2) if extras else _NO_EXTRA
         PIECES = np.concatenate(pieces) if pieces else _NO_PIECES
         meta, merr, TRI, UV, XYZ, NRM, ST, SEAM, active, CV, EC, SF, SI = _k.tess_step(
