@@ -2,8 +2,9 @@
 
 OCCT runs native code on files nmcompile did not write: a hostile or broken
 model can segfault it, make it loop forever or grow to 12 GB. ``guarded_read``
-runs ``read.read`` in a child (``python -m nmcompile.read_guard``) and turns
-each of those into a one-line ``BadInputError`` (exit 65) naming the file:
+runs ``read.read`` in a child (a fork of this process where no other thread
+runs; else ``python -m nmcompile.read_guard``) and turns each of those into a
+one-line ``BadInputError`` (exit 65) naming the file:
 
 - killed by a signal: "OCCT crashed reading it (signal 11, SIGSEGV)";
 - past the time limit, or past the memory limit (the child's resident size,
@@ -40,8 +41,11 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
+
+import numpy as np
 
 from . import errors
 from .errors import BadInputError
@@ -87,9 +91,7 @@ def guarded_read(path, options, timeout_s: float | None = None, memory_mb: float
                    levels={n: logging.getLogger(n).getEffectiveLevel() for n in ("nmcompile", "nmcompile.read")})
     with tempfile.TemporaryFile() as box:  # unnamed: nothing to clean up, whatever is killed
         request["fd"] = box.fileno()
-        proc = subprocess.Popen([sys.executable, "-m", "nmcompile.read_guard", json.dumps(request)],
-                                stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                pass_fds=(box.fileno(),), close_fds=True)
+        proc = _fork_child(request) if threading.active_count() == 1 else _spawn_child(request)
         try:
             over, tail = _supervise(proc, timeout_s, memory_mb)
         finally:
@@ -121,6 +123,74 @@ def guarded_read(path, options, timeout_s: float | None = None, memory_mb: float
             raise RuntimeError(f"the read process for {path} ended (status {proc.returncode}) without a result"
                                + (f": {tail}" if tail else "")) from None
     return _unpack(path, kind, payload)
+
+
+def _spawn_child(request: dict):
+    """The child as a fresh interpreter (``python -m nmcompile.read_guard``)."""
+    return subprocess.Popen([sys.executable, "-m", "nmcompile.read_guard", json.dumps(request)],
+                            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            pass_fds=(request["fd"],), close_fds=True)
+
+
+def _fork_child(request: dict) -> "_Forked":
+    """The child as a fork of this process, where no other thread runs (a fork
+    copies only the calling thread, and another thread's locks with it): it
+    starts with this process's imports and numba's compiled-code machinery
+    already set up, where a fresh interpreter spent about a second on them
+    before reading (numpy, numba and its CPU target, the kernels' cache)."""
+    from .nurbs_kernels import span_basis  # numba's one-time set-up, inherited by the child
+
+    span_basis(np.array([0.0, 1.0]), 0, 1, np.zeros(1), 0)
+    for stream in (sys.stdout, sys.stderr):
+        stream.flush()  # or the child would write the parent's buffered output again
+    r, w = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the child: OCCT's stdout and stderr go to the pipe, as the spawned child's
+        status = 70
+        try:
+            os.close(r)
+            null = os.open(os.devnull, os.O_RDONLY)
+            os.dup2(null, 0)
+            os.dup2(w, 1)
+            os.dup2(w, 2)
+            _child(request)
+            for stream in (sys.stdout, sys.stderr):
+                stream.flush()
+            status = 0
+        finally:
+            os._exit(status)  # never back into the parent's stack, its atexit handlers or buffers
+    os.close(w)
+    return _Forked(pid, r)
+
+
+class _Forked:
+    """The part of ``subprocess.Popen`` that ``guarded_read`` uses, for a forked child."""
+
+    def __init__(self, pid: int, fd: int):
+        self.pid, self.returncode = pid, None
+        self.stdout = os.fdopen(fd, "rb", buffering=0)
+
+    def poll(self):
+        if self.returncode is None:
+            done, status = os.waitpid(self.pid, os.WNOHANG)
+            if done:
+                self.returncode = os.waitstatus_to_exitcode(status)
+        return self.returncode
+
+    def wait(self, timeout: float | None = None):
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while self.poll() is None:
+            if deadline is not None and time.monotonic() > deadline:
+                raise subprocess.TimeoutExpired("read child", timeout)
+            time.sleep(0.005)
+        return self.returncode
+
+    def kill(self):
+        if self.returncode is None:
+            try:
+                os.kill(self.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
 
 
 def _supervise(proc, timeout_s: float, memory_mb: float):
