@@ -17,8 +17,9 @@ Per model, side by side in one run, each measurement in its own process
   sees it;
 - peak RSS of the compile (the process and its supervised read child)
   against OCCT's read + mesh: ``ratio_memory`` from the sum of the two
-  processes' own peaks (a bound), ``ratio_memory_tree`` from their sum
-  sampled every 10 ms (what the machine held at once);
+  processes' own peaks (a bound), ``ratio_memory_tree`` from the job's
+  whole process tree sampled from outside every 10 ms (what it held at once,
+  the bench's own interpreter included);
 - .nmpack bytes against that mesh (float32 positions + normals, uint32
   indices), against cadquery's GLB export at the same tolerance and against
   gltfpack at its defaults on that GLB;
@@ -160,37 +161,28 @@ def incremental(tmp: Path, n_faces: int = 200):
                           identical=same)), flush=True)
 
 
-class TreePeak:
-    """The largest resident memory (MB) of this process and all its children
-    at once, sampled every 10 ms on a thread (psutil): the compile's parent
-    and its read child overlap only while the read runs, so the sum of their
-    own peaks (``peak_mb``) bounds this from above."""
+def tree_peak_mb(proc) -> float:
+    """The largest resident memory (MB) of process ``proc`` and all its
+    children at once, sampled from outside every 10 ms until it exits
+    (psutil; a thread inside would stop the compile from forking its read
+    child). The compile's parent and its read child overlap only while the
+    read runs, so the sum of their own peaks (``peak_mb``) bounds this from above."""
+    import psutil
 
-    def __enter__(self):
-        import psutil
-        import threading
-
-        me = psutil.Process()
-        self.mb, self._stop = 0.0, threading.Event()
-
-        def sample():
-            while not self._stop.is_set():
-                total = 0
-                for p in [me, *me.children(recursive=True)]:
-                    try:
-                        total += p.memory_info().rss
-                    except psutil.Error:  # a child that just exited
-                        pass
-                self.mb = max(self.mb, total / 2**20)
-                self._stop.wait(0.01)
-
-        self._thread = threading.Thread(target=sample, daemon=True)
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc):
-        self._stop.set()
-        self._thread.join()
+    me, mb = psutil.Process(proc.pid), 0.0
+    while proc.poll() is None:
+        total = 0
+        try:
+            for p in [me, *me.children(recursive=True)]:
+                try:
+                    total += p.memory_info().rss
+                except psutil.Error:  # a child that just exited
+                    pass
+        except psutil.Error:  # the job itself just exited
+            break
+        mb = max(mb, total / 2**20)
+        time.sleep(0.01)
+    return mb
 
 
 def peak_mb() -> tuple[float, float]:
@@ -205,8 +197,7 @@ def child(args) -> int:
     logging.basicConfig(level=logging.ERROR)
     if args[0] == "compile":
         model, out, work, jobs = Path(args[1]), Path(args[2]), Path(args[3]), int(args[4])
-        with TreePeak() as tree:
-            secs, res, import_s = compile_once(model, out, work, jobs)
+        secs, res, import_s = compile_once(model, out, work, jobs)
         from nmcompile.artifact import read_artifact
 
         art = read_artifact(out)
@@ -220,18 +211,22 @@ def child(args) -> int:
         print("BENCH " + json.dumps(row), flush=True)
         return 0
     row["peak_mb"] = sum(peak_mb())
-    row["tree_peak_mb"] = tree.mb
     print("BENCH " + json.dumps(row), flush=True)
     return 0
 
 
 def in_process(*args) -> dict:
     """Run ``child(args)`` in a fresh Python; its JSON row."""
-    p = subprocess.run([sys.executable, __file__, "--child", *map(str, args)], capture_output=True, text=True)
-    rows = [ln for ln in p.stdout.splitlines() if ln.startswith("BENCH ")]
-    if p.returncode or not rows:
-        raise SystemExit(f"bench_compile: {args[0]} {args[1]} failed:\n{p.stderr[-2000:]}")
-    return json.loads(rows[-1][6:])
+    with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err:
+        p = subprocess.Popen([sys.executable, __file__, "--child", *map(str, args)], stdout=out, stderr=err, text=True)
+        tree = tree_peak_mb(p)
+        p.wait()
+        out.seek(0)
+        err.seek(0)
+        rows = [ln for ln in out.read().splitlines() if ln.startswith("BENCH ")]
+        if p.returncode or not rows:
+            raise SystemExit(f"bench_compile: {args[0]} {args[1]} failed:\n{err.read()[-2000:]}")
+    return dict(json.loads(rows[-1][6:]), tree_peak_mb=tree)
 
 
 def gltfpack_default(glb: Path) -> int | None:
