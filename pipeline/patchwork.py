@@ -161,8 +161,8 @@ def _entry_digest(key: str, d: dict) -> str:
 # A patch-cache entry: this line, the header's length (8 bytes, little-endian),
 # the header (JSON: key, sha256 of the arrays, [name, dtype, shape] per array)
 # and the arrays' C-order bytes one after another.  np.savez's zip container
-# cost 0.8 ms per entry (the laptop case writes 5,625 of them per compile,
-# about 4 s); this costs 0.2 ms, mostly the file's own open and rename.
+# cost 0.8 ms per entry written (the laptop case writes 5,625 of them per
+# compile); this costs 0.2 ms, mostly the file's own open and rename.
 ENTRY_MAGIC = b"nmcompile patch-cache entry 1\n"
 ENTRY_SUFFIX = ".entry"
 

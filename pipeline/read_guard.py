@@ -146,13 +146,15 @@ def _fork_child(request: dict) -> "_Forked":
     r, w = os.pipe()
     pid = os.fork()
     if pid == 0:  # the child: OCCT's stdout and stderr go to the pipe, as the spawned child's
-        status = 70
+        status = errors.EX_SOFTWARE  # anything escaping _child: a bug, and no result written
         try:
             os.close(r)
             null = os.open(os.devnull, os.O_RDONLY)
             os.dup2(null, 0)
             os.dup2(w, 1)
             os.dup2(w, 2)
+            for fd in {null, w} - {0, 1, 2}:  # one of them may be a standard stream the parent had closed
+                os.close(fd)
             _child(request)
             for stream in (sys.stdout, sys.stderr):
                 stream.flush()

@@ -134,8 +134,8 @@ def patch_samples(s, domain, n: int):
     U, V = U.ravel(), V.ravel()
     a0, a1, b0, b1 = s.domain
     if a0 <= us[0] and us[-1] <= a1 and b0 <= vs[0] and vs[-1] <= b1:
-        # the grid's own derivatives: the same bits as surface_normals' scattered
-        # evaluation (which would clip nothing here) at half the cost of the stage's samples
+        # the grid's own derivatives: the bits of surface_normals' scattered
+        # evaluation (which would clip nothing here) without evaluating the points twice
         normals = normals_from_derivs(s, U, V, D[1, 0].reshape(-1, 3), D[0, 1].reshape(-1, 3))
     else:
         normals = surface_normals(s, U, V)

@@ -10,6 +10,11 @@ same answers; ``seg_dist`` sums its dot products left to right where numpy's
 ``@`` went through BLAS (whose order depends on the CPU it dispatches to), so
 a few distances move in the last bit and a few steps of a large model come
 out in another order (laptop case: 23 of 26,157 point errors, 6 parents).
+The checks of a step over all of a chain's patches (``uv_clear``,
+``fold_free``), the contact rule's per-patch points and segments
+(``patch_touch``, ``touch_apart``) and the vanish test (``on_one_point``)
+are single calls as well; they replaced Python loops and sets, and the wheel
+rim's and laptop case's artifacts came out identical.
 """
 
 from __future__ import annotations
@@ -17,7 +22,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["seg_dist", "slot_dist", "on_one_point", "point_in_triangle", "fold_in_lens", "uv_clear", "fold_free"]
+__all__ = ["seg_dist", "slot_dist", "on_one_point", "point_in_triangle", "fold_in_lens", "uv_clear", "fold_free",
+           "patch_touch", "touch_apart"]
 
 
 @njit(cache=True, error_model="numpy")
@@ -243,41 +249,35 @@ def patch_touch(loop_roff, loop_rows, l0, l1, alive, row_slot, row_point, rep, m
 
 
 @njit(cache=True, error_model="numpy")
+def _common(a, b, out):
+    """The values both sorted unique arrays hold, into ``out``; returns their count."""
+    n = i = j = 0
+    while i < a.shape[0] and j < b.shape[0]:
+        if a[i] == b[j]:
+            out[n] = a[i]
+            n += 1
+            i += 1
+            j += 1
+        elif a[i] < b[j]:
+            i += 1
+        else:
+            j += 1
+    return n
+
+
+@njit(cache=True, error_model="numpy")
 def touch_apart(pa, sa, pb, sb, N):
     """Whether two patches (``patch_touch`` of each) share at least two
     points and one of those is on no segment that both of them run."""
     shared = np.empty(min(pa.shape[0], pb.shape[0]), np.int64)
-    n = 0
-    i = j = 0
-    while i < pa.shape[0] and j < pb.shape[0]:
-        if pa[i] == pb[j]:
-            shared[n] = pa[i]
-            n += 1
-            i += 1
-            j += 1
-        elif pa[i] < pb[j]:
-            i += 1
-        else:
-            j += 1
+    n = _common(pa, pb, shared)
     if n < 2:
         return False
-    on = np.empty(2 * min(sa.shape[0], sb.shape[0]), np.int64)
-    m = 0
-    i = j = 0
-    while i < sa.shape[0] and j < sb.shape[0]:
-        if sa[i] == sb[j]:
-            on[m] = sa[i] // N
-            on[m + 1] = sa[i] % N
-            m += 2
-            i += 1
-            j += 1
-        elif sa[i] < sb[j]:
-            i += 1
-        else:
-            j += 1
-    on = np.sort(on[:m])
+    segs = np.empty(min(sa.shape[0], sb.shape[0]), np.int64)
+    m = _common(sa, sb, segs)
+    on = np.sort(np.concatenate((segs[:m] // N, segs[:m] % N)))
     for k in range(n):
         q = np.searchsorted(on, shared[k])
-        if q >= m or on[q] != shared[k]:
+        if q >= on.shape[0] or on[q] != shared[k]:
             return True
     return False

@@ -276,8 +276,8 @@ def edge_signal(s: Surface, domain, substeps: int = 8, n: int = N_CELLS, r: floa
     t = np.linspace(0.0, 1.0, m + 1)
     du, dv = (u1 - u0) / n, (v1 - v0) / n
     # the diagonals' k-th substep points are a tensor grid (u of cell i, v of cell
-    # j at that substep): one grid evaluation per substep and direction gives the
-    # scattered evaluation's bits at a third of its cost
+    # j at that substep): a grid evaluation per substep and direction gives the
+    # scattered evaluation's bits with the basis made once per axis, not per point
     ks = np.arange(n)
     nd = np.empty((2, n, n, m + 1, 3))
     for k in range(m + 1):  # substeps (9), each a whole grid
