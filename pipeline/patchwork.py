@@ -23,6 +23,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import multiprocessing
 import os
 import threading
 import time
@@ -127,6 +128,12 @@ def _in_worker(driver: int, fn, patches, extra, opts):
     spawn from a helper thread.
     """
     global _watchdog
+    parent = multiprocessing.parent_process()
+    if parent is not None and parent.pid == driver and os.getpid() != driver and os.getppid() != driver:
+        # a worker the driver started (loky) that reaches its first task after the
+        # driver was killed (it was still importing): without a watchdog yet, it
+        # would stay in loky's loop for good (CI: 4 of 4 outlived the driver)
+        os._exit(1)
     if os.getpid() != driver and _watchdog is None and os.getppid() == driver:
         def watch():
             while os.getppid() == driver:
