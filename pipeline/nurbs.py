@@ -88,6 +88,7 @@ __all__ = [
     "surface_points_grid",
     "surface_normals",
     "surface_normals_grid",
+    "surface_normals_grids",
     "normals_from_derivs",
 ]
 
@@ -397,14 +398,6 @@ def surface_points_grid(s: Surface, u, v) -> np.ndarray:
 # --------------------------------------------------------------------------
 
 
-def _safe_unit(n: np.ndarray):
-    nn = np.sqrt(np.einsum("ij,ij->i", n, n))
-    ok = nn > 0
-    out = np.zeros_like(n)
-    out[ok] = n[ok] / nn[ok][:, None]
-    return out, nn
-
-
 def _singular_mask(s: Surface, Su, Sv, N):
     """Points where the normal is (relatively) undefined, see module doc."""
     u0, u1, v0, v1 = s.domain
@@ -467,12 +460,23 @@ def _limit_normals(s: Surface, u, v) -> np.ndarray:
 
 def normals_from_derivs(s: Surface, u, v, Su, Sv) -> np.ndarray:
     """Unit oriented normals ``(N, 3)`` from first derivatives (flat arrays)."""
-    N = np.cross(Su, Sv)
-    sing = _singular_mask(s, Su, Sv, N)
-    n, _ = _safe_unit(N)
+    return _normals(s, Su, Sv, lambda idx: (u[idx], v[idx]))
+
+
+def _normals(s: Surface, Su, Sv, params_of) -> np.ndarray:
+    """``normals_from_derivs``, with the parameters of the singular rows
+    (indices ``idx``) from ``params_of(idx)``: a grid's are made only where
+    needed.  The cross product, the singular test (``_singular_mask``) and
+    the unit vector are one compiled pass (``kernels.unit_normals``) with the
+    bits of the numpy steps it replaced (``test_compiled_unit_normals``)."""
+    u0, u1, v0, v1 = s.domain
+    du, dv = u1 - u0, v1 - v0
+    n, sing = kernels.unit_normals(np.ascontiguousarray(Su, dtype=np.float64),
+                                   np.ascontiguousarray(Sv, dtype=np.float64),
+                                   du * du, dv * dv, (du * dv) ** 2, (s.scale() * SINGULAR_TOL) ** 2)
     if sing.any():
         idx = np.nonzero(sing)[0]
-        n[idx] = _limit_normals(s, u[idx], v[idx])
+        n[idx] = _limit_normals(s, *params_of(idx))
     if s.reversed:
         n = -n
     return n
@@ -494,14 +498,34 @@ def surface_normals(s: Surface, u, v, chunk: int = 8192) -> np.ndarray:
 
 def surface_normals_grid(s: Surface, u, v) -> np.ndarray:
     """Unit normals ``(Nu, Nv, 3)`` on the grid ``u x v``."""
-    u = np.asarray(u, dtype=np.float64).ravel()
-    v = np.asarray(v, dtype=np.float64).ravel()
+    return surface_normals_grids(s, [(u, v)])[0]
+
+
+def surface_normals_grids(s: Surface, grids) -> list[np.ndarray]:
+    """``surface_normals_grid`` of each ``(u, v)`` of ``grids``: the same
+    bits, with the normals of all grids made in one pass (its numpy calls
+    cost more than a small grid's arithmetic: the stretch stage's 20 grids
+    per patch spent 4.2 of its 9.2 s on the car body there)."""
     u0, u1, v0, v1 = s.domain
-    u = np.clip(u, u0, u1)
-    v = np.clip(v, v0, v1)
-    SKL = surface_derivs_grid(s, u, v, 1)
-    Nu, Nv = u.shape[0], v.shape[0]
-    uu = np.repeat(u, Nv)
-    vv = np.tile(v, Nu)
-    n = normals_from_derivs(s, uu, vv, SKL[1, 0].reshape(-1, 3), SKL[0, 1].reshape(-1, 3))
-    return n.reshape(Nu, Nv, 3)
+    us, vs, Su, Sv = [], [], [], []
+    for u, v in grids:
+        u = np.clip(np.asarray(u, dtype=np.float64).ravel(), u0, u1)
+        v = np.clip(np.asarray(v, dtype=np.float64).ravel(), v0, v1)
+        SKL = surface_derivs_grid(s, u, v, 1)
+        us.append(u)
+        vs.append(v)
+        Su.append(SKL[1, 0].reshape(-1, 3))
+        Sv.append(SKL[0, 1].reshape(-1, 3))
+    sizes = np.array([len(u) * len(v) for u, v in zip(us, vs)])
+    starts = np.cumsum(sizes) - sizes
+
+    def params_of(idx):  # flat rows -> (grid, row, column) -> (u, v)
+        g = np.searchsorted(starts, idx, side="right") - 1
+        r = idx - starts[g]
+        nv = np.array([len(v) for v in vs])[g]
+        return (np.array([us[a][b] for a, b in zip(g.tolist(), (r // nv).tolist())]),
+                np.array([vs[a][b] for a, b in zip(g.tolist(), (r % nv).tolist())]))
+
+    one = len(grids) == 1
+    n = _normals(s, Su[0] if one else np.concatenate(Su), Sv[0] if one else np.concatenate(Sv), params_of)
+    return [n[a:a + k].reshape(len(u), len(v), 3) for a, k, u, v in zip(starts.tolist(), sizes.tolist(), us, vs)]

@@ -19,6 +19,8 @@ algorithms point by point in compiled loops:
   surface, the whole loop per texel (halving steps, the residual test).
 * ``csr_curve_points``: points of many CSR-stored curves in one call (the
   read stage's tolerance check: every pcurve and edge curve of a model).
+* ``unit_normals``: Su x Sv, its singular test and its unit vector, with
+  the bits of the numpy steps they replace (``nurbs.normals_from_derivs``).
 
 Contributor notes: ``cache=True`` keeps the compiled code in
 ``__pycache__`` so only the first process pays the compile (about 2 s per
@@ -32,7 +34,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["span_basis", "surface_derivs", "surface_derivs_grid", "newton_texels", "csr_curve_points"]
+__all__ = ["span_basis", "surface_derivs", "surface_derivs_grid", "newton_texels", "csr_curve_points", "unit_normals"]
 
 
 @njit(cache=True, error_model="numpy")
@@ -391,3 +393,42 @@ def csr_curve_points(knots, koff, poles, poff, degree, curves, t, toff):
             for d in range(dim):
                 out[i, d] = acc[d] * inv_w + ref[d]
     return out
+
+
+@njit(cache=True, error_model="numpy")
+def _dot3(a0, a1, a2, b0, b1, b2):
+    """numpy's ``einsum("ij,ij->i")`` of one row of 3: it adds the products as (0 + 2) + 1."""
+    return (a0 * b0 + a2 * b2) + a1 * b1
+
+
+@njit(cache=True, error_model="numpy")
+def unit_normals(Su, Sv, wu, wv, wn, ref):
+    """Per row of the first derivatives Su, Sv (N, 3): the unit normal of
+    Su x Sv (0 where it has no length) and whether it is singular:
+    |N|^2 wn <= ref max(|Su|^2 wu, |Sv|^2 wv), or not finite (the test of
+    ``nurbs._singular_mask``; wu = du^2, wv = dv^2, wn = (du dv)^2,
+    ref = (D SINGULAR_TOL)^2).  ``np.cross``'s, ``einsum``'s and the
+    division's bits, so a caller may replace them."""
+    N = Su.shape[0]
+    out = np.zeros((N, 3))
+    sing = np.empty(N, np.bool_)
+    for i in range(N):
+        a0, a1, a2 = Su[i, 0], Su[i, 1], Su[i, 2]
+        b0, b1, b2 = Sv[i, 0], Sv[i, 1], Sv[i, 2]
+        n0 = a1 * b2 - a2 * b1
+        n1 = a2 * b0 - a0 * b2
+        n2 = a0 * b1 - a1 * b0
+        la = _dot3(a0, a1, a2, a0, a1, a2) * wu
+        lb = _dot3(b0, b1, b2, b0, b1, b2) * wv
+        nn = _dot3(n0, n1, n2, n0, n1, n2)
+        nn2 = nn * wn
+        m = la if la >= lb else lb
+        if la != la or lb != lb:
+            m = np.nan
+        sing[i] = not (nn2 > ref * m) or not np.isfinite(nn2)
+        length = np.sqrt(nn)
+        if length > 0:
+            out[i, 0] = n0 / length
+            out[i, 1] = n1 / length
+            out[i, 2] = n2 / length
+    return out, sing

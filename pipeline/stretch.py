@@ -115,7 +115,7 @@ from .model import Patches, carried_forward, patch_surface
 from .options import StageOptions, option
 from .patchwork import map_patches
 from .stage import Stage, StageData
-from .nurbs import Surface, surface_normals_grid
+from .nurbs import Surface, surface_normals_grid, surface_normals_grids
 from .polyline import linear_patches
 
 __all__ = ["StretchOptions", "StretchResult", "stretch", "edge_signal", "start_parametrization",
@@ -268,10 +268,6 @@ def edge_signal(s: Surface, domain, substeps: int = 8, n: int = N_CELLS, r: floa
     vg = np.linspace(v0, v1, n + 1)
     uf = np.linspace(u0, u1, n * m + 1)
     vf = np.linspace(v0, v1, n * m + 1)
-    nu_ = surface_normals_grid(s, uf, vg)                       # (nm+1, n+1, 3)
-    Su = _angles(nu_[1:], nu_[:-1]).reshape(n, m, n + 1).sum(axis=1)
-    nv_ = surface_normals_grid(s, ug, vf)                       # (n+1, nm+1, 3)
-    Sv = _angles(nv_[:, 1:], nv_[:, :-1]).reshape(n + 1, n, m).sum(axis=2)
     # diagonals: parameters (n, n, m+1)
     t = np.linspace(0.0, 1.0, m + 1)
     du, dv = (u1 - u0) / n, (v1 - v0) / n
@@ -279,11 +275,14 @@ def edge_signal(s: Surface, domain, substeps: int = 8, n: int = N_CELLS, r: floa
     # j at that substep): a grid evaluation per substep and direction gives the
     # scattered evaluation's bits with the basis made once per axis, not per point
     ks = np.arange(n)
-    nd = np.empty((2, n, n, m + 1, 3))
+    grids = [(uf, vg), (ug, vf)]
     for k in range(m + 1):  # substeps (9), each a whole grid
         uk = u0 + (ks + t[k]) * du
-        nd[0, :, :, k] = surface_normals_grid(s, uk, v0 + (ks + t[k]) * dv)
-        nd[1, :, :, k] = surface_normals_grid(s, uk, v0 + (ks + 1 - t[k]) * dv)
+        grids += [(uk, v0 + (ks + t[k]) * dv), (uk, v0 + (ks + 1 - t[k]) * dv)]
+    nu_, nv_, *diag = surface_normals_grids(s, grids)          # (nm+1, n+1, 3), (n+1, nm+1, 3)
+    Su = _angles(nu_[1:], nu_[:-1]).reshape(n, m, n + 1).sum(axis=1)
+    Sv = _angles(nv_[:, 1:], nv_[:, :-1]).reshape(n + 1, n, m).sum(axis=2)
+    nd = np.stack([np.stack(diag[0::2], axis=2), np.stack(diag[1::2], axis=2)])  # (2, n, n, m+1, 3)
     Sd = _angles(nd[..., 1:, :], nd[..., :-1, :]).sum(axis=-1)
     if m > 1 and bend_deg > 0:
         Su = _bent(Su, _bend(nu_, m, 0), r, bend_deg)

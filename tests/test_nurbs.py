@@ -1042,3 +1042,40 @@ def test_rational_quotient_rule_matches_formula():
                     mag += np.abs(term)
             # relative to the size of the terms (A may be exactly 0)
             assert np.all(np.abs(acc - A[k, l]) <= 1e-12 * mag.max())
+
+
+def test_compiled_unit_normals_are_the_numpy_steps(read_model):
+    """``nurbs_kernels.unit_normals`` replaced np.cross, ``_singular_mask``
+    and the masked unit division in every normal the compiler makes; its
+    bits must be theirs (the build caches and packs stayed the same bytes).
+    On the sample models' patches at grid points and their singular corners,
+    plus hand-made zero, tiny and non-finite derivatives."""
+    from nmcompile import nurbs_kernels as kn
+    from nmcompile.model import patch_surface
+
+    geo = read_model("wheel_rim.step").groups["patches"]
+    rng = np.random.default_rng(7)
+    checked = singular = 0
+    for i in range(len(geo["degree_u"])):
+        s = patch_surface(geo, i)
+        u0, u1, v0, v1 = s.domain
+        u = np.concatenate([[u0, u1], rng.uniform(u0, u1, 30)])
+        v = np.concatenate([[v0, v1], rng.uniform(v0, v1, 30)])
+        SKL = nb.surface_derivs_grid(s, u, v, 1)
+        Su, Sv = SKL[1, 0].reshape(-1, 3), SKL[0, 1].reshape(-1, 3)
+        if i == 0:  # zero, tiny, infinite and NaN rows
+            Su[:4] = [[0, 0, 0], [1e-300, 0, 0], [np.inf, 0, 0], [np.nan, 1, 0]]
+            Sv[:4] = [[0, 1, 0], [0, 1e-300, 0], [0, 1, 0], [0, 1, 0]]
+        N = np.cross(Su, Sv)
+        want_sing = nb._singular_mask(s, Su, Sv, N)
+        nn = np.sqrt(np.einsum("ij,ij->i", N, N))
+        want = np.zeros_like(N)
+        ok = nn > 0
+        want[ok] = N[ok] / nn[ok][:, None]
+        du, dv = u1 - u0, v1 - v0
+        got, got_sing = kn.unit_normals(Su, Sv, du * du, dv * dv, (du * dv) ** 2, (s.scale() * nb.SINGULAR_TOL) ** 2)
+        assert np.array_equal(got_sing, want_sing), f"patch {i}: singular rows differ"
+        assert np.array_equal(got.view(np.uint64), want.view(np.uint64)), f"patch {i}: normals differ in bits"
+        checked += len(Su)
+        singular += int(want_sing.sum())
+    assert checked > 200_000 and singular > 0, (checked, singular)
