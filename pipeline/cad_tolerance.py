@@ -9,10 +9,12 @@ Separate because it measures the stage's output arrays with nmcompile's own
 evaluator (``nurbs``, ``model.ReadModel``), not OCCT: it imports no OCP and
 needs none of the conversion code.
 
-Contributor notes: all uses are sampled at once (``tolerance_kernels``:
-parameters and pcurve / 3D curve points from the CSR arrays), each patch's
-surface once at all its uses' samples; the per-use loop with its ~20 small
-numpy calls took 6.7 s of the laptop case's 16.3 s read, this 1 s. The
+Contributor notes: the uses of many patches are sampled in one pass
+(``tolerance_kernels``: parameters and pcurve / 3D curve points from the
+CSR arrays), each patch's surface once at all its uses' samples; passes of
+about 512 uses keep the samples' memory at a few tens of MB (all uses at
+once: a 150 MB peak on the car body, as fast). The per-use loop with its
+~20 small numpy calls took 6.7 s of the laptop case's 16.3 s read, this 1 s. The
 values are those of that loop (tests/test_read_tolerances.py keeps it as
 the reference), to rounding: a use whose deviation is provably linear in
 its parameter (``_linear_uses``) is measured at its two ends only.
@@ -33,7 +35,7 @@ __all__ = ["honest_tolerances"]
 log = logging.getLogger("nmcompile.read")
 
 
-def honest_tolerances(groups: dict, samples: int = 513, margin: float = 1.25) -> None:
+def honest_tolerances(groups: dict, samples: int = 513, margin: float = 1.25, chunk_uses: int = 512) -> None:
     """Raise edge and vertex tolerances to the deviations the geometry has.
 
     Files declare tolerances their own pcurves do not keep (measured: up to
@@ -45,7 +47,9 @@ def honest_tolerances(groups: dict, samples: int = 513, margin: float = 1.25) ->
     spike (same-parameter distance bounds the distance to the curve as a
     set), and each vertex's at least the distance to the
     curve and pcurve ends that meet there. The file's values are kept as
-    `declared_tolerance`.
+    `declared_tolerance`. The uses are sampled whole patches at a time, about
+    `chunk_uses` uses per pass: all at once, the samples of the car body's
+    uses were a 150 MB peak on top of the read's 470 MB.
     """
     m = ReadModel(groups)
     e, v = groups["edges"], groups["vertices"]
@@ -60,28 +64,32 @@ def honest_tolerances(groups: dict, samples: int = 513, margin: float = 1.25) ->
         surfaces = {i: m.surface(i) for i in range(m.n_patches) if patch_off[i + 1] > patch_off[i]}
         patch = np.repeat(np.arange(m.n_patches), np.diff(patch_off))
         short = _linear_uses(groups, uses, patch, surfaces)
-        # Dense knot vectors make the deviation oscillate span by span:
-        # sample every span of both curves, not only a uniform set.
-        _, off, uv, q = use_samples(groups, uses, x, per_span, short=short, edge_points=True)
-        p = np.empty((len(uv), 3))
-        for i, s in surfaces.items():
-            a, b = off[patch_off[i]], off[patch_off[i + 1]]
-            p[a:b] = surface_points(s, uv[a:b, 0], uv[a:b, 1])
-        ed = np.asarray(m.use_edge)[uses].astype(np.int64)
-        v0, v1 = evert[ed, 0], evert[ed, 1]
-        # a degenerate edge's "curve" is its vertex
-        degen = np.ascontiguousarray(m.edge_degenerate[ed])
-        at = np.ascontiguousarray(vpos[v0])
-        use_dev = segment_max_distance(p, q, off, at, degen)
-        # an edge keeps the largest of its uses' deviations that is not NaN
-        np.fmax.at(edge_dev, ed, use_dev)
-        # the first `samples` entries of a use run from range[0] to range[1]
-        first = off[:-1]
-        last = first + np.where(short, min(samples, 2), samples) - 1
-        for vi, i in ((v0, first), (v1, last)):
-            qi = np.where(degen[:, None], at, q[i])
-            np.fmax.at(vert_dev, vi, np.linalg.norm(p[i] - vpos[vi], axis=1))
-            np.fmax.at(vert_dev, vi, np.linalg.norm(qi - vpos[vi], axis=1))
+        use_edge = np.asarray(m.use_edge)[uses].astype(np.int64)
+        for pa, pb in _patch_chunks(patch_off, chunk_uses):
+            ua, ub = patch_off[pa], patch_off[pb]
+            # Dense knot vectors make the deviation oscillate span by span:
+            # sample every span of both curves, not only a uniform set.
+            _, off, uv, q = use_samples(groups, uses[ua:ub], x, per_span, short=short[ua:ub], edge_points=True)
+            p = np.empty((len(uv), 3))
+            for i in range(pa, pb):
+                if i in surfaces:
+                    a, b = off[patch_off[i] - ua], off[patch_off[i + 1] - ua]
+                    p[a:b] = surface_points(surfaces[i], uv[a:b, 0], uv[a:b, 1])
+            ed = use_edge[ua:ub]
+            v0, v1 = evert[ed, 0], evert[ed, 1]
+            # a degenerate edge's "curve" is its vertex
+            degen = np.ascontiguousarray(m.edge_degenerate[ed])
+            at = np.ascontiguousarray(vpos[v0])
+            use_dev = segment_max_distance(p, q, off, at, degen)
+            # an edge keeps the largest of its uses' deviations that is not NaN
+            np.fmax.at(edge_dev, ed, use_dev)
+            # the first `samples` entries of a use run from range[0] to range[1]
+            first = off[:-1]
+            last = first + np.where(short[ua:ub], min(samples, 2), samples) - 1
+            for vi, i in ((v0, first), (v1, last)):
+                qi = np.where(degen[:, None], at, q[i])
+                np.fmax.at(vert_dev, vi, np.linalg.norm(p[i] - vpos[vi], axis=1))
+                np.fmax.at(vert_dev, vi, np.linalg.norm(qi - vpos[vi], axis=1))
     e["declared_tolerance"] = e["tolerance"].copy()
     v["declared_tolerance"] = v["tolerance"].copy()
     e["tolerance"] = np.maximum(e["tolerance"], margin * edge_dev)
@@ -90,6 +98,18 @@ def honest_tolerances(groups: dict, samples: int = 513, margin: float = 1.25) ->
     if raised:
         log.debug("%d of %d edges: tolerance raised to the measured pcurve deviation (max %.3g mm)",
                  raised, m.n_edges, float(e["tolerance"].max()))
+
+
+def _patch_chunks(patch_off: np.ndarray, chunk_uses: int):
+    """Ranges [a, b) of patches whose uses (``patch_off``: CSR) number about
+    ``chunk_uses`` each (a patch with more is a range of its own)."""
+    n = len(patch_off) - 1
+    a = 0
+    while a < n:
+        b = int(np.searchsorted(patch_off, patch_off[a] + chunk_uses, side="right")) - 1
+        b = min(max(b, a + 1), n)
+        yield a, b
+        a = b
 
 
 def _linear_uses(groups: dict, uses: np.ndarray, patch: np.ndarray, surfaces: dict) -> np.ndarray:

@@ -1066,12 +1066,13 @@ def test_compiled_unit_normals_are_the_numpy_steps(read_model):
         if i == 0:  # zero, tiny, infinite and NaN rows
             Su[:4] = [[0, 0, 0], [1e-300, 0, 0], [np.inf, 0, 0], [np.nan, 1, 0]]
             Sv[:4] = [[0, 1, 0], [0, 1e-300, 0], [0, 1, 0], [0, 1, 0]]
-        N = np.cross(Su, Sv)
-        want_sing = nb._singular_mask(s, Su, Sv, N)
-        nn = np.sqrt(np.einsum("ij,ij->i", N, N))
-        want = np.zeros_like(N)
-        ok = nn > 0
-        want[ok] = N[ok] / nn[ok][:, None]
+        with np.errstate(invalid="ignore"):  # the non-finite rows
+            N = np.cross(Su, Sv)
+            want_sing = nb._singular_mask(s, Su, Sv, N)
+            nn = np.sqrt(np.einsum("ij,ij->i", N, N))
+            want = np.zeros_like(N)
+            ok = nn > 0
+            want[ok] = N[ok] / nn[ok][:, None]
         du, dv = u1 - u0, v1 - v0
         got, got_sing = kn.unit_normals(Su, Sv, du * du, dv * dv, (du * dv) ** 2, (s.scale() * nb.SINGULAR_TOL) ** 2)
         assert np.array_equal(got_sing, want_sing), f"patch {i}: singular rows differ"
