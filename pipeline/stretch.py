@@ -117,6 +117,7 @@ from .patchwork import map_patches
 from .stage import Stage, StageData
 from .nurbs import Surface, surface_normals_grid, surface_normals_grids
 from .polyline import linear_patches
+from .stretch_kernels import bend_angles, normal_angles
 
 __all__ = ["StretchOptions", "StretchResult", "stretch", "edge_signal", "start_parametrization",
            "minimize", "energy", "cell_min_cross", "patch_surface", "N_CELLS", "MIN_CROSS"]
@@ -179,8 +180,11 @@ class StretchResult:
 
 
 def _angles(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Angle (degrees) between unit vectors, stable for small and large angles."""
-    return np.degrees(2.0 * np.arctan2(np.linalg.norm(a - b, axis=-1), np.linalg.norm(a + b, axis=-1)))
+    """Angle (degrees) between unit vectors, stable for small and large angles:
+    2 atan2(|a - b|, |a + b|) (one compiled pass, ``stretch_kernels``)."""
+    shape = np.broadcast_shapes(a.shape, b.shape)[:-1]
+    a, b = (np.ascontiguousarray(np.broadcast_to(x, shape + (3,))).reshape(-1, 3) for x in (a, b))
+    return normal_angles(a, b).reshape(shape)
 
 
 def _bend(nrm: np.ndarray, m: int, axis: int) -> np.ndarray:
@@ -192,9 +196,9 @@ def _bend(nrm: np.ndarray, m: int, axis: int) -> np.ndarray:
     both errors fall with the square of the texel spacing)."""
     nrm = np.moveaxis(nrm, axis, 0)
     a, c, b = nrm[0:-1:m], nrm[m // 2::m], nrm[m::m]
-    h = a + b
-    h = h / np.maximum(np.linalg.norm(h, axis=-1, keepdims=True), 1e-300)
-    return np.moveaxis(_angles(c, h), 0, axis)
+    shape = a.shape[:-1]
+    a, c, b = (np.ascontiguousarray(x).reshape(-1, 3) for x in (a, c, b))
+    return np.moveaxis(bend_angles(a, c, b).reshape(shape), 0, axis)
 
 
 def _bent(S: np.ndarray, bend: np.ndarray, r: float, bend_deg: float) -> np.ndarray:

@@ -200,3 +200,47 @@ def test_substeps_converge(read_model):
 def test_all_models_full(read_model, name, resolution):
     c = run(read_model, name, resolution, full=True)
     _check_result(c["patches"], c["stretch"], resolution)
+
+
+def test_compiled_angles_are_the_numpy_expressions_with_libm_atan2(read_model):
+    """``stretch_kernels`` replaced the numpy angle and bend expressions of
+    the edge signal.  Its bits must be theirs with the C library's atan2
+    (numpy's arctan2 is the CPU's: SVML on AVX-512, within 1 ulp of libm),
+    so they are the same on every machine; and within 1 ulp of numpy's.  On
+    the normal grids of every wheel rim patch, neighbours and substep ends,
+    plus equal, opposite, zero and NaN rows."""
+    import math
+
+    from nmcompile import stretch_kernels as ks
+    from nmcompile.nurbs import surface_normals_grid
+
+    libm_atan2 = np.frompyfunc(math.atan2, 2, 1)
+
+    def angles(a, b, atan2):
+        t = atan2(np.linalg.norm(a - b, axis=-1), np.linalg.norm(a + b, axis=-1)).astype(np.float64)
+        return np.degrees(2.0 * t)
+
+    def bends(a, c, b, atan2):
+        with np.errstate(invalid="ignore"):
+            h = a + b
+            h = h / np.maximum(np.linalg.norm(h, axis=-1, keepdims=True), 1e-300)
+            return angles(c, h, atan2)
+
+    g = read_model("wheel_rim.step").groups["patches"]
+    odd = np.array([[1.0, 0, 0], [-1.0, 0, 0], [0, 0, 0], [np.nan, 0, 0], [0, 1.0, 0]])
+    checked = 0
+    for i in range(len(g["degree_u"])):
+        s = patch_surface(g, i)
+        u0, u1, v0, v1 = s.domain
+        n = surface_normals_grid(s, np.linspace(u0, u1, 33), np.linspace(v0, v1, 9)).reshape(-1, 3)
+        if i == 0:
+            n = np.concatenate([odd, odd[::-1], odd[[0, 0, 2, 3, 1]], n])
+        a, c, b = n[:-8], n[4:-4], n[8:]
+        for got, want, near in ((ks.normal_angles(a, b), angles(a, b, libm_atan2), angles(a, b, np.arctan2)),
+                                (ks.bend_angles(a, c, b), bends(a, c, b, libm_atan2), bends(a, c, b, np.arctan2))):
+            assert np.array_equal(got, want, equal_nan=True), f"patch {i}: not the libm expression's bits"
+            ok = np.isfinite(near)
+            assert np.array_equal(np.isfinite(got), ok)
+            assert np.all(np.abs(got[ok] - near[ok]) <= 2 * np.spacing(np.abs(near[ok]))), f"patch {i}"
+        checked += len(a)
+    assert checked > 10_000
