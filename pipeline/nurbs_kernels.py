@@ -26,7 +26,15 @@ Contributor notes: ``cache=True`` keeps the compiled code in
 ``__pycache__`` so only the first process pays the compile (about 2 s per
 kernel).  No ``fastmath`` and no ``parallel``: results must be the same
 bytes on every run and every machine, and the callers spread work over
-processes already.
+processes already.  The helpers called per point (``_span``, ``_basis``,
+``_contract*``, ``_texel``, ``_grid_line``) are compiled with
+``_nrt=False``: they allocate nothing and return no array, and numba's
+reference counting of their array arguments (atomic increments and
+decrements at every call and every row view, which LLVM does not remove
+once a helper has branches) was most of their cost: a plane's point 420 ->
+120 ns, the read stage's tolerance samples on the laptop case 1.16 ->
+0.42 s, the same bits.  Measured and not kept: ``inline="always"`` on the
+helpers (420 -> 380 ns: the counts stay).
 """
 
 from __future__ import annotations
@@ -37,7 +45,7 @@ from numba import njit
 __all__ = ["span_basis", "surface_derivs", "surface_derivs_grid", "newton_texels", "csr_curve_points", "unit_normals"]
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", _nrt=False)
 def _span(knots, p, n, t):
     """A2.1 with the clipping rules of ``nurbs.find_spans``; returns (span, t)."""
     t0 = knots[p]
@@ -70,7 +78,7 @@ def _span(knots, p, n, t):
     return s, t
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", _nrt=False)
 def _basis(knots, p, span, t, nder, ders, ndu, a, left, right):
     """A2.3 into ders[0:nder+1, 0:p+1] (work arrays passed in)."""
     for k in range(nder + 1):
@@ -149,14 +157,14 @@ def _binomials(K):
     return c
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", _nrt=False)
 def _contract(L, ref, pair, pu, pv, K, bu, bv, rational, binom, T, Aw, out, i):
     """out[:, :, i] = derivatives at one point from its local net and bases."""
     _contract_v(L, pair, pu, pv, K, bv, T)
     _contract_u(ref, pair, pu, K, bu, rational, binom, T, Aw, out, i)
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", _nrt=False)
 def _contract_v(L, pair, pu, pv, K, bv, T):
     """T[a, l, :] = the v-basis (derivative l) applied to row a of the local net."""
     nb = pv + 1
@@ -169,7 +177,7 @@ def _contract_v(L, pair, pu, pv, K, bv, T):
                 T[aa, l, c] = acc
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", _nrt=False)
 def _contract_u(ref, pair, pu, K, bu, rational, binom, T, Aw, out, i):
     """out[:, :, i] from T (``_contract_v``) and the u-basis: the homogeneous
     derivatives, then the rational quotient rule, then the net's reference point."""
@@ -252,21 +260,28 @@ def surface_derivs_grid(ku, kv, pu, pv, nu, nv, L, ref, rational, u, v, nder):
     T = np.empty((pu + 1, K, 4))
     Aw = np.empty((K, K, 4))
     binom = _binomials(K)
-    # The v contraction depends on the point's v and on its u only through the
-    # u span: it is made once per (v, run of points in one u span) and reused,
-    # with the same sums in the same order as the scattered kernel's.
     for iv in range(Nv):
-        last = -1
-        for iu in range(Nu):
-            pair = (spu[iu] - pu) * (nv - pv) + (spv[iv] - pv)
-            if pair != last:
-                _contract_v(L, pair, pu, pv, K, BV[iv], T)
-                last = pair
-            _contract_u(ref, pair, pu, K, BU[iu], rational, binom, T, Aw, out, iu * Nv + iv)
+        _grid_line(L, ref, pu, pv, nv, K, rational, spu, spv[iv], BU, BV, iv, Nv, binom, T, Aw, out)
     return out
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", _nrt=False)
+def _grid_line(L, ref, pu, pv, nv, K, rational, spu, spv, BU, BV, iv, Nv, binom, T, Aw, out):
+    """The points of ``surface_derivs_grid`` at one v.  The v contraction
+    depends on the point's v and on its u only through the u span: it is
+    made once per run of points in one u span and reused, with the same
+    sums in the same order as the scattered kernel's.  No reference counts
+    (``_nrt=False``): the rows BU[iu], BV[iv] are views."""
+    last = -1
+    for iu in range(spu.shape[0]):
+        pair = (spu[iu] - pu) * (nv - pv) + (spv - pv)
+        if pair != last:
+            _contract_v(L, pair, pu, pv, K, BV[iv], T)
+            last = pair
+        _contract_u(ref, pair, pu, K, BU[iu], rational, binom, T, Aw, out, iu * Nv + iv)
+
+
+@njit(cache=True, error_model="numpy", _nrt=False)
 def _texel(ku, kv, pu, pv, nu, nv, L, ref, rational, uu, vv, nder, sx, sy, bu, bv, ndu, a, left, right,
            T, Aw, binom, out):
     su, tu = _span(ku, pu, nu, uu)
@@ -395,7 +410,7 @@ def csr_curve_points(knots, koff, poles, poff, degree, curves, t, toff):
     return out
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", _nrt=False)
 def _dot3(a0, a1, a2, b0, b1, b2):
     """numpy's ``einsum("ij,ij->i")`` of one row of 3: it adds the products as (0 + 2) + 1."""
     return (a0 * b0 + a2 * b2) + a1 * b1
