@@ -6,8 +6,10 @@ per texel).  In numpy both were passes over arrays of (point, cell) pairs or
 samples with a temporary per operation: on the wheel rim ``invert_grid`` took
 1.5 s and the read-back 1.3 s of a 6 s stage.  The kernels do the same
 arithmetic in the same order per element, so their results are the numpy
-code's bits (``tests/test_atlas.py`` keeps the numpy versions as the
-reference and compares them on real patches).
+code's bits, atan2 excepted: the kernels' is the C library's, numpy's the
+CPU's (SVML on AVX-512 machines, 1 ulp off on 8 % of arguments), so the
+test's reference takes libm's (``tests/test_atlas.py`` keeps the numpy
+versions as the reference and compares them on real patches).
 """
 
 from __future__ import annotations

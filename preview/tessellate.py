@@ -767,6 +767,9 @@ def _trim_box(s: Surface, loop_uv):
     return (lo[0], hi[0], lo[1], hi[1])
 
 
+_LIBM_LOG = np.frompyfunc(lambda x: math.log(x) if x > 0 else (-math.inf if x == 0 else math.nan), 1, 1)
+
+
 def _plane(cells, box):
     """Origin and per-axis scale of the CDT's plane: the median leaf cell is
     square (the cells carry the error metric, and Delaunay on near-square
@@ -774,7 +777,11 @@ def _plane(cells, box):
     (u, v) is the unit)."""
     lo = np.array([box[0], box[2]])
     hi = np.array([box[1], box[3]])
-    ratio = np.exp(np.median(np.log((cells[:, 1] - cells[:, 0]) / (cells[:, 3] - cells[:, 2]))))
+    # the C library's log and exp, as in the compiled kernel: numpy's are the
+    # CPU's (SVML on AVX-512, 1 ulp off libm's on 5 % of exp's arguments), and
+    # one ulp of the plane's scale moves the CDT's ties
+    logs = _LIBM_LOG((cells[:, 1] - cells[:, 0]) / (cells[:, 3] - cells[:, 2])).astype(np.float64)
+    ratio = math.exp(float(np.median(logs)))
     scale = np.array([1.0, ratio]) if ratio <= 1 else np.array([1.0 / ratio, 1.0])
     return lo, scale / (hi - lo).max()
 

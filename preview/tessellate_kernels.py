@@ -27,7 +27,13 @@ connected components of ``_inside_regions`` are a union-find here (only
 the grouping is used; the area sums run in triangle order, as bincount).
 
 ``cache=True``, ``error_model="numpy"``, no fastmath, no parallel (the
-rules of ``nmcompile.nurbs_kernels``).
+rules of ``nmcompile.nurbs_kernels``).  The helpers that allocate nothing
+and return no array (the bases, contractions, point-in-loop and segment
+tests, ``_emit``, ``_find``) are compiled with ``_nrt=False``: numba's
+reference counts of their array arguments cost atomic operations at every
+call (``bench/bench_tessellate.py --impl`` with the old module: 3-12 %
+more triangles per second, the same meshes).  ``_surface`` and ``_unpack``
+keep them: they return views.
 """
 
 from __future__ import annotations
@@ -77,7 +83,7 @@ def _span(knots, p, n, t):
     return s, t
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", _nrt=False)
 def _basis(knots, p, span, t, nder, ders, ndu, a, left, right):
     """A2.3 into ders[0:nder+1, 0:p+1] (work arrays passed in)."""
     for k in range(nder + 1):
@@ -271,7 +277,7 @@ def _basis1(knots, p, span, t, nder, ders, row, ndu, inv, left, right):
     _basis_any(knots, p, span, t, nder, ders, row, ndu, inv, left, right)
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", _nrt=False)
 def _basis_any(knots, p, span, t, nder, ders, row, ndu, inv, left, right):
     """``_basis1`` at any degree (a call: degrees 0 and 4+ are rare)."""
     if p == 0:
@@ -439,7 +445,7 @@ def _tcontract(L, pair, pu, pv, nl, nc, bv, row, T):
         _tcontract_any(L, pair, pu, pv, nl, nc, bv, row, T)
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", _nrt=False)
 def _tcontract_any(L, pair, pu, pv, nl, nc, bv, row, T):
     """``_tcontract`` at any degree in v (a call: 4+ is rare)."""
     nb = pv + 1
@@ -544,7 +550,7 @@ def _eval(ku, kv, pu, pv, nu, nv, L, ref, rational, u, v, nder, bu, bv, ndu, inv
 _NO = np.zeros(1, np.bool_)
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", _nrt=False)
 def _eval_many(ku, kv, pu, pv, nu, nv, L, ref, rational, u, v, W, out, tL, tref, trational, tex, st):
     """S, Su, Sv at every (u[i], v[i]) into out[i] (n, 3, 3), and with
     ``tex`` the texture coordinates of the surface with the same knots and
@@ -567,7 +573,7 @@ def _eval_many(ku, kv, pu, pv, nu, nv, L, ref, rational, u, v, W, out, tL, tref,
             st[i, 1] = o1[0, 1]
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", _nrt=False)
 def _line_set(knots, p, n, c, dc, f, sp, b, ndu, inv, left, right):
     """Spans sp[i] and bases b[i] (nder 1) of the kd grid lines c + dc f[i]."""
     for i in range(f.shape[0]):
@@ -642,12 +648,12 @@ def vertices_eval(ku, kv, pu, pv, nu, nv, L, ref, rational, tku, tkv, tpu, tpv, 
 # --------------------------------------------------------------------------
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", _nrt=False)
 def _norm3(x, y, z):
     return np.sqrt(x * x + y * y + z * z)
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", _nrt=False)
 def _nanmax(a, b):
     """np.maximum of two floats (NaN propagates)."""
     if a != a or b != b:
@@ -655,7 +661,7 @@ def _nanmax(a, b):
     return a if a >= b else b
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", _nrt=False)
 def _deviation(g0, g1, g2, su0, su1, su2, sv0, sv1, sv2, share):
     """``tessellate._deviation`` of one gap with its Su, Sv."""
     n0 = su1 * sv2 - su2 * sv1
@@ -789,7 +795,7 @@ def _unique_codes(codes):
     return s[:n].copy()
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", _nrt=False)
 def _contains(sorted_codes, c):
     i = np.searchsorted(sorted_codes, c)
     return i < sorted_codes.shape[0] and sorted_codes[i] == c
@@ -1086,7 +1092,7 @@ def _trim_edges(P, loop_offsets):
     return keep_v, e
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", _nrt=False)
 def _inside1(px, py, ax, ay, bx, by):
     """Even-odd test of one point against segments a -> b (``tessellate._inside``)."""
     cnt = 0
@@ -1110,7 +1116,7 @@ def inside(pts, seg_a, seg_b):
     return out
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", _nrt=False)
 def _far_from_segments(px, py, ax, ay, dx, dy, dd, gaps):
     """Farther than gaps[s] from every segment s (``tessellate._clear_of_segments``)."""
     for s in range(ax.shape[0]):
@@ -1124,7 +1130,7 @@ def _far_from_segments(px, py, ax, ay, dx, dy, dd, gaps):
     return True
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", _nrt=False)
 def _hits_rect(lx, ly, hx, hy, ax, ay, dx, dy):
     """Some segment meets the rectangle [l, h] (``tessellate._hits_rect``)."""
     inf = np.inf
@@ -1154,7 +1160,7 @@ def _hits_rect(lx, ly, hx, hy, ax, ay, dx, dy):
     return False
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", _nrt=False)
 def _emit(lst, pa, pb, codes, n_codes, base):
     """Codes of the segments between consecutive corners lst[pa..pb]."""
     for r in range(pa, pb):
@@ -1374,7 +1380,7 @@ def prepare(ku, kv, pu, pv, nu, nv, L, ref, rational, tku, tkv, tpu, tpv, tnu, t
 # --------------------------------------------------------------------------
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", _nrt=False)
 def _find(parent, i):
     while parent[i] != i:
         parent[i] = parent[parent[i]]
@@ -1889,7 +1895,7 @@ def _binomials(K):
     return c
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", _nrt=False)
 def _contract(L, ref, pair, pu, pv, K, bu, bv, rational, binom, T, Aw, out):
     """``nurbs_kernels._contract`` at one point: out (K, K, 3)."""
     nb = pv + 1
@@ -1952,7 +1958,7 @@ def _derivs2(ku, kv, pu, pv, nu, nv, L, ref, rational, u, v):
     return out
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", _nrt=False)
 def _cross(a0, a1, a2, b0, b1, b2):
     return a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
 
@@ -2094,7 +2100,7 @@ def _unpack(SF, SI, SO, j):
     return origin, scale, B, e, inner_uv, cons, bnd_uv, bnd_xyz, bnd_id, bnd_off, bnd_d1, bnd_st, rep, cverts, trim
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", _nrt=False)
 def _stalled(he, hn, count, window, gain, growth):
     """``tessellate._stalled`` on the first ``count`` passes' (error, triangles)."""
     if count <= window:
@@ -2143,7 +2149,7 @@ def _surface(S, j):
     return ku, kv, pu, pv, nu, nv, L, ref, BLK[a + 8] != 0.0, BLK[a + 9]
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", _nrt=False)
 def _max_degree(S):
     BLK, starts = S  # an ``_index``ed table
     m = 0

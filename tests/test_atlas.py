@@ -346,11 +346,25 @@ def _invert_grid_numpy(grid, px, py):
     return ga, gb
 
 
+def _angle_deg_libm(a, b):
+    """``sae.angle_deg`` with the C library's atan2, the compiled kernels':
+    numpy's arctan2 is the CPU's (SVML on AVX-512 machines, 1 ulp off libm's
+    on 8 % of arguments)."""
+    import math
+
+    na = np.linalg.norm(a, axis=-1, keepdims=True)
+    nb = np.linalg.norm(b, axis=-1, keepdims=True)
+    a = np.divide(a, na, out=np.zeros_like(a), where=na > 0)
+    b = np.divide(b, nb, out=np.zeros_like(b), where=nb > 0)
+    t = np.frompyfunc(math.atan2, 2, 1)(np.linalg.norm(a - b, axis=-1), np.linalg.norm(a + b, axis=-1))
+    return np.degrees(2.0 * t.astype(np.float64))
+
+
 def test_compiled_bake_is_the_numpy_bake(read_model):
     """``atlas_kernels`` give the numpy code's bits on real patches: the
     inversion of t's bilinear image at every texel (and at points outside
     it, which take the nearest vertex), and the SAE read-back angles of
-    both shipped encodings."""
+    both shipped encodings (with libm's atan2; within 2 ulp of numpy's)."""
     from nmcompile.atlas import invert_grid
     from nmcompile.atlas_kernels import readback_angles
     from nmcompile.nurbs import surface_derivs_grid
@@ -382,9 +396,12 @@ def test_compiled_bake_is_the_numpy_bake(read_model):
         tc = surface_derivs(t, U, V, 0)[0, 0][:, :2] * scale
         padded = pad(nn, 1)
         for enc in (padded.astype(np.float16), table[quantize(padded)]):
-            ref = angle_deg(exact, read_back(enc, tc, 1))
+            shipped = read_back(enc, tc, 1)
+            near = angle_deg(exact, shipped)
+            ref = _angle_deg_libm(exact, shipped)
             x, y = _gutter_coords(enc, tc, 1)
             got = np.degrees(readback_angles(np.ascontiguousarray(enc, dtype=np.float64), x, y, exact))
             assert np.array_equal(got, ref), i
+            assert np.all(np.abs(got - near) <= 2 * np.spacing(np.abs(near))), i
         checked += 1
     assert checked >= 5 and outside > 0
