@@ -9,7 +9,8 @@ except for atan2: ``np.linalg.norm`` of a row of 3 adds the squares left to
 right, ``np.degrees`` multiplies by the constant 180 / pi, and atan2 is the
 C library's, where numpy's ``arctan2`` is the CPU's (SVML on AVX-512
 machines: 8 % of random arguments 1 ulp off libm's), so the edge signal
-is now the same bits on every machine (tests/test_stretch.py).
+is the same bits on machines of either kind (given the same C library:
+glibc picks among its own variants by CPU too) (tests/test_stretch.py).
 
 Contributor notes: the angles stay separate from the sums over an edge's
 substeps, which numpy adds in an order that depends on the axis (rows one

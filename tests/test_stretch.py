@@ -206,7 +206,7 @@ def test_compiled_angles_are_the_numpy_expressions_with_libm_atan2(read_model):
     """``stretch_kernels`` replaced the numpy angle and bend expressions of
     the edge signal.  Its bits must be theirs with the C library's atan2
     (numpy's arctan2 is the CPU's: SVML on AVX-512, within 1 ulp of libm),
-    so they are the same on every machine; and within 1 ulp of numpy's.  On
+    so they do not change with numpy's dispatch; and within 2 ulp of numpy's.  On
     the normal grids of every wheel rim patch, neighbours and substep ends,
     plus equal, opposite, zero and NaN rows."""
     import math
