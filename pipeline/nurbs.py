@@ -516,15 +516,15 @@ def surface_normals_grids(s: Surface, grids) -> list[np.ndarray]:
         vs.append(v)
         Su.append(SKL[1, 0].reshape(-1, 3))
         Sv.append(SKL[0, 1].reshape(-1, 3))
-    sizes = np.array([len(u) * len(v) for u, v in zip(us, vs)])
+    nus, nvs = np.array([len(u) for u in us]), np.array([len(v) for v in vs])
+    sizes = nus * nvs
     starts = np.cumsum(sizes) - sizes
+    ucat, vcat = np.concatenate(us), np.concatenate(vs)
 
     def params_of(idx):  # flat rows -> (grid, row, column) -> (u, v)
         g = np.searchsorted(starts, idx, side="right") - 1
         r = idx - starts[g]
-        nv = np.array([len(v) for v in vs])[g]
-        return (np.array([us[a][b] for a, b in zip(g.tolist(), (r // nv).tolist())]),
-                np.array([vs[a][b] for a, b in zip(g.tolist(), (r % nv).tolist())]))
+        return ucat[(np.cumsum(nus) - nus)[g] + r // nvs[g]], vcat[(np.cumsum(nvs) - nvs)[g] + r % nvs[g]]
 
     one = len(grids) == 1
     n = _normals(s, Su[0] if one else np.concatenate(Su), Sv[0] if one else np.concatenate(Sv), params_of)
