@@ -503,29 +503,28 @@ def surface_normals_grid(s: Surface, u, v) -> np.ndarray:
 
 def surface_normals_grids(s: Surface, grids) -> list[np.ndarray]:
     """``surface_normals_grid`` of each ``(u, v)`` of ``grids``: the same
-    bits, with the normals of all grids made in one pass (its numpy calls
-    cost more than a small grid's arithmetic: the stretch stage's 20 grids
-    per patch spent 4.2 of its 9.2 s on the car body there)."""
+    bits, with the derivatives of all grids one compiled call
+    (``kernels.surface_derivs_grids``) and their normals one pass: the calls
+    per grid cost more than a small grid's arithmetic (the stretch stage's
+    20 grids per patch: car body stage 3.7 -> 1.6 s in one run)."""
     u0, u1, v0, v1 = s.domain
-    us, vs, Su, Sv = [], [], [], []
-    for u, v in grids:
-        u = np.clip(np.asarray(u, dtype=np.float64).ravel(), u0, u1)
-        v = np.clip(np.asarray(v, dtype=np.float64).ravel(), v0, v1)
-        SKL = surface_derivs_grid(s, u, v, 1)
-        us.append(u)
-        vs.append(v)
-        Su.append(SKL[1, 0].reshape(-1, 3))
-        Sv.append(SKL[0, 1].reshape(-1, 3))
+    us = [np.asarray(u, dtype=np.float64).ravel() for u, _ in grids]
+    vs = [np.asarray(v, dtype=np.float64).ravel() for _, v in grids]
     nus, nvs = np.array([len(u) for u in us]), np.array([len(v) for v in vs])
     sizes = nus * nvs
     starts = np.cumsum(sizes) - sizes
-    ucat, vcat = np.concatenate(us), np.concatenate(vs)
+    ucat, vcat = np.clip(np.concatenate(us), u0, u1), np.clip(np.concatenate(vs), v0, v1)
+    uoff, voff = np.concatenate([[0], np.cumsum(nus)]), np.concatenate([[0], np.cumsum(nvs)])
+    L, refs = s._local_nets
+    nu, nv = s.shape
+    SKL = kernels.surface_derivs_grids(s.knots_u, s.knots_v, s.degree_u, s.degree_v, nu, nv, L, refs,
+                                       s._is_rational, ucat, uoff, vcat, voff, 1)
 
     def params_of(idx):  # flat rows -> (grid, row, column) -> (u, v)
         g = np.searchsorted(starts, idx, side="right") - 1
         r = idx - starts[g]
-        return ucat[(np.cumsum(nus) - nus)[g] + r // nvs[g]], vcat[(np.cumsum(nvs) - nvs)[g] + r % nvs[g]]
+        return ucat[uoff[g] + r // nvs[g]], vcat[voff[g] + r % nvs[g]]
 
-    one = len(grids) == 1
-    n = _normals(s, Su[0] if one else np.concatenate(Su), Sv[0] if one else np.concatenate(Sv), params_of)
-    return [n[a:a + k].reshape(len(u), len(v), 3) for a, k, u, v in zip(starts.tolist(), sizes.tolist(), us, vs)]
+    n = _normals(s, SKL[1, 0], SKL[0, 1], params_of)
+    return [n[a:a + k].reshape(a_, b_, 3) for a, k, a_, b_ in zip(starts.tolist(), sizes.tolist(), nus.tolist(),
+                                                                    nvs.tolist())]

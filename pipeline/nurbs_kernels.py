@@ -14,7 +14,11 @@ algorithms point by point in compiled loops:
   translated by its first pole (``Surface._local_nets``), then A4.4 on the
   full square of derivatives.  Same algebra as the numpy version, so
   results agree to rounding (about 1e-15 relative); the order of the sums
-  differs, so bytes may differ from the numpy evaluator's.
+  differs, so bytes may differ from the numpy evaluator's.  A polynomial
+  net's weight column is neither contracted nor divided by (all ones).
+* ``surface_derivs_grid`` / ``surface_derivs_grids``: the same on one
+  tensor grid, or on several in one call (the stretch stage's 20 per
+  patch), the v contraction shared along a run of u in one span.
 * ``newton_texels``: the atlas bake's damped Newton inversion of a texture
   surface, the whole loop per texel (halving steps, the residual test).
 * ``csr_curve_points``: points of many CSR-stored curves in one call (the
@@ -42,7 +46,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["span_basis", "surface_derivs", "surface_derivs_grid", "newton_texels", "csr_curve_points", "unit_normals"]
+__all__ = ["span_basis", "surface_derivs", "surface_derivs_grid", "surface_derivs_grids", "newton_texels", "csr_curve_points", "unit_normals"]
 
 
 @njit(cache=True, error_model="numpy", _nrt=False)
@@ -160,17 +164,18 @@ def _binomials(K):
 @njit(cache=True, error_model="numpy", _nrt=False)
 def _contract(L, ref, pair, pu, pv, K, bu, bv, rational, binom, T, Aw, out, i):
     """out[:, :, i] = derivatives at one point from its local net and bases."""
-    _contract_v(L, pair, pu, pv, K, bv, T)
+    _contract_v(L, pair, pu, pv, K, bv, rational, T)
     _contract_u(ref, pair, pu, K, bu, rational, binom, T, Aw, out, i)
 
 
 @njit(cache=True, error_model="numpy", _nrt=False)
-def _contract_v(L, pair, pu, pv, K, bv, T):
+def _contract_v(L, pair, pu, pv, K, bv, rational, T):
     """T[a, l, :] = the v-basis (derivative l) applied to row a of the local net."""
     nb = pv + 1
+    nc = 4 if rational else 3  # a polynomial net's weights (all 1) are never read
     for aa in range(pu + 1):
         for l in range(K):
-            for c in range(4):
+            for c in range(nc):
                 acc = 0.0
                 for b in range(nb):
                     acc += bv[l, b] * L[pair, aa * nb + b, c]
@@ -181,6 +186,17 @@ def _contract_v(L, pair, pu, pv, K, bv, T):
 def _contract_u(ref, pair, pu, K, bu, rational, binom, T, Aw, out, i):
     """out[:, :, i] from T (``_contract_v``) and the u-basis: the homogeneous
     derivatives, then the rational quotient rule, then the net's reference point."""
+    if not rational:  # the sums straight into out: no weights, no quotient
+        for k in range(K):
+            for l in range(K):
+                for c in range(3):
+                    acc = 0.0
+                    for aa in range(pu + 1):
+                        acc += bu[k, aa] * T[aa, l, c]
+                    out[k, l, i, c] = acc
+        for c in range(3):
+            out[0, 0, i, c] += ref[pair, c]
+        return
     for k in range(K):
         for l in range(K):
             for c in range(4):
@@ -188,12 +204,7 @@ def _contract_u(ref, pair, pu, K, bu, rational, binom, T, Aw, out, i):
                 for aa in range(pu + 1):
                     acc += bu[k, aa] * T[aa, l, c]
                 Aw[k, l, c] = acc
-    if not rational:
-        for k in range(K):
-            for l in range(K):
-                for c in range(3):
-                    out[k, l, i, c] = Aw[k, l, c]
-    elif K == 2:
+    if K == 2:
         # the loop below for first derivatives, written out (binomials of 1
         # are exact factors): the same bits at twice the speed
         inv_w0 = 1.0 / Aw[0, 0, 3]
@@ -261,12 +272,37 @@ def surface_derivs_grid(ku, kv, pu, pv, nu, nv, L, ref, rational, u, v, nder):
     Aw = np.empty((K, K, 4))
     binom = _binomials(K)
     for iv in range(Nv):
-        _grid_line(L, ref, pu, pv, nv, K, rational, spu, spv[iv], BU, BV, iv, Nv, binom, T, Aw, out)
+        _grid_line(L, ref, pu, pv, nv, K, rational, spu, spv[iv], BU, BV, iv, Nv, 0, binom, T, Aw, out)
+    return out
+
+
+@njit(cache=True, error_model="numpy")
+def surface_derivs_grids(ku, kv, pu, pv, nu, nv, L, ref, rational, u, uoff, v, voff, nder):
+    """``surface_derivs_grid`` of several grids ``u[uoff[g]:uoff[g+1]] x
+    v[voff[g]:voff[g+1]]`` in one call: SKL (nder+1, nder+1, sum of Nu*Nv, 3),
+    grid after grid, each row-major, with the bits of one call per grid."""
+    K = nder + 1
+    G = uoff.shape[0] - 1
+    total = 0
+    for g in range(G):
+        total += (uoff[g + 1] - uoff[g]) * (voff[g + 1] - voff[g])
+    out = np.empty((K, K, total, 3))
+    T = np.empty((pu + 1, K, 4))
+    Aw = np.empty((K, K, 4))
+    binom = _binomials(K)
+    base = 0
+    for g in range(G):
+        spu, BU = span_basis(ku, pu, nu, u[uoff[g]:uoff[g + 1]], nder)
+        spv, BV = span_basis(kv, pv, nv, v[voff[g]:voff[g + 1]], nder)
+        Nv = spv.shape[0]
+        for iv in range(Nv):
+            _grid_line(L, ref, pu, pv, nv, K, rational, spu, spv[iv], BU, BV, iv, Nv, base, binom, T, Aw, out)
+        base += spu.shape[0] * Nv
     return out
 
 
 @njit(cache=True, error_model="numpy", _nrt=False)
-def _grid_line(L, ref, pu, pv, nv, K, rational, spu, spv, BU, BV, iv, Nv, binom, T, Aw, out):
+def _grid_line(L, ref, pu, pv, nv, K, rational, spu, spv, BU, BV, iv, Nv, base, binom, T, Aw, out):
     """The points of ``surface_derivs_grid`` at one v.  The v contraction
     depends on the point's v and on its u only through the u span: it is
     made once per run of points in one u span and reused, with the same
@@ -276,9 +312,9 @@ def _grid_line(L, ref, pu, pv, nv, K, rational, spu, spv, BU, BV, iv, Nv, binom,
     for iu in range(spu.shape[0]):
         pair = (spu[iu] - pu) * (nv - pv) + (spv - pv)
         if pair != last:
-            _contract_v(L, pair, pu, pv, K, BV[iv], T)
+            _contract_v(L, pair, pu, pv, K, BV[iv], rational, T)
             last = pair
-        _contract_u(ref, pair, pu, K, BU[iu], rational, binom, T, Aw, out, iu * Nv + iv)
+        _contract_u(ref, pair, pu, K, BU[iu], rational, binom, T, Aw, out, base + iu * Nv + iv)
 
 
 @njit(cache=True, error_model="numpy", _nrt=False)

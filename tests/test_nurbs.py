@@ -1080,3 +1080,39 @@ def test_compiled_unit_normals_are_the_numpy_steps(read_model):
         checked += len(Su)
         singular += int(want_sing.sum())
     assert checked > 200_000 and singular > 0, (checked, singular)
+
+
+def test_grids_in_one_call_are_the_grids_one_by_one(read_model):
+    """``surface_derivs_grids`` and ``surface_normals_grids`` (the stretch
+    stage's 20 grids per patch in one compiled call) give, grid by grid, the
+    bits of one ``surface_derivs_grid`` / ``surface_normals_grid`` call per
+    grid: on every patch of the wheel rim (rational arcs and tori) and the
+    car body (bicubic), with grids of one point, lines, the domain's edges
+    and parameters outside it (clipped)."""
+    from nmcompile import nurbs_kernels as kn
+    from nmcompile.model import patch_surface
+
+    rng = np.random.default_rng(11)
+    checked = 0
+    for name in ("wheel_rim.step", "car_body.step"):
+        geo = read_model(name).groups["patches"]
+        for i in range(len(geo["degree_u"])):
+            s = patch_surface(geo, i)
+            u0, u1, v0, v1 = s.domain
+            grids = [(np.linspace(u0, u1, 17), np.linspace(v0, v1, 5)), ([0.5 * (u0 + u1)], [v1]),
+                     (rng.uniform(u0 - 0.1 * (u1 - u0), u1, 7), np.sort(rng.uniform(v0, v1, 9))),
+                     (np.array([u0, u1]), np.linspace(v0, v1, 3))]
+            want = [nb.surface_normals_grid(s, u, v) for u, v in grids]
+            got = nb.surface_normals_grids(s, grids)
+            for g, w in zip(got, want):
+                assert g.shape == w.shape and np.array_equal(g.view(np.uint64), w.view(np.uint64)), f"{name} patch {i}"
+            us = [np.clip(np.asarray(u, float), u0, u1) for u, _ in grids]
+            vs = [np.clip(np.asarray(v, float), v0, v1) for _, v in grids]
+            L, refs = s._local_nets
+            SKL = kn.surface_derivs_grids(s.knots_u, s.knots_v, s.degree_u, s.degree_v, *s.shape, L, refs,
+                                          s._is_rational, np.concatenate(us), np.cumsum([0] + [len(u) for u in us]),
+                                          np.concatenate(vs), np.cumsum([0] + [len(v) for v in vs]), 1)
+            one = np.concatenate([nb.surface_derivs_grid(s, u, v, 1).reshape(2, 2, -1, 3) for u, v in zip(us, vs)], axis=2)
+            assert np.array_equal(SKL.view(np.uint64), one.view(np.uint64)), f"{name} patch {i}: derivatives differ"
+            checked += SKL.shape[2]
+    assert checked > 100_000, checked
