@@ -1,6 +1,6 @@
 """Benchmark: this checkout's compile against another revision's, side by side in one run.
 
-    python bench/bench_ab.py REV MODEL [MODEL ...] [--reps 2]
+    python bench/bench_ab.py REV MODEL [MODEL ...] [--reps 2] [--jobs 1]
 
 The other revision's package (``git archive REV`` of pipeline/, cli/,
 schemas/ and preview/, laid out as ``nmcompile``) goes into a temporary
@@ -10,7 +10,7 @@ revision's code too. Its numba cache is warmed first by one unmeasured
 compile of the sample filleted part.
 
 Per model, ``--reps`` rounds of: that revision's compile, this checkout's
-compile (each in a fresh process, ``-j 1``: ``bench_compile.py --child``),
+compile (each in a fresh process, ``-j 1`` or ``--jobs``: ``bench_compile.py --child``),
 OCCT's read + mesh at the same chordal tolerance. The best of each is
 printed as one JSON row (seconds, speedup, ``ratio_time`` and
 ``ratio_command`` of both, stage seconds of both) with whether the two
@@ -66,6 +66,7 @@ def main() -> int:
     ap.add_argument("rev")
     ap.add_argument("models", nargs="+")
     ap.add_argument("--reps", type=int, default=2)
+    ap.add_argument("--jobs", type=int, default=1, help="-j of both compiles (OCCT stays one thread)")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
@@ -77,7 +78,7 @@ def main() -> int:
             for r in range(args.reps):
                 for side, path in (("old", old), ("new", None)):
                     runs[side].append(job(path, "compile", m, tmp / f"{m.stem}.{side}.{r}.nmpack",
-                                          tmp / f"w-{m.stem}-{side}-{r}", 1))
+                                          tmp / f"w-{m.stem}-{side}-{r}", args.jobs))
                 runs["occt"].append(job(None, "occt", m, runs["new"][0]["chord_tol_mm"], tmp / f"{m.stem}.glb"))
             best = {k: min(v, key=lambda x: x["seconds"]) for k, v in runs.items()}
             command = {k: best[k]["seconds"] + best[k]["import_s"] for k in best}
