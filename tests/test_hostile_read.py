@@ -313,8 +313,14 @@ def test_guarded_read_equals_read_and_relays_the_log(tmp_path, caplog):
 
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM, signal.SIGINT])
 def test_child_dies_with_its_parent(sig):
-    """Killing the driver -- even with SIGKILL, no chance to clean up -- ends the OCCT child."""
-    code = ("import sys; from nmcompile.read import STAGE, ReadOptions; "
+    """Killing the driver -- even with SIGKILL, no chance to clean up -- ends the OCCT child.
+
+    The driver takes Ctrl-C as a terminal's foreground job does: a test run
+    started in the background by a shell without job control (``make test &``)
+    passes SIGINT down ignored, and the driver would never see it (this test
+    failed that way, the parent alive after 20 s)."""
+    code = ("import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+            "from nmcompile.read import STAGE, ReadOptions; "
             f"STAGE.run({{'model': {str(SAMPLE_MODELS / SS)!r}}}, ReadOptions())")
     parent = subprocess.Popen([sys.executable, "-c", code], env={**os.environ, HOOK: "hang"},
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
