@@ -443,7 +443,8 @@ def seamgraph(groups: dict, options: SeamGraphOptions, extent_mm: float, patches
 def bound_remove(st: SimplifyState, s: int) -> float:
     """Upper bound of removing slot s: the worse neighbouring segment error plus s's distance to [a, b]."""
     a, b = st.prv[s], st.nxt[s]
-    return max(st.seg_err[a], st.seg_err[s]) + slot_dist(st.pos, st.rep, st.slot_point, s, a, b)
+    # a Python float: the queue compares keys millions of times, numpy scalars 4x slower
+    return float(max(st.seg_err[a], st.seg_err[s]) + slot_dist(st.pos, st.rep, st.slot_point, s, a, b))
 
 
 def bound_collapse(st: SimplifyState, c: int, flip: int) -> float:
@@ -453,7 +454,7 @@ def bound_collapse(st: SimplifyState, c: int, flip: int) -> float:
     if flip:
         v, w = w, v
     h = max(st.seg_err[q] if st.first[q] else st.seg_err[st.prv[q]] for q in st.ends[v])
-    return h + float(np.linalg.norm(st.pos[v] - st.pos[w]))
+    return float(h + np.linalg.norm(st.pos[v] - st.pos[w]))
 
 
 def push_remove(st: SimplifyState, heap: list, s: int) -> None:
