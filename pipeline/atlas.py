@@ -220,7 +220,7 @@ def bake_patch(s, domain, grid, size, tex, options: AtlasOptions):
     # differ from the stretch grid by a few texels where the fit is blended)
     u0, u1, v0, v1 = (float(x) for x in domain)
     m = 2 * (grid.shape[0] - 1)
-    tg = surface_derivs_grid(st, np.linspace(u0, u1, m + 1), np.linspace(v0, v1, m + 1), 0)[0, 0]
+    tg = surface_derivs_grid(st, np.linspace(u0, u1, m + 1), np.linspace(v0, v1, m + 1), 0, dim=2)[0, 0]
     su, sv = invert_grid(tg[..., :2] * scale, domain, X.ravel(), Y.ravel())
     u, v, res = _newton_t(st, scale, su, sv, X.ravel(), Y.ravel(),
                           options.newton_iters, options.newton_tol, s.domain)
@@ -280,7 +280,7 @@ def bake_patches(geometry: dict, grid: np.ndarray, size: np.ndarray, tex_poles: 
         U, V, exact, w = patch_samples(s, d, n)
         scale = np.array([max(W - 1, 1), max(H - 1, 1)], dtype=np.float64)
         # on the samples' grid: the scattered evaluation's bits, the basis computed once per axis
-        tc = surface_derivs_grid(texture_surface(s, tex), *sample_axes(d, n), 0)[0, 0].reshape(-1, 3)[:, :2] * scale
+        tc = surface_derivs_grid(texture_surface(s, tex), *sample_axes(d, n), 0, dim=2)[0, 0].reshape(-1, 2) * scale
         sq = texture_sq(exact, w, tc, nn, options.gutter, table)
         out.append({"nurbs": nn, "residual": np.float64(res.max()), "sae_area": np.float64(w.sum()),
                     **{f"sae_sq_{k}": np.float64(v) for k, v in zip(SAE_NAMES, sq)}})

@@ -373,19 +373,25 @@ def surface_points(s: Surface, u, v, chunk: int = 8192) -> np.ndarray:
 # --------------------------------------------------------------------------
 
 
-def surface_derivs_grid(s: Surface, u, v, nder: int = 0) -> np.ndarray:
+def surface_derivs_grid(s: Surface, u, v, nder: int = 0, dim: int = 3, mixed: bool = True) -> np.ndarray:
     """Derivatives on the grid ``u (Nu,) x v (Nv,)``.
 
-    Shape ``(nder+1, nder+1, Nu, Nv, 3)``.  The basis is computed once per
-    axis, then contracted per grid point on its span-local net."""
+    Shape ``(nder+1, nder+1, Nu, Nv, dim)``: the first ``dim`` coordinates
+    (2: a texture surface's (s, t), whose third is 0); ``mixed=False`` leaves
+    the mixed derivatives out (NaN), for callers that need only the pure
+    ones.  The basis is computed once per axis, then contracted per grid
+    point on its span-local net; each coordinate's bits are the same
+    whatever ``dim`` and ``mixed``."""
     u = np.ascontiguousarray(np.asarray(u, dtype=np.float64).ravel())
     v = np.ascontiguousarray(np.asarray(v, dtype=np.float64).ravel())
     L, refs = s._local_nets
     nu, nv = s.shape
     K = nder + 1
+    if dim not in (2, 3):
+        raise ValueError(f"dim must be 2 or 3, got {dim}")
     SKL = kernels.surface_derivs_grid(s.knots_u, s.knots_v, s.degree_u, s.degree_v, nu, nv, L, refs,
-                                      s._is_rational, u, v, int(nder))
-    return SKL.reshape(K, K, u.shape[0], v.shape[0], 3)
+                                      s._is_rational, u, v, int(nder), int(dim), bool(mixed))
+    return SKL.reshape(K, K, u.shape[0], v.shape[0], dim)
 
 
 def surface_points_grid(s: Surface, u, v) -> np.ndarray:
@@ -518,7 +524,7 @@ def surface_normals_grids(s: Surface, grids) -> list[np.ndarray]:
     L, refs = s._local_nets
     nu, nv = s.shape
     SKL = kernels.surface_derivs_grids(s.knots_u, s.knots_v, s.degree_u, s.degree_v, nu, nv, L, refs,
-                                       s._is_rational, ucat, uoff, vcat, voff, 1)
+                                       s._is_rational, ucat, uoff, vcat, voff, 1, 3, False)
 
     def params_of(idx):  # flat rows -> (grid, row, column) -> (u, v)
         g = np.searchsorted(starts, idx, side="right") - 1

@@ -18,7 +18,10 @@ algorithms point by point in compiled loops:
   net's weight column is neither contracted nor divided by (all ones).
 * ``surface_derivs_grid`` / ``surface_derivs_grids``: the same on one
   tensor grid, or on several in one call (the stretch stage's 20 per
-  patch), the v contraction shared along a run of u in one span.
+  patch), the v contraction shared along a run of u in one span; for the
+  first 2 coordinates only (texture surfaces) and without the mixed
+  derivatives if asked (normals and Jacobians need neither), each
+  computed coordinate with the same bits.
 * ``newton_texels``: the atlas bake's damped Newton inversion of a texture
   surface, the whole loop per texel (halving steps, the residual test).
 * ``csr_curve_points``: points of many CSR-stored curves in one call (the
@@ -163,19 +166,22 @@ def _binomials(K):
 
 @njit(cache=True, error_model="numpy", _nrt=False)
 def _contract(L, ref, pair, pu, pv, K, bu, bv, rational, binom, T, Aw, out, i):
-    """out[:, :, i] = derivatives at one point from its local net and bases."""
-    _contract_v(L, pair, pu, pv, K, bv, rational, T)
-    _contract_u(ref, pair, pu, K, bu, rational, binom, T, Aw, out, i)
+    """out[:, :, i] = derivatives at one point from its local net and bases (all three coordinates)."""
+    _contract_v(L, pair, pu, pv, K, bv, rational, 3, T)
+    _contract_u(ref, pair, pu, K, bu, rational, True, binom, T, Aw, out, i)
 
 
 @njit(cache=True, error_model="numpy", _nrt=False)
-def _contract_v(L, pair, pu, pv, K, bv, rational, T):
-    """T[a, l, :] = the v-basis (derivative l) applied to row a of the local net."""
+def _contract_v(L, pair, pu, pv, K, bv, rational, dim, T):
+    """T[a, l, :] = the v-basis (derivative l) applied to row a of the local net:
+    its first ``dim`` coordinates, and the weight if rational (a polynomial
+    net's weights, all 1, are never read)."""
     nb = pv + 1
-    nc = 4 if rational else 3  # a polynomial net's weights (all 1) are never read
+    nc = dim + 1 if rational else dim
     for aa in range(pu + 1):
         for l in range(K):
-            for c in range(nc):
+            for ci in range(nc):
+                c = ci if ci < dim else 3
                 acc = 0.0
                 for b in range(nb):
                     acc += bv[l, b] * L[pair, aa * nb + b, c]
@@ -183,23 +189,31 @@ def _contract_v(L, pair, pu, pv, K, bv, rational, T):
 
 
 @njit(cache=True, error_model="numpy", _nrt=False)
-def _contract_u(ref, pair, pu, K, bu, rational, binom, T, Aw, out, i):
+def _contract_u(ref, pair, pu, K, bu, rational, mixed, binom, T, Aw, out, i):
     """out[:, :, i] from T (``_contract_v``) and the u-basis: the homogeneous
-    derivatives, then the rational quotient rule, then the net's reference point."""
+    derivatives, then the rational quotient rule, then the net's reference
+    point, for the out.shape[3] first coordinates. ``mixed`` false: the
+    mixed derivatives (k, l > 0) are left out (no pure one depends on them)."""
+    dim = out.shape[3]
     if not rational:  # the sums straight into out: no weights, no quotient
         for k in range(K):
             for l in range(K):
-                for c in range(3):
+                if k > 0 and l > 0 and not mixed:
+                    continue
+                for c in range(dim):
                     acc = 0.0
                     for aa in range(pu + 1):
                         acc += bu[k, aa] * T[aa, l, c]
                     out[k, l, i, c] = acc
-        for c in range(3):
+        for c in range(dim):
             out[0, 0, i, c] += ref[pair, c]
         return
     for k in range(K):
         for l in range(K):
-            for c in range(4):
+            if k > 0 and l > 0 and not mixed:
+                continue
+            for ci in range(dim + 1):
+                c = ci if ci < dim else 3
                 acc = 0.0
                 for aa in range(pu + 1):
                     acc += bu[k, aa] * T[aa, l, c]
@@ -208,12 +222,13 @@ def _contract_u(ref, pair, pu, K, bu, rational, binom, T, Aw, out, i):
         # the loop below for first derivatives, written out (binomials of 1
         # are exact factors): the same bits at twice the speed
         inv_w0 = 1.0 / Aw[0, 0, 3]
-        w01, w10, w11 = Aw[0, 1, 3], Aw[1, 0, 3], Aw[1, 1, 3]
-        for c in range(3):
+        w01, w10 = Aw[0, 1, 3], Aw[1, 0, 3]
+        for c in range(dim):
             o00 = Aw[0, 0, c] * inv_w0
             o01 = (Aw[0, 1, c] - w01 * o00) * inv_w0
             o10 = (Aw[1, 0, c] - w10 * o00) * inv_w0
-            out[1, 1, i, c] = (((Aw[1, 1, c] - w01 * o10) - w10 * o01) - w11 * o00) * inv_w0
+            if mixed:
+                out[1, 1, i, c] = (((Aw[1, 1, c] - w01 * o10) - w10 * o01) - Aw[1, 1, 3] * o00) * inv_w0
             out[0, 0, i, c] = o00
             out[0, 1, i, c] = o01
             out[1, 0, i, c] = o10
@@ -221,7 +236,9 @@ def _contract_u(ref, pair, pu, K, bu, rational, binom, T, Aw, out, i):
         inv_w0 = 1.0 / Aw[0, 0, 3]
         for k in range(K):
             for l in range(K):
-                for c in range(3):
+                if k > 0 and l > 0 and not mixed:
+                    continue
+                for c in range(dim):
                     v = Aw[k, l, c]
                     for j in range(1, l + 1):
                         v -= binom[l, j] * Aw[0, j, 3] * out[k, l - j, i, c]
@@ -230,7 +247,7 @@ def _contract_u(ref, pair, pu, K, bu, rational, binom, T, Aw, out, i):
                         for j in range(1, l + 1):
                             v -= binom[k, ii] * binom[l, j] * Aw[ii, j, 3] * out[k - ii, l - j, i, c]
                     out[k, l, i, c] = v * inv_w0
-    for c in range(3):
+    for c in range(dim):
         out[0, 0, i, c] += ref[pair, c]
 
 
@@ -261,32 +278,42 @@ def surface_derivs(ku, kv, pu, pv, nu, nv, L, ref, rational, u, v, nder):
 
 
 @njit(cache=True, error_model="numpy")
-def surface_derivs_grid(ku, kv, pu, pv, nu, nv, L, ref, rational, u, v, nder):
-    """SKL (nder+1, nder+1, Nu*Nv, 3) on the grid u x v (row-major: u slow)."""
+def surface_derivs_grid(ku, kv, pu, pv, nu, nv, L, ref, rational, u, v, nder, dim, mixed):
+    """SKL (nder+1, nder+1, Nu*Nv, dim) on the grid u x v (row-major: u
+    slow): the first ``dim`` coordinates; without ``mixed`` the mixed
+    derivatives are NaN (not computed)."""
     Nu, Nv = u.shape[0], v.shape[0]
     K = nder + 1
     spu, BU = span_basis(ku, pu, nu, u, nder)
     spv, BV = span_basis(kv, pv, nv, v, nder)
-    out = np.empty((K, K, Nu * Nv, 3))
+    out = _grid_out(K, Nu * Nv, dim, mixed)
     T = np.empty((pu + 1, K, 4))
     Aw = np.empty((K, K, 4))
     binom = _binomials(K)
     for iv in range(Nv):
-        _grid_line(L, ref, pu, pv, nv, K, rational, spu, spv[iv], BU, BV, iv, Nv, 0, binom, T, Aw, out)
+        _grid_line(L, ref, pu, pv, nv, K, rational, mixed, spu, spv[iv], BU, BV, iv, Nv, 0, binom, T, Aw, out)
     return out
 
 
 @njit(cache=True, error_model="numpy")
-def surface_derivs_grids(ku, kv, pu, pv, nu, nv, L, ref, rational, u, uoff, v, voff, nder):
+def _grid_out(K, N, dim, mixed):
+    out = np.empty((K, K, N, dim))
+    if not mixed:
+        out[1:, 1:] = np.nan
+    return out
+
+
+@njit(cache=True, error_model="numpy")
+def surface_derivs_grids(ku, kv, pu, pv, nu, nv, L, ref, rational, u, uoff, v, voff, nder, dim, mixed):
     """``surface_derivs_grid`` of several grids ``u[uoff[g]:uoff[g+1]] x
-    v[voff[g]:voff[g+1]]`` in one call: SKL (nder+1, nder+1, sum of Nu*Nv, 3),
+    v[voff[g]:voff[g+1]]`` in one call: SKL (nder+1, nder+1, sum of Nu*Nv, dim),
     grid after grid, each row-major, with the bits of one call per grid."""
     K = nder + 1
     G = uoff.shape[0] - 1
     total = 0
     for g in range(G):
         total += (uoff[g + 1] - uoff[g]) * (voff[g + 1] - voff[g])
-    out = np.empty((K, K, total, 3))
+    out = _grid_out(K, total, dim, mixed)
     T = np.empty((pu + 1, K, 4))
     Aw = np.empty((K, K, 4))
     binom = _binomials(K)
@@ -296,13 +323,14 @@ def surface_derivs_grids(ku, kv, pu, pv, nu, nv, L, ref, rational, u, uoff, v, v
         spv, BV = span_basis(kv, pv, nv, v[voff[g]:voff[g + 1]], nder)
         Nv = spv.shape[0]
         for iv in range(Nv):
-            _grid_line(L, ref, pu, pv, nv, K, rational, spu, spv[iv], BU, BV, iv, Nv, base, binom, T, Aw, out)
+            _grid_line(L, ref, pu, pv, nv, K, rational, mixed, spu, spv[iv], BU, BV, iv, Nv, base, binom, T, Aw,
+                       out)
         base += spu.shape[0] * Nv
     return out
 
 
 @njit(cache=True, error_model="numpy", _nrt=False)
-def _grid_line(L, ref, pu, pv, nv, K, rational, spu, spv, BU, BV, iv, Nv, base, binom, T, Aw, out):
+def _grid_line(L, ref, pu, pv, nv, K, rational, mixed, spu, spv, BU, BV, iv, Nv, base, binom, T, Aw, out):
     """The points of ``surface_derivs_grid`` at one v.  The v contraction
     depends on the point's v and on its u only through the u span: it is
     made once per run of points in one u span and reused, with the same
@@ -312,9 +340,9 @@ def _grid_line(L, ref, pu, pv, nv, K, rational, spu, spv, BU, BV, iv, Nv, base, 
     for iu in range(spu.shape[0]):
         pair = (spu[iu] - pu) * (nv - pv) + (spv - pv)
         if pair != last:
-            _contract_v(L, pair, pu, pv, K, BV[iv], rational, T)
+            _contract_v(L, pair, pu, pv, K, BV[iv], rational, out.shape[3], T)
             last = pair
-        _contract_u(ref, pair, pu, K, BU[iu], rational, binom, T, Aw, out, base + iu * Nv + iv)
+        _contract_u(ref, pair, pu, K, BU[iu], rational, mixed, binom, T, Aw, out, base + iu * Nv + iv)
 
 
 @njit(cache=True, error_model="numpy", _nrt=False)

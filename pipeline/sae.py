@@ -128,7 +128,7 @@ def patch_samples(s, domain, n: int):
     there (N, 3) and the area weights ``|Su x Sv| du dv`` (N,)."""
     u0, u1, v0, v1 = (float(x) for x in domain)
     us, vs = sample_axes(domain, n)
-    D = surface_derivs_grid(s, us, vs, 1)
+    D = surface_derivs_grid(s, us, vs, 1, mixed=False)
     area = np.linalg.norm(np.cross(D[1, 0], D[0, 1]), axis=-1) * ((u1 - u0) / n) * ((v1 - v0) / n)
     U, V = np.meshgrid(us, vs, indexing="ij")
     U, V = U.ravel(), V.ravel()

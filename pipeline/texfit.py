@@ -283,8 +283,9 @@ def _check_params(lo: float, hi: float, m: int) -> np.ndarray:
 def _jacobians(s: Surface, domain, T: np.ndarray, m: int):
     """t and its u/v derivatives on an m x m check grid (normalized units)."""
     u0, u1, v0, v1 = (float(x) for x in domain)
-    D = surface_derivs_grid(texture_surface(s, T), _check_params(u0, u1, m), _check_params(v0, v1, m), 1)
-    return D[0, 0][..., :2], D[1, 0][..., :2], D[0, 1][..., :2]
+    D = surface_derivs_grid(texture_surface(s, T), _check_params(u0, u1, m), _check_params(v0, v1, m), 1,
+                            dim=2, mixed=False)
+    return D[0, 0], D[1, 0], D[0, 1]
 
 
 def _det(Ju, Jv):
@@ -297,20 +298,20 @@ def _check_one(s: Surface, domain, grid, size, T32, options: TexfitOptions):
     m = options.check_samples
     us = _check_params(u0, u1, m)
     vs = _check_params(v0, v1, m)
-    D = surface_derivs_grid(st, us, vs, 1)
+    D = surface_derivs_grid(st, us, vs, 1, dim=2, mixed=False)
     scale = np.maximum(size.astype(np.float64) - 1.0, 1.0)
-    t = D[0, 0][..., :2] * scale
+    t = D[0, 0] * scale
     G = grid_lookup_grid(grid, domain, us, vs)
     err = np.linalg.norm(t - G, axis=-1)
     n = grid.shape[0] - 1
     ug = np.linspace(u0, u1, n + 1)
     vg = np.linspace(v0, v1, n + 1)
-    tv = surface_derivs_grid(st, ug, vg, 0)[0, 0][..., :2] * scale
+    tv = surface_derivs_grid(st, ug, vg, 0, dim=2)[0, 0] * scale
     verr = np.linalg.norm(tv - grid, axis=-1).max()
     W1, H1 = scale
     berr = max(np.abs(t[0, :, 0]).max(), np.abs(t[-1, :, 0] - W1).max(),
                np.abs(t[:, 0, 1]).max(), np.abs(t[:, -1, 1] - H1).max())
-    det = _det(D[1, 0][..., :2], D[0, 1][..., :2]) * (u1 - u0) * (v1 - v0)
+    det = _det(D[1, 0], D[0, 1]) * (u1 - u0) * (v1 - v0)
     return err.max(), math.sqrt(float((err ** 2).mean())), verr, berr, det.min()
 
 

@@ -902,6 +902,15 @@ def test_grid_scattered_chunking_agree():
         scale = np.abs(S1).max(axis=(2, 3), keepdims=True) + 1e-300
         assert (np.abs(G.reshape(S1.shape) - S1) / scale).max() <= 1e-12
         assert np.array_equal(S1, S2)
+        for dim, mixed in ((2, False), (3, False), (2, True)):  # fewer coordinates, no mixed: the same bits
+            Gp = nb.surface_derivs_grid(s, u, v, 3, dim=dim, mixed=mixed)
+            assert Gp.shape == (4, 4, len(u), len(v), dim)
+            for k in range(4):
+                for l in range(4):
+                    if mixed or not (k and l):
+                        assert np.array_equal(Gp[k, l].view(np.uint64), G[k, l, ..., :dim].view(np.uint64)), (k, l)
+                    else:
+                        assert np.isnan(Gp[k, l]).all()
         ng = nb.surface_normals_grid(s, u, v)
         ns = nb.surface_normals(s, uu.ravel(), vv.ravel(), chunk=11)
         assert np.abs(ng.reshape(-1, 3) - ns).max() <= 1e-12
@@ -1088,7 +1097,8 @@ def test_grids_in_one_call_are_the_grids_one_by_one(read_model):
     bits of one ``surface_derivs_grid`` / ``surface_normals_grid`` call per
     grid: on every patch of the wheel rim (rational arcs and tori) and the
     car body (bicubic), with grids of one point, lines, the domain's edges
-    and parameters outside it (clipped)."""
+    and parameters outside it (clipped); with 2 coordinates or without the
+    mixed derivative, the same bits for what is computed."""
     from nmcompile import nurbs_kernels as kn
     from nmcompile.model import patch_surface
 
@@ -1109,10 +1119,16 @@ def test_grids_in_one_call_are_the_grids_one_by_one(read_model):
             us = [np.clip(np.asarray(u, float), u0, u1) for u, _ in grids]
             vs = [np.clip(np.asarray(v, float), v0, v1) for _, v in grids]
             L, refs = s._local_nets
-            SKL = kn.surface_derivs_grids(s.knots_u, s.knots_v, s.degree_u, s.degree_v, *s.shape, L, refs,
-                                          s._is_rational, np.concatenate(us), np.cumsum([0] + [len(u) for u in us]),
-                                          np.concatenate(vs), np.cumsum([0] + [len(v) for v in vs]), 1)
             one = np.concatenate([nb.surface_derivs_grid(s, u, v, 1).reshape(2, 2, -1, 3) for u, v in zip(us, vs)], axis=2)
-            assert np.array_equal(SKL.view(np.uint64), one.view(np.uint64)), f"{name} patch {i}: derivatives differ"
+            for dim, mixed in ((3, True), (3, False), (2, False), (2, True)):
+                SKL = kn.surface_derivs_grids(s.knots_u, s.knots_v, s.degree_u, s.degree_v, *s.shape, L, refs,
+                                              s._is_rational, np.concatenate(us),
+                                              np.cumsum([0] + [len(u) for u in us]), np.concatenate(vs),
+                                              np.cumsum([0] + [len(v) for v in vs]), 1, dim, mixed)
+                assert SKL.shape == (2, 2, one.shape[2], dim)
+                for k, l in ((0, 0), (1, 0), (0, 1)) + (((1, 1),) if mixed else ()):
+                    assert np.array_equal(SKL[k, l].view(np.uint64), one[k, l, :, :dim].view(np.uint64)), \
+                        f"{name} patch {i}: derivative {k}{l} differs (dim {dim}, mixed {mixed})"
+                assert mixed or np.isnan(SKL[1, 1]).all()
             checked += SKL.shape[2]
     assert checked > 100_000, checked
