@@ -49,7 +49,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["span_basis", "surface_derivs", "surface_derivs_grid", "surface_derivs_grids", "newton_texels", "csr_curve_points", "unit_normals"]
+__all__ = ["span_basis", "surface_derivs", "surface_derivs_grid", "surface_derivs_grids", "newton_texels",
+           "csr_curve_points", "unit_normals"]
 
 
 @njit(cache=True, error_model="numpy", _nrt=False)
@@ -297,6 +298,7 @@ def surface_derivs_grid(ku, kv, pu, pv, nu, nv, L, ref, rational, u, v, nder, di
 
 @njit(cache=True, error_model="numpy")
 def _grid_out(K, N, dim, mixed):
+    """The grid kernels' output; the mixed derivatives NaN when not computed (never stale memory)."""
     out = np.empty((K, K, N, dim))
     if not mixed:
         out[1:, 1:] = np.nan

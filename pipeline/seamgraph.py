@@ -443,7 +443,7 @@ def seamgraph(groups: dict, options: SeamGraphOptions, extent_mm: float, patches
 def bound_remove(st: SimplifyState, s: int) -> float:
     """Upper bound of removing slot s: the worse neighbouring segment error plus s's distance to [a, b]."""
     a, b = st.prv[s], st.nxt[s]
-    # a Python float: the queue compares keys millions of times, numpy scalars 4x slower
+    # a Python float: the queue compares keys at every push and pop, numpy scalars slowly (laptop case 6.8 -> 5.4 s)
     return float(max(st.seg_err[a], st.seg_err[s]) + slot_dist(st.pos, st.rep, st.slot_point, s, a, b))
 
 
