@@ -162,7 +162,7 @@ from .nurbs import surface_normals, surface_points
 from .options import StageOptions, option
 from .polyline import linear_patches
 from .seamcut import cut  # noqa: F401  (the runtime's half of the Seam Graph)
-from .seamgraph_kernels import fold_free, on_one_point, patch_touch, seg_dist, slot_dist, touch_apart, uv_clear
+from .seamgraph_kernels import fold_free, on_one_point, patch_touch, slot_dist, span_dist, touch_apart, uv_clear
 from .scale import resolve_length
 from .stage import Stage, StageData
 
@@ -184,10 +184,9 @@ class SeamGraphOptions(StageOptions):
                                      "false: only chain points are removed.")
 
 
-def _seg_dist(X, A, B):
-    """Distances of points X (n,3) to the segment [A, B] (compiled: called per step on a few points)."""
-    return seg_dist(np.ascontiguousarray(X, dtype=np.float64), np.ascontiguousarray(A, dtype=np.float64),
-                    np.ascontiguousarray(B, dtype=np.float64))
+def _span_dist(st: "SimplifyState", a: int, b: int, A: np.ndarray, B: np.ndarray) -> float:
+    """Largest distance of the original points of slots a..b to the segment [A, B] (compiled, no gathering)."""
+    return span_dist(st.pos, st.slot_point, int(a), int(b), A, B)
 
 
 def _dist_to_spans(X: np.ndarray, Y: np.ndarray) -> np.ndarray:
@@ -395,10 +394,6 @@ class SimplifyState:
         """Current position of slot s (its point, or the graph vertex it moved onto)."""
         return self.pos[self.rep[self.slot_point[s]]]
 
-    def span(self, a, b):
-        """Original positions of the slots a..b (inclusive)."""
-        return self.pos[self.slot_point[a:b + 1]]
-
 
 def _loop_rows(g):
     """(incidence rows in each loop's order, each incidence without its last row; offsets per loop)."""
@@ -522,7 +517,7 @@ def _try_remove(st: SimplifyState, heap: list, bound, s, ver, is_exact) -> bool:
     if is_exact:  # measured when it was queued; nothing around s changed since (same version)
         exact, uvc = bound, st.queued_uv.pop((s, ver), 0.0)
     else:
-        exact = float(_seg_dist(st.span(a, b), st.cur(a), st.cur(b)).max())
+        exact = _span_dist(st, a, b, st.cur(a), st.cur(b))
         uvc = uv_cost(st, s)
         exact = max(exact, uvc)
     if _requeue(heap, exact, bound, is_exact, _REMOVE, s, ver):
@@ -725,11 +720,11 @@ def collapse_cost(st: SimplifyState, v, w) -> float:
         if st.first[q]:
             a, b = q, int(st.nxt[q])
             other = st.cur(b) if st.rep[st.slot_point[b]] != v else W
-            exact = max(exact, float(_seg_dist(st.span(a, b), W, other).max()))
+            exact = max(exact, _span_dist(st, a, b, W, other))
         else:
             a, b = int(st.prv[q]), q
             other = st.cur(a) if st.rep[st.slot_point[a]] != v else W
-            exact = max(exact, float(_seg_dist(st.span(a, b), other, W).max()))
+            exact = max(exact, _span_dist(st, a, b, other, W))
     return exact
 
 
@@ -750,7 +745,7 @@ def apply_collapse(st: SimplifyState, heap: list, v, w, exact: float) -> None:
     for q in moved:
         a, b = (q, int(st.nxt[q])) if st.first[q] else (int(st.prv[q]), q)
         # the UV segments do not change (v keeps its UV corner): their surface image's cost stays
-        st.seg_err[a] = max(float(_seg_dist(st.span(a, b), st.cur(a), st.cur(b)).max()), st.seg_uv[a])
+        st.seg_err[a] = max(_span_dist(st, a, b, st.cur(a), st.cur(b)), st.seg_uv[a])
         touched.add(int(st.slot_chain[q]))
     pats = set()
     for cc in sorted(touched):

@@ -14,7 +14,10 @@ The checks of a step over all of a chain's patches (``uv_clear``,
 ``fold_free``), the contact rule's per-patch points and segments
 (``patch_touch``, ``touch_apart``) and the vanish test (``on_one_point``)
 are single calls as well; they replaced Python loops and sets, and the wheel
-rim's and laptop case's artifacts came out identical.
+rim's and laptop case's artifacts came out identical. ``span_dist`` reads a
+step's span of original points itself (``seg_dist``'s arithmetic and its
+largest value, bit for bit): gathering the span in numpy first cost the
+laptop case's stage 5.5 -> 4.7 s (alternating in one process).
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["seg_dist", "slot_dist", "on_one_point", "point_in_triangle", "fold_in_lens", "uv_clear", "fold_free",
+__all__ = ["seg_dist", "span_dist", "slot_dist", "on_one_point", "point_in_triangle", "fold_in_lens", "uv_clear", "fold_free",
            "patch_touch", "touch_apart"]
 
 
@@ -45,6 +48,33 @@ def seg_dist(X, A, B):
         e2 = X[i, 2] - (A[2] + t * d2)
         out[i] = np.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
     return out
+
+
+@njit(cache=True, error_model="numpy")
+def span_dist(pos, slot_point, a, b, A, B):
+    """The largest ``seg_dist`` of the original points of slots a..b to the
+    segment [A, B] (NaN if one is): a step's exact cost without gathering
+    the span in numpy (``seg_dist``'s arithmetic, point by point)."""
+    d0, d1, d2 = B[0] - A[0], B[1] - A[1], B[2] - A[2]
+    dd = d0 * d0 + d1 * d1 + d2 * d2
+    worst = -np.inf
+    for q in range(a, b + 1):
+        X = pos[slot_point[q]]
+        w0, w1, w2 = X[0] - A[0], X[1] - A[1], X[2] - A[2]
+        if dd <= 0:
+            d = np.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+        else:
+            t = (w0 * d0 + w1 * d1 + w2 * d2) / dd
+            t = min(max(t, 0.0), 1.0)
+            e0 = X[0] - (A[0] + t * d0)
+            e1 = X[1] - (A[1] + t * d1)
+            e2 = X[2] - (A[2] + t * d2)
+            d = np.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+        if np.isnan(d):
+            return np.nan
+        if d > worst:
+            worst = d
+    return worst
 
 
 @njit(cache=True, error_model="numpy")

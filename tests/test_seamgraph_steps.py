@@ -89,3 +89,25 @@ def test_output_assembly_is_the_stage_result():
         for d in ref[g]:
             np.testing.assert_array_equal(out[g][d], ref[g][d], err_msg=f"{g}/{d}")
     assert int(out["info"]["steps"][0]) == 7
+
+
+def test_span_dist_is_seg_dist_of_the_gathered_span():
+    """``span_dist`` (a step's exact cost, the span read in the kernel) is the
+    largest ``seg_dist`` of the gathered points, bit for bit: random spans and
+    segments, a segment of zero length, a span of one point, and NaN."""
+    from nmcompile.seamgraph_kernels import seg_dist, span_dist
+
+    rng = np.random.default_rng(3)
+    pos = rng.normal(size=(200, 3)) * 10.0
+    slot_point = rng.permutation(200).astype(np.int64)
+    for _ in range(500):
+        a = int(rng.integers(0, 190))
+        b = a + int(rng.integers(0, 10))
+        A, B = pos[rng.integers(0, 200)], pos[rng.integers(0, 200)]
+        if rng.random() < 0.1:
+            B = A.copy()
+        want = seg_dist(np.ascontiguousarray(pos[slot_point[a:b + 1]]), A, B).max()
+        assert np.float64(span_dist(pos, slot_point, a, b, A, B)).view(np.uint64) == want.view(np.uint64)
+    bad = pos.copy()
+    bad[slot_point[5]] = np.nan
+    assert np.isnan(span_dist(bad, slot_point, 3, 7, pos[0], pos[1]))
