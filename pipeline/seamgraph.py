@@ -162,7 +162,8 @@ from .nurbs import surface_normals, surface_points
 from .options import StageOptions, option
 from .polyline import linear_patches
 from .seamcut import cut  # noqa: F401  (the runtime's half of the Seam Graph)
-from .seamgraph_kernels import fold_free, on_one_point, patch_touch, slot_dist, span_dist, touch_apart, uv_clear
+from .seamgraph_kernels import (fold_free, loop_points, on_one_point, patch_touch, slot_dist, span_dist, touch_apart,
+                                uv_clear)
 from .scale import resolve_length
 from .stage import Stage, StageData
 
@@ -642,10 +643,10 @@ def _traversals(st: SimplifyState, slots, gone_slot: int = -1, moved=None) -> in
 
 
 def _loop_points(st: SimplifyState, lp: int, gone_slot: int, moved) -> int:
-    """Distinct 3D points of loop lp after the step."""
-    rows = st.loop_rows[st.loop_roff[lp]:st.loop_roff[lp + 1]]
-    rows = rows[st.alive[st.row_slot[rows]] & (st.row_slot[rows] != gone_slot)]
-    return len(np.unique(_reps(st, st.row_point[rows], moved)))
+    """Distinct 3D points of loop lp after the step (``seamgraph_kernels.loop_points``)."""
+    mv, mw = (-1, -1) if moved is None else (int(moved[0]), int(moved[1]))
+    return loop_points(st.loop_roff, st.loop_rows, int(lp), st.alive, st.row_slot, st.row_point, st.rep,
+                       int(gone_slot), mv, mw)
 
 
 def _doubles_ok(st: SimplifyState, new_segments, gone_slot: int = -1, moved=None) -> bool:

@@ -25,7 +25,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["seg_dist", "span_dist", "slot_dist", "on_one_point", "point_in_triangle", "fold_in_lens", "uv_clear", "fold_free",
+__all__ = ["seg_dist", "span_dist", "loop_points", "slot_dist", "on_one_point", "point_in_triangle", "fold_in_lens", "uv_clear", "fold_free",
            "patch_touch", "touch_apart"]
 
 
@@ -75,6 +75,31 @@ def span_dist(pos, slot_point, a, b, A, B):
         if d > worst:
             worst = d
     return worst
+
+
+@njit(cache=True, error_model="numpy")
+def loop_points(loop_roff, loop_rows, lp, alive, row_slot, row_point, rep, gone_slot, mv, mw):
+    """Distinct 3D points of loop lp after a step: its rows whose slot is alive
+    and not ``gone_slot``, at their current point, graph vertex mv moved onto
+    mw (mv < 0: none moved)."""
+    r0, r1 = loop_roff[lp], loop_roff[lp + 1]
+    pts = np.empty(r1 - r0, np.int64)
+    m = 0
+    for j in range(r0, r1):
+        r = loop_rows[j]
+        sl = row_slot[r]
+        if alive[sl] and sl != gone_slot:
+            x = rep[row_point[r]]
+            pts[m] = mw if x == mv else x
+            m += 1
+    if m == 0:
+        return 0
+    pts = np.sort(pts[:m])
+    n = 1
+    for j in range(1, m):
+        if pts[j] != pts[j - 1]:
+            n += 1
+    return n
 
 
 @njit(cache=True, error_model="numpy")

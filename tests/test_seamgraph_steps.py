@@ -111,3 +111,27 @@ def test_span_dist_is_seg_dist_of_the_gathered_span():
     bad = pos.copy()
     bad[slot_point[5]] = np.nan
     assert np.isnan(span_dist(bad, slot_point, 3, 7, pos[0], pos[1]))
+
+
+def test_loop_points_counts_what_numpy_counts():
+    """``loop_points`` (a loop's distinct 3D points after a step, compiled) against
+    np.unique of the same rows: random loops, dead slots, a removed slot, a moved vertex."""
+    from nmcompile.seamgraph_kernels import loop_points
+
+    rng = np.random.default_rng(4)
+    for _ in range(300):
+        R = int(rng.integers(1, 40))
+        loop_rows = rng.permutation(R).astype(np.int64)
+        roff = np.array([0, R // 2, R], np.int64)
+        row_slot = rng.integers(0, 30, R).astype(np.int64)
+        row_point = rng.integers(0, 12, R).astype(np.int64)
+        rep = rng.integers(0, 12, 12).astype(np.int64)
+        alive = rng.random(30) < 0.8
+        gone = int(rng.integers(-1, 30))
+        mv, mw = (int(rng.integers(0, 12)), int(rng.integers(0, 12))) if rng.random() < 0.5 else (-1, -1)
+        for lp in (0, 1):
+            rows = loop_rows[roff[lp]:roff[lp + 1]]
+            rows = rows[alive[row_slot[rows]] & (row_slot[rows] != gone)]
+            r = rep[row_point[rows]]
+            want = len(np.unique(np.where(r == mv, mw, r)))
+            assert loop_points(roff, loop_rows, lp, alive, row_slot, row_point, rep, gone, mv, mw) == want
