@@ -283,7 +283,7 @@ class SimplifyState:
     def __init__(self, g, collapse: bool = True, patches: dict | None = None):
         self.collapse = collapse  # vertex collapses allowed
         pts = g["points"]
-        self.pos = pts["position"]
+        self.pos = np.ascontiguousarray(pts["position"], dtype=np.float64)  # the kernels' arithmetic is float64
         self.G = int(pts["graph_vertex"].sum())
         N = len(self.pos)
         ch = g["chains"]
