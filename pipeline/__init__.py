@@ -1,3 +1,3 @@
 """nmcompile: trimmed NURBS CAD models to view-dependent LOD render assets."""
 
-__version__ = "0.6.1"
+__version__ = "0.6.2"
