@@ -75,3 +75,31 @@ def test_tail_section_extent_follows_the_geometry(read_model):
 def test_extent_follows_the_geometry(read_model, name):
     """A solid (whose torus control points stick out), a soup, an assembly with placements."""
     _check(read_model, name, 0.01)
+
+
+@pytest.mark.parametrize("name", ["car_body.step", "wheel_rim.step", "race_car_nose_ansys.stp"])
+def test_patches_inside_the_box_are_skipped_without_changing_it(read_model, name, monkeypatch):
+    """trimmed_bbox skips a patch whose control points lie inside the box found so far (the
+    convex hull bounds the surface): the box is the same bits as with every patch measured."""
+    from nmcompile import scale
+    from nmcompile.model import ReadModel
+
+    groups = read_model(name).groups
+    measured = []
+
+    real_surface = ReadModel.surface
+    monkeypatch.setattr(ReadModel, "surface", lambda self, i: measured.append(i) or real_surface(self, i))
+    fast = scale.trimmed_bbox(groups)
+    skipped = len(groups["patches"]["face_id"]) - len(measured)
+
+    def every_patch(patches, n):
+        order, lo, hi, margin = real_hulls(patches, n)
+        return np.arange(n), np.full_like(lo, -np.inf), np.full_like(hi, np.inf), margin
+
+    real_hulls = scale._hull_boxes
+    monkeypatch.setattr(scale, "_hull_boxes", every_patch)
+    measured.clear()
+    full = scale.trimmed_bbox(groups)
+    assert len(measured) == len(groups["patches"]["face_id"])
+    assert fast == full
+    assert skipped > 0.3 * len(measured)  # the skip works (car body 1,008 patches: most are inside)
