@@ -35,6 +35,7 @@ import sys
 import time
 from pathlib import Path
 
+import nmcompile  # noqa: F401  (before numpy: the arithmetic of nmcompile.cpu_profile)
 import numpy as np
 from nmcompile.nurbs import surface_normals, surface_points
 from nmcompile.preview import compare as C

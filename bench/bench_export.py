@@ -48,6 +48,7 @@ import sys
 import tempfile
 from pathlib import Path
 
+import nmcompile  # noqa: F401  (before numpy: the arithmetic of nmcompile.cpu_profile)
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -14,6 +14,7 @@ import os
 import sys
 import time
 
+import nmcompile  # noqa: F401  (before numpy: the arithmetic of nmcompile.cpu_profile)
 import numpy as np
 
 from OCP.BRep import BRep_Tool

@@ -47,6 +47,7 @@ from pathlib import Path
 # one thread, as BRepMesh here: no BLAS threads spinning on the other core after a numpy call
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
+import nmcompile  # noqa: E402,F401  (before numpy: the arithmetic of nmcompile.cpu_profile)
 import numpy as np  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent

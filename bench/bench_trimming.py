@@ -17,6 +17,7 @@ import sys
 import time
 from pathlib import Path
 
+import nmcompile  # noqa: F401  (before numpy: the arithmetic of nmcompile.cpu_profile)
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent

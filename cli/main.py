@@ -193,8 +193,17 @@ def compile_cmd(model, output, work_dir, force, jobs, scheduler, depfile, strict
             client = Client(scheduler, timeout=30)
         except (OSError, ValueError, TypeError) as exc:  # unreachable, or not an address at all
             raise click.UsageError(f"--scheduler {scheduler}: cannot connect ({' '.join(str(exc).split())})") from None
+        if quiet:  # -q: errors only, the cluster's warnings too (it logs through its own handler)
+            logging.getLogger("distributed").setLevel(logging.ERROR)
     try:
         result = build(src, out, options, work_dir=Path(work_dir) if work_dir else None, force=force, ctx=runctx)
+    except BaseException:
+        if client is not None:
+            # the backend's transfers still in flight die with the client: their tracebacks
+            # are not the error, which the caller prints as its one line
+            for name in ("tornado.application", "distributed", "asyncio"):
+                logging.getLogger(name).setLevel(logging.CRITICAL)
+        raise
     finally:
         if client is not None:
             client.close()

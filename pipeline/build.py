@@ -38,6 +38,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from nmcompile import __version__
+from nmcompile.cpu_profile import signature
 
 from .artifact import ArtifactError, read_artifact, write_artifact
 from .errors import OptionsError, OutputError, naming
@@ -75,8 +76,9 @@ def options_json(opts) -> str:
 
 def cache_key(stage_name: str, opts, input_keys: list[str]) -> str:
     h = hashlib.sha256()
-    h.update(json.dumps({"stage": stage_name, "producer": __version__, "options": options_json(opts),
-                         "inputs": input_keys}, sort_keys=True).encode())
+    # the arithmetic too: an artifact computed with another one is not these bytes (cpu_profile)
+    h.update(json.dumps({"stage": stage_name, "producer": __version__, "arithmetic": signature(),
+                         "options": options_json(opts), "inputs": input_keys}, sort_keys=True).encode())
     return h.hexdigest()
 
 

@@ -34,6 +34,7 @@ import numpy as np
 
 from nmcompile import __version__
 
+from .cpu_profile import check_worker, signature
 from .files import atomic_write
 from .model import Patches
 
@@ -51,8 +52,9 @@ def patch_keys(stage: str, patches: dict, extra: dict, opts_json: str) -> list[s
     """sha256 per patch of its inputs (geometry + per-patch extras) and the options."""
     P = len(patches["degree_u"])
     keys = []
+    arith = signature()  # an entry computed with another arithmetic is not these bytes (cpu_profile)
     for i in range(P):
-        h = hashlib.sha256(f"{stage}|{__version__}|{opts_json}".encode())
+        h = hashlib.sha256(f"{stage}|{__version__}|{arith}|{opts_json}".encode())
         one = take(patches, np.array([i]))
         for k in sorted(one):
             if k in ("face_id", "instance", "material"):  # not geometry: renumbering reuses
@@ -98,8 +100,9 @@ def map_patches(stage: str, fn, patches: dict, extra: dict, opts, ctx, split, me
         if parallel is not None and len(chunks) > 1:
             from joblib import delayed
 
-            driver = os.getpid()
-            results = _run_parallel(parallel, [delayed(_in_worker)(driver, fn, p, e, opts) for p, e in args], ctx)
+            driver, arith = os.getpid(), signature()
+            results = _run_parallel(parallel, [delayed(_in_worker)(driver, arith, stage, fn, p, e, opts)
+                                               for p, e in args], ctx)
         else:
             results = [fn(p, e, opts) for p, e in args]
         for c, (psub, _), r in zip(chunks, args, results):
@@ -117,8 +120,9 @@ def map_patches(stage: str, fn, patches: dict, extra: dict, opts, ctx, split, me
 _watchdog: threading.Thread | None = None
 
 
-def _in_worker(driver: int, fn, patches, extra, opts):
-    """``fn`` in a worker process that exits as soon as the driver is gone.
+def _in_worker(driver: int, arith: str, stage: str, fn, patches, extra, opts):
+    """``fn`` in a worker process that exits as soon as the driver is gone, and
+    computes with the driver's arithmetic (``cpu_profile.check_worker``: else it raises).
 
     loky keeps its workers (and its resource tracker) alive for a minute or
     more after the driver is SIGKILLed; a farm that kills a job must not
@@ -144,6 +148,8 @@ def _in_worker(driver: int, fn, patches, extra, opts):
         _watchdog.start()
         # a worker's stderr is the job's: warnings would land there raw
         warnings.simplefilter("ignore")
+    if os.getpid() != driver:
+        check_worker(stage, arith)
     return fn(patches, extra, opts)
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+import nmcompile  # noqa: F401  first: it sets the arithmetic before numpy is imported (cpu_profile)
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -82,7 +83,19 @@ def read_model():
 
 
 def pytest_report_header(config):
-    return f"shared models: {SHARED_MODELS} ({len(ALL_SHARED)} files); sample models: {len(SAMPLES)}"
+    from nmcompile.cpu_profile import signature
+
+    return (f"shared models: {SHARED_MODELS} ({len(ALL_SHARED)} files); sample models: {len(SAMPLES)}; "
+            f"arithmetic: {signature()}")
+
+
+def pytest_configure(config):
+    # the tests compare this process's results with the CLI's, whose numpy nmcompile set up
+    from nmcompile.cpu_profile import late
+
+    if late():
+        raise pytest.UsageError("numpy was imported before nmcompile (a plugin?): this process would compute "
+                                "with other bits than the CLI it tests (nmcompile.cpu_profile)")
 
 
 # --------------------------------------------------------------------------

@@ -21,8 +21,8 @@ from nmcompile.errors import OptionsError
 
 RUNTIME = ("scene", "lod", "tessellate", "tessellate_kernels", "nearest", "view", "render")
 # what the runtime may import of nmcompile: the .nmpack reader and its value checks, NURBS (and its
-# compiled kernels), Patches, the cut
-ALLOWED = {"nmcompile", "nmcompile.artifact", "nmcompile.files", "nmcompile.errors", "nmcompile.nurbs", "nmcompile.nurbs_kernels",
+# compiled kernels), Patches, the cut; the package's arithmetic set-up (cpu_profile)
+ALLOWED = {"nmcompile", "nmcompile.cpu_profile", "nmcompile.artifact", "nmcompile.files", "nmcompile.errors", "nmcompile.nurbs", "nmcompile.nurbs_kernels",
            "nmcompile.model", "nmcompile.pack_codec", "nmcompile.pack_numbers", "nmcompile.seamcut", "nmcompile.preview"}
 STAGES = ("read", "polyline", "sew", "seamgraph", "stretch", "texfit", "atlas", "pack")
 

@@ -21,6 +21,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import nmcompile  # noqa: F401  (before numpy: the arithmetic of nmcompile.cpu_profile)
 import numpy as np
 
 from nmcompile.build import build
