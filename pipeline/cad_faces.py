@@ -49,7 +49,8 @@ def _finite(what: str, *arrays) -> None:
     """Raise ValueError unless every number is finite and within NUMBER_LIMIT."""
     for a in arrays:
         a = np.asarray(a, dtype=np.float64)
-        if a.size and not (np.isfinite(a).all() and np.abs(a).max() <= NUMBER_LIMIT):
+        # one reduction: max propagates NaN, and NaN or inf fails the comparison
+        if a.size and not np.abs(a).max() <= NUMBER_LIMIT:
             raise ValueError(f"{what} has non-finite or out-of-range numbers (beyond {NUMBER_LIMIT:g})")
 
 
@@ -87,8 +88,9 @@ def collect_faces(leaves: list, topo: Topology, material: Callable, reject: Call
                 if why:
                     skipped.append((face_id, inst, why))
                     continue
-                stype = _surface_type(face)
-                if BRep_Tool.Surface_s(face) is None or stype == "OtherSurface":
+                surf = BRep_Tool.Surface_s(face)
+                stype = _surface_type(face, surf)
+                if surf is None or stype == "OtherSurface":
                     skipped.append((face_id, inst, "no surface (tessellated-only face)"))
                     continue
                 try:
@@ -438,7 +440,19 @@ def _already_bspline(face) -> bool:
     return True
 
 
-def _surface_type(face) -> str:
+# GeomAdaptor's type of these surface classes, without building an adaptor (66 us a face)
+_GEOM_TYPES = {"Geom_Plane": "Plane", "Geom_CylindricalSurface": "Cylinder", "Geom_ConicalSurface": "Cone",
+               "Geom_SphericalSurface": "Sphere", "Geom_ToroidalSurface": "Torus",
+               "Geom_BezierSurface": "BezierSurface", "Geom_BSplineSurface": "BSplineSurface",
+               "Geom_SurfaceOfRevolution": "Revolution", "Geom_SurfaceOfLinearExtrusion": "Extrusion"}
+
+
+def _surface_type(face, surf=None) -> str:
+    """GeomAbs_SurfaceType of the face's surface, without the prefix (``Revolution``, ``Extrusion``
+    for the surfaces of ...); ``surf``: its ``BRep_Tool.Surface_s``, if at hand."""
+    name = _GEOM_TYPES.get(type(surf).__name__) if surf is not None else None
+    if name:
+        return name
     from OCP.BRepAdaptor import BRepAdaptor_Surface
 
     name = str(BRepAdaptor_Surface(face).GetType()).split(".")[-1]

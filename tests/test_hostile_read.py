@@ -390,3 +390,15 @@ def test_cli_on_every_mutant(name, tmp_path):
     out.unlink()
     res, out = cli_read(p, "--strict", timeout=600)
     assert_refused(res, out, "--strict")
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf, 2e10, -2e10])
+def test_a_face_array_with_a_bad_number_is_refused(bad):
+    """cad_faces._finite: NaN, infinities and numbers beyond NUMBER_LIMIT, anywhere in any array."""
+    from nmcompile.cad_faces import NUMBER_LIMIT, _finite
+
+    _finite("a pcurve", np.array([[1.0, -NUMBER_LIMIT]]), (), np.zeros(0), (1.0, 2.0))
+    with pytest.raises(ValueError, match="a pcurve has non-finite or out-of-range numbers"):
+        _finite("a pcurve", np.zeros(3), np.array([[1.0, 2.0], [bad, 3.0]]))
+    with pytest.raises(ValueError, match="a vertex"):
+        _finite("a vertex", (0.0, bad, 1.0))

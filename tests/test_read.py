@@ -485,3 +485,34 @@ def test_part_and_face_colours(tmp_path):
     assert len(rgba) == 2 and sorted(np.bincount(mat).tolist()) == [1, 5]
     red = int(np.argmax(rgba[:, 0]))
     assert np.allclose(rgba[red], [1, 0, 0, 1]) and np.count_nonzero(mat == red) == 1
+
+
+@pytest.mark.parametrize("name", ["wheel_rim.step", "race_car_nose_ansys.stp", "surface_soup.iges"])
+def test_surface_type_is_occts(name):
+    """cad_faces._surface_type names a face's surface by its Geom class where that says it: the same
+    as OCCT's BRepAdaptor_Surface on every face (planes, cylinders, cones, tori, revolutions,
+    extrusions and B-splines among these models)."""
+    from OCP.BRep import BRep_Tool
+    from OCP.BRepAdaptor import BRepAdaptor_Surface
+    from OCP.IGESControl import IGESControl_Reader
+    from OCP.STEPControl import STEPControl_Reader
+    from OCP.TopAbs import TopAbs_FACE
+    from OCP.TopExp import TopExp_Explorer
+    from OCP.TopoDS import TopoDS
+
+    from nmcompile.cad_faces import _surface_type
+
+    path = model_path(name)
+    rd = IGESControl_Reader() if path.suffix.lower() in (".igs", ".iges") else STEPControl_Reader()
+    rd.ReadFile(str(path))
+    rd.TransferRoots()
+    exp = TopExp_Explorer(rd.OneShape(), TopAbs_FACE)
+    seen = set()
+    while exp.More():
+        face = TopoDS.Face_s(exp.Current())
+        exp.Next()
+        occt = str(BRepAdaptor_Surface(face).GetType()).split(".")[-1].replace("GeomAbs_", "")
+        ours = _surface_type(face, BRep_Tool.Surface_s(face))
+        assert ours == occt.replace("SurfaceOf", ""), (ours, occt)
+        seen.add(ours)
+    assert len(seen) >= 3
