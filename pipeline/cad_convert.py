@@ -20,6 +20,12 @@ pcurve into the new parameters in closed form:
   B-spline of degree 1). Degenerate edges (a point in 3D) take the straight
   UV segment. Anything else is fitted (banded least squares, numpy) to a quarter
   of the edge tolerance in 3D.
+- OCCT may convert a periodic surface into another period than the face's
+  UV box (angles from 5.579 for a box from -0.704): the map then adds the
+  whole periods (``_Trig.shift``, ``_period_shift``), so the face's pcurves
+  still map in closed form (laptop case: 101 faces went to NurbsConvert
+  before; read 5.80 -> 5.47 s, 267 -> 208 edges whose tolerance had to be
+  raised).
 - A surface or curve whose conversion does not follow the expected map
   (checked at a few points against OCCT's own evaluation) raises
   ``NotExact``: the caller converts that face with NurbsConvert as before.
@@ -48,12 +54,20 @@ class NotExact(Exception):
 
 
 class _Trig:
-    """OCCT's conic parametrisation: new parameter t <-> angle, spans at ``breaks``."""
+    """OCCT's conic parametrisation: new parameter t <-> angle, spans at ``breaks``.
 
-    def __init__(self, knots):
+    ``shift``: a whole number of periods between the angles of the face (its
+    pcurves) and those of the converted surface, which OCCT may normalize into
+    another period (laptop case: 101 faces whose UV box starts below 0); the
+    surface is periodic there, so the angle th of the face is th + shift of it.
+    ``b_face``: the span joins in the face's angles."""
+
+    def __init__(self, knots, shift: float = 0.0):
         b = np.unique(knots)
         self.b = b
         self.key = tuple(b.tolist())
+        self.shift = float(shift)
+        self.b_face = b - self.shift if self.shift else b
 
     def _span(self, x):
         b = self.b
@@ -65,10 +79,13 @@ class _Trig:
         t = np.asarray(t, dtype=np.float64)
         a, c, q = self._span(t)
         lam = (t - a) / (c - a)
-        return 0.5 * (a + c) + 2.0 * np.arctan((2.0 * lam - 1.0) * q)
+        th = 0.5 * (a + c) + 2.0 * np.arctan((2.0 * lam - 1.0) * q)
+        return th - self.shift if self.shift else th
 
     def to_new(self, th):
         th = np.asarray(th, dtype=np.float64)
+        if self.shift:
+            th = th + self.shift
         eps = 1e-9 * (1.0 + abs(self.b[-1] - self.b[0]))
         if th.size and (th.min() < self.b[0] - eps or th.max() > self.b[-1] + eps):
             # a pcurve in another period of a periodic surface than the face's UV box
@@ -182,7 +199,9 @@ def _surface(face):
         bs = GeomConvert.SurfaceToBSplineSurface_s(Geom_RectangularTrimmedSurface(surf, umin, umax, vmin, vmax))
     ku, kv = bs.UKnotSequence(), bs.VKnotSequence()
     kn = [np.array([k.Value(i) for i in range(k.Lower(), k.Upper() + 1)]) for k in (ku, kv)]
-    maps = tuple(_Trig(k) if d == "T" else None for d, k in zip(dirs, kn))
+    periods = (surf.UPeriod() if surf.IsUPeriodic() else None, surf.VPeriod() if surf.IsVPeriodic() else None)
+    maps = tuple(_Trig(k, _period_shift(k, lo, per)) if d == "T" else None
+                 for d, k, lo, per in zip(dirs, kn, (umin, vmin), periods))
     # the maps checked at a few points against OCCT's own evaluation
     u0, u1, v0, v1 = bs.Bounds()
     size = _size_of(bs)
@@ -193,6 +212,18 @@ def _surface(face):
             if bs.Value(un, vn).Distance(surf.Value(uo, vo)) > 1e-9 * size:
                 raise NotExact(f"{name}: parametrisation not as expected")
     return bs, maps, surf, (umin, umax, vmin, vmax)
+
+
+def _period_shift(knots, face_lo: float, period) -> float:
+    """The whole number of periods from the face's first angle to the converted surface's
+    first knot (0 unless the surface is periodic there and OCCT normalized the angles)."""
+    if not period:
+        return 0.0
+    k0 = float(np.min(knots))
+    n = round((k0 - face_lo) / period)
+    if n and abs(face_lo + n * period - k0) <= 1e-9 * (1.0 + abs(k0)):
+        return n * period
+    return 0.0
 
 
 def _size_of(g) -> float:
@@ -422,7 +453,7 @@ def _use_pcurve(c2d, first, last, h, maps, surf: Surface, degenerate: bool, tol3
             k = int(np.argmax(np.abs(d)))
             if maps[k] is not None and abs(abs(d[k]) - 1.0) < 1e-9:
                 # conic edge along an angular direction: piecewise Moebius
-                extra_t = [float(h.to_new(s)) for s in ((maps[k].b - p0[k]) / d[k])
+                extra_t = [float(h.to_new(s)) for s in ((maps[k].b_face - p0[k]) / d[k])
                            if h.b[0] < s < h.b[-1]]  # where the edge crosses a surface span join
                 try:
                     return _moebius_pcurve(F, _merge(h.b, extra_t))
@@ -444,7 +475,7 @@ def _use_pcurve(c2d, first, last, h, maps, surf: Surface, degenerate: bool, tol3
     G = lambda t: P(_old(h, t))  # noqa: E731  (old UV)
     for k, mk in enumerate(maps):
         if mk is not None and len(mk.b) > 2:
-            hard += _crossings(G, k, mk.b[1:-1], first, last)
+            hard += _crossings(G, k, mk.b_face[1:-1], first, last)
     soft = []
     degree = 5
     if kind == "bspline":

@@ -115,3 +115,28 @@ def test_edges_lie_on_the_occt_edges(name, read_model):
                     assert d <= tol, (name, i, ed, d)
                     checked += 1
     assert checked
+
+
+def test_faces_whose_angles_occt_moved_by_a_period_convert_in_closed_form(monkeypatch):
+    """OCCT normalizes a periodic surface's angles into another period than the face's UV box
+    (laptop case: 101 cylinders and cones whose box starts below 0, e.g. -0.704 against knots from
+    5.579 = -0.704 + 2 pi): cad_convert maps those pcurves by the whole periods, and no face of the
+    laptop case needs NurbsConvert any more (114 did). test_converted_geometry_is_the_occt_face
+    checks the result against OCCT's faces."""
+    from nmcompile import cad_faces
+    from nmcompile.cad_convert import _period_shift
+    from nmcompile.read import read
+
+    from conftest import model_path
+
+    two_pi = 2.0 * np.pi
+    assert _period_shift(np.array([5.57918075347292, 11.295740318003508]), -0.7040045537066666, two_pi) == two_pi
+    assert _period_shift(np.array([0.0, 1.0]), 0.0, two_pi) == 0.0
+    assert _period_shift(np.array([5.0, 6.0]), -0.7, two_pi) == 0.0  # not a whole period apart
+    assert _period_shift(np.array([5.579, 6.0]), -0.704, None) == 0.0  # not periodic: no shift
+    fallbacks = []
+    real = cad_faces._nurbs_convert_face
+    monkeypatch.setattr(cad_faces, "_nurbs_convert_face", lambda face, topo: fallbacks.append(1) or real(face, topo))
+    r = read(model_path("laptop_case_framework.stp"))
+    assert len(r.groups["patches"]["face_id"]) == 1875 and not r.skipped
+    assert not fallbacks
