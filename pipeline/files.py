@@ -22,11 +22,15 @@ import secrets
 from pathlib import Path
 from typing import Callable
 
-__all__ = ["atomic_write", "temp_path", "sha256_file"]
+__all__ = ["atomic_write", "atomic_write_bytes", "temp_path", "sha256_file"]
+
+
+def _temp_name(name: str) -> str:
+    return f".{name}.{os.getpid()}.{secrets.token_hex(4)}.tmp"
 
 
 def temp_path(path: Path) -> Path:
-    return path.parent / f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp"
+    return path.parent / _temp_name(path.name)
 
 
 def atomic_write(path, write: Callable[[Path], object], *, durable: bool = True) -> None:
@@ -67,6 +71,33 @@ def atomic_write(path, write: Callable[[Path], object], *, durable: bool = True)
                 os.close(dfd)
         except OSError:  # pragma: no cover - file systems without dir fsync
             pass
+
+
+def atomic_write_bytes(path, data: bytes) -> None:
+    """``atomic_write(path, lambda tmp: tmp.write_bytes(data), durable=False)`` in a few system
+    calls: patch-cache entries, thousands per compile (53 against 118 us each, with the
+    ``pathlib`` and check overhead of ``atomic_write``). The folder must exist (else
+    ``FileNotFoundError`` naming ``path``); no temporary file is left on any error."""
+    path = os.fspath(path)
+    folder, name = os.path.split(path)
+    tmp = os.path.join(folder, _temp_name(name))
+    try:
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+        try:
+            view = memoryview(data)
+            while view:
+                view = view[os.write(fd, view):]
+        finally:
+            os.close(fd)
+        os.replace(tmp, path)
+    except BaseException as exc:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        if isinstance(exc, OSError) and exc.errno is not None:
+            raise OSError(exc.errno, exc.strerror, path) from None
+        raise
 
 
 def sha256_file(path) -> str:

@@ -35,7 +35,7 @@ import numpy as np
 from nmcompile import __version__
 
 from .cpu_profile import check_worker, signature
-from .files import atomic_write
+from .files import atomic_write_bytes
 from .model import Patches
 
 log = logging.getLogger("nmcompile")
@@ -214,9 +214,12 @@ def decode_entry(buf: bytes) -> tuple[str, str, dict]:
 
 
 def _store(path: Path, d: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
     buf = encode_entry(path.stem, d)
-    atomic_write(path, lambda tmp: tmp.write_bytes(buf), durable=False)
+    try:
+        atomic_write_bytes(path, buf)
+    except FileNotFoundError:  # the stage's first entry: its folder is made once, not per entry
+        path.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_bytes(path, buf)
 
 
 def _load(path: Path, key: str) -> dict | None:

@@ -316,6 +316,48 @@ def test_atomic_write_leaves_the_target_on_failure(tmp_path):
         atomic_write(tmp_path / "no" / "x.txt", lambda tmp: tmp.write_text("x"))
 
 
+def test_atomic_write_bytes_is_whole_or_not_at_all(tmp_path, monkeypatch):
+    """The patch cache's writer: the bytes appear whole under the name, or the old file stays and
+    no temporary is left (a write that fails half way, a missing folder, an interrupt)."""
+    import os as _os
+
+    from nmcompile.artifact import is_temp_path
+    from nmcompile.files import atomic_write_bytes
+
+    target = tmp_path / "e.entry"
+    atomic_write_bytes(target, b"old" * 1000)
+    assert target.read_bytes() == b"old" * 1000 and list(tmp_path.iterdir()) == [target]
+    seen = []
+    real_write = _os.write
+
+    def half_then_full(fd, data):
+        seen.append(_os.readlink(f"/proc/self/fd/{fd}"))
+        real_write(fd, bytes(data[:10]))
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(_os, "write", half_then_full)
+    with pytest.raises(OSError, match="No space left") as err:
+        atomic_write_bytes(target, b"new" * 1000)
+    monkeypatch.setattr(_os, "write", real_write)
+    assert err.value.filename == str(target)  # the target named, not the temporary
+    assert is_temp_path(seen[0])  # what was being written is a temporary beside the target
+    assert target.read_bytes() == b"old" * 1000 and list(tmp_path.iterdir()) == [target]
+
+    def interrupted(fd, data):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(_os, "write", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        atomic_write_bytes(target, b"x")
+    monkeypatch.setattr(_os, "write", real_write)
+    assert list(tmp_path.iterdir()) == [target]
+    with pytest.raises(FileNotFoundError) as err:
+        atomic_write_bytes(tmp_path / "no" / "x.entry", b"x")
+    assert err.value.filename == str(tmp_path / "no" / "x.entry")
+    atomic_write_bytes(target, b"")  # empty bytes: an empty file
+    assert target.read_bytes() == b""
+
+
 # --------------------------------------------------------------------------
 # Patches.take on a real read result
 
