@@ -205,11 +205,13 @@ def _surface(face):
     # the maps checked at a few points against OCCT's own evaluation
     u0, u1, v0, v1 = bs.Bounds()
     size = _size_of(bs)
-    for fu in _VERIFY:
-        for fv in _VERIFY:
-            un, vn = u0 + fu * (u1 - u0), v0 + fv * (v1 - v0)
-            uo, vo = float(_old(maps[0], un)), float(_old(maps[1], vn))
-            if bs.Value(un, vn).Distance(surf.Value(uo, vo)) > 1e-9 * size:
+    # (the old parameters of the three fractions per direction in one call each: the check
+    # decides only whether the map holds)
+    un, vn = [u0 + fu * (u1 - u0) for fu in _VERIFY], [v0 + fv * (v1 - v0) for fv in _VERIFY]
+    uo, vo = (x if m is None else m.to_old(x).tolist() for m, x in zip(maps, (un, vn)))
+    for i in range(len(_VERIFY)):
+        for j in range(len(_VERIFY)):
+            if bs.Value(un[i], vn[j]).Distance(surf.Value(uo[i], vo[j])) > 1e-9 * size:
                 raise NotExact(f"{name}: parametrisation not as expected")
     return bs, maps, surf, (umin, umax, vmin, vmax)
 
