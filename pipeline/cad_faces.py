@@ -448,8 +448,9 @@ _GEOM_TYPES = {"Geom_Plane": "Plane", "Geom_CylindricalSurface": "Cylinder", "Ge
 
 
 def _surface_type(face, surf=None) -> str:
-    """GeomAbs_SurfaceType of the face's surface, without the prefix (``Revolution``, ``Extrusion``
-    for the surfaces of ...); ``surf``: its ``BRep_Tool.Surface_s``, if at hand."""
+    """OCCT's GeomAbs_SurfaceType of the face's surface without its prefix (``Plane``,
+    ``Cylinder``, ..., ``Revolution`` and ``Extrusion`` for the surfaces of revolution and of
+    linear extrusion); ``surf``: its ``BRep_Tool.Surface_s``, if at hand."""
     name = _GEOM_TYPES.get(type(surf).__name__) if surf is not None else None
     if name:
         return name

@@ -75,8 +75,8 @@ def atomic_write(path, write: Callable[[Path], object], *, durable: bool = True)
 
 def atomic_write_bytes(path, data: bytes) -> None:
     """``atomic_write(path, lambda tmp: tmp.write_bytes(data), durable=False)`` in a few system
-    calls: patch-cache entries, thousands per compile (53 against 118 us each, with the
-    ``pathlib`` and check overhead of ``atomic_write``). The folder must exist (else
+    calls, for patch-cache entries, thousands per compile (an entry stored in 83 against 118 us
+    through ``atomic_write``'s ``pathlib`` and checks). The folder must exist (else
     ``FileNotFoundError`` naming ``path``); no temporary file is left on any error."""
     path = os.fspath(path)
     folder, name = os.path.split(path)
