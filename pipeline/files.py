@@ -54,13 +54,7 @@ def atomic_write(path, write: Callable[[Path], object], *, durable: bool = True)
                 os.close(fd)
         os.replace(tmp, path)
     except BaseException as exc:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        if isinstance(exc, OSError) and exc.errno is not None:
-            # name the target, not our temporary file (a full disk: "out.nmpack: No space left")
-            raise OSError(exc.errno, exc.strerror, str(path)) from None
+        _give_up(tmp, exc, str(path))
         raise
     if durable:
         try:  # make the rename itself durable
@@ -91,13 +85,19 @@ def atomic_write_bytes(path, data: bytes) -> None:
             os.close(fd)
         os.replace(tmp, path)
     except BaseException as exc:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        if isinstance(exc, OSError) and exc.errno is not None:
-            raise OSError(exc.errno, exc.strerror, path) from None
+        _give_up(tmp, exc, path)
         raise
+
+
+def _give_up(tmp, exc: BaseException, path: str) -> None:
+    """Remove the temporary file of a failed write; an OSError is raised again naming the
+    target, not our temporary file (a full disk: "out.nmpack: No space left")."""
+    try:
+        os.unlink(tmp)
+    except OSError:
+        pass
+    if isinstance(exc, OSError) and exc.errno is not None:
+        raise OSError(exc.errno, exc.strerror, path) from None
 
 
 def sha256_file(path) -> str:
