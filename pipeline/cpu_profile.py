@@ -27,7 +27,7 @@ the environment. A value set beforehand wins, and an empty one opts out:
 ``NPY_DISABLE_CPU_FEATURES= nmcompile ...`` runs numpy's fastest paths, with
 bytes that are then this kind of machine's own. When numpy was imported
 before nmcompile, nothing is set (the children must compute as this process
-does), and ``signature()`` says so.
+does), and ``late()`` says so.
 
 ``signature()`` names the arithmetic in force: numpy's active dispatch
 targets and the OpenBLAS core asked for. ``patchwork`` compares the driver's

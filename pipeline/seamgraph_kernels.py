@@ -25,8 +25,23 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["seg_dist", "span_dist", "loop_points", "slot_dist", "on_one_point", "point_in_triangle", "fold_in_lens", "uv_clear", "fold_free",
-           "patch_touch", "touch_apart"]
+__all__ = ["seg_dist", "span_dist", "loop_points", "slot_dist", "on_one_point", "point_in_triangle", "fold_in_lens",
+           "uv_clear", "fold_free", "patch_touch", "touch_apart"]
+
+
+@njit(cache=True, error_model="numpy", _nrt=False)
+def _point_seg(X, A, d0, d1, d2, dd):
+    """Distance of the point X to the segment from A along (d0, d1, d2), ``dd`` its squared
+    length: the arithmetic of every segment distance of this module, in one place."""
+    w0, w1, w2 = X[0] - A[0], X[1] - A[1], X[2] - A[2]
+    if dd <= 0:
+        return np.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+    t = (w0 * d0 + w1 * d1 + w2 * d2) / dd
+    t = min(max(t, 0.0), 1.0)
+    e0 = X[0] - (A[0] + t * d0)
+    e1 = X[1] - (A[1] + t * d1)
+    e2 = X[2] - (A[2] + t * d2)
+    return np.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
 
 
 @njit(cache=True, error_model="numpy")
@@ -37,16 +52,7 @@ def seg_dist(X, A, B):
     d0, d1, d2 = B[0] - A[0], B[1] - A[1], B[2] - A[2]
     dd = d0 * d0 + d1 * d1 + d2 * d2
     for i in range(n):
-        w0, w1, w2 = X[i, 0] - A[0], X[i, 1] - A[1], X[i, 2] - A[2]
-        if dd <= 0:
-            out[i] = np.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
-            continue
-        t = (w0 * d0 + w1 * d1 + w2 * d2) / dd
-        t = min(max(t, 0.0), 1.0)
-        e0 = X[i, 0] - (A[0] + t * d0)
-        e1 = X[i, 1] - (A[1] + t * d1)
-        e2 = X[i, 2] - (A[2] + t * d2)
-        out[i] = np.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+        out[i] = _point_seg(X[i], A, d0, d1, d2, dd)
     return out
 
 
@@ -59,17 +65,7 @@ def span_dist(pos, slot_point, a, b, A, B):
     dd = d0 * d0 + d1 * d1 + d2 * d2
     worst = -np.inf
     for q in range(a, b + 1):
-        X = pos[slot_point[q]]
-        w0, w1, w2 = X[0] - A[0], X[1] - A[1], X[2] - A[2]
-        if dd <= 0:
-            d = np.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
-        else:
-            t = (w0 * d0 + w1 * d1 + w2 * d2) / dd
-            t = min(max(t, 0.0), 1.0)
-            e0 = X[0] - (A[0] + t * d0)
-            e1 = X[1] - (A[1] + t * d1)
-            e2 = X[2] - (A[2] + t * d2)
-            d = np.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+        d = _point_seg(pos[slot_point[q]], A, d0, d1, d2, dd)
         if np.isnan(d):
             return np.nan
         if d > worst:
@@ -106,20 +102,10 @@ def loop_points(loop_roff, loop_rows, lp, alive, row_slot, row_point, rep, gone_
 def slot_dist(pos, rep, slot_point, s, a, b):
     """``seg_dist`` of slot s's original point to the segment between the current
     points of slots a and b (the removal bound: one point, no arrays)."""
-    X = pos[slot_point[s]]
     A = pos[rep[slot_point[a]]]
     B = pos[rep[slot_point[b]]]
     d0, d1, d2 = B[0] - A[0], B[1] - A[1], B[2] - A[2]
-    dd = d0 * d0 + d1 * d1 + d2 * d2
-    w0, w1, w2 = X[0] - A[0], X[1] - A[1], X[2] - A[2]
-    if dd <= 0:
-        return np.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
-    t = (w0 * d0 + w1 * d1 + w2 * d2) / dd
-    t = min(max(t, 0.0), 1.0)
-    e0 = X[0] - (A[0] + t * d0)
-    e1 = X[1] - (A[1] + t * d1)
-    e2 = X[2] - (A[2] + t * d2)
-    return np.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+    return _point_seg(pos[slot_point[s]], A, d0, d1, d2, d0 * d0 + d1 * d1 + d2 * d2)
 
 
 @njit(cache=True, error_model="numpy")
