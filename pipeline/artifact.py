@@ -34,6 +34,9 @@ is how a dataset larger than the rest of the file says it should be is
 caught.  A dataset with ``"offsets_of": "flat"`` holds CSR offsets into the
 flat dataset ``flat`` (same group, or a root-relative path when the name has
 a ``/``): int64, starting at 0, non-decreasing and ending at ``len(flat)``.
+A dataset with ``"counts_of": "flat"`` holds the same as counts, one per
+row (an unsigned integer dtype, summing to ``len(flat)``): the small
+numbers compress far better than offsets (the compact pack).
 Ragged data is stored as flat arrays plus offsets because variable-length
 numeric datasets barely compress.  A dataset with ``"chunk_columns": true``
 (numeric, two or more axes) is chunked one index of its last axis at a time,
@@ -60,12 +63,22 @@ Why the writer looks the way it does
   ``track_times=False``, groups/datasets/attributes are created in sorted
   order, the file format is pinned (``libver=("v110", "v110")``, which also
   gives checksummed metadata), chunk shapes are computed here rather than
-  guessed by h5py, and compression is deterministic (gzip level 4 + shuffle).
+  guessed by h5py, and compression is deterministic (gzip + shuffle, level 4
+  or the schema's ``gzip_level``).
+* Small files: HDF5's own metadata was 26 KB of a 68 KB pack (the filleted
+  part, 55 datasets), so datasets get minimized object headers (HDF5's
+  ``H5Fset_dset_no_attrs_hint``: 109-154 bytes against 268, most of it
+  free space) and attributes stay in their object's header up to
+  :data:`COMPACT_ATTRIBUTES` (HDF5 moves more than 8 into a fractal heap
+  and a B-tree: 5,060 bytes for the root's 2.9 KB).  Both are storage only:
+  readers see the same objects.  h5py exposes neither call, so
+  :func:`_minimize_headers` reaches the linked HDF5 through ctypes.
 * Corruption detection: every non-empty dataset is chunked with a
   ``fletcher32`` checksum, so a flipped byte is reported on read instead of
-  silently returning wrong numbers.  Datasets over ~1 KiB are compressed;
-  small ones are one uncompressed chunk (about 40 bytes more than contiguous
-  storage); the v110 format checksums the metadata.  Strings (datasets and
+  silently returning wrong numbers.  Datasets over 64 bytes are compressed
+  (at 1 KiB, the car body pack's five per-patch flag datasets stayed 1,012
+  bytes each, against about 40 compressed); smaller ones are one
+  uncompressed chunk (about 40 bytes more than contiguous storage); the v110 format checksums the metadata.  Strings (datasets and
   text attributes such as ``params``/``inputs``) are fixed-length rather than
   variable-length: variable-length payloads live in the HDF5 global heap,
   which has no checksum, and HDF5 2.0 was seen to hang (not fail) reading a
@@ -130,9 +143,11 @@ ATTRIBUTE_TYPES = ("string", "int64", "float64", "json")
 IMPLICIT_ATTRIBUTES = ("content_sha256", "inputs", "params", "producer", "schema", "schema_version")
 
 LIBVER = ("v110", "v110")          # pinned on-disk format (stable bytes)
-COMPRESS_MIN_BYTES = 1024          # compress numeric datasets larger than this
+COMPRESS_MIN_BYTES = 64            # compress numeric datasets larger than this
 CHUNK_TARGET_BYTES = 256 * 1024    # aim for chunks of about this size
-GZIP_LEVEL = 4
+GZIP_LEVEL = 4                     # a schema's "gzip_level" overrides it (the final pack: 9)
+#: attributes an object keeps in its own header before HDF5 moves them all to a heap (HDF5: 8)
+COMPACT_ATTRIBUTES = 64
 _ALLOWED_FILTERS = {
     h5py.h5z.FILTER_DEFLATE: "gzip",
     h5py.h5z.FILTER_SHUFFLE: "shuffle",
@@ -422,6 +437,15 @@ def _check_schema_doc(doc: Any) -> list[str]:
                     problems.append(f"{label}: offsets must be int64")
                 if not isinstance(shape, list) or len(shape) != 1:
                     problems.append(f"{label}: offsets must be one-dimensional")
+            target = ddoc.get("counts_of")
+            if target is not None:
+                tg, tn = _offsets_target(gname, target)
+                if tn not in groups.get(tg, {}).get("datasets", {}):
+                    problems.append(f"{label}: counts_of names unknown dataset {target!r}")
+                if ddoc.get("dtype") not in ("uint8", "uint16", "uint32"):
+                    problems.append(f"{label}: counts must be unsigned integers")
+                if not isinstance(shape, list) or len(shape) != 1:
+                    problems.append(f"{label}: counts must be one-dimensional")
             columns = ddoc.get("chunk_columns", False)
             if not isinstance(columns, bool):
                 problems.append(f"{label}: chunk_columns must be true or false")
@@ -530,10 +554,20 @@ def _check_structure(doc: dict, items: Mapping[tuple[str, str], Any], *, from_fi
 
 
 def _check_offsets(doc: dict, arrays: Mapping[tuple[str, str], np.ndarray]) -> list[str]:
-    """CSR offsets: int64, start at 0, non-decreasing, end at len(flat)."""
+    """CSR offsets: int64, start at 0, non-decreasing, end at len(flat); CSR counts: sum to len(flat)."""
     problems: list[str] = []
     for gname, gdoc in doc.get("groups", {}).items():
         for dname, ddoc in gdoc.get("datasets", {}).items():
+            target = ddoc.get("counts_of")
+            counts = arrays.get((gname, dname))
+            if target is not None and counts is not None and np.ndim(counts) == 1:
+                tg, tn = _offsets_target(gname, target)
+                flat = arrays.get((tg, tn))
+                n = 0 if flat is None else (int(np.shape(flat)[0]) if np.ndim(flat) else 1)
+                total = int(np.asarray(counts, np.int64).sum())
+                if total != n:
+                    problems.append(f"{_label(gname, dname)}: counts add up to {total} but "
+                                    f"{_label(tg, tn)} has {n} entries")
             target = ddoc.get("offsets_of")
             off = arrays.get((gname, dname))
             if target is None or off is None:
@@ -778,10 +812,55 @@ def _write_attrs(obj: Any, values: Mapping[str, tuple[Any, Any]]) -> None:
 def _create_group(parent: h5py.Group, name: str) -> h5py.Group:
     gcpl = h5py.h5p.create(h5py.h5p.GROUP_CREATE)
     gcpl.set_obj_track_times(False)
+    gcpl.set_attr_phase_change(COMPACT_ATTRIBUTES, COMPACT_ATTRIBUTES - 8)
     return h5py.Group(h5py.h5g.create(parent.id, name.encode("utf-8"), gcpl=gcpl))
 
 
-def _write_dataset(group: h5py.Group, name: str, arr: np.ndarray, declared: str, columns: bool = False) -> None:
+def _hdf5_library():
+    """The HDF5 library h5py is linked with, through ctypes (dlsym on h5py's own extension also
+    searches what it links), or None where that fails."""
+    global _HDF5
+    if _HDF5 is None:
+        try:
+            import ctypes
+
+            import h5py.h5f
+
+            lib = ctypes.CDLL(h5py.h5f.__file__)
+            lib.H5Fset_dset_no_attrs_hint.argtypes = [ctypes.c_int64, ctypes.c_uint]
+            _HDF5 = lib
+        except (OSError, AttributeError):
+            _HDF5 = False
+    return _HDF5 or None
+
+
+_HDF5: Any = None
+
+
+def _new_file(name: str) -> h5py.File:
+    """An empty in-memory HDF5 file for :func:`write_artifact`: the pinned format, no times,
+    compact attributes on the root and minimized dataset headers (see the module notes)."""
+    fapl = h5py.h5p.create(h5py.h5p.FILE_ACCESS)
+    fapl.set_fapl_core(64 * 1024, False)
+    fapl.set_libver_bounds(h5py.h5f.LIBVER_V110, h5py.h5f.LIBVER_V110)
+    fcpl = h5py.h5p.create(h5py.h5p.FILE_CREATE)
+    fcpl.set_obj_track_times(False)
+    fcpl.set_attr_phase_change(COMPACT_ATTRIBUTES, COMPACT_ATTRIBUTES - 8)
+    f = h5py.File(h5py.h5f.create(name.encode("utf-8"), h5py.h5f.ACC_TRUNC, fcpl=fcpl, fapl=fapl))
+    _minimize_headers(f)
+    return f
+
+
+def _minimize_headers(f: h5py.File) -> None:
+    """Datasets created in ``f`` get object headers sized to their messages (HDF5 >= 1.10.5);
+    left as HDF5's default where the library cannot be reached (valid files, a few KB larger)."""
+    lib = _hdf5_library()
+    if lib is not None and lib.H5Fset_dset_no_attrs_hint(f.id.id, 1) < 0:
+        raise ArtifactError(f.filename, "HDF5 refused minimized dataset headers")
+
+
+def _write_dataset(group: h5py.Group, name: str, arr: np.ndarray, declared: str, columns: bool = False,
+                   gzip_level: int = GZIP_LEVEL) -> None:
     if declared == "string":
         # Fixed-length UTF-8, width = longest encoded string, NUL padded: the
         # bytes sit in checksummed chunks.  (Variable-length strings live in
@@ -801,7 +880,7 @@ def _write_dataset(group: h5py.Group, name: str, arr: np.ndarray, declared: str,
         return
     kwargs: dict[str, Any] = dict(chunks=_chunks_for(arr.shape, arr.dtype.itemsize, columns), fletcher32=True)
     if arr.nbytes > COMPRESS_MIN_BYTES:
-        kwargs.update(compression="gzip", compression_opts=GZIP_LEVEL,
+        kwargs.update(compression="gzip", compression_opts=gzip_level,
                       shuffle=arr.dtype.itemsize > 1 and declared != "string")
     group.create_dataset(name, data=arr, dtype=dtype, track_times=False, **kwargs)
 
@@ -873,12 +952,13 @@ def write_artifact(path: str | os.PathLike, schema: str,
         parts = gname.split("/")
         all_groups.update("/".join(parts[: i + 1]) for i in range(len(parts)))
 
+    gzip_level = int(doc.get("gzip_level", GZIP_LEVEL))
+
     def write(tmp: Path) -> None:
         # Built in memory, then written with plain file I/O: a full disk is
         # then one OSError, where HDF5 writing to the disk itself printed
         # tracebacks from its destructors and then crashed (SIGSEGV).
-        with h5py.File(tmp.name, "w", driver="core", backing_store=False, libver=LIBVER,
-                       track_order=False) as f:
+        with _new_file(tmp.name) as f:
             _write_attrs(f, root_attrs)
             handles: dict[str, h5py.Group] = {"": f["/"]}
             for gname in sorted(all_groups, key=lambda g: g.split("/")):
@@ -893,7 +973,7 @@ def write_artifact(path: str | os.PathLike, schema: str,
                 for dname in sorted(datasets):
                     if (gname, dname) in arrays:
                         _write_dataset(g, dname, arrays[(gname, dname)], datasets[dname]["dtype"],
-                                       datasets[dname].get("chunk_columns", False))
+                                       datasets[dname].get("chunk_columns", False), gzip_level)
             f.flush()
             image = f.id.get_file_image()
         with open(tmp, "wb") as out:

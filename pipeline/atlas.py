@@ -248,7 +248,8 @@ def _affine_bake(s, domain, W: int, H: int, table: np.ndarray) -> dict | None:
     if not area > 0:
         return None
     n = surface_normals(s, [0.5 * (u0 + u1)], [0.5 * (v0 + v1)])  # (1, 3)
-    shipped = (n.astype(np.float16).astype(np.float64), table[quantize(n[None])][0])
+    half = n.astype(np.float16).astype(np.float64)
+    shipped = (half, table[quantize(half[None])][0])
     sq = [area * float(angle_deg(n, t)[0]) ** 2 for t in shipped]
     return {"nurbs": np.broadcast_to(n[0], (H, W, 3)).copy(), "residual": np.float64(0.0),
             "sae_area": np.float64(area), **{f"sae_sq_{k}": np.float64(v) for k, v in zip(SAE_NAMES, sq)}}
@@ -309,14 +310,15 @@ def atlas(geometry: dict, grid: np.ndarray, size: np.ndarray, tex_poles: np.ndar
     AH = max(AH, 1)
     AW = options.width
     owner = np.full((AH, AW), -1, dtype=np.int32)
-    exact = np.zeros((AH, AW, 3))          # float64 NURBS-baked normals (for the index map)
+    exact = np.zeros((AH, AW, 3))          # float64 NURBS-baked normals
     for i in range(P):  # placing precomputed bakes
         x0, y0, W, H = (int(x) for x in rects[i])
         ys, xs = slice(y0 - g, y0 + H + g), slice(x0 - g, x0 + W + g)
         exact[ys, xs] = pad(bakes[i]["nurbs"], g)
         owner[ys, xs] = i
     normals = exact.astype(np.float16)
-    index_map = quantize(exact)
+    # of the stored float16 normals, so a 2.3 pack (which derives it) decodes the same map
+    index_map = quantize(normals.astype(np.float64))
     index_map[owner < 0] = 0
     residual = np.array([float(b["residual"]) for b in bakes], dtype=np.float64)
     # model-level SAE: area-weighted RMS over all patches, from the per-patch sums

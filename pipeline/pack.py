@@ -3,10 +3,10 @@
 Inputs: the seamgraph artifact (the multiresolution trims) and the atlas
 artifact (patches with 5D control points, the baked normal atlas, the index
 map and the 8192-normal table). Output groups, in the 1.1 layout
-(``schemas/nmcompile.pack-1.1.json``), stored compactly as schema 2.1 by
+(``schemas/nmcompile.pack-1.1.json``), stored compactly as schema 2.3 by
 :mod:`nmcompile.pack_codec` (quantized Seam Graph and control points,
-float32 errors; readers get the 1.1 layout back through
-``pack_codec.read_pack``):
+float32 errors, coded indices and normals; readers get the 1.1 layout back
+through ``pack_codec.read_pack``):
 
 - ``patches``: degrees, knots (float64), 5D control points (x, y, z, s, t:
   on grids, read as float32) and weights (float32), orientation, domain, material, instance, atlas
@@ -19,7 +19,7 @@ float32 errors; readers get the 1.1 layout back through
 
 Example::
 
-    groups, attrs = pack(seam.groups, atlas.groups, PackOptions(), chord_tol_mm=0.07)   # 2.1 layout
+    groups, attrs = pack(seam.groups, atlas.groups, PackOptions(), chord_tol_mm=0.07)   # 2.3 layout
 
 Orientation: the sew stage's orientation step (``nmcompile.sew``, step 4)
 may turn patches of soups and one-face shells; ``patches/reversed`` comes
@@ -235,7 +235,7 @@ def flip_atlas(at: dict, owner, flip: np.ndarray) -> dict:
 
 
 def pack(seam: dict, atlas: dict, options: PackOptions, chord_tol_mm: float) -> tuple[dict, dict]:
-    """Combine the seamgraph and atlas groups into the .nmpack groups (schema 2.1 layout) and
+    """Combine the seamgraph and atlas groups into the .nmpack groups (schema 2.3 layout) and
     the codec's attributes (``{"group/attr": value}``)."""
     options.validate()
     ap, pa = atlas["patches"], atlas["patches_atlas"]
@@ -261,12 +261,13 @@ def pack(seam: dict, atlas: dict, options: PackOptions, chord_tol_mm: float) -> 
     read, _ = pack_codec.decode(stored, attrs, pack_codec.VERSION)
     rp = read["patches"]
     drawn = Patches(rp)
-    stored["patches"]["normal_cone"] = (np.array([normal_cone(drawn.surface(i), ap["domain"][i], options.cone_samples)
-                                                  for i in range(P)]) if P else np.zeros((0, 4)))
+    stored["patches"]["normal_cone"] = pack_codec.round_up_cones(
+        np.array([normal_cone(drawn.surface(i), ap["domain"][i], options.cone_samples) for i in range(P)])
+        if P else np.zeros((0, 4)))
     w = np.asarray(rp["weights"], np.float64)[:, None]
     poles = np.concatenate([np.asarray(rp["control_points"], np.float64)[:, :3] * w, w], axis=1)
-    stored["patches"]["bounding_sphere"] = bounding_spheres(dict(rp, poles=poles),
-                                                            {g: read[f"seamgraph/{g}"] for g in SEAMGRAPH_GROUPS})
+    stored["patches"]["bounding_sphere"] = pack_codec.round_up_spheres(
+        bounding_spheres(dict(rp, poles=poles), {g: read[f"seamgraph/{g}"] for g in SEAMGRAPH_GROUPS}))
     return stored, attrs
 
 
@@ -299,7 +300,7 @@ def run(inputs: dict, options: PackOptions, ctx=None) -> StageData:
 
 def stats(data: StageData) -> dict:
     g = data.groups
-    return {"patches": int(len(g["patches"]["face_id"])), "sae_deg": data.attrs["sae_deg"]}
+    return {"patches": int(len(g["patches"]["degree_u"])), "sae_deg": data.attrs["sae_deg"]}
 
 
 STAGE = Stage(name="pack", schema="nmcompile.pack", inputs=("seamgraph", "atlas"), options=PackOptions, run=run,

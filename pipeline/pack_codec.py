@@ -2,11 +2,11 @@
 
 A 1.1 pack stored the Seam Graph as the seamgraph stage computed it: float64
 positions, UV and errors, int64 indices. On the wheel rim those were 80 % of
-the file. Schema 2.0 stores the same content smaller, 2.1 (what
-:func:`encode` writes, :data:`VERSION`) the control points too; :func:`read_pack`
-gives every reader (``nmcompile check`` / ``info`` / ``export``, the
-previewer) the 1.1 layout back from either, so nothing downstream of the
-file changes:
+the file. Schema 2.0 stores the same content smaller, 2.1 the control points
+too, 2.3 (what :func:`encode` writes, :data:`VERSION`) everything else that
+was plain numbers; :func:`read_pack` gives every reader (``nmcompile check``
+/ ``info`` / ``export``, the previewer) the 1.1 layout back from any of them,
+so nothing downstream of the file changes:
 
 - Seam Graph positions: integers on a grid of ``position_step_mm``, the
   largest power of two <= ``chord_tol_mm * POSITION_STEP_OF_TOL`` (1/64).
@@ -69,6 +69,26 @@ file changes:
   ``seamgraph/patches`` face ids, instances, orientation flags and domains
   are stored only where they differ from ``patches/`` (the pack stage makes
   them equal).
+- 2.3 (:func:`compact_2_3` / :func:`expand_2_3`): CSR offsets as counts,
+  the integer index sequences (:data:`DELTA_KEYS`) as zigzag-coded
+  differences (both: small numbers where offsets and point ids grow
+  steadily), the atlas normals as a lossless code of their float16 bits
+  (:func:`encode_normals`), the index map not at all (``sae.quantize`` of
+  those normals, which is how the atlas stage makes it), and bounding
+  spheres, normal cones and SAE float32, each rounded so that it still
+  holds what the float64 value held (:func:`round_up_spheres`,
+  :func:`round_up_cones`). The schema's ``gzip_level`` is 9, and the
+  artifact layer's HDF5 headers are minimized. Car body 309,682 -> 219,806
+  bytes (2.2 -> 2.3 on the same build), pcb 92,588 -> 50,778, filleted part
+  67,870 -> 45,167.
+
+Contributor notes (2.3): HDF5's own metadata was 26 KB of each small pack,
+more than half of the filleted part, so the container changes came first
+(``artifact``'s notes). Measured and not taken: recomputing the bounding
+spheres on reading (exact, but 0.23 s per read of the car body against
+0.04 s for the whole decode); dropping s, t to 2^-10 texel (6 KB on the car
+body, but it moves the texture map); compact link storage in groups (no
+gain once headers are minimized).
 
 Example::
 
@@ -111,9 +131,9 @@ Q_BITS = 29
 K_RANGE = (-100, 60)
 #: packs of this major version and later are stored compactly
 COMPACT_MAJOR = 2
-#: the layout :func:`encode` writes (2.0 packs, float32 control points, and 2.1 packs, without
-#: instances/transform and part, still decode)
-VERSION = "2.2"
+#: the layout :func:`encode` writes (2.0 packs, float32 control points, 2.1 packs, without
+#: instances/transform and part, and 2.2 packs, without 2.3's codes, still decode)
+VERSION = "2.3"
 #: texture coordinates of the control points on a grid of 2^-this texel of the patch's texture
 TEX_TEXEL_BITS = 12
 
@@ -125,6 +145,14 @@ INDEX_KEYS = (("seamgraph/loops", "row"), ("seamgraph/loops", "row_point"), ("se
               ("seamgraph/chains", "point"))
 # what 2.2 adds to the 1.1 layout (decoded as they are; a 1.x writer leaves them out)
 ADDED_2_2 = (("instances", "transform"), ("instances", "part"))
+# 2.3: integer sequences stored as zigzag-coded differences (``<name>_delta``)
+DELTA_KEYS = (("patches", "face_id"), ("seamgraph/chains", "point"), ("seamgraph/loops", "row"),
+              ("seamgraph/loops", "row_point"), ("seamgraph/loops", "patch"), ("seamgraph/incidences", "chain"),
+              ("seamgraph/incidences", "loop"), ("seamgraph/incidences", "patch"), ("seamgraph/points", "parent"))
+# 2.3: CSR offsets stored as counts (``<base>_counts`` for ``<base>_offsets``)
+COUNT_KEYS = (("patches", "knots_u_offsets"), ("patches", "knots_v_offsets"), ("patches", "poles_offsets"),
+              ("seamgraph/chains", "point_offsets"), ("seamgraph/loops", "row_offsets"),
+              ("seamgraph/incidences", "uv_offsets"), ("seamgraph/patches", "loop_offsets"))
 STEP_ATTR = "seamgraph/points/position_step_mm"
 ORIGIN_ATTR = "seamgraph/points/position_origin_mm"
 POLE_STEP_ATTR = "patches/pole_step_mm"
@@ -390,7 +418,7 @@ def encode(groups: dict, chord_tol: float, geometry=None) -> tuple[dict, dict]:
     sp["uv_step_log2"] = k
     q, _ = _uv_grid(uv, domain[row_patch][:, [0, 2]], k[row_patch], domain[row_patch][:, [1, 3]])
     inc["uv_delta"] = _zigzag_deltas(q)
-    return out, {STEP_ATTR: float(step), ORIGIN_ATTR: [float(x) for x in origin],
+    return compact_2_3(out), {STEP_ATTR: float(step), ORIGIN_ATTR: [float(x) for x in origin],
                  POLE_STEP_ATTR: float(pole_step), POLE_ORIGIN_ATTR: [float(x) for x in pole_origin]}
 
 
@@ -423,7 +451,10 @@ def decode(groups: dict, attrs: dict, version: str) -> tuple[dict, list[str]]:
     from .sae import normal_table
 
     problems: list[str] = []
-    out = {g: dict(v) for g, v in groups.items()}
+    if (int(major), int(minor or 0)) >= (2, 3):
+        out = expand_2_3(groups, problems)
+    else:
+        out = {g: dict(v) for g, v in groups.items()}
     p, sp = out["patches"], out["seamgraph/patches"]
     for k in SHARED_PATCH_KEYS:
         if k not in sp:
@@ -469,6 +500,131 @@ def layout_1_1(groups: dict) -> dict:
     ``part``), for a 1.x writer; a copy of the touched group only."""
     out = dict(groups)
     out["instances"] = {k: v for k, v in groups["instances"].items() if (("instances", k) not in ADDED_2_2)}
+    return out
+
+
+# --------------------------------------------------------------------------
+# 2.2 layout <-> 2.3 layout
+
+
+def _ordered(h: np.ndarray) -> np.ndarray:
+    """float16 values -> int64 codes in the same order, one per bit pattern (-0 just below +0)."""
+    b = np.asarray(h, np.float16).view(np.uint16).astype(np.int64)
+    return np.where(b & 0x8000, -(b & 0x7FFF) - 1, b)
+
+
+def _unordered(o: np.ndarray) -> np.ndarray:
+    o = np.asarray(o, np.int64)
+    return np.where(o < 0, (-(o + 1)) | 0x8000, o).astype(np.uint16).view(np.float16)
+
+
+def _z_magnitude(n: np.ndarray) -> np.ndarray:
+    """float16 |z| of the unit normal with the float16 x and y of ``n`` (..., 3) (the code's
+    prediction: every step exactly rounded IEEE arithmetic, so every machine computes the same)."""
+    x, y = n[..., 0].astype(np.float64), n[..., 1].astype(np.float64)
+    with np.errstate(invalid="ignore", over="ignore"):
+        return np.sqrt(np.maximum(0.0, 1.0 - (x * x + y * y))).astype(np.float16)
+
+
+def encode_normals(normals: np.ndarray) -> np.ndarray:
+    """(AH, AW, 3) uint32 lossless code of the float16 atlas normals (schema 2.3, ``normals_code``):
+    x and y as differences along the rows of their ordered codes; z as the difference of its
+    magnitude from the unit normal's and its sign bit. Measured on the car body: 53 KB against
+    70 KB for the float16 values, both gzip 9 (a smooth field at 11 degrees per texel; the
+    left/up/gradient/median predictors of x and y gave 63-67 KB)."""
+    n = np.asarray(normals, np.float16)
+    o = _ordered(n[..., :2])
+    code = np.empty(n.shape, np.uint32)
+    code[..., :2] = _zigzag(np.diff(o, axis=1, prepend=0))
+    z_bits = n[..., 2].view(np.uint16).astype(np.int64)
+    d = _ordered((z_bits & 0x7FFF).astype(np.uint16).view(np.float16)) - _ordered(_z_magnitude(n))
+    code[..., 2] = (_zigzag(d).astype(np.int64) << 1 | (z_bits >> 15)).astype(np.uint32)
+    return code
+
+
+def decode_normals(code: np.ndarray, problems: list) -> np.ndarray:
+    """The float16 normals of :func:`encode_normals`' code; a code that is none (a damaged pack)
+    appends a problem and decodes to zeros."""
+    code = np.asarray(code, np.int64)
+    out = np.zeros(code.shape, np.float16)
+    if not code.size:
+        return out
+    o = np.cumsum(_unzigzag(code[..., :2]), axis=1)
+    if o.min() < -0x8000 or o.max() > 0x7FFF:
+        problems.append("atlas/normals_code: x or y codes beyond float16")
+        return out
+    out[..., :2] = _unordered(o)
+    mag = _ordered(_z_magnitude(out)) + _unzigzag(code[..., 2] >> 1)
+    if mag.min() < 0 or mag.max() > 0x7FFF:
+        problems.append("atlas/normals_code: z codes beyond float16")
+        return np.zeros(code.shape, np.float16)
+    out[..., 2] = (mag | (code[..., 2] & 1) << 15).astype(np.uint16).view(np.float16)
+    return out
+
+
+def round_up_cones(cone: np.ndarray) -> np.ndarray:
+    """(P, 4) float32 normal cones containing the float64 ones: the axis rounded, the half-angle
+    grown by the angle the rounding turned it (and 1e-7 rad for the arithmetic) and rounded up."""
+    cone = np.asarray(cone, np.float64).reshape(-1, 4)
+    axis = cone[:, :3].astype(np.float32)
+    a64 = axis.astype(np.float64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        turn = np.arccos(np.clip(np.sum(a64 * cone[:, :3], axis=1) / np.linalg.norm(a64, axis=1), -1, 1))
+    return np.column_stack([axis, round_up_float32(cone[:, 3] + np.nan_to_num(turn, nan=np.pi) + 1e-7)])
+
+
+def round_up_spheres(sphere: np.ndarray) -> np.ndarray:
+    """(P, 4) float32 spheres containing the float64 ones: the centre rounded, the radius grown
+    by the centre's move and rounded up."""
+    sphere = np.asarray(sphere, np.float64).reshape(-1, 4)
+    centre = sphere[:, :3].astype(np.float32)
+    move = np.linalg.norm(centre.astype(np.float64) - sphere[:, :3], axis=1)
+    return np.column_stack([centre, round_up_float32(sphere[:, 3] + move)])
+
+
+def compact_2_3(stored: dict) -> dict:
+    """The 2.3 groups of a pack's 2.2 groups (see the module notes); the normal cones and
+    bounding spheres, computed later by the pack stage, go through :func:`round_up_cones` and
+    :func:`round_up_spheres` there."""
+    out = {g: dict(v) for g, v in stored.items()}
+    for g, name in DELTA_KEYS:
+        out[g][name + "_delta"] = _zigzag(np.diff(np.asarray(out[g].pop(name), np.int64), prepend=0))
+    for g, name in COUNT_KEYS:
+        out[g][name[:-len("offsets")] + "counts"] = np.diff(np.asarray(out[g].pop(name), np.int64)).astype(np.uint32)
+    p = out["patches"]
+    p["sae_deg"] = round_up_float32(p["sae_deg"])
+    for key, rounded in (("normal_cone", round_up_cones), ("bounding_sphere", round_up_spheres)):
+        if key in p:
+            p[key] = rounded(p[key])
+    at = out["atlas"]
+    at.pop("index_map", None)
+    at["normals_code"] = encode_normals(at.pop("normals"))
+    return out
+
+
+def expand_2_3(stored: dict, problems: list) -> dict:
+    """The 2.2 groups of a pack's 2.3 groups (problems appended for codes that are none)."""
+    from .sae import quantize
+
+    out = {g: dict(v) for g, v in stored.items()}
+    for g, name in DELTA_KEYS:  # int32, as 2.2 stored them
+        values = np.cumsum(_unzigzag(out[g].pop(name + "_delta")))
+        if values.size and (values.min() < -2 ** 31 or values.max() >= 2 ** 31):
+            problems.append(f"{g}/{name}_delta: values beyond int32")
+            values = np.zeros(values.shape, np.int64)
+        out[g][name] = values.astype(np.int32)
+    for g, name in COUNT_KEYS:
+        counts = np.asarray(out[g].pop(name[:-len("offsets")] + "counts"), np.int64)
+        out[g][name] = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    p = out["patches"]
+    for key in ("sae_deg", "normal_cone", "bounding_sphere"):
+        if key in p:
+            p[key] = np.asarray(p[key], np.float64)
+    if "normal_cone" in p and len(p["normal_cone"]):
+        p["normal_cone"][:, 3] = np.minimum(p["normal_cone"][:, 3], np.pi)  # float32 pi is over pi
+    at = out["atlas"]
+    at["normals"] = decode_normals(at.pop("normals_code"), problems)
+    at["index_map"] = quantize(at["normals"].astype(np.float64))
     return out
 
 

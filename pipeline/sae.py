@@ -172,10 +172,12 @@ def texture_sq(exact: np.ndarray, w: np.ndarray, tc: np.ndarray, tex: np.ndarray
     padded = pad(tex, gutter)
     x, y = _gutter_coords(padded, tc, gutter)
     exact = np.ascontiguousarray(exact, dtype=np.float64)
-    # compiled: the same per-sample bits as angle_deg(exact, read_back(t, tc, gutter))
+    half = padded.astype(np.float16)
+    # compiled: the same per-sample bits as angle_deg(exact, read_back(t, tc, gutter)); the index
+    # map quantizes the float16 normals (what a 2.3 pack stores and derives it from)
     return tuple(float(np.sum(w * np.degrees(readback_angles(np.ascontiguousarray(t, dtype=np.float64),
                                                              x, y, exact)) ** 2))
-                 for t in (padded.astype(np.float16), table[quantize(padded)]))
+                 for t in (half, table[quantize(half.astype(np.float64))]))
 
 
 def area_rms(sq: dict, area: np.ndarray) -> tuple[dict, dict]:

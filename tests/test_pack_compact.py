@@ -32,7 +32,7 @@ from conftest import model_path
 from nmcompile.artifact import read_artifact, write_artifact
 from nmcompile.nurbs import surface_points
 from nmcompile.pack_codec import (ERROR_MANTISSA_BITS, POSITION_STEP_OF_TOL, TEX_TEXEL_BITS, UV_MOVE_OF_TOL, VERSION,
-                                  layout_1_1, read_pack)
+                                  expand_2_3, layout_1_1, read_pack)
 
 NMCOMPILE = [sys.executable, "-m", "nmcompile.cli.main"]
 NMPREVIEW = [sys.executable, "-m", "nmcompile.preview.cli"]
@@ -53,12 +53,24 @@ def stage_atlas(pack):
     return read_artifact(path, schema="nmcompile.atlas")
 
 
+def as_2_2(pack, path):
+    """``pack`` (2.3) written as a 2.2 pack: its stored groups with 2.3's codes undone (the 2.2
+    writer: the 2.2 schema as it is)."""
+    raw = read_artifact(pack)
+    problems = []
+    groups = expand_2_3(raw.groups, problems)
+    assert not problems
+    write_artifact(path, "nmcompile.pack", groups, params=raw.params, inputs=raw.inputs, attrs=raw.attrs,
+                   version="2.2")
+    return path
+
+
 def as_2_0(pack, path):
-    """``pack`` (2.2) written as a 2.0 pack: its stored groups with the decoded float32 control points
+    """``pack`` (2.3) written as a 2.0 pack: its 2.2 groups with the decoded float32 control points
     in place of the coded ones, without 2.2's instance placements (the 2.0 writer: the 2.0 schema
     as it is)."""
     raw, dec = read_artifact(pack), read_pack(pack)
-    groups = {g: dict(ds) for g, ds in layout_1_1(raw.groups).items()}
+    groups = {g: dict(ds) for g, ds in layout_1_1(expand_2_3(raw.groups, [])).items()}
     del groups["patches"]["control_points_delta"]
     groups["patches"]["control_points"] = dec.groups["patches"]["control_points"]
     attrs = {k: v for k, v in raw.attrs.items() if not k.startswith("patches/")}
@@ -266,7 +278,7 @@ def test_info_json_reports_bytes_per_component(built):
     size = pack.stat().st_size
     assert sum(sb["datasets"].values()) == sb["total"] == sum(sb["groups"].values()) <= size
     assert sb["metadata"] == size - sb["total"] and sb["metadata"] >= 0
-    assert {"seamgraph/points/position_delta", "seamgraph/incidences/uv_delta", "atlas/normals",
+    assert {"seamgraph/points/position_delta", "seamgraph/incidences/uv_delta", "atlas/normals_code",
             "patches/control_points_delta"} <= set(sb["datasets"])
     assert all(n >= 0 for n in sb["datasets"].values())
     print(f"\n{pack.name}: {size} bytes; per group {sb['groups']}, metadata {sb['metadata']}")
@@ -349,25 +361,91 @@ def test_the_net_residuals_round_trip():
     assert np.count_nonzero(z.reshape(6, 5, 5)[1:, 1:]) == 0
 
 
-def test_a_2_0_pack_still_reads_everywhere(built, tmp_path):
-    """The 2.0 layout (float32 control points) of the same pack: read_pack gives the same arrays
-    (less 2.2's instance placements); check and info say what they say of the 2.2 pack."""
+@pytest.mark.parametrize("version", ["2.0", "2.2"])
+def test_an_older_2_x_pack_still_reads_everywhere(built, tmp_path, version):
+    """The 2.0 layout (float32 control points) and the 2.2 layout (before 2.3's codes) of the same
+    pack: read_pack gives the same arrays (2.0: less 2.2's instance placements); check and info
+    say what they say of the 2.3 pack."""
     pack, art, _ = built
-    old = as_2_0(pack, tmp_path / "old-2.0.nmpack")
+    old = (as_2_0 if version == "2.0" else as_2_2)(pack, tmp_path / f"old-{version}.nmpack")
     back = read_pack(old)
-    assert back.version == "2.0" and art.version == VERSION
+    assert back.version == version and art.version == VERSION
     assert back.attrs == art.attrs
-    for g, ds in layout_1_1(art.groups).items():
+    for g, ds in (layout_1_1(art.groups) if version == "2.0" else art.groups).items():
         assert set(back.groups[g]) == set(ds), g
         for k, v in ds.items():
+            assert np.asarray(back.groups[g][k]).dtype == np.asarray(v).dtype, (g, k)
             assert np.array_equal(back.groups[g][k], v), (g, k)
     for cmd in ("check", "info"):
         res = [subprocess.run(NMCOMPILE + [cmd, str(f), "--json"], capture_output=True, text=True) for f in (old, pack)]
         assert res[0].returncode == res[1].returncode == 0, (res[0].stderr, res[1].stderr)
         a, b = json.loads(res[0].stdout), json.loads(res[1].stdout)
-        assert a["version"] == "2.0" and b["version"] == VERSION
+        assert a["version"] == version and b["version"] == VERSION
         if cmd == "check":
             assert a["problems"] == b["problems"]
         else:
             for k in ("patches", "seam_vertices", "seam_edges", "free_edges", "sae_deg", "atlas"):
                 assert a[k] == b[k], k
+    if version == "2.2":
+        print(f"\n{pack.name}: 2.3 {pack.stat().st_size} bytes, 2.2 {old.stat().st_size} bytes")
+        assert pack.stat().st_size < 0.9 * old.stat().st_size
+
+
+def test_the_normals_code_is_lossless():
+    """Every float16 bit pattern of x, y and z (NaN, infinities, -0 and subnormals included) comes back
+    bit for bit, and so do random unit normals; a damaged code is named, not decoded."""
+    from nmcompile.pack_codec import decode_normals, encode_normals
+
+    rng = np.random.default_rng(7)
+    bits = np.concatenate([np.arange(2 ** 16), rng.integers(0, 2 ** 16, 5 * 2 ** 16)]).astype(np.uint16)
+    n = rng.permutation(bits).view(np.float16).reshape(-1, 64, 3)
+    problems = []
+    back = decode_normals(encode_normals(n), problems)
+    assert not problems and np.array_equal(back.view(np.uint16), n.view(np.uint16))
+    unit = rng.normal(size=(40, 50, 3))
+    unit = (unit / np.linalg.norm(unit, axis=-1, keepdims=True)).astype(np.float16)
+    code = encode_normals(unit)
+    assert np.array_equal(decode_normals(code, problems).view(np.uint16), unit.view(np.uint16)) and not problems
+    code[3, 5, 0] += 2 ** 20
+    decode_normals(code, problems)
+    assert problems == ["atlas/normals_code: x or y codes beyond float16"]
+
+
+def test_the_atlas_decodes_to_the_atlas_stage_normals_and_index_map(built):
+    """The 2.3 atlas (coded normals, index map derived) is the atlas stage's, texel for texel."""
+    pack, art, _ = built
+    at = stage_atlas(pack).groups["atlas"]
+    got = art.groups["atlas"]
+    flipped = art.groups["seamgraph/patches"]["flipped"]
+    if not np.any(flipped):
+        assert np.array_equal(got["normals"].view(np.uint16), at["normals"].view(np.uint16))
+        assert np.array_equal(got["index_map"], at["index_map"])
+
+
+def test_float32_cones_and_spheres_contain_the_float64_ones():
+    """Rounded cones hold every direction within the float64 cone (its rim sampled), rounded
+    spheres every point of the float64 sphere (its surface sampled), and SAE only rounds up."""
+    from nmcompile.pack_codec import round_up_cones, round_up_spheres
+
+    rng = np.random.default_rng(11)
+    axis = rng.normal(size=(500, 3))
+    axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+    cone = np.column_stack([axis, rng.uniform(0, np.pi, 500)])
+    cone[:5, 3] = [0.0, 1e-9, np.pi, np.pi - 1e-12, 1e-4]
+    c32 = round_up_cones(cone)
+    assert c32.dtype == np.float32
+    # rim directions of each float64 cone
+    t = rng.normal(size=(500, 3))
+    t -= np.sum(t * axis, axis=1, keepdims=True) * axis
+    t /= np.linalg.norm(t, axis=1, keepdims=True)
+    rim = np.cos(cone[:, 3:4]) * axis + np.sin(cone[:, 3:4]) * t
+    a32 = c32[:, :3].astype(np.float64)
+    ang = np.arccos(np.clip(np.sum(rim * a32, axis=1) / np.linalg.norm(a32, axis=1), -1, 1))
+    assert np.all(ang <= np.minimum(c32[:, 3].astype(np.float64), np.pi) + 1e-12)
+    centre = rng.uniform(-1e4, 1e4, (500, 3))
+    sphere = np.column_stack([centre, rng.uniform(0, 1e3, 500) ** rng.choice([1.0, 0.2], 500)])
+    s32 = round_up_spheres(sphere)
+    d = rng.normal(size=(500, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    far = centre + sphere[:, 3:4] * d
+    assert np.all(np.linalg.norm(far - s32[:, :3].astype(np.float64), axis=1) <= s32[:, 3].astype(np.float64))
