@@ -14,8 +14,9 @@ compile (each in a fresh process, ``-j 1`` or ``--jobs``: ``bench_compile.py --c
 OCCT's read + mesh at the same chordal tolerance. The best of each is
 printed as one JSON row (seconds, speedup, ``ratio_time`` and
 ``ratio_command`` of both, stage seconds of both) with whether the two
-``.nmpack`` files are the same bytes, then a markdown table and the
-geometric means. Nothing is asserted.
+``.nmpack`` files are the same bytes and their sizes against the static
+mesh (OCCT's, float32 positions and normals, uint32 indices), then a
+markdown table and the geometric means. Nothing is asserted.
 """
 
 from __future__ import annotations
@@ -90,19 +91,24 @@ def main() -> int:
                        **{f"ratio_command_{k}": round(command[k] / command["occt"], 2) for k in ("old", "new")},
                        **{f"stages_{k}": {s: round(v, 2) for s, v in best[k]["stages"].items()} for k in ("old", "new")},
                        same_bytes=(tmp / f"{m.stem}.old.0.nmpack").read_bytes()
-                       == (tmp / f"{m.stem}.new.0.nmpack").read_bytes())
+                       == (tmp / f"{m.stem}.new.0.nmpack").read_bytes(),
+                       **{f"bytes_{k}": (tmp / f"{m.stem}.{k}.0.nmpack").stat().st_size for k in ("old", "new")},
+                       mesh_bytes=best["occt"]["mesh_bytes"])
+            row.update({f"ratio_bytes_{k}": round(row[f"bytes_{k}"] / row["mesh_bytes"], 3) for k in ("old", "new")})
             rows.append(row)
             print(json.dumps(row), flush=True)
     print(f"\n| model | patches | {args.rev} s | now s | speedup | OCCT s | ratio_time | ratio_command | "
-          "stages now: " + " / ".join(STAGES) + " | same bytes |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          "stages now: " + " / ".join(STAGES) + " | same bytes | pack bytes | / static mesh |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['model']} | {r['patches']:,} | {r['old_s']} | {r['new_s']} | {r['speedup']} | {r['occt_s']} | "
               f"{r['ratio_time_old']} -> {r['ratio_time_new']} | {r['ratio_command_old']} -> {r['ratio_command_new']} | "
-              + " / ".join(str(r["stages_new"].get(s, "")) for s in STAGES) + f" | {r['same_bytes']} |")
+              + " / ".join(str(r["stages_new"].get(s, "")) for s in STAGES) + f" | {r['same_bytes']} | "
+              f"{r['bytes_old']:,} -> {r['bytes_new']:,} | {r['ratio_bytes_old']} -> {r['ratio_bytes_new']} |")
     geo = lambda k: round(math.exp(sum(math.log(r[k]) for r in rows) / len(rows)), 2)  # noqa: E731
     print(json.dumps({"models": len(rows), **{f"geomean_{k}": geo(k) for k in
-                      ("speedup", "ratio_time_old", "ratio_time_new", "ratio_command_old", "ratio_command_new")}}))
+                      ("speedup", "ratio_time_old", "ratio_time_new", "ratio_command_old", "ratio_command_new",
+                       "ratio_bytes_old", "ratio_bytes_new")}}))
     return 0
 
 

@@ -202,7 +202,7 @@ def child(args) -> int:
 
         art = read_artifact(out)
         row = dict(seconds=secs, stages={st.name: st.seconds for st in res.stages},
-                   patches=int(len(art.groups["patches"]["face_id"])), chord_tol_mm=float(art.attrs["chord_tol_mm"]),
+                   patches=int(len(art.groups["patches"]["degree_u"])), chord_tol_mm=float(art.attrs["chord_tol_mm"]),
                    import_s=import_s)
     else:
         secs, mesh_bytes, glb_bytes, tris, peak, import_s = occt_mesh(Path(args[1]), float(args[2]), Path(args[3]))

@@ -47,10 +47,10 @@ so nothing downstream of the file changes:
   points, so they hold for the quantized surface. Texture coordinates
   (s, t: ``s = x / (W - 1)`` of the patch texture's texels, ``atlas_rect``
   W x H) on a grid of ``2^-(TEX_TEXEL_BITS + ceil(log2(W - 1)))`` (resp. H),
-  the largest power of two <= 2^-12 texel: t(u, v) moves by <= ``sqrt(2)/2 *
-  2^-12`` = 1.7e-4 texel (measured 1.5e-4), well below the texture fit's
-  own ~1e-3 texel and about float32's resolution of s near 1 on a
-  4096-texel texture. Each patch's integer net is stored as parallelogram
+  the largest power of two <= 2^-10 texel (2.1 and 2.2: 2^-12): t(u, v)
+  moves by <= ``sqrt(2)/2 * 2^-10`` = 6.9e-4 texel, well below the texture
+  fit's own RMS error (0.02 texel on the car body; the 2 bits fewer saved
+  6 KB of its 211 KB). Each patch's integer net is stored as parallelogram
   residuals ``q[i, j] - q[i-1, j] - q[i, j-1] + q[i-1, j-1]`` (first row and
   column: differences; the first pole from the previous patch's first),
   zigzag uint32, chunked per column: a smooth net leaves small residuals
@@ -134,8 +134,11 @@ COMPACT_MAJOR = 2
 #: the layout :func:`encode` writes (2.0 packs, float32 control points, 2.1 packs, without
 #: instances/transform and part, and 2.2 packs, without 2.3's codes, still decode)
 VERSION = "2.3"
-#: texture coordinates of the control points on a grid of 2^-this texel of the patch's texture
-TEX_TEXEL_BITS = 12
+#: texture coordinates of the control points on a grid of 2^-this texel of the patch's texture (2.3;
+#: 2^-10 texel moves t(u, v) by <= 6.9e-4 texel, against the texture fit's RMS error of ~0.02 texel)
+TEX_TEXEL_BITS = 10
+#: the same for 2.1 and 2.2 packs
+TEX_TEXEL_BITS_2_1 = 12
 
 ERROR_KEYS = (("seamgraph/points", "error"), ("seamgraph/patches", "vanish_error"))
 # seamgraph/patches datasets that repeat patches/ (stored only where they differ)
@@ -147,7 +150,7 @@ INDEX_KEYS = (("seamgraph/loops", "row"), ("seamgraph/loops", "row_point"), ("se
 ADDED_2_2 = (("instances", "transform"), ("instances", "part"))
 # 2.3: integer sequences stored as zigzag-coded differences (``<name>_delta``)
 DELTA_KEYS = (("patches", "face_id"), ("seamgraph/chains", "point"), ("seamgraph/loops", "row"),
-              ("seamgraph/loops", "row_point"), ("seamgraph/loops", "patch"), ("seamgraph/incidences", "chain"),
+              ("seamgraph/loops", "patch"), ("seamgraph/incidences", "chain"),
               ("seamgraph/incidences", "loop"), ("seamgraph/incidences", "patch"), ("seamgraph/points", "parent"))
 # 2.3: CSR offsets stored as counts (``<base>_counts`` for ``<base>_offsets``)
 COUNT_KEYS = (("patches", "knots_u_offsets"), ("patches", "knots_v_offsets"), ("patches", "poles_offsets"),
@@ -205,15 +208,29 @@ def _undo_zigzag_deltas(z: np.ndarray) -> np.ndarray:
     return np.cumsum(_unzigzag(z), axis=0)
 
 
-def _pole_rows(offsets, n_poles_v):
-    """(start, end, poles per row) of each patch's control-point net; a net whose size is not a
-    multiple of n_poles_v (a damaged pack: the numeric checks name it) is taken as one row."""
+def _nets(offsets, n_poles_v):
+    """Per patch: (first pole, rows, poles per row) of its control-point net; a net whose size is
+    not a multiple of n_poles_v (a damaged pack: the numeric checks name it) is taken as one row."""
     off = np.asarray(offsets, np.int64)
-    nv = np.asarray(n_poles_v, np.int64)
-    for i in range(len(off) - 1):
-        a, b = int(off[i]), int(off[i + 1])
-        n = int(nv[i]) if i < len(nv) else 0
-        yield a, b, (n if n > 0 and (b - a) % n == 0 else max(b - a, 1))
+    counts = np.diff(off)
+    nv = np.zeros(len(counts), np.int64)
+    given = np.asarray(n_poles_v, np.int64)[:len(counts)]
+    nv[:len(given)] = given
+    whole = (nv > 0) & (counts % np.maximum(nv, 1) == 0)
+    cols = np.where(whole, nv, np.maximum(counts, 1))
+    return off[:-1], counts // cols, cols
+
+
+def _by_shape(offsets, n_poles_v):
+    """(first poles of the non-empty nets, [(index (k, rows * cols) of their poles, rows, cols), ...]
+    per net shape): the nets of one shape go through numpy together."""
+    start, rows, cols = _nets(offsets, n_poles_v)
+    full = rows * cols > 0
+    groups = []
+    for nr, nc in sorted(set(zip(rows[full].tolist(), cols[full].tolist()))):
+        sel = full & (rows == nr) & (cols == nc)
+        groups.append((start[sel][:, None] + np.arange(nr * nc), nr, nc))
+    return start[full], groups
 
 
 def _net_residuals(q: np.ndarray, offsets, n_poles_v) -> np.ndarray:
@@ -221,45 +238,40 @@ def _net_residuals(q: np.ndarray, offsets, n_poles_v) -> np.ndarray:
     patch's net (row-major, n_poles_v per row) the parallelogram prediction
     q[i-1, j] + q[i, j-1] - q[i-1, j-1] subtracted (the first row and column: the previous pole),
     the net's first pole from the previous net's first pole (the first from 0)."""
+    q = np.asarray(q, np.int64)
     r = np.zeros_like(q)
-    prev = np.zeros(q.shape[1:], np.int64)
-    for a, b, nv in _pole_rows(offsets, n_poles_v):
-        if b <= a:
-            continue
-        g = q[a:b].reshape(-1, nv, q.shape[1])
-        d = np.diff(np.diff(g, axis=0, prepend=0), axis=1, prepend=0)
-        d[0, 0] -= prev
-        prev = g[0, 0]
-        r[a:b] = d.reshape(-1, q.shape[1])
+    firsts, groups = _by_shape(offsets, n_poles_v)
+    for index, nr, nc in groups:
+        g = q[index].reshape(len(index), nr, nc, -1)
+        r[index] = np.diff(np.diff(g, axis=1, prepend=0), axis=2, prepend=0).reshape(len(index), nr * nc, -1)
+    if len(firsts):
+        r[firsts[1:]] -= q[firsts[:-1]]
     return _zigzag(r)
 
 
 def _undo_net_residuals(z: np.ndarray, offsets, n_poles_v) -> np.ndarray:
     r = _unzigzag(z)
     q = np.zeros_like(r)
-    prev = np.zeros(r.shape[1:], np.int64)
-    for a, b, nv in _pole_rows(offsets, n_poles_v):
-        if b <= a:
-            continue
-        d = r[a:b].reshape(-1, nv, r.shape[1]).copy()
-        d[0, 0] += prev
-        g = np.cumsum(np.cumsum(d, axis=1), axis=0)
-        prev = g[0, 0]
-        q[a:b] = g.reshape(-1, r.shape[1])
+    firsts, groups = _by_shape(offsets, n_poles_v)
+    if len(firsts):
+        r[firsts] = np.cumsum(r[firsts], axis=0)  # each net's first pole
+    for index, nr, nc in groups:
+        d = r[index].reshape(len(index), nr, nc, -1)
+        q[index] = np.cumsum(np.cumsum(d, axis=2), axis=1).reshape(len(index), nr * nc, -1)
     return q
 
 
-def tex_step_log2(rect) -> np.ndarray:
+def tex_step_log2(rect, texel_bits: int = TEX_TEXEL_BITS) -> np.ndarray:
     """(P, 2) int64: each patch's grid of texture coordinates (s, t) is 2^k units of s and t, the
     largest power of two <= 2^-TEX_TEXEL_BITS texel of its texture (s = x / (W - 1), t = y / (H - 1),
     ``atlas_rect`` width W, height H): k = -TEX_TEXEL_BITS - ceil(log2(max(W - 1, 1)))."""
     scale = np.maximum(np.asarray(rect, np.int64).reshape(-1, 4)[:, 2:4] - 1, 1)  # texels per unit
-    return np.array([-TEX_TEXEL_BITS - (int(x) - 1).bit_length() for x in scale.ravel()], np.int64).reshape(-1, 2)
+    return np.array([-texel_bits - (int(x) - 1).bit_length() for x in scale.ravel()], np.int64).reshape(-1, 2)
 
 
-def _tex_steps(rect, offsets) -> np.ndarray:
+def _tex_steps(rect, offsets, texel_bits: int = TEX_TEXEL_BITS) -> np.ndarray:
     """(NP, 2) grid steps of the control points' texture coordinates."""
-    k = np.clip(tex_step_log2(rect), -1000, 0).astype(np.int32)
+    k = np.clip(tex_step_log2(rect, texel_bits), -1000, 0).astype(np.int32)
     counts = np.diff(np.asarray(offsets, np.int64))
     if len(k) != len(counts):  # a damaged pack (the numeric checks name it): any grid decodes
         k = np.resize(k, (len(counts), 2)) if len(k) else np.zeros((len(counts), 2), np.int32)
@@ -284,12 +296,13 @@ def encode_control_points(p: dict, chord_tol: float) -> tuple[np.ndarray, float,
     return _net_residuals(q, off, nv), step, origin
 
 
-def decode_control_points(z, rect, offsets, n_poles_v, step, origin) -> np.ndarray:
-    """(NP, 5) float32 control points of a 2.1 pack's ``control_points_delta``."""
+def decode_control_points(z, rect, offsets, n_poles_v, step, origin, texel_bits: int = TEX_TEXEL_BITS) -> np.ndarray:
+    """(NP, 5) float32 control points of a 2.1+ pack's ``control_points_delta`` (``texel_bits``: 12 for
+    2.1 and 2.2 packs)."""
     q = _undo_net_residuals(np.asarray(z).reshape(-1, 5), offsets, n_poles_v)
     out = np.empty((len(q), 5), np.float32)
     out[:, :3] = np.asarray(origin, np.float64) + q[:, :3] * step
-    out[:, 3:] = q[:, 3:] * _tex_steps(rect, offsets)
+    out[:, 3:] = q[:, 3:] * _tex_steps(rect, offsets, texel_bits)
     return out
 
 
@@ -468,8 +481,9 @@ def decode(groups: dict, attrs: dict, version: str) -> tuple[dict, list[str]]:
         cp_delta = p.pop("control_points_delta")
         grid = _grid_attrs(attrs, POLE_STEP_ATTR, POLE_ORIGIN_ATTR, problems)
         if grid is not None:
+            bits = TEX_TEXEL_BITS if (int(major), int(minor or 0)) >= (2, 3) else TEX_TEXEL_BITS_2_1
             p["control_points"] = decode_control_points(cp_delta, p["atlas_rect"], p["poles_offsets"], p["n_poles_v"],
-                                                        *grid)
+                                                        *grid, texel_bits=bits)
     grid = _grid_attrs(attrs, STEP_ATTR, ORIGIN_ATTR, problems)
     pts = out["seamgraph/points"]
     delta = pts.pop("position_delta")
@@ -582,16 +596,63 @@ def round_up_spheres(sphere: np.ndarray) -> np.ndarray:
     return np.column_stack([centre, round_up_float32(sphere[:, 3] + move)])
 
 
+def _knot_box(p: dict) -> np.ndarray:
+    """(P, 4) float64: each patch's knot range (umin, umax, vmin, vmax), the first and last knots of
+    its B-spline domain; indices clipped into the knot vectors (a damaged pack still decodes)."""
+    cols = []
+    for axis in ("u", "v"):
+        knots = np.asarray(p[f"knots_{axis}"], np.float64)
+        off = np.asarray(p[f"knots_{axis}_offsets"], np.int64)
+        deg = np.asarray(p[f"degree_{axis}"], np.int64)
+        n = min(len(off) - 1, len(deg))
+        if not len(knots) or n <= 0:
+            cols += [np.zeros(max(n, 0))] * 2
+            continue
+        top = len(knots) - 1
+        cols += [knots[np.clip(off[:n] + deg[:n], 0, top)], knots[np.clip(off[1:n + 1] - deg[:n] - 1, 0, top)]]
+    return np.stack(cols, axis=1) if cols and len(cols[0]) else np.zeros((0, 4))
+
+
+def _domain_code(bits: np.ndarray, box: np.ndarray) -> np.ndarray:
+    """(P, 4) int64 ``bits`` (a float64 domain's, or a ``domain_code``) XOR the bits of the knot
+    box: the code of a domain (zero where they agree: every patch of the pcb, most of the
+    filleted part), and the domain's bits of a code."""
+    d = np.ascontiguousarray(bits, np.int64).reshape(-1, 4)
+    b = np.zeros(d.shape, np.float64)
+    b[:len(box)] = np.asarray(box, np.float64)[:len(d)]
+    return d ^ b.view(np.int64)
+
+
+def _row_points(p_loops: dict, inc: dict, chains: dict) -> np.ndarray:
+    """Point id of every loop row: row r is UV point r - uv_offsets[i] of incidence i, which is that
+    point of chain incidences/chain[i] in chain order (indices clipped: a damaged pack still
+    decodes, and the numeric checks name its rows)."""
+    row = np.asarray(p_loops["row"], np.int64)
+    uo = np.asarray(inc["uv_offsets"], np.int64)
+    point = np.asarray(chains["point"], np.int64)
+    if not (len(row) and len(point) and len(inc["chain"]) and len(chains["point_offsets"]) > 1):
+        return np.zeros(len(row), np.int64)
+    i = np.clip(np.searchsorted(uo, row, side="right") - 1, 0, len(inc["chain"]) - 1)
+    chain = np.clip(np.asarray(inc["chain"], np.int64)[i], 0, len(chains["point_offsets"]) - 2)
+    return point[np.clip(np.asarray(chains["point_offsets"], np.int64)[chain] + row - uo[i], 0, len(point) - 1)]
+
+
 def compact_2_3(stored: dict) -> dict:
     """The 2.3 groups of a pack's 2.2 groups (see the module notes); the normal cones and
     bounding spheres, computed later by the pack stage, go through :func:`round_up_cones` and
     :func:`round_up_spheres` there."""
     out = {g: dict(v) for g, v in stored.items()}
+    lp = out["seamgraph/loops"]
+    derived = _row_points(lp, out["seamgraph/incidences"], out["seamgraph/chains"])
+    if not np.array_equal(derived, np.asarray(lp["row_point"], np.int64)):  # the Seam Graph's invariant
+        raise ValueError("pack: loop rows whose point is not their incidence's chain point")
+    del lp["row_point"]
+    p = out["patches"]
+    p["domain_code"] = _domain_code(np.ascontiguousarray(p.pop("domain"), np.float64).view(np.int64), _knot_box(p))
     for g, name in DELTA_KEYS:
         out[g][name + "_delta"] = _zigzag(np.diff(np.asarray(out[g].pop(name), np.int64), prepend=0))
     for g, name in COUNT_KEYS:
         out[g][name[:-len("offsets")] + "counts"] = np.diff(np.asarray(out[g].pop(name), np.int64)).astype(np.uint32)
-    p = out["patches"]
     p["sae_deg"] = round_up_float32(p["sae_deg"])
     for key, rounded in (("normal_cone", round_up_cones), ("bounding_sphere", round_up_spheres)):
         if key in p:
@@ -617,6 +678,9 @@ def expand_2_3(stored: dict, problems: list) -> dict:
         counts = np.asarray(out[g].pop(name[:-len("offsets")] + "counts"), np.int64)
         out[g][name] = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
     p = out["patches"]
+    p["domain"] = _domain_code(p.pop("domain_code"), _knot_box(p)).view(np.float64)
+    lp = out["seamgraph/loops"]
+    lp["row_point"] = _row_points(lp, out["seamgraph/incidences"], out["seamgraph/chains"]).astype(np.int32)
     for key in ("sae_deg", "normal_cone", "bounding_sphere"):
         if key in p:
             p[key] = np.asarray(p[key], np.float64)

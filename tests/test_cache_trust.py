@@ -72,7 +72,7 @@ def test_every_artifact_carries_a_verified_content_hash(build_copy):
     # an in-place edit that keeps schema and HDF5 checksums valid is caught by read and check
     edited = ref.parent.parent / "edited.nmpack"
     shutil.copy(ref, edited)
-    _edit(edited, "patches/domain", lambda v: v * 1.0001)
+    _edit(edited, "patches/weights", lambda v: v * np.float32(1.0001))
     rep = check_artifact(edited)
     assert not rep["valid"] and "content_sha256" in rep["problems"][0]
     res = subprocess.run(NMCOMPILE + ["check", str(edited)], capture_output=True, text=True)
@@ -94,7 +94,7 @@ def test_another_models_artifact_copied_over_the_name_is_recomputed(build_copy, 
 def test_values_edited_in_cached_artifacts_are_recomputed(build_copy):
     ref, copy = build_copy
     out, work = copy()
-    edits = {"read": "patches/poles", "atlas": "atlas/normals", "pack": "patches/domain"}
+    edits = {"read": "patches/poles", "atlas": "atlas/normals", "pack": "patches/weights"}
     for stage, dataset in edits.items():
         _edit(artifact(work, stage), dataset, lambda v: (v + 1).astype(v.dtype))
     res = recompile(out)

@@ -9,7 +9,7 @@ the surface by <= chord_tol / 64, errors rounded up by < 2^-10, one grid
 point per Seam Graph point; and against the atlas stage artifact (the
 float32 control points 1.1 and 2.0 stored): the surfaces, evaluated densely,
 move by <= sqrt(3)/2 pole grid steps, the texture maps by <= sqrt(2)/2 *
-2^-12 texel. A 1.1 pack and a 2.0 pack of the same arrays (written through
+2^-10 texel. A 1.1 pack and a 2.0 and a 2.2 pack of the same arrays (written through
 ``write_artifact`` with their schemas, the old writers) still read
 everywhere; a newer major version is refused in one line naming the file.
 """
@@ -56,10 +56,17 @@ def stage_atlas(pack):
 def as_2_2(pack, path):
     """``pack`` (2.3) written as a 2.2 pack: its stored groups with 2.3's codes undone (the 2.2
     writer: the 2.2 schema as it is)."""
+    from nmcompile.pack_codec import TEX_TEXEL_BITS, TEX_TEXEL_BITS_2_1, _net_residuals, _undo_net_residuals
+
     raw = read_artifact(pack)
     problems = []
     groups = expand_2_3(raw.groups, problems)
     assert not problems
+    # 2.2's texture grid is 2^-12 texel: the same values, 4x the integers
+    p = groups["patches"]
+    q = _undo_net_residuals(p["control_points_delta"], p["poles_offsets"], p["n_poles_v"])
+    q[:, 3:] <<= TEX_TEXEL_BITS_2_1 - TEX_TEXEL_BITS
+    p["control_points_delta"] = _net_residuals(q, p["poles_offsets"], p["n_poles_v"])
     write_artifact(path, "nmcompile.pack", groups, params=raw.params, inputs=raw.inputs, attrs=raw.attrs,
                    version="2.2")
     return path
@@ -318,9 +325,9 @@ def test_control_points_move_the_surfaces_within_the_grid_bound(built):
 
 
 def test_texture_coordinates_move_by_a_small_fraction_of_a_texel(built):
-    """s, t on each patch's grid of <= 2^-12 texel of its texture: t(u, v), measured in that
-    patch's texels on a 33 x 33 grid, moves by <= sqrt(2)/2 * 2^-12 texel (1.7e-4; the texture
-    fit's own errors are ~1e-3 texel)."""
+    """s, t on each patch's grid of <= 2^-10 texel of its texture: t(u, v), measured in that
+    patch's texels on a 33 x 33 grid, moves by <= sqrt(2)/2 * 2^-10 texel (6.9e-4; the texture
+    fit's own RMS errors are ~2e-2 texel)."""
     from nmcompile.model import Patches
 
     pack, art, _ = built
