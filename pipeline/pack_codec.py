@@ -623,18 +623,112 @@ def _domain_code(bits: np.ndarray, box: np.ndarray) -> np.ndarray:
     return d ^ b.view(np.int64)
 
 
-def _row_points(p_loops: dict, inc: dict, chains: dict) -> np.ndarray:
+def _offsets(counts) -> np.ndarray:
+    return np.concatenate([[0], np.cumsum(np.asarray(counts, np.int64))]).astype(np.int64)
+
+
+def _clipped(index, n: int) -> np.ndarray:
+    return np.clip(np.asarray(index, np.int64), 0, max(n - 1, 0))
+
+
+def _rational(G: dict) -> np.ndarray:
+    """1 where a patch's weights are not all equal."""
+    p = G["patches"]
+    w = np.asarray(p["weights"], np.float64)
+    off = np.asarray(p["poles_offsets"], np.int64)
+    out = np.zeros(len(off) - 1, np.uint8)
+    full = np.nonzero((np.diff(off) > 0) & (off[:-1] < len(w)))[0]
+    if len(full):
+        start = off[full]
+        out[full] = np.maximum.reduceat(w, start) != np.minimum.reduceat(w, start)
+    return out
+
+
+def _loop_patch(G: dict) -> np.ndarray:
+    """Each loop's patch: the loops come patch by patch (seamgraph/patches/loop_offsets)."""
+    off = np.asarray(G["seamgraph/patches"]["loop_offsets"], np.int64)
+    return np.repeat(np.arange(len(off) - 1), np.diff(off)).astype(np.int32)
+
+
+def _loop_outer(G: dict) -> np.ndarray:
+    """1 for each patch's first loop (the outer one comes first)."""
+    off = np.asarray(G["seamgraph/patches"]["loop_offsets"], np.int64)
+    out = np.zeros(int(off[-1]) if len(off) else 0, np.uint8)
+    out[off[:-1][np.diff(off) > 0]] = 1
+    return out
+
+
+def _incidence_patch(G: dict) -> np.ndarray:
+    """Each incidence's patch: its loop's."""
+    patch = np.asarray(G["seamgraph/loops"]["patch"], np.int32)
+    loop = G["seamgraph/incidences"]["loop"]
+    return patch[_clipped(loop, len(patch))] if len(patch) else np.zeros(len(loop), np.int32)
+
+
+def _row_points(G: dict) -> np.ndarray:
     """Point id of every loop row: row r is UV point r - uv_offsets[i] of incidence i, which is that
     point of chain incidences/chain[i] in chain order (indices clipped: a damaged pack still
     decodes, and the numeric checks name its rows)."""
-    row = np.asarray(p_loops["row"], np.int64)
+    lp, inc, chains = G["seamgraph/loops"], G["seamgraph/incidences"], G["seamgraph/chains"]
+    row = np.asarray(lp["row"], np.int64)
     uo = np.asarray(inc["uv_offsets"], np.int64)
-    point = np.asarray(chains["point"], np.int64)
-    if not (len(row) and len(point) and len(inc["chain"]) and len(chains["point_offsets"]) > 1):
-        return np.zeros(len(row), np.int64)
-    i = np.clip(np.searchsorted(uo, row, side="right") - 1, 0, len(inc["chain"]) - 1)
-    chain = np.clip(np.asarray(inc["chain"], np.int64)[i], 0, len(chains["point_offsets"]) - 2)
-    return point[np.clip(np.asarray(chains["point_offsets"], np.int64)[chain] + row - uo[i], 0, len(point) - 1)]
+    point = np.asarray(chains["point"], np.int32)
+    co = np.asarray(chains["point_offsets"], np.int64)
+    if not (len(row) and len(point) and len(inc["chain"]) and len(co) > 1):
+        return np.zeros(len(row), np.int32)
+    i = _clipped(np.searchsorted(uo, row, side="right") - 1, len(inc["chain"]))
+    chain = _clipped(np.asarray(inc["chain"], np.int64)[i], len(co) - 1)
+    return point[_clipped(co[chain] + row - uo[i], len(point))]
+
+
+def _chain_ends(G: dict) -> np.ndarray:
+    """1 for the points that end a chain (the graph vertices)."""
+    ch = G["seamgraph/chains"]
+    co = np.asarray(ch["point_offsets"], np.int64)
+    point = np.asarray(ch["point"], np.int64)
+    out = np.zeros(len(G["seamgraph/points"]["error"]), np.uint8)
+    full = np.diff(co) > 0
+    if len(out) and len(point):
+        out[_clipped(point[_clipped(co[:-1][full], len(point))], len(out))] = 1
+        out[_clipped(point[_clipped(co[1:][full] - 1, len(point))], len(out))] = 1
+    return out
+
+
+def _row_ends(G: dict) -> np.ndarray:
+    """1 for the loop rows on a graph vertex (a chain end, always kept)."""
+    gv = np.asarray(G["seamgraph/points"]["graph_vertex"], np.uint8)
+    rp = G["seamgraph/loops"]["row_point"]
+    return gv[_clipped(rp, len(gv))] if len(gv) else np.zeros(len(rp), np.uint8)
+
+
+# 2.3: datasets stored only where they differ from what the rest of the pack implies, in the order
+# a reader derives them (each from datasets stored or derived before it)
+DERIVED = (
+    (("patches", "poles_offsets"), lambda G: _offsets(np.multiply(G["patches"]["n_poles_u"], G["patches"]["n_poles_v"],
+                                                                  dtype=np.int64))),
+    (("patches", "knots_u_offsets"), lambda G: _offsets(np.add(G["patches"]["n_poles_u"], G["patches"]["degree_u"],
+                                                               dtype=np.int64) + 1)),
+    (("patches", "knots_v_offsets"), lambda G: _offsets(np.add(G["patches"]["n_poles_v"], G["patches"]["degree_v"],
+                                                               dtype=np.int64) + 1)),
+    (("patches", "rational"), _rational),
+    (("seamgraph/loops", "patch"), _loop_patch),
+    (("seamgraph/loops", "outer"), _loop_outer),
+    (("seamgraph/incidences", "patch"), _incidence_patch),
+    (("seamgraph/loops", "row_point"), _row_points),
+    (("seamgraph/points", "graph_vertex"), _chain_ends),
+    (("seamgraph/loops", "row_end"), _row_ends),
+)
+# where a derived CSR offsets dataset points
+DERIVED_FLAT = {("patches", "poles_offsets"): ("patches", "weights"), ("patches", "knots_u_offsets"): ("patches", "knots_u"),
+                ("patches", "knots_v_offsets"): ("patches", "knots_v")}
+
+
+def _stored_name(g: str, name: str) -> str:
+    if (g, name) in COUNT_KEYS:
+        return name[:-len("offsets")] + "counts"
+    if (g, name) in DELTA_KEYS:
+        return name + "_delta"
+    return name
 
 
 def compact_2_3(stored: dict) -> dict:
@@ -642,17 +736,18 @@ def compact_2_3(stored: dict) -> dict:
     bounding spheres, computed later by the pack stage, go through :func:`round_up_cones` and
     :func:`round_up_spheres` there."""
     out = {g: dict(v) for g, v in stored.items()}
-    lp = out["seamgraph/loops"]
-    derived = _row_points(lp, out["seamgraph/incidences"], out["seamgraph/chains"])
-    if not np.array_equal(derived, np.asarray(lp["row_point"], np.int64)):  # the Seam Graph's invariant
-        raise ValueError("pack: loop rows whose point is not their incidence's chain point")
-    del lp["row_point"]
+    implied = [(g, name) for (g, name), derive in DERIVED
+               if np.array_equal(derive(stored), np.asarray(stored[g][name]))]
     p = out["patches"]
     p["domain_code"] = _domain_code(np.ascontiguousarray(p.pop("domain"), np.float64).view(np.int64), _knot_box(p))
+    for g, name in implied:
+        del out[g][name]
     for g, name in DELTA_KEYS:
-        out[g][name + "_delta"] = _zigzag(np.diff(np.asarray(out[g].pop(name), np.int64), prepend=0))
+        if name in out[g]:
+            out[g][name + "_delta"] = _zigzag(np.diff(np.asarray(out[g].pop(name), np.int64), prepend=0))
     for g, name in COUNT_KEYS:
-        out[g][name[:-len("offsets")] + "counts"] = np.diff(np.asarray(out[g].pop(name), np.int64)).astype(np.uint32)
+        if name in out[g]:
+            out[g][_stored_name(g, name)] = np.diff(np.asarray(out[g].pop(name), np.int64)).astype(np.uint32)
     p["sae_deg"] = round_up_float32(p["sae_deg"])
     for key, rounded in (("normal_cone", round_up_cones), ("bounding_sphere", round_up_spheres)):
         if key in p:
@@ -669,18 +764,27 @@ def expand_2_3(stored: dict, problems: list) -> dict:
 
     out = {g: dict(v) for g, v in stored.items()}
     for g, name in DELTA_KEYS:  # int32, as 2.2 stored them
+        if name + "_delta" not in out[g]:
+            continue
         values = np.cumsum(_unzigzag(out[g].pop(name + "_delta")))
         if values.size and (values.min() < -2 ** 31 or values.max() >= 2 ** 31):
             problems.append(f"{g}/{name}_delta: values beyond int32")
             values = np.zeros(values.shape, np.int64)
         out[g][name] = values.astype(np.int32)
     for g, name in COUNT_KEYS:
-        counts = np.asarray(out[g].pop(name[:-len("offsets")] + "counts"), np.int64)
-        out[g][name] = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        if _stored_name(g, name) in out[g]:
+            out[g][name] = _offsets(out[g].pop(_stored_name(g, name)))
+    for (g, name), derive in DERIVED:
+        if name not in out[g]:
+            out[g][name] = derive(out)
+            if (g, name) in DERIVED_FLAT:
+                fg, fname = DERIVED_FLAT[(g, name)]
+                need, have = int(out[g][name][-1]), len(out[fg][fname])
+                if need != have:
+                    problems.append(f"{fg}/{fname}: {have} entries, but the patches' degrees and poles need {need}")
+                    out[g][name] = np.minimum(out[g][name], have)
     p = out["patches"]
     p["domain"] = _domain_code(p.pop("domain_code"), _knot_box(p)).view(np.float64)
-    lp = out["seamgraph/loops"]
-    lp["row_point"] = _row_points(lp, out["seamgraph/incidences"], out["seamgraph/chains"]).astype(np.int32)
     for key in ("sae_deg", "normal_cone", "bounding_sphere"):
         if key in p:
             p[key] = np.asarray(p[key], np.float64)

@@ -456,3 +456,32 @@ def test_float32_cones_and_spheres_contain_the_float64_ones():
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     far = centre + sphere[:, 3:4] * d
     assert np.all(np.linalg.norm(far - s32[:, :3].astype(np.float64), axis=1) <= s32[:, 3].astype(np.float64))
+
+
+def test_implied_datasets_are_stored_where_they_differ(built):
+    """The datasets 2.3 leaves out where the rest of the pack implies them come back as they were,
+    and one that differs from its implication (an edited flag, an odd point id) is stored and
+    comes back too."""
+    from nmcompile.pack_codec import DERIVED, compact_2_3
+
+    pack, _, _ = built
+    groups = expand_2_3(read_artifact(pack).groups, [])
+    stored = compact_2_3(groups)
+    implied = [(g, n) for (g, n), _ in DERIVED if n not in stored[g] and f"{n}_delta" not in stored[g]
+               and n.replace("offsets", "counts") not in stored[g]]
+    assert len(implied) == len(DERIVED), implied  # a pack nmcompile writes implies every one
+    edited = {g: dict(ds) for g, ds in groups.items()}
+    edited["patches"]["rational"] = groups["patches"]["rational"] ^ 1
+    edited["seamgraph/points"]["graph_vertex"] = groups["seamgraph/points"]["graph_vertex"].copy()
+    edited["seamgraph/points"]["graph_vertex"][-1] ^= 1
+    edited["seamgraph/loops"]["row_point"] = groups["seamgraph/loops"]["row_point"][::-1].copy()
+    problems = []
+    back = expand_2_3(compact_2_3(edited), problems)
+    assert not problems
+    assert {"rational", "graph_vertex", "row_point"} <= set(compact_2_3(edited)["patches"]) | set(
+        compact_2_3(edited)["seamgraph/points"]) | set(compact_2_3(edited)["seamgraph/loops"])
+    for g, ds in edited.items():
+        for k, v in ds.items():
+            if k not in ("normal_cone", "bounding_sphere", "sae_deg"):  # rounded up again
+                assert np.array_equal(np.asarray(back[g][k]).view(np.uint8), np.asarray(v).view(np.uint8)) \
+                    if np.asarray(v).dtype.kind == "f" else np.array_equal(back[g][k], v), (g, k)
