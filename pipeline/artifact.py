@@ -78,7 +78,8 @@ Why the writer looks the way it does
   silently returning wrong numbers.  Datasets over 64 bytes are compressed
   (at 1 KiB, the car body pack's five per-patch flag datasets stayed 1,012
   bytes each, against about 40 compressed); smaller ones are one
-  uncompressed chunk (about 40 bytes more than contiguous storage); the v110 format checksums the metadata.  Strings (datasets and
+  uncompressed chunk (about 40 bytes more than contiguous storage); the
+  v110 format checksums the metadata.  Strings (datasets and
   text attributes such as ``params``/``inputs``) are fixed-length rather than
   variable-length: variable-length payloads live in the HDF5 global heap,
   which has no checksum, and HDF5 2.0 was seen to hang (not fail) reading a
@@ -816,6 +817,9 @@ def _create_group(parent: h5py.Group, name: str) -> h5py.Group:
     return h5py.Group(h5py.h5g.create(parent.id, name.encode("utf-8"), gcpl=gcpl))
 
 
+_HDF5: Any = None  # the ctypes handle, once looked up (False: not reachable)
+
+
 def _hdf5_library():
     """The HDF5 library h5py is linked with, through ctypes (dlsym on h5py's own extension also
     searches what it links), or None where that fails."""
@@ -834,9 +838,6 @@ def _hdf5_library():
     return _HDF5 or None
 
 
-_HDF5: Any = None
-
-
 def _new_file(name: str) -> h5py.File:
     """An empty in-memory HDF5 file for :func:`write_artifact`: the pinned format, no times,
     compact attributes on the root and minimized dataset headers (see the module notes)."""
@@ -853,7 +854,8 @@ def _new_file(name: str) -> h5py.File:
 
 def _minimize_headers(f: h5py.File) -> None:
     """Datasets created in ``f`` get object headers sized to their messages (HDF5 >= 1.10.5);
-    left as HDF5's default where the library cannot be reached (valid files, a few KB larger)."""
+    left as HDF5's default where the library cannot be reached (valid files, a few KB larger, and
+    so other bytes than elsewhere: h5py's wheels and distribution builds all link it)."""
     lib = _hdf5_library()
     if lib is not None and lib.H5Fset_dset_no_attrs_hint(f.id.id, 1) < 0:
         raise ArtifactError(f.filename, "HDF5 refused minimized dataset headers")

@@ -72,23 +72,28 @@ so nothing downstream of the file changes:
 - 2.3 (:func:`compact_2_3` / :func:`expand_2_3`): CSR offsets as counts,
   the integer index sequences (:data:`DELTA_KEYS`) as zigzag-coded
   differences (both: small numbers where offsets and point ids grow
-  steadily), the atlas normals as a lossless code of their float16 bits
-  (:func:`encode_normals`), the index map not at all (``sae.quantize`` of
-  those normals, which is how the atlas stage makes it), and bounding
+  steadily); what the rest of the pack implies (:data:`DERIVED`: loop
+  rows' points, loops' and incidences' patches, outer loops, graph
+  vertices, chain-end rows, rational flags, knot and pole counts) only
+  where it differs from that; the domain XOR its knot range; the atlas
+  normals as a lossless code of their float16 bits
+  (:func:`encode_normals`) and the index map not at all (``sae.quantize``
+  of those normals, which is how the atlas stage makes it); bounding
   spheres, normal cones and SAE float32, each rounded so that it still
   holds what the float64 value held (:func:`round_up_spheres`,
-  :func:`round_up_cones`). The schema's ``gzip_level`` is 9, and the
-  artifact layer's HDF5 headers are minimized. Car body 309,682 -> 219,806
-  bytes (2.2 -> 2.3 on the same build), pcb 92,588 -> 50,778, filleted part
-  67,870 -> 45,167.
+  :func:`round_up_cones`); texture coordinates 2 bits coarser (above). The
+  schema's ``gzip_level`` is 9, and the artifact layer's HDF5 headers are
+  minimized. 2.2 -> 2.3 on the same build: car body 309,682 -> 201,899
+  bytes, pcb 92,588 -> 45,192, filleted part 67,870 -> 40,510.
 
 Contributor notes (2.3): HDF5's own metadata was 26 KB of each small pack,
 more than half of the filleted part, so the container changes came first
-(``artifact``'s notes). Measured and not taken: recomputing the bounding
+(``artifact``'s notes), then fewer datasets (each costs about 225 bytes of
+headers and index). Measured and not taken: recomputing the bounding
 spheres on reading (exact, but 0.23 s per read of the car body against
-0.04 s for the whole decode); dropping s, t to 2^-10 texel (6 KB on the car
-body, but it moves the texture map); compact link storage in groups (no
-gain once headers are minimized).
+0.04 s for the whole decode); compact link storage in groups (no gain once
+headers are minimized); lossy atlas normals (the lossless code already
+took 70 -> 53 KB on the car body, and every shading figure would move).
 
 Example::
 
