@@ -12,6 +12,8 @@ move by <= sqrt(3)/2 pole grid steps, the texture maps by <= sqrt(2)/2 *
 2^-10 texel. A 1.1 pack and a 2.0 and a 2.2 pack of the same arrays (written through
 ``write_artifact`` with their schemas, the old writers) still read
 everywhere; a newer major version is refused in one line naming the file.
+And the bytes: 2.3 under 0.9x the 2.2 pack of the same build, and at most
+a quarter of OCCT's static mesh at the same tolerance (issue 12).
 """
 
 from __future__ import annotations
@@ -485,3 +487,36 @@ def test_implied_datasets_are_stored_where_they_differ(built):
             if k not in ("normal_cone", "bounding_sphere", "sae_deg"):  # rounded up again
                 assert np.array_equal(np.asarray(back[g][k]).view(np.uint8), np.asarray(v).view(np.uint8)) \
                     if np.asarray(v).dtype.kind == "f" else np.array_equal(back[g][k], v), (g, k)
+
+
+def test_the_pack_is_under_a_quarter_of_the_static_mesh(built):
+    """Issue 12's bytes target, against OCCT's own mesh of the model at the pack's chordal tolerance
+    (BRepMesh_IncrementalMesh, 0.5 rad, as bench_compile): float32 positions and normals and uint32
+    indices. 2.2 packs were 0.346 of it on the filleted part."""
+    from OCP.BRep import BRep_Tool
+    from OCP.BRepMesh import BRepMesh_IncrementalMesh
+    from OCP.BRepTools import BRepTools
+    from OCP.STEPControl import STEPControl_Reader
+    from OCP.TopAbs import TopAbs_FACE
+    from OCP.TopExp import TopExp_Explorer
+    from OCP.TopLoc import TopLoc_Location
+    from OCP.TopoDS import TopoDS
+
+    pack, art, _ = built
+    reader = STEPControl_Reader()
+    reader.ReadFile(str(model_path(pack.stem + ".step")))
+    reader.TransferRoots()
+    shape = reader.OneShape()
+    BRepTools.Clean_s(shape)
+    BRepMesh_IncrementalMesh(shape, float(art.attrs["chord_tol_mm"]), False, 0.5, False)
+    nodes = triangles = 0
+    exp = TopExp_Explorer(shape, TopAbs_FACE)
+    while exp.More():
+        tri = BRep_Tool.Triangulation_s(TopoDS.Face_s(exp.Current()), TopLoc_Location())
+        if tri is not None:
+            nodes, triangles = nodes + tri.NbNodes(), triangles + tri.NbTriangles()
+        exp.Next()
+    mesh = nodes * 24 + triangles * 12
+    ratio = pack.stat().st_size / mesh
+    print(f"\n{pack.name}: {pack.stat().st_size} bytes, static mesh {mesh} ({triangles} triangles): {ratio:.3f}")
+    assert triangles > 0 and ratio <= 0.25
