@@ -471,6 +471,8 @@ def decode(groups: dict, attrs: dict, version: str) -> tuple[dict, list[str]]:
     problems: list[str] = []
     if (int(major), int(minor or 0)) >= (2, 3):
         out = expand_2_3(groups, problems)
+        if problems:  # what follows would decode against inconsistent sizes
+            return out, problems
     else:
         out = {g: dict(v) for g, v in groups.items()}
     p, sp = out["patches"], out["seamgraph/patches"]
@@ -784,6 +786,11 @@ def expand_2_3(stored: dict, problems: list) -> dict:
             out[g][name] = derive(out)
             if (g, name) in DERIVED_FLAT:
                 fg, fname = DERIVED_FLAT[(g, name)]
+                counts = np.diff(out[g][name])
+                if np.any(counts < 0):
+                    problems.append(f"{g}/{name[:-len('offsets')]}counts: {int((counts < 0).sum())} negative, "
+                                    "from the patches' degrees and poles")
+                    out[g][name] = _offsets(np.maximum(counts, 0))
                 need, have = int(out[g][name][-1]), len(out[fg][fname])
                 if need != have:
                     problems.append(f"{fg}/{fname}: {have} entries, but the patches' degrees and poles need {need}")

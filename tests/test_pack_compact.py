@@ -520,3 +520,33 @@ def test_the_pack_is_under_a_quarter_of_the_static_mesh(built):
     ratio = pack.stat().st_size / mesh
     print(f"\n{pack.name}: {pack.stat().st_size} bytes, static mesh {mesh} ({triangles} triangles): {ratio:.3f}")
     assert triangles > 0 and ratio <= 0.25
+
+
+_FIRST = {"n_poles_u": -5, "degree_u": 1000}
+
+
+@pytest.mark.parametrize("group, name", [("patches", "n_poles_u"), ("patches", "degree_u"),
+                                         ("atlas", "normals_code"), ("seamgraph/points", "parent_delta"),
+                                         ("patches", "domain_code"), ("seamgraph/loops", "row_delta")])
+def test_a_pack_whose_codes_do_not_decode_is_refused_in_one_line(compiled, tmp_path, group, name):
+    """Edited 2.3 datasets written with a valid content hash (so only decoding can tell): info and
+    the previewer refuse the file in one line naming it, exit 65, no internal error."""
+    pack = compiled("filleted_part.step")
+    art = read_artifact(pack)
+    groups = {g: dict(ds) for g, ds in art.groups.items()}
+    v = np.asarray(groups[group][name])
+    if name in _FIRST:
+        v = v.copy()
+        v[0] = _FIRST[name]
+    elif name == "domain_code":
+        v = v ^ np.int64(0x7FF0000000000000)  # infinities and NaNs
+    else:
+        v = (v.astype(np.int64) + 2 ** 31 + 7).astype(v.dtype)  # differences summing past int32 / float16
+    groups[group][name] = v
+    f = tmp_path / f"edited-{name}.nmpack"
+    write_artifact(f, art.schema, groups, params=art.params, inputs=art.inputs, attrs=art.attrs, version=art.version)
+    for cmd in (NMCOMPILE + ["info", str(f)], NMPREVIEW + [str(f), "-o", str(tmp_path / "x.png"), "--size", "64x48"]):
+        res = subprocess.run(cmd, capture_output=True, text=True)
+        lines = res.stderr.strip().splitlines()
+        assert res.returncode == 65 and len(lines) == 1 and str(f) in lines[0], res.stderr
+        assert "internal error" not in res.stderr
