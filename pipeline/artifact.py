@@ -429,24 +429,19 @@ def _check_schema_doc(doc: Any) -> list[str]:
                         _parse_dim(entry)
                     except ValueError as exc:
                         problems.append(f"{label}: {exc}")
-            target = ddoc.get("offsets_of")
-            if target is not None:
+            for key, dtypes, kind in (("offsets_of", ("int64",), "int64"),
+                                      ("counts_of", ("uint8", "uint16", "uint32"), "unsigned integers")):
+                target = ddoc.get(key)
+                if target is None:
+                    continue
+                word = key[:-len("_of")]
                 tg, tn = _offsets_target(gname, target)
                 if tn not in groups.get(tg, {}).get("datasets", {}):
-                    problems.append(f"{label}: offsets_of names unknown dataset {target!r}")
-                if ddoc.get("dtype") != "int64":
-                    problems.append(f"{label}: offsets must be int64")
+                    problems.append(f"{label}: {key} names unknown dataset {target!r}")
+                if ddoc.get("dtype") not in dtypes:
+                    problems.append(f"{label}: {word} must be {kind}")
                 if not isinstance(shape, list) or len(shape) != 1:
-                    problems.append(f"{label}: offsets must be one-dimensional")
-            target = ddoc.get("counts_of")
-            if target is not None:
-                tg, tn = _offsets_target(gname, target)
-                if tn not in groups.get(tg, {}).get("datasets", {}):
-                    problems.append(f"{label}: counts_of names unknown dataset {target!r}")
-                if ddoc.get("dtype") not in ("uint8", "uint16", "uint32"):
-                    problems.append(f"{label}: counts must be unsigned integers")
-                if not isinstance(shape, list) or len(shape) != 1:
-                    problems.append(f"{label}: counts must be one-dimensional")
+                    problems.append(f"{label}: {word} must be one-dimensional")
             columns = ddoc.get("chunk_columns", False)
             if not isinstance(columns, bool):
                 problems.append(f"{label}: chunk_columns must be true or false")
@@ -554,6 +549,10 @@ def _check_structure(doc: dict, items: Mapping[tuple[str, str], Any], *, from_fi
     return problems
 
 
+def _rows(flat) -> int:
+    return int(np.shape(flat)[0]) if np.ndim(flat) else 1
+
+
 def _check_offsets(doc: dict, arrays: Mapping[tuple[str, str], np.ndarray]) -> list[str]:
     """CSR offsets: int64, start at 0, non-decreasing, end at len(flat); CSR counts: sum to len(flat)."""
     problems: list[str] = []
@@ -564,7 +563,7 @@ def _check_offsets(doc: dict, arrays: Mapping[tuple[str, str], np.ndarray]) -> l
             if target is not None and counts is not None and np.ndim(counts) == 1:
                 tg, tn = _offsets_target(gname, target)
                 flat = arrays.get((tg, tn))
-                n = 0 if flat is None else (int(np.shape(flat)[0]) if np.ndim(flat) else 1)
+                n = 0 if flat is None else _rows(flat)
                 total = int(np.asarray(counts, np.int64).sum())
                 if total != n:
                     problems.append(f"{_label(gname, dname)}: counts add up to {total} but "
@@ -594,7 +593,7 @@ def _check_offsets(doc: dict, arrays: Mapping[tuple[str, str], np.ndarray]) -> l
                     problems.append(f"{label}: offsets end at {int(off[-1])} but "
                                     f"{_label(tg, tn)} is missing")
             else:
-                n = int(np.shape(flat)[0]) if np.ndim(flat) else 1
+                n = _rows(flat)
                 if int(off[-1]) != n:
                     problems.append(f"{label}: offsets end at {int(off[-1])} but "
                                     f"{_label(tg, tn)} has {n} entries")

@@ -469,7 +469,8 @@ def decode(groups: dict, attrs: dict, version: str) -> tuple[dict, list[str]]:
     from .sae import normal_table
 
     problems: list[str] = []
-    if (int(major), int(minor or 0)) >= (2, 3):
+    since_2_3 = (int(major), int(minor or 0)) >= (2, 3)
+    if since_2_3:
         out = expand_2_3(groups, problems)
         if problems:  # what follows would decode against inconsistent sizes
             return out, problems
@@ -488,7 +489,7 @@ def decode(groups: dict, attrs: dict, version: str) -> tuple[dict, list[str]]:
         cp_delta = p.pop("control_points_delta")
         grid = _grid_attrs(attrs, POLE_STEP_ATTR, POLE_ORIGIN_ATTR, problems)
         if grid is not None:
-            bits = TEX_TEXEL_BITS if (int(major), int(minor or 0)) >= (2, 3) else TEX_TEXEL_BITS_2_1
+            bits = TEX_TEXEL_BITS if since_2_3 else TEX_TEXEL_BITS_2_1
             p["control_points"] = decode_control_points(cp_delta, p["atlas_rect"], p["poles_offsets"], p["n_poles_v"],
                                                         *grid, texel_bits=bits)
     grid = _grid_attrs(attrs, STEP_ATTR, ORIGIN_ATTR, problems)
