@@ -54,8 +54,8 @@ def _finite(what: str, *arrays) -> None:
             raise ValueError(f"{what} has non-finite or out-of-range numbers (beyond {NUMBER_LIMIT:g})")
 
 
-def collect_faces(leaves: list, topo: Topology, material: Callable, reject: Callable | None = None
-                  ) -> tuple[list[dict], list[tuple]]:
+def collect_faces(leaves: list, topo: Topology, material: Callable, reject: Callable | None = None,
+                  jobs: int = 1) -> tuple[list[dict], list[tuple]]:
     """Every distinct face of the placed ``leaves``: (patches, skipped).
 
     A patch is a dict (face_id, instance, surface, loops, domain, tolerance,
@@ -64,7 +64,8 @@ def collect_faces(leaves: list, topo: Topology, material: Callable, reject: Call
     ``reject(face)`` gives a reason (built from broken file entities:
     ``cad_faults.FaceFaults``) -- is listed in ``skipped`` as (face_id,
     instance, reason). Face ids count distinct located faces in traversal
-    order, skipped ones included.
+    order, skipped ones included. ``jobs`` > 1 converts the faces in that
+    many processes (``cad_parallel``), with the same result.
     """
     from OCP.BRep import BRep_Tool
     from OCP.TopAbs import TopAbs_FACE, TopAbs_REVERSED
@@ -72,9 +73,10 @@ def collect_faces(leaves: list, topo: Topology, material: Callable, reject: Call
     from OCP.TopoDS import TopoDS
     from OCP.TopTools import TopTools_IndexedMapOfShape
 
+    from .cad_parallel import convert_faces
+
     face_map = TopTools_IndexedMapOfShape()
-    patches: list[dict] = []
-    skipped: list[tuple] = []
+    found: list[tuple] = []  # (face_id, instance, face or None, leaf or the reason it is skipped, surface type)
     with captured_stdout():
         for inst, leaf in enumerate(leaves):
             exp = TopExp_Explorer(leaf.shape, TopAbs_FACE)
@@ -86,23 +88,39 @@ def collect_faces(leaves: list, topo: Topology, material: Callable, reject: Call
                 face_id = face_map.Add(face) - 1
                 why = reject(face) if reject else None
                 if why:
-                    skipped.append((face_id, inst, why))
+                    found.append((face_id, inst, None, why, None))
                     continue
                 surf = BRep_Tool.Surface_s(face)
                 stype = _surface_type(face, surf)
                 if surf is None or stype == "OtherSurface":
-                    skipped.append((face_id, inst, "no surface (tessellated-only face)"))
+                    found.append((face_id, inst, None, "no surface (tessellated-only face)", None))
                     continue
-                try:
-                    surface, loops, domain, tol = convert_face(face, topo)
-                except Exception as exc:  # any OCCT failure is reported per face
-                    skipped.append((face_id, inst, f"conversion failed: {' '.join(str(exc).split()) or type(exc).__name__}"))
-                    continue
-                rgba = leaf.face_colors.get(face, leaf.color)
-                patches.append(dict(face_id=face_id, instance=inst, surface=surface, loops=loops, domain=domain,
-                                    tolerance=tol, reversed=face.Orientation() == TopAbs_REVERSED,
-                                    material=material(rgba), surface_type=stype))
+                found.append((face_id, inst, face, leaf, stype))
+        converted = iter(convert_faces([f[2] for f in found if f[2] is not None], topo, _convert, jobs))
+    patches: list[dict] = []
+    skipped: list[tuple] = []
+    for face_id, inst, face, leaf, stype in found:
+        if face is None:
+            skipped.append((face_id, inst, leaf))
+            continue
+        kind, result = next(converted)
+        if kind == "skip":
+            skipped.append((face_id, inst, result))
+            continue
+        surface, loops, domain, tol = result
+        rgba = leaf.face_colors.get(face, leaf.color)
+        patches.append(dict(face_id=face_id, instance=inst, surface=surface, loops=loops, domain=domain,
+                            tolerance=tol, reversed=face.Orientation() == TopAbs_REVERSED,
+                            material=material(rgba), surface_type=stype))
     return patches, skipped
+
+
+def _convert(face, topo: Topology) -> tuple:
+    """("ok", (surface, loops, domain, tolerance)) of one face, or ("skip", the reason)."""
+    try:
+        return "ok", convert_face(face, topo)
+    except Exception as exc:  # any OCCT failure is reported per face
+        return "skip", f"conversion failed: {' '.join(str(exc).split()) or type(exc).__name__}"
 
 
 def _bspline_surface(face):

@@ -91,15 +91,16 @@ class ReadResult(StageData):
 # Reading a model
 
 
-def read(path, options: ReadOptions = ReadOptions()) -> ReadResult:
-    """Read a model file; every face becomes a patch (or a listed skip)."""
+def read(path, options: ReadOptions = ReadOptions(), jobs: int = 1) -> ReadResult:
+    """Read a model file; every face becomes a patch (or a listed skip). ``jobs`` > 1 converts the
+    faces in that many processes (``cad_parallel``): the same result, sooner."""
     options.validate()
     path = _model_path(path)
     fmt = detect_format(path, options.format)
     leaves, unit, model_tol, faults = load_model(path, fmt)
 
     topo, materials = Topology(), _Materials()
-    patches, skipped = collect_faces(leaves, topo, materials, faults.reason)
+    patches, skipped = collect_faces(leaves, topo, materials, faults.reason, jobs=jobs)
     # Face entities of the file that never became a face: no face id, no instance.
     skipped += [(-1, -1, reason) for reason in faults.missing]
     _report_skipped(path, leaves, patches, skipped, options.strict)
@@ -321,7 +322,7 @@ def run(inputs: dict, options: ReadOptions, ctx=None) -> ReadResult:
     from .read_guard import guarded_read
 
     return guarded_read(inputs["model"], options, timeout_s=getattr(ctx, "read_timeout_s", None),
-                        memory_mb=getattr(ctx, "read_memory_mb", None))
+                        memory_mb=getattr(ctx, "read_memory_mb", None), jobs=getattr(ctx, "jobs", 1) or 1)
 
 
 def stats(data: StageData) -> dict:

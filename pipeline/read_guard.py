@@ -78,8 +78,8 @@ def default_limits(size_bytes: int) -> tuple[float, float]:
     return min(120.0 + 60.0 * mb, 7200.0), min(2048.0 + 1024.0 * mb, 0.75 * total, 32768.0)
 
 
-def guarded_read(path, options, timeout_s: float | None = None, memory_mb: float | None = None):
-    """``read.read(path, options)`` in a supervised child; the same ReadResult or error."""
+def guarded_read(path, options, timeout_s: float | None = None, memory_mb: float | None = None, jobs: int = 1):
+    """``read.read(path, options, jobs)`` in a supervised child; the same ReadResult or error."""
     from .read import _model_path
 
     options.validate()
@@ -87,7 +87,7 @@ def guarded_read(path, options, timeout_s: float | None = None, memory_mb: float
     t_def, m_def = default_limits(path.stat().st_size)
     timeout_s = t_def if timeout_s is None else float(timeout_s)
     memory_mb = m_def if memory_mb is None else float(memory_mb)
-    request = dict(path=str(path), options=options.as_dict(), ppid=os.getpid(),
+    request = dict(path=str(path), options=options.as_dict(), ppid=os.getpid(), jobs=int(jobs),
                    levels={n: logging.getLogger(n).getEffectiveLevel() for n in ("nmcompile", "nmcompile.read")})
     with tempfile.TemporaryFile() as box:  # unnamed: nothing to clean up, whatever is killed
         request["fd"] = box.fileno()
@@ -239,15 +239,35 @@ def _relay(line: str):
 
 
 def _rss_mb(pid: int) -> float:
-    """Resident size of process ``pid`` in MB (0 once it is gone)."""
+    """Resident size of process ``pid`` in MB (0 once it is gone), with the private memory of its
+    descendants: the read's face conversion may run in forks of it (``cad_parallel``), whose
+    inherited pages are the parent's until they write to them."""
+    total = _status_kb(pid, b"VmRSS:")
+    todo = _children(pid)
+    while todo:
+        p = todo.pop()
+        total += _status_kb(p, b"Private_Clean:", "smaps_rollup") + _status_kb(p, b"Private_Dirty:", "smaps_rollup")
+        todo += _children(p)
+    return total / 1024.0
+
+
+def _status_kb(pid: int, field: bytes, name: str = "status") -> float:
     try:
-        with open(f"/proc/{pid}/status", "rb") as f:
+        with open(f"/proc/{pid}/{name}", "rb") as f:
             for line in f:
-                if line.startswith(b"VmRSS:"):
-                    return int(line.split()[1]) / 1024.0
+                if line.startswith(field):
+                    return float(line.split()[1])
     except (OSError, ValueError, IndexError):
         pass
     return 0.0
+
+
+def _children(pid: int) -> list[int]:
+    try:
+        with open(f"/proc/{pid}/task/{pid}/children", "rb") as f:  # the read is single-threaded
+            return [int(c) for c in f.read().split()]
+    except (OSError, ValueError):
+        return []
 
 
 def _unpack(path: Path, kind: str, payload):
@@ -332,7 +352,7 @@ def _child(request: dict) -> None:
     from .read import ReadOptions, read
 
     try:
-        out = ("ok", read(request["path"], ReadOptions(**request["options"])))
+        out = ("ok", read(request["path"], ReadOptions(**request["options"]), jobs=request.get("jobs", 1)))
     except errors.NmError as exc:
         out = ("nmerror", type(exc).__name__, str(exc))
     except MemoryError:
