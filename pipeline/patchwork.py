@@ -122,7 +122,25 @@ _watchdog: threading.Thread | None = None
 
 def _in_worker(driver: int, arith: str, stage: str, fn, patches, extra, opts):
     """``fn`` in a worker process that exits as soon as the driver is gone, and
-    computes with the driver's arithmetic (``cpu_profile.check_worker``: else it raises).
+    computes with the driver's arithmetic (``cpu_profile.check_worker``: else it raises)."""
+    _guard_worker(driver)
+    if os.getpid() != driver:
+        check_worker(stage, arith)
+    return fn(patches, extra, opts)
+
+
+def warm_worker(driver: int) -> None:
+    """A worker's start-up paid ahead (``RunContext.warm_workers``, while the read runs): the
+    driver watch, and the imports of the per-patch stages. It stays busy a moment so that
+    each worker of the pool takes one of these tasks, not the first one up all of them."""
+    _guard_worker(driver)
+    from . import atlas, stretch, texfit  # noqa: F401  (their kernels' modules come with them)
+
+    time.sleep(0.3)
+
+
+def _guard_worker(driver: int) -> None:
+    """Make this worker exit as soon as the driver is gone.
 
     loky keeps its workers (and its resource tracker) alive for a minute or
     more after the driver is SIGKILLed; a farm that kills a job must not
@@ -148,9 +166,6 @@ def _in_worker(driver: int, arith: str, stage: str, fn, patches, extra, opts):
         _watchdog.start()
         # a worker's stderr is the job's: warnings would land there raw
         warnings.simplefilter("ignore")
-    if os.getpid() != driver:
-        check_worker(stage, arith)
-    return fn(patches, extra, opts)
 
 
 def _run_parallel(parallel, tasks, ctx):

@@ -24,6 +24,8 @@ The driver (``build.build``) and ``nmcompile stage NAME`` both go through
 from __future__ import annotations
 
 import importlib
+import os
+import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -72,6 +74,26 @@ class RunContext:
     # None = the default limits, scaled by the model file's size.
     read_timeout_s: float | None = None
     read_memory_mb: float | None = None
+    _warming: object = field(default=None, repr=False, compare=False)
+
+    def warm_workers(self) -> None:
+        """Start the local worker pool in the background (the read calls this once its child runs:
+        the driver waits there with a core to spare), so that the first per-patch stage does not
+        pay the workers' start-up (about 1 s on the laptop case at -j 2). Nothing without -j."""
+        if self.jobs == 1 or self.scheduler or self._warming is not None:
+            return
+        def warm():
+            try:
+                from joblib import delayed
+
+                from .patchwork import warm_worker
+
+                self.parallel()([delayed(warm_worker)(os.getpid()) for _ in range(self.jobs)])
+            except Exception:  # the pool's own start, later, says what is wrong
+                pass
+
+        self._warming = threading.Thread(target=warm, name="nmcompile-warm-workers", daemon=True)
+        self._warming.start()
 
     def parallel(self):
         """A joblib.Parallel for per-patch work (None: run in process).
@@ -83,6 +105,8 @@ class RunContext:
             return None
         import joblib
 
+        if self._warming is not None and self._warming is not threading.current_thread():
+            self._warming.join()  # one pool: the warm-up's tasks are done before a stage's start
         return joblib.Parallel(n_jobs=-1 if self.scheduler else self.jobs, backend=None if self.scheduler else "loky")
 
 
