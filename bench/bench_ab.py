@@ -68,16 +68,21 @@ def main() -> int:
     ap.add_argument("models", nargs="+")
     ap.add_argument("--reps", type=int, default=2)
     ap.add_argument("--jobs", type=int, default=1, help="-j of both compiles (OCCT stays one thread)")
+    ap.add_argument("--new", help="a revision to measure instead of this checkout (so that the checkout "
+                                  "may change while the benchmark runs)")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         old = extract(args.rev, tmp / "old")
-        job(old, "compile", ROOT / "sample_models" / "filleted_part.step", tmp / "warm.nmpack", tmp / "w-warm", 1)
+        new = extract(args.new, tmp / "new") if args.new else None
+        for side, path in (("old", old), ("new", new)):  # numba's caches of an extracted package
+            job(path, "compile", ROOT / "sample_models" / "filleted_part.step", tmp / f"warm-{side}.nmpack",
+                tmp / f"w-warm-{side}", 1)
         rows = []
         for m in map(Path, args.models):
             runs = {"old": [], "new": [], "occt": []}
             for r in range(args.reps):
-                for side, path in (("old", old), ("new", None)):
+                for side, path in (("old", old), ("new", new)):
                     runs[side].append(job(path, "compile", m, tmp / f"{m.stem}.{side}.{r}.nmpack",
                                           tmp / f"w-{m.stem}-{side}-{r}", args.jobs))
                 runs["occt"].append(job(None, "occt", m, runs["new"][0]["chord_tol_mm"], tmp / f"{m.stem}.glb"))

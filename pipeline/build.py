@@ -199,6 +199,8 @@ def build(model: Path, output: Path, options: dict | None = None, *, work_dir: P
         records.append(StageRecord(name, key, path, reused, dt))
         if st.warnings:
             warnings.extend(f"{model}: {w}" for w in st.warnings(stats[name]))
+        if from_model and not reused and (force or not (work_dir / "patch-cache").is_dir()):
+            ctx.warm_workers()  # a first compile: the per-patch stages will want the pool
     publish(paths[PIPELINE[-1]], output)
     result = BuildResult(output=output, stages=records, dependencies=[model], patch_reuse=dict(ctx.patch_reuse),
                          warnings=warnings)

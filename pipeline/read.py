@@ -318,14 +318,12 @@ def run(inputs: dict, options: ReadOptions, ctx=None) -> ReadResult:
     crash, hang or runaway becomes a one-line error (exit 65) instead of
     taking the driver down. Limits: ``ctx.read_timeout_s`` and
     ``ctx.read_memory_mb`` (None: scaled by the file's size). With ``ctx.jobs``
-    the faces convert in that many processes, and the driver starts the
-    per-patch stages' workers meanwhile (``RunContext.warm_workers``).
+    the faces convert in that many processes.
     """
     from .read_guard import guarded_read
 
     return guarded_read(inputs["model"], options, timeout_s=getattr(ctx, "read_timeout_s", None),
-                        memory_mb=getattr(ctx, "read_memory_mb", None), jobs=getattr(ctx, "jobs", 1) or 1,
-                        while_reading=getattr(ctx, "warm_workers", None))
+                        memory_mb=getattr(ctx, "read_memory_mb", None), jobs=getattr(ctx, "jobs", 1) or 1)
 
 
 def stats(data: StageData) -> dict:

@@ -78,11 +78,8 @@ def default_limits(size_bytes: int) -> tuple[float, float]:
     return min(120.0 + 60.0 * mb, 7200.0), min(2048.0 + 1024.0 * mb, 0.75 * total, 32768.0)
 
 
-def guarded_read(path, options, timeout_s: float | None = None, memory_mb: float | None = None, jobs: int = 1,
-                 while_reading=None):
-    """``read.read(path, options, jobs)`` in a supervised child; the same ReadResult or error.
-    ``while_reading()``, if given, is called once the child runs (after the fork: a thread started
-    before it would have made the child a fresh interpreter)."""
+def guarded_read(path, options, timeout_s: float | None = None, memory_mb: float | None = None, jobs: int = 1):
+    """``read.read(path, options, jobs)`` in a supervised child; the same ReadResult or error."""
     from .read import _model_path
 
     options.validate()
@@ -95,8 +92,6 @@ def guarded_read(path, options, timeout_s: float | None = None, memory_mb: float
     with tempfile.TemporaryFile() as box:  # unnamed: nothing to clean up, whatever is killed
         request["fd"] = box.fileno()
         proc = _fork_child(request) if threading.active_count() == 1 else _spawn_child(request)
-        if while_reading is not None:
-            while_reading()
         try:
             over, tail = _supervise(proc, timeout_s, memory_mb)
         finally:

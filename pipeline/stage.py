@@ -77,9 +77,10 @@ class RunContext:
     _warming: object = field(default=None, repr=False, compare=False)
 
     def warm_workers(self) -> None:
-        """Start the local worker pool in the background (the read calls this once its child runs:
-        the driver waits there with a core to spare), so that the first per-patch stage does not
-        pay the workers' start-up (about 1 s on the laptop case at -j 2). Nothing without -j."""
+        """Start the local worker pool in the background, so that the first per-patch stage does
+        not pay the workers' start-up (about 1 s on the laptop case at -j 2). The build calls it
+        after the read, whose face conversion needs every core, while the polyline, sew and
+        seamgraph stages run in one. Nothing without -j."""
         if self.jobs == 1 or self.scheduler or self._warming is not None:
             return
         def warm():
