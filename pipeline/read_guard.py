@@ -8,7 +8,9 @@ one-line ``BadInputError`` (exit 65) naming the file:
 
 - killed by a signal: "OCCT crashed reading it (signal 11, SIGSEGV)";
 - past the time limit, or past the memory limit (the child's resident size,
-  polled from /proc every 50 ms): killed, and said so.
+  polled from /proc every 50 ms, plus the private memory of the forks that
+  convert its faces at -j, every second: walking their page tables more often
+  slowed them by about 10 %): killed, and said so.
 
 Limits default to what the file's size warrants (``default_limits``) and are
 overridden by ``RunContext.read_timeout_s`` / ``read_memory_mb``. The child
@@ -200,6 +202,7 @@ def _supervise(proc, timeout_s: float, memory_mb: float):
     sel = selectors.DefaultSelector()
     sel.register(proc.stdout, selectors.EVENT_READ)
     deadline, buf, tail, fd = time.monotonic() + timeout_s, b"", "", proc.stdout.fileno()
+    forks_mb, forks_at = 0.0, 0.0
     try:
         while True:
             eof = False
@@ -220,7 +223,9 @@ def _supervise(proc, timeout_s: float, memory_mb: float):
                 return None, tail
             if time.monotonic() > deadline:
                 return "time", tail
-            if _rss_mb(proc.pid) > memory_mb:
+            if time.monotonic() > forks_at:  # walking the forks' page tables slowed them by 10 %
+                forks_mb, forks_at = _forks_mb(proc.pid), time.monotonic() + 1.0
+            if _status_kb(proc.pid, b"VmRSS:") / 1024.0 + forks_mb > memory_mb:
                 return "memory", tail
     finally:
         sel.close()
@@ -238,12 +243,10 @@ def _relay(line: str):
     return None
 
 
-def _rss_mb(pid: int) -> float:
-    """Resident size of process ``pid`` in MB (0 once it is gone), with the private memory of its
-    descendants: the read's face conversion may run in forks of it (``cad_parallel``), whose
-    inherited pages are the parent's until they write to them."""
-    total = _status_kb(pid, b"VmRSS:")
-    todo = _children(pid)
+def _forks_mb(pid: int) -> float:
+    """The private memory of the descendants of ``pid`` in MB: the read's face conversion may run
+    in forks of it (``cad_parallel``), whose inherited pages are the parent's until they write them."""
+    total, todo = 0.0, _children(pid)
     while todo:
         p = todo.pop()
         total += _status_kb(p, b"Private_Clean:", "smaps_rollup") + _status_kb(p, b"Private_Dirty:", "smaps_rollup")
