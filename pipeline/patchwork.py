@@ -129,7 +129,7 @@ def _in_worker(driver: int, arith: str, stage: str, fn, patches, extra, opts):
     return fn(patches, extra, opts)
 
 
-def warm_worker(driver: int) -> None:
+def warm_worker(driver: int) -> int:
     """A worker's start-up paid ahead (``RunContext.warm_workers``, while the read runs): the
     driver watch, and the imports of the per-patch stages. It stays busy a moment so that
     each worker of the pool takes one of these tasks, not the first one up all of them."""
@@ -137,6 +137,7 @@ def warm_worker(driver: int) -> None:
     from . import atlas, stretch, texfit  # noqa: F401  (their kernels' modules come with them)
 
     time.sleep(0.3)
+    return os.getpid()
 
 
 def _guard_worker(driver: int) -> None:
