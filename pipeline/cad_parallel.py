@@ -22,10 +22,15 @@ real table in its order, and its ids renumbered. Any other face (and every
 face of a fork that did not come back) is converted again here, in its
 turn, into the real table: at worst the sequential read, never other bytes.
 
-Measured (laptop case, 1,875 faces, 2 cores): the conversion takes 3-6 s
-of a 5-9 s read; ``jobs=2`` halves it. A fork costs a few ms; runs of fewer
-than ``MIN_FACES`` faces are not worth one. The forks die with this process
-(PR_SET_PDEATHSIG), so the read's supervisor kills them with it.
+Measured (laptop case, 1,875 faces, 2 cores, alternating runs on a noisy
+machine): ``convert_faces`` 2.2-3.3 s sequentially, 1.9-2.3 s in 2
+processes, not half: the fork's run is about 20 % slower than the same
+number of faces here (it copies the pages it writes to), and its 3 MB
+journal costs about 0.4 s to pickle and load. The guarded read as a whole:
+5.03 -> 4.84 s, best of 6. No face of the 15 development and sample models
+is converted again (``-vv`` logs the count). A fork costs a few ms; runs of
+fewer than ``MIN_FACES`` faces are not worth one. The forks die with this
+process (PR_SET_PDEATHSIG), so the read's supervisor kills them with it.
 """
 
 from __future__ import annotations
@@ -114,7 +119,7 @@ def _fork(run: list, convert: Callable, keys: _Keys):
             pickle.dump(journal, box, protocol=pickle.HIGHEST_PROTOCOL)
             box.flush()
             status = 0
-        except BaseException:  # anything: this process converts the run itself
+        except BaseException:  # anything: the parent converts the run itself
             pass
         finally:
             os._exit(status)
