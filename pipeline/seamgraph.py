@@ -130,6 +130,12 @@ Contributor notes
   the global sequence only with the global running maximum; per chain maxima
   give smaller errors but a cut mixes states never checked together, and the
   UV guarantee is lost.
+* Each part of the graph (points and patches shared) has a queue of its own,
+  and the global sequence is the parts' sequences merged smallest head
+  first (``seamgraph_spread``), so that parts run in -j processes with the
+  bytes of one. Lazy evaluation's requeue compares with the part's own head:
+  with one global queue, exact ties between mirrored features made a part's
+  order depend on other parts' queues (0.7.1; models of one part unchanged).
 * Re-queueing a popped step by its exact cost (lazy evaluation) changed no
   cut count on the laptop case, headband or AS1 (steps already come in
   nearly ascending exact cost); it is kept because it costs nothing.
@@ -164,6 +170,7 @@ from .polyline import linear_patches
 from .seamcut import cut  # noqa: F401  (the runtime's half of the Seam Graph)
 from .seamgraph_kernels import (fold_free, loop_points, on_one_point, patch_touch, slot_dist, span_dist, touch_apart,
                                 uv_clear)
+from .seamgraph_spread import simplify_parts
 from .scale import resolve_length
 from .stage import Stage, StageData
 
@@ -348,6 +355,10 @@ class SimplifyState:
         self.loop_rows, self.loop_roff = rows, roff
         self.loop_alive = np.diff(roff).astype(np.int64)
         self.running = 0.0
+        # seamgraph_spread's journal (None: not kept): the pop being processed, what it did
+        # (None, ("q", exact) requeued, ("a", exact) applied), and the pop at which each point
+        # and patch took the running error
+        self.clock, self.event, self.err_at, self.vanish_at = None, None, None, None
         self.refused: dict = {}  # graph vertex -> chains whose collapse would double a segment there
         self.segs: dict = {}  # 3D segment (sorted point pair) -> first slots of the live segments on it
         self.adjacent = [set() for _ in range(len(g["patches"]["face_id"]))]  # patches sharing a chain
@@ -416,19 +427,22 @@ def _loop_rows(g):
     return rows.astype(np.int64), roff
 
 
-def seamgraph(groups: dict, options: SeamGraphOptions, extent_mm: float, patches: dict | None = None) -> dict:
+def seamgraph(groups: dict, options: SeamGraphOptions, extent_mm: float, patches: dict | None = None,
+              jobs: int = 1) -> dict:
     """Sew-artifact groups -> seamgraph-artifact groups (see the module docstring).
 
     ``extent_mm`` (the read stage's measure of the model) scales a relative ``max_error``.
     ``patches``: the read artifact's ``patches`` group (the surfaces, same patch indices); with it
     the cost of a removal includes the surface image of the new UV segments (the stage always
-    passes it; without it the cost is the 3D distance alone).
+    passes it; without it the cost is the 3D distance alone). The parts that share no point and no
+    patch are simplified each with a queue of its own, in up to ``jobs`` processes
+    (``seamgraph_spread``), with the same result whatever ``jobs`` is.
     """
     options.validate()
     max_error = resolve_length(options.max_error, extent_mm, "seamgraph", "max_error")
     st = SimplifyState(groups, options.collapse_vertices, patches)
     heap = initial_queue(st)
-    steps = simplify(st, heap, max_error)
+    steps = simplify_parts(st, heap, max_error, jobs)
     return seamgraph_groups(groups, st, steps)
 
 
@@ -487,21 +501,29 @@ def initial_queue(st: SimplifyState) -> list:
     return heap
 
 
-def simplify(st: SimplifyState, heap: list, max_error: float) -> int:
+def simplify(st: SimplifyState, heap: list, max_error: float, pops: list | None = None) -> int:
     """Apply queued steps in (nearly) ascending cost up to max_error, updating ``st``; -> steps applied.
 
-    The first step beyond max_error stays queued: a later call with a larger one goes on from here."""
+    The first step beyond max_error stays queued: a later call with a larger one goes on from here.
+    ``pops``: a list that gets every popped entry, what it did and the queue's head then
+    (``seamgraph_spread``'s journal)."""
     steps = 0
     while heap:
         entry = heapq.heappop(heap)
         bound, kind, ident, ver, is_exact = entry
         if bound > max_error:
             heapq.heappush(heap, entry)
+            if pops is not None:
+                pops.append((entry, ("stop",), None))
             break
+        if pops is not None:
+            st.clock, st.event, head = len(pops), None, heap[0] if heap else None
         if kind == _REMOVE:
             steps += _try_remove(st, heap, bound, ident, ver, is_exact)
         else:
             steps += _try_collapse(st, heap, bound, ident, ver, is_exact)
+        if pops is not None:
+            pops.append((entry, st.event, head))
     return steps
 
 
@@ -521,7 +543,7 @@ def _try_remove(st: SimplifyState, heap: list, bound, s, ver, is_exact) -> bool:
         exact = _span_dist(st, a, b, st.cur(a), st.cur(b))
         uvc = uv_cost(st, s)
         exact = max(exact, uvc)
-    if _requeue(heap, exact, bound, is_exact, _REMOVE, s, ver):
+    if _requeue(heap, exact, bound, is_exact, _REMOVE, s, ver, st):
         st.queued_uv[(s, ver)] = uvc
         return False
     if (not _uv_ok(st, s, a, b) or not _fold_ok(st, s, a, b)
@@ -537,6 +559,9 @@ def apply_remove(st: SimplifyState, heap: list, s: int, exact: float, uv: float 
     a, b = int(st.prv[s]), int(st.nxt[s])
     st.running = max(st.running, exact)
     st.err[st.slot_point[s]] = st.running
+    if st.clock is not None:
+        st.event = ("a", exact)
+        st.err_at[st.slot_point[s]] = st.clock
     _key_drop(st, a)
     _key_drop(st, s)
     st.alive[s] = False
@@ -585,7 +610,7 @@ def _try_collapse(st: SimplifyState, heap: list, bound, ident, ver, is_exact) ->
         st.refused.setdefault(int(w), set()).add(c)
         return False
     exact = collapse_cost(st, v, w)
-    if _requeue(heap, exact, bound, is_exact, _COLLAPSE, ident, ver):
+    if _requeue(heap, exact, bound, is_exact, _COLLAPSE, ident, ver, st):
         return False
     apply_collapse(st, heap, v, w, exact)
     return True
@@ -737,6 +762,9 @@ def apply_collapse(st: SimplifyState, heap: list, v, w, exact: float) -> None:
         _key_drop(st, a)
     st.err[v] = st.running
     st.parent[v] = w
+    if st.clock is not None:
+        st.event = ("a", exact)
+        st.err_at[v] = st.clock
     st.rep[st.rep == v] = w
     for a in _segments_at(st, moved):
         _key_add(st, a)
@@ -785,13 +813,16 @@ def seamgraph_groups(groups: dict, st: SimplifyState, steps: int) -> dict:
     }
 
 
-def _requeue(heap, exact, key, is_exact, kind, ident, ver) -> bool:
+def _requeue(heap, exact, key, is_exact, kind, ident, ver, st=None) -> bool:
     """Lazy evaluation: when the exact cost of the popped step exceeds the
-    next key in the queue, put the step back with its exact cost as key."""
+    next key in the queue (its part's own queue: ``seamgraph_spread``), put
+    the step back with its exact cost as key."""
     if is_exact and exact <= key:
         return False
     if heap and exact > heap[0][0]:
         heapq.heappush(heap, (exact, kind, ident, ver, 1))
+        if st is not None and st.clock is not None:
+            st.event = ("q", exact)
         return True
     return False
 
@@ -828,6 +859,8 @@ def _check_vanish(st: SimplifyState, patches) -> None:
             st.vanished[P] = True
         if st.vanished[P]:
             st.vanish_err[P] = st.running
+            if st.clock is not None:
+                st.vanish_at[P] = st.clock
 
 
 def summary(groups: dict, attrs: dict) -> dict:
@@ -854,7 +887,8 @@ def summary(groups: dict, attrs: dict) -> dict:
 def run(inputs: dict, options: SeamGraphOptions, ctx=None) -> StageData:
     """The multiresolution Seam Graph of the sew stage's result (surfaces from the read stage's)."""
     sw = inputs["sew"]
-    groups = seamgraph(sw.groups, options, sw.attrs["extent_mm"], inputs["read"].groups["patches"])
+    groups = seamgraph(sw.groups, options, sw.attrs["extent_mm"], inputs["read"].groups["patches"],
+                       jobs=getattr(ctx, "jobs", 1) or 1)
     err = groups["points"]["error"]
     fin = err[np.isfinite(err)]
     attrs = dict(source_file=sw.attrs.get("source_file", ""), bbox_mm=sw.attrs["bbox_mm"],
