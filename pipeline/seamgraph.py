@@ -356,8 +356,8 @@ class SimplifyState:
         self.loop_alive = np.diff(roff).astype(np.int64)
         self.running = 0.0
         # seamgraph_spread's journal (None: not kept): the pop being processed, what it did
-        # (None, ("q", exact) requeued, ("a", exact) applied), and the pop at which each point
-        # and patch took the running error
+        # (("a", exact): applied; None: anything else), and the pop at which each point and
+        # patch took the running error
         self.clock, self.event, self.err_at, self.vanish_at = None, None, None, None
         self.refused: dict = {}  # graph vertex -> chains whose collapse would double a segment there
         self.segs: dict = {}  # 3D segment (sorted point pair) -> first slots of the live segments on it
@@ -505,8 +505,7 @@ def simplify(st: SimplifyState, heap: list, max_error: float, pops: list | None 
     """Apply queued steps in (nearly) ascending cost up to max_error, updating ``st``; -> steps applied.
 
     The first step beyond max_error stays queued: a later call with a larger one goes on from here.
-    ``pops``: a list that gets every popped entry, what it did and the queue's head then
-    (``seamgraph_spread``'s journal)."""
+    ``pops``: a list that gets every popped entry and what it did (``seamgraph_spread``'s journal)."""
     steps = 0
     while heap:
         entry = heapq.heappop(heap)
@@ -514,16 +513,16 @@ def simplify(st: SimplifyState, heap: list, max_error: float, pops: list | None 
         if bound > max_error:
             heapq.heappush(heap, entry)
             if pops is not None:
-                pops.append((entry, ("stop",), None))
+                pops.append((entry, ("stop",)))
             break
         if pops is not None:
-            st.clock, st.event, head = len(pops), None, heap[0] if heap else None
+            st.clock, st.event = len(pops), None
         if kind == _REMOVE:
             steps += _try_remove(st, heap, bound, ident, ver, is_exact)
         else:
             steps += _try_collapse(st, heap, bound, ident, ver, is_exact)
         if pops is not None:
-            pops.append((entry, st.event, head))
+            pops.append((entry, st.event))
     return steps
 
 
@@ -543,7 +542,7 @@ def _try_remove(st: SimplifyState, heap: list, bound, s, ver, is_exact) -> bool:
         exact = _span_dist(st, a, b, st.cur(a), st.cur(b))
         uvc = uv_cost(st, s)
         exact = max(exact, uvc)
-    if _requeue(heap, exact, bound, is_exact, _REMOVE, s, ver, st):
+    if _requeue(heap, exact, bound, is_exact, _REMOVE, s, ver):
         st.queued_uv[(s, ver)] = uvc
         return False
     if (not _uv_ok(st, s, a, b) or not _fold_ok(st, s, a, b)
@@ -610,7 +609,7 @@ def _try_collapse(st: SimplifyState, heap: list, bound, ident, ver, is_exact) ->
         st.refused.setdefault(int(w), set()).add(c)
         return False
     exact = collapse_cost(st, v, w)
-    if _requeue(heap, exact, bound, is_exact, _COLLAPSE, ident, ver, st):
+    if _requeue(heap, exact, bound, is_exact, _COLLAPSE, ident, ver):
         return False
     apply_collapse(st, heap, v, w, exact)
     return True
@@ -813,7 +812,7 @@ def seamgraph_groups(groups: dict, st: SimplifyState, steps: int) -> dict:
     }
 
 
-def _requeue(heap, exact, key, is_exact, kind, ident, ver, st=None) -> bool:
+def _requeue(heap, exact, key, is_exact, kind, ident, ver) -> bool:
     """Lazy evaluation: when the exact cost of the popped step exceeds the
     next key in the queue (its part's own queue: ``seamgraph_spread``), put
     the step back with its exact cost as key."""
@@ -821,8 +820,6 @@ def _requeue(heap, exact, key, is_exact, kind, ident, ver, st=None) -> bool:
         return False
     if heap and exact > heap[0][0]:
         heapq.heappush(heap, (exact, kind, ident, ver, 1))
-        if st is not None and st.clock is not None:
-            st.event = ("q", exact)
         return True
     return False
 
