@@ -26,8 +26,8 @@ Measured (laptop case, 1,875 faces, 2 cores, alternating runs on a noisy
 machine): ``convert_faces`` 2.2-3.3 s sequentially, 1.9-2.3 s in 2
 processes, not half: the fork's run is about 20 % slower than the same
 number of faces here (it copies the pages it writes to), and its 3 MB
-journal costs about 0.4 s to pickle and load. The guarded read as a whole:
-5.03 -> 4.84 s, best of 6. No face of the 15 development and sample models
+journal costs about 0.4 s to pickle and load (``forks``). The guarded read
+as a whole: 5.03 -> 4.84 s, best of 6. No face of the 15 development and sample models
 is converted again (``-vv`` logs the count). A fork costs a few ms; runs of
 fewer than ``MIN_FACES`` faces are not worth one. The forks die with this
 process (PR_SET_PDEATHSIG), so the read's supervisor kills them with it.
@@ -38,13 +38,12 @@ from __future__ import annotations
 import gc
 import logging
 import os
-import pickle
-import signal
-import tempfile
 import threading
 from collections.abc import Callable
 
 import numpy as np
+
+from . import forks as forks_
 
 __all__ = ["MIN_FACES", "convert_faces"]
 
@@ -63,13 +62,14 @@ def convert_faces(faces: list, topo, convert: Callable, jobs: int) -> list:
     keys = _Keys(faces)
     gc.freeze()  # the forks' collector then leaves the inherited objects (and their pages) alone
     try:
-        forks = [_fork(faces[bounds[k]:bounds[k + 1]], convert, keys) for k in range(1, runs)]
+        forks = [forks_.start(_convert_run, faces[bounds[k]:bounds[k + 1]], convert, keys)
+                 for k in range(1, runs)]
     finally:
         gc.unfreeze()
     out = [convert(f, topo) for f in faces[:bounds[1]]]
     merge = _Merge(topo, keys, convert)
-    for k, (pid, box) in enumerate(forks, start=1):
-        journal = _collect(pid, box)
+    for k, fork in enumerate(forks, start=1):
+        journal = forks_.result(fork)
         run = faces[bounds[k]:bounds[k + 1]]
         if journal is None:
             log.debug("face conversion: process %d of %d came back without its faces; converted here", k, runs)
@@ -96,53 +96,6 @@ class _Keys:
 
 # --------------------------------------------------------------------------
 # In a fork
-
-
-def _fork(run: list, convert: Callable, keys: _Keys):
-    """(pid, box) of a fork converting ``run``; its journal comes back pickled in ``box``."""
-    import sys
-
-    box = tempfile.TemporaryFile()
-    for stream in (sys.stdout, sys.stderr):
-        stream.flush()
-    pid = os.fork()
-    if pid == 0:
-        status = 1
-        try:
-            try:
-                import ctypes
-
-                ctypes.CDLL(None).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG: die with the read
-            except (OSError, AttributeError):
-                pass
-            journal = _convert_run(run, convert, keys)
-            pickle.dump(journal, box, protocol=pickle.HIGHEST_PROTOCOL)
-            box.flush()
-            status = 0
-        except BaseException:  # anything: the parent converts the run itself
-            pass
-        finally:
-            os._exit(status)
-    return pid, box
-
-
-def _collect(pid: int, box):
-    """The fork's journal, or None when it did not come back whole."""
-    while True:
-        try:
-            _, status = os.waitpid(pid, 0)
-            break
-        except InterruptedError:
-            continue
-    try:
-        if os.waitstatus_to_exitcode(status) != 0:
-            return None
-        box.seek(0)
-        return pickle.load(box)
-    except Exception:
-        return None
-    finally:
-        box.close()
 
 
 def _convert_run(run: list, convert: Callable, keys: _Keys) -> dict:

@@ -40,7 +40,8 @@ Contributor notes: the forks are ``os.fork`` (the driver is single-threaded
 at this stage unless a worker pool is already warm: then the parts run in
 this process, with the same result), die with the driver
 (``PR_SET_PDEATHSIG``), and send their journals pickled through unnamed
-temporary files. A fork that does not come back has its parts run here.
+temporary files (``forks``). A fork that does not come back has its parts
+run here.
 """
 
 from __future__ import annotations
@@ -49,13 +50,11 @@ import gc
 import heapq
 import logging
 import os
-import pickle
-import signal
-import sys
-import tempfile
 import threading
 
 import numpy as np
+
+from . import forks as forks_
 
 __all__ = ["MIN_SLOTS", "parts", "simplify_parts"]
 
@@ -106,12 +105,12 @@ def simplify_parts(st, heap: list, max_error: float, jobs: int = 1) -> int:
     mine = [np.flatnonzero(where == k) for k in range(runs)]
     gc.freeze()
     try:
-        forks = [_fork(st, heaps, mine[k], max_error) for k in range(1, runs)]
+        forks = [forks_.start(_journal, st, heaps, mine[k], max_error) for k in range(1, runs)]
     finally:
         gc.unfreeze()
     journals = [_journal(st, heaps, mine[0], max_error)]
-    for k, (pid, box) in enumerate(forks, start=1):
-        j = _collect(pid, box)
+    for k, fork in enumerate(forks, start=1):
+        j = forks_.result(fork)
         if j is None:  # run its parts here
             log.debug("seamgraph: process %d of %d came back without its parts; run here", k, runs)
             j = _journal(st, heaps, mine[k], max_error)
@@ -170,47 +169,3 @@ def _replay(streams: list) -> list:
         if at[k] < len(streams[k]):
             heapq.heappush(heads, (streams[k][at[k]][0], k))
     return running
-
-
-def _fork(st, heaps: list, mine, max_error: float):
-    """(pid, box) of a fork simplifying the parts ``mine``; its journal comes back pickled in ``box``."""
-    box = tempfile.TemporaryFile()
-    for stream in (sys.stdout, sys.stderr):
-        stream.flush()
-    pid = os.fork()
-    if pid == 0:
-        status = 1
-        try:
-            try:
-                import ctypes
-
-                ctypes.CDLL(None).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG: die with the driver
-            except (OSError, AttributeError):
-                pass
-            j = _journal(st, heaps, mine, max_error)
-            pickle.dump(j, box, protocol=pickle.HIGHEST_PROTOCOL)
-            box.flush()
-            status = 0
-        except BaseException:
-            pass
-        finally:
-            os._exit(status)
-    return pid, box
-
-
-def _collect(pid: int, box):
-    while True:
-        try:
-            _, status = os.waitpid(pid, 0)
-            break
-        except InterruptedError:
-            continue
-    try:
-        if os.waitstatus_to_exitcode(status) != 0:
-            return None
-        box.seek(0)
-        return pickle.load(box)
-    except Exception:
-        return None
-    finally:
-        box.close()

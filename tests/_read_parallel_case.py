@@ -8,30 +8,17 @@ of the read(s) under test, and the ``nmcompile.read`` log lines of the parallel 
 
 from __future__ import annotations
 
-import hashlib
 import json
-import logging
 import os
 import sys
 
 import nmcompile  # noqa: F401  first: it sets the arithmetic before numpy is imported (cpu_profile)
-import numpy as np
+
+from _forked_case import digest as _digest, kept_log
 
 
 def digest(r) -> str:
-    h = hashlib.sha256()
-    for g in sorted(r.groups):
-        for k in sorted(r.groups[g]):
-            v = r.groups[g][k]
-            h.update(f"{g}/{k}".encode())
-            if isinstance(v, list):
-                h.update(repr(v).encode())
-            else:
-                a = np.asarray(v)
-                h.update(f"{a.dtype.str}{a.shape}".encode() + a.tobytes())
-    h.update(repr(r.skipped).encode())
-    h.update(repr(sorted(r.attrs.items())).encode())
-    return h.hexdigest()
+    return _digest(dict(r.groups, _meta={"skipped": repr(r.skipped), "attrs": repr(sorted(r.attrs.items()))}))
 
 
 def main(case: str, path: str) -> dict:
@@ -39,15 +26,7 @@ def main(case: str, path: str) -> dict:
     from nmcompile.read import ReadOptions, read
     from nmcompile.read_guard import guarded_read
 
-    log: list[str] = []
-
-    class Keep(logging.Handler):
-        def emit(self, record):
-            log.append(record.getMessage())
-
-    lg = logging.getLogger("nmcompile.read")
-    lg.setLevel(logging.DEBUG)
-    lg.addHandler(Keep(logging.DEBUG))
+    log = kept_log("nmcompile.read")
     if case == "nurbsconvert":  # cylinders and cones through NurbsConvert, in the sequential read too
         real = cad_faces.convert_face
 

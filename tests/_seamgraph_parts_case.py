@@ -7,23 +7,13 @@ seamgraph groups with jobs 1, 2 and 3, and the ``nmcompile`` log lines.
 
 from __future__ import annotations
 
-import hashlib
 import json
-import logging
 import os
 import sys
 
 import nmcompile  # noqa: F401  first: it sets the arithmetic before numpy is imported (cpu_profile)
-import numpy as np
 
-
-def digest(groups: dict) -> str:
-    h = hashlib.sha256()
-    for g in sorted(groups):
-        for k in sorted(groups[g]):
-            a = np.asarray(groups[g][k])
-            h.update(f"{g}/{k}{a.dtype.str}{a.shape}".encode() + a.tobytes())
-    return h.hexdigest()
+from _forked_case import digest, kept_log
 
 
 def main(case: str, path: str) -> dict:
@@ -33,15 +23,7 @@ def main(case: str, path: str) -> dict:
     from nmcompile.seamgraph import SeamGraphOptions, seamgraph
     from nmcompile.sew import SewOptions, sew
 
-    log: list[str] = []
-
-    class Keep(logging.Handler):
-        def emit(self, record):
-            log.append(record.getMessage())
-
-    lg = logging.getLogger("nmcompile")
-    lg.setLevel(logging.DEBUG)
-    lg.addHandler(Keep(logging.DEBUG))
+    log = kept_log("nmcompile")
     r = read(path)
     ext = r.attrs["extent_mm"]
     pl = polyline(r.groups, PolylineOptions(), ext)

@@ -9,21 +9,12 @@ of the seamgraph tests check (they run the same code with jobs 1).
 
 from __future__ import annotations
 
-import json
-import subprocess
-import sys
-from pathlib import Path
-
+from _forked_case import run_case
 from conftest import model_path
-
-CASE = Path(__file__).with_name("_seamgraph_parts_case.py")
 
 
 def _case(case: str, model: str) -> dict:
-    p = subprocess.run([sys.executable, str(CASE), case, str(model_path(model))], capture_output=True, text=True,
-                       timeout=600)
-    assert p.returncode == 0, p.stderr[-3000:]
-    return json.loads(p.stdout.splitlines()[-1])
+    return run_case("_seamgraph_parts_case.py", case, model_path(model))
 
 
 def _spread(log: list[str]) -> list[tuple[int, int]]:

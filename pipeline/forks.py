@@ -1,0 +1,68 @@
+"""Forks of this process that compute one thing each and send it back (the read's face conversion
+and the Seam Graph's parts at -j).
+
+``start(fn, *args)`` forks; the child runs ``fn(*args)`` and pickles the result into an unnamed
+temporary file, then exits without unwinding (no atexit handlers, no buffered output written
+twice). ``result(fork)`` waits for it and gives the result, or None when the child did not come
+back whole (killed, crashed, raised): the caller then computes that share itself. A child dies
+with its parent (PR_SET_PDEATHSIG), so killing a compile kills its forks.
+
+A fork copies only the calling thread (and another thread's locks with it): callers fork only
+where ``threading.active_count() == 1`` and freeze the collector around it (``gc.freeze``), so
+that the children do not touch, and copy, the pages of every inherited object.
+"""
+
+from __future__ import annotations
+
+import os
+import pickle
+import signal
+import sys
+import tempfile
+
+__all__ = ["result", "start"]
+
+
+def start(fn, *args):
+    """A fork running ``fn(*args)``: (pid, its result's file)."""
+    box = tempfile.TemporaryFile()
+    for stream in (sys.stdout, sys.stderr):
+        stream.flush()
+    pid = os.fork()
+    if pid == 0:
+        status = 1
+        try:
+            try:
+                import ctypes
+
+                ctypes.CDLL(None).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG: die with the parent
+            except (OSError, AttributeError):
+                pass
+            pickle.dump(fn(*args), box, protocol=pickle.HIGHEST_PROTOCOL)
+            box.flush()
+            status = 0
+        except BaseException:  # anything: the parent computes this share itself
+            pass
+        finally:
+            os._exit(status)
+    return pid, box
+
+
+def result(fork):
+    """The fork's result, or None when it did not come back whole."""
+    pid, box = fork
+    while True:
+        try:
+            _, status = os.waitpid(pid, 0)
+            break
+        except InterruptedError:
+            continue
+    try:
+        if os.waitstatus_to_exitcode(status) != 0:
+            return None
+        box.seek(0)
+        return pickle.load(box)
+    except Exception:
+        return None
+    finally:
+        box.close()
