@@ -120,16 +120,19 @@ def simplify_parts(st, heap: list, max_error: float, jobs: int = 1) -> int:
         for p, stream in j["pops"].items():
             pops[p] = stream
     running = _replay(pops)
+    flat = np.concatenate(running) if running else np.zeros(0)
+    start = np.concatenate([[0], np.cumsum([len(r) for r in running])])  # each part's pops in flat
     point_part = np.full(len(st.pos), -1, np.int64)
     point_part[st.slot_point] = chain_part[st.slot_chain]
+    point_run = np.where(point_part >= 0, where[np.maximum(point_part, 0)], -1)
+    patch_run = np.where(patch_part < nparts, where[np.minimum(patch_part, nparts - 1)], -1)
     for k, j in enumerate(journals):
-        own = np.isin(point_part, mine[k])
+        own = point_run == k
         st.parent[own] = j["parent"][own]
-        for p in mine[k]:
-            pts = np.flatnonzero((point_part == p) & (j["err_at"] >= 0))
-            st.err[pts] = running[p][j["err_at"][pts]]
-            pat = np.flatnonzero((patch_part == p) & (j["vanish_at"] >= 0))
-            st.vanish_err[pat] = running[p][j["vanish_at"][pat]]
+        pts = np.flatnonzero(own & (j["err_at"] >= 0))
+        st.err[pts] = flat[start[point_part[pts]] + j["err_at"][pts]]
+        pat = np.flatnonzero((patch_run == k) & (j["vanish_at"] >= 0))
+        st.vanish_err[pat] = flat[start[patch_part[pat]] + j["vanish_at"][pat]]
     log.debug("seamgraph: %d parts simplified in %d processes", nparts, runs)
     return int(sum(j["steps"] for j in journals))
 
