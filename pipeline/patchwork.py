@@ -130,8 +130,8 @@ def _in_worker(driver: int, arith: str, stage: str, fn, patches, extra, opts):
 
 
 def warm_worker(driver: int) -> int:
-    """A worker's start-up paid ahead (``RunContext.warm_workers``, while the stages after the
-    read run in the driver): the driver watch, and the imports of the per-patch stages. It stays busy a moment so that
+    """A worker's start-up paid ahead (``RunContext.warm_workers``, while the Seam Graph runs
+    in the driver): the driver watch, and the imports of the per-patch stages. It stays busy a moment so that
     each worker of the pool takes one of these tasks, not the first one up all of them."""
     _guard_worker(driver)
     from . import atlas, stretch, texfit  # noqa: F401  (their kernels' modules come with them)

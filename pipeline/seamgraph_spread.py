@@ -78,13 +78,17 @@ def parts(st) -> tuple[np.ndarray, np.ndarray]:
     return label[:C], label[C:C + P]
 
 
-def simplify_parts(st, heap: list, max_error: float, jobs: int = 1) -> int:
-    """Simplify every part of ``st`` with a queue of its own, in up to ``jobs`` processes (module notes)."""
+def simplify_parts(st, heap: list, max_error: float, jobs: int = 1, forked=None) -> int:
+    """Simplify every part of ``st`` with a queue of its own, in up to ``jobs`` processes (module notes).
+    ``forked()``, if given, is called once the forks run (or at once where there are none): a
+    thread it starts cannot then keep them from forking."""
     from .seamgraph import _REMOVE, simplify
 
     chain_part, patch_part = parts(st)
     nparts = int(chain_part.max()) + 1 if len(chain_part) else 0
     if nparts < 2:
+        if forked is not None:
+            forked()
         return simplify(st, heap, max_error)
     entry_part = np.array([chain_part[st.slot_chain[e[2]]] if e[1] == _REMOVE else chain_part[e[2] // 2]
                            for e in heap], np.int64)
@@ -108,6 +112,8 @@ def simplify_parts(st, heap: list, max_error: float, jobs: int = 1) -> int:
         forks = [forks_.start(_journal, st, heaps, mine[k], max_error) for k in range(1, runs)]
     finally:
         gc.unfreeze()
+    if forked is not None:
+        forked()
     journals = [_journal(st, heaps, mine[0], max_error)]
     for k, fork in enumerate(forks, start=1):
         j = forks_.result(fork)

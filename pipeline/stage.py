@@ -75,16 +75,19 @@ class RunContext:
     read_timeout_s: float | None = None
     read_memory_mb: float | None = None
     _warming: object = field(default=None, repr=False, compare=False)
+    warm_wanted: bool = True  # the build: only for a first compile (no patch cache yet) or --force
     warm_pids: list = field(default_factory=list, repr=False, compare=False)  # the warmed workers
 
     def warm_workers(self) -> None:
         """Start the local worker pool in the background, so that the first per-patch stage does
-        not pay the workers' start-up (about 1 s on the laptop case at -j 2). The build calls it
-        after the read, whose face conversion needs every core, while the polyline, sew and
-        seamgraph stages run in one. Only where the machine has more cores than -j: with -j 2
-        on 2 cores the starting workers took as much from those stages as they saved later
-        (car body polyline 0.47 -> 1.35 s, stretch 2.47 -> 1.56 s)."""
-        if self.jobs == 1 or self.scheduler or self._warming is not None or spare_cores(self.jobs) <= 0:
+        not pay the workers' start-up (about 1 s on the laptop case at -j 2). The seamgraph stage
+        calls it once its parts' forks run (a thread started earlier would keep them from
+        forking; the build calls it after a cached seamgraph). Only where the machine has more
+        cores than -j: with -j 2 on 2 cores, started after the read, the starting workers took
+        as much from the serial stages as they saved later (car body polyline 0.47 -> 1.35 s,
+        stretch 2.47 -> 1.56 s). Idempotent."""
+        if (self.jobs == 1 or self.scheduler or not self.warm_wanted or self._warming is not None
+                or spare_cores(self.jobs) <= 0):
             return
 
         def warm():
