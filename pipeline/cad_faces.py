@@ -76,7 +76,7 @@ def collect_faces(leaves: list, topo: Topology, material: Callable, reject: Call
     from .cad_parallel import convert_faces
 
     face_map = TopTools_IndexedMapOfShape()
-    found: list[tuple] = []  # (face_id, instance, face or None, leaf or the reason it is skipped, surface type)
+    found: list[tuple] = []  # (face_id, instance, face, leaf, surface type, why skipped): face None when skipped
     with captured_stdout():
         for inst, leaf in enumerate(leaves):
             exp = TopExp_Explorer(leaf.shape, TopAbs_FACE)
@@ -88,20 +88,20 @@ def collect_faces(leaves: list, topo: Topology, material: Callable, reject: Call
                 face_id = face_map.Add(face) - 1
                 why = reject(face) if reject else None
                 if why:
-                    found.append((face_id, inst, None, why, None))
+                    found.append((face_id, inst, None, None, None, why))
                     continue
                 surf = BRep_Tool.Surface_s(face)
                 stype = _surface_type(face, surf)
                 if surf is None or stype == "OtherSurface":
-                    found.append((face_id, inst, None, "no surface (tessellated-only face)", None))
+                    found.append((face_id, inst, None, None, None, "no surface (tessellated-only face)"))
                     continue
-                found.append((face_id, inst, face, leaf, stype))
+                found.append((face_id, inst, face, leaf, stype, None))
         converted = iter(convert_faces([f[2] for f in found if f[2] is not None], topo, _convert, jobs))
     patches: list[dict] = []
     skipped: list[tuple] = []
-    for face_id, inst, face, leaf, stype in found:
+    for face_id, inst, face, leaf, stype, why in found:
         if face is None:
-            skipped.append((face_id, inst, leaf))
+            skipped.append((face_id, inst, why))
             continue
         kind, result = next(converted)
         if kind == "skip":

@@ -106,6 +106,11 @@ def _convert_run(run: list, convert: Callable, keys: _Keys) -> dict:
     from .cad_faces import Topology
 
     class Journal(Topology):
+        def __init__(self):
+            super().__init__()
+            self.vkey, self.ekey = [], []  # this fork's ids -> keys
+            self.rid = {}  # id() of a table record -> this fork's edge id
+
         def begin(self):
             self.looked_e, self.looked_v, self.adds, self.lost = [], [], [], False
             self.made_e, self.made_v = set(), set()  # keys of the records this face made
@@ -158,7 +163,6 @@ def _convert_run(run: list, convert: Callable, keys: _Keys) -> dict:
             self.adds.append(("e", key, idx))
 
     topo = Journal()
-    topo.vkey, topo.ekey, topo.rid = [], [], {}
     faces = []
     for face in run:
         topo.begin()
@@ -189,8 +193,7 @@ class _Merge:
 
     def __init__(self, topo, keys: _Keys, convert: Callable):
         self.topo, self.keys, self.convert = topo, keys, convert
-        self.ekey: list[int] = []  # the real tables' ids -> keys
-        self.vkey: list[int] = []
+        self.vkey: list[int] = []  # the real vertex ids -> keys (edge records name vertices by key)
         self.eid: dict[int, int] = {}  # keys -> the real tables' ids
         self.vid: dict[int, int] = {}
         self.again = 0  # faces converted again here
@@ -203,10 +206,8 @@ class _Merge:
             key = k.vertices.FindIndex(t.vertex_map.FindKey(i + 1))
             self.vkey.append(key)
             self.vid[key] = i
-        for i in range(len(self.ekey), len(t.edges)):
-            key = k.edges.FindIndex(t.edge_map.FindKey(i + 1))
-            self.ekey.append(key)
-            self.eid[key] = i
+        for i in range(len(self.eid), len(t.edges)):
+            self.eid[k.edges.FindIndex(t.edge_map.FindKey(i + 1))] = i
 
     def take(self, face, j: dict | None, journal: dict | None):
         """The face's result in the real tables: the fork's (``j``, its journal entry), or converted here."""
@@ -258,7 +259,6 @@ class _Merge:
                 t.edges.append(dict(rec, vertices=tuple(self.vid[v] for v in rec["vertices"]), shape=shape,
                                     faces=set()))
                 self.eid[key] = len(t.edges) - 1
-                self.ekey.append(key)
 
 
 def _same_record(a: dict, b: dict) -> bool:

@@ -225,7 +225,7 @@ def _supervise(proc, timeout_s: float, memory_mb: float):
                 return "time", tail
             if time.monotonic() > forks_at:  # walking the forks' page tables slowed them by 10 %
                 forks_mb, forks_at = _forks_mb(proc.pid), time.monotonic() + 1.0
-            if _status_kb(proc.pid, b"VmRSS:") / 1024.0 + forks_mb > memory_mb:
+            if _status_kb(proc.pid, (b"VmRSS:",)) / 1024.0 + forks_mb > memory_mb:
                 return "memory", tail
     finally:
         sel.close()
@@ -249,20 +249,22 @@ def _forks_mb(pid: int) -> float:
     total, todo = 0.0, _children(pid)
     while todo:
         p = todo.pop()
-        total += _status_kb(p, b"Private_Clean:", "smaps_rollup") + _status_kb(p, b"Private_Dirty:", "smaps_rollup")
+        total += _status_kb(p, (b"Private_Clean:", b"Private_Dirty:"), "smaps_rollup")  # one walk per fork
         todo += _children(p)
     return total / 1024.0
 
 
-def _status_kb(pid: int, field: bytes, name: str = "status") -> float:
+def _status_kb(pid: int, fields: tuple, name: str = "status") -> float:
+    """The sum of ``fields`` (kB) in ``/proc/PID/NAME``, read once (0 once the process is gone)."""
+    total = 0.0
     try:
         with open(f"/proc/{pid}/{name}", "rb") as f:
             for line in f:
-                if line.startswith(field):
-                    return float(line.split()[1])
+                if line.startswith(fields):
+                    total += float(line.split()[1])
     except (OSError, ValueError, IndexError):
         pass
-    return 0.0
+    return total
 
 
 def _children(pid: int) -> list[int]:

@@ -90,8 +90,11 @@ def simplify_parts(st, heap: list, max_error: float, jobs: int = 1, forked=None)
         if forked is not None:
             forked()
         return simplify(st, heap, max_error)
-    entry_part = np.array([chain_part[st.slot_chain[e[2]]] if e[1] == _REMOVE else chain_part[e[2] // 2]
-                           for e in heap], np.int64)
+    kind = np.fromiter((e[1] for e in heap), np.int64, len(heap))
+    ident = np.fromiter((e[2] for e in heap), np.int64, len(heap))
+    remove = kind == _REMOVE  # ident: the slot; else chain * 2 + flip
+    entry_part = np.where(remove, chain_part[st.slot_chain[np.where(remove, ident, 0)]],
+                          chain_part[np.where(remove, 0, ident // 2)])
     order = np.argsort(entry_part, kind="stable")
     cuts = np.searchsorted(entry_part[order], np.arange(nparts + 1))
     heaps = [[heap[i] for i in order[cuts[p]:cuts[p + 1]]] for p in range(nparts)]
