@@ -148,8 +148,6 @@ def build(model: Path, output: Path, options: dict | None = None, *, work_dir: P
         raise OutputError(f"{work_dir}: cannot create the work folder ({exc.strerror})") from None
     ctx.work_dir = work_dir
     ctx.force = force
-    # a first compile: every per-patch stage will want the pool (RunContext.warm_workers)
-    ctx.warm_wanted = force or not (work_dir / "patch-cache").is_dir()
     model_key = sha256_file(model)
     keys: dict[str, str] = {}
     paths: dict[str, Path] = {}
@@ -201,8 +199,6 @@ def build(model: Path, output: Path, options: dict | None = None, *, work_dir: P
         records.append(StageRecord(name, key, path, reused, dt))
         if st.warnings:
             warnings.extend(f"{model}: {w}" for w in st.warnings(stats[name]))
-        if name == "seamgraph":
-            ctx.warm_workers()  # where the stage was cached (else it started the warm-up itself)
     publish(paths[PIPELINE[-1]], output)
     result = BuildResult(output=output, stages=records, dependencies=[model], patch_reuse=dict(ctx.patch_reuse),
                          warnings=warnings)

@@ -20,7 +20,7 @@ import signal
 import sys
 import tempfile
 
-__all__ = ["result", "start"]
+__all__ = ["result", "start", "stop"]
 
 
 def start(fn, *args):
@@ -28,6 +28,7 @@ def start(fn, *args):
     box = tempfile.TemporaryFile()
     for stream in (sys.stdout, sys.stderr):
         stream.flush()
+    parent = os.getpid()
     pid = os.fork()
     if pid == 0:
         status = 1
@@ -38,6 +39,8 @@ def start(fn, *args):
                 ctypes.CDLL(None).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG: die with the parent
             except (OSError, AttributeError):
                 pass
+            if os.getppid() != parent:  # the parent went before the signal was armed
+                os._exit(1)
             pickle.dump(fn(*args), box, protocol=pickle.HIGHEST_PROTOCOL)
             box.flush()
             status = 0
@@ -66,3 +69,12 @@ def result(fork):
         return None
     finally:
         box.close()
+
+
+def stop(fork) -> None:
+    """Kill the fork and reap it (its result is not wanted)."""
+    try:
+        os.kill(fork[0], signal.SIGKILL)
+    except ProcessLookupError:
+        pass
+    result(fork)

@@ -5,9 +5,11 @@ data alone, so it can run on any subset of patches. The driver uses that
 twice:
 
 - parallel: the patches are cut into chunks of a FIXED size (independent of
-  `-j` and of the backend) and mapped with joblib (local processes) or its
-  dask backend (a dask.distributed cluster); results are concatenated in
-  patch order, so the bytes do not depend on how the work was spread;
+  `-j` and of the backend) and mapped over forks of the driver (local
+  processes, ``_in_forks``), joblib's loky pool (local processes where the
+  driver has other threads and must not fork) or its dask backend (a
+  dask.distributed cluster); results are concatenated in patch order, so the
+  bytes do not depend on how the work was spread;
 - incremental: each patch's result is stored under the sha256 of that
   patch's inputs and the stage options (`patch-cache/<stage>/` in the work
   folder), so recompiling an edited model recomputes only the patches whose
@@ -20,6 +22,7 @@ Tests check that all of this gives byte-identical artifacts.
 
 from __future__ import annotations
 
+import gc
 import hashlib
 import json
 import logging
@@ -34,6 +37,7 @@ import numpy as np
 
 from nmcompile import __version__
 
+from . import forks as forks_
 from .cpu_profile import check_worker, signature
 from .files import atomic_write_bytes
 from .model import Patches
@@ -97,7 +101,10 @@ def map_patches(stage: str, fn, patches: dict, extra: dict, opts, ctx, split, me
     if len(todo):
         chunks = [todo[j:j + CHUNK] for j in range(0, len(todo), CHUNK)]
         args = [(take(patches, c), {k: v[c] for k, v in extra.items()}) for c in chunks]
-        if parallel is not None and len(chunks) > 1:
+        jobs = int(getattr(ctx, "jobs", 1) or 1)
+        if len(chunks) > 1 and jobs > 1 and not getattr(ctx, "scheduler", None) and _may_fork():
+            results = _in_forks(stage, fn, args, opts, jobs)
+        elif parallel is not None and len(chunks) > 1:
             from joblib import delayed
 
             driver, arith = os.getpid(), signature()
@@ -117,6 +124,93 @@ def map_patches(stage: str, fn, patches: dict, extra: dict, opts, ctx, split, me
     return merge(per_patch)
 
 
+def _may_fork() -> bool:
+    """Forks copy only the calling thread (and another thread's locks with it): only from a
+    driver with no other thread (the CLI's always; a library caller's may have some)."""
+    return hasattr(os, "fork") and threading.active_count() == 1
+
+
+def _in_forks(stage: str, fn, args: list, opts, jobs: int) -> list:
+    """``[fn(p, e, opts) for p, e in args]``, computed by the driver and ``jobs - 1`` forks of it.
+
+    Each process takes the next chunk not yet taken (an index read from a shared pipe, one
+    read per chunk: a pipe hands each byte to one reader), so that a slow chunk does not hold
+    up the others, and returns the results of the chunks it took. A fork that does not come
+    back (killed, crashed, its ``fn`` raised) loses its chunks: the driver computes them
+    itself, and raises what ``fn`` raises. Which process computed a chunk changes nothing:
+    a fork is the driver's own image, its arithmetic included.
+
+    Contributor notes: measured against loky's pool at -j 2 on this 2-core machine, the car
+    body's stretch 2.2 s in loky (the workers' start: imports, numba's cache loads, each
+    worker once per stage's kernels) against about 1.2 s in forks, and the pcb board's three
+    per-patch stages, slower in loky than in one process (0.82x), now faster.
+    """
+    results: list = [None] * len(args)
+    got = [False] * len(args)
+    # the first chunk here, before forking: the forks inherit what it loaded (numba's cached
+    # kernels, the stage's imports) instead of each loading it again
+    p, e = args[0]
+    results[0], got[0] = fn(p, e, opts), True
+    rest = list(range(1, len(args)))
+    runs = min(jobs, len(rest))
+    if len(rest) > _TICKETS_MAX:  # more tickets than a pipe holds: each process its fixed share
+        shares, tickets = [rest[k::runs] for k in range(runs)], None
+    else:
+        rd, wr = os.pipe()
+        os.write(wr, np.array(rest, dtype="<i4").tobytes())
+        os.close(wr)
+        os.set_blocking(rd, False)
+        shares, tickets = [None] * runs, rd
+
+    def work(share):
+        done = {}
+        while True:
+            if tickets is None:
+                if not share:
+                    return done
+                i = share.pop(0)
+            else:
+                try:
+                    b = os.read(tickets, 4)
+                except BlockingIOError:
+                    return done
+                if len(b) < 4:
+                    return done
+                i = int.from_bytes(b, "little")
+            p, e = args[i]
+            done[i] = fn(p, e, opts)
+
+    log.debug("%s: %d chunks in %d processes", stage, len(args), runs)
+    children: list = []
+    try:
+        gc.freeze()
+        try:
+            children = [forks_.start(work, shares[k]) for k in range(1, runs)]
+        finally:
+            gc.unfreeze()
+        for i, r in work(shares[0]).items():
+            results[i], got[i] = r, True
+    except BaseException:  # the driver's own chunk raised: no fork outlives the stage
+        for child in children:
+            forks_.stop(child)
+        raise
+    finally:
+        if tickets is not None:
+            os.close(tickets)
+    for child in children:
+        for i, r in (forks_.result(child) or {}).items():
+            results[i], got[i] = r, True
+    lost = [i for i in range(len(args)) if not got[i]]
+    if lost:
+        log.debug("%s: %d of %d chunks did not come back from the forks; computed here", stage, len(lost), len(args))
+    for i in lost:
+        p, e = args[i]
+        results[i] = fn(p, e, opts)
+    return results
+
+
+_TICKETS_MAX = 65536 // 4  # a pipe's default capacity, in chunk indices
+
 _watchdog: threading.Thread | None = None
 
 
@@ -127,17 +221,6 @@ def _in_worker(driver: int, arith: str, stage: str, fn, patches, extra, opts):
     if os.getpid() != driver:
         check_worker(stage, arith)
     return fn(patches, extra, opts)
-
-
-def warm_worker(driver: int) -> int:
-    """A worker's start-up paid ahead (``RunContext.warm_workers``, while the Seam Graph runs
-    in the driver): the driver watch, and the imports of the per-patch stages. It stays busy a moment so that
-    each worker of the pool takes one of these tasks, not the first one up all of them."""
-    _guard_worker(driver)
-    from . import atlas, stretch, texfit  # noqa: F401  (their kernels' modules come with them)
-
-    time.sleep(0.3)
-    return os.getpid()
 
 
 def _guard_worker(driver: int) -> None:

@@ -428,7 +428,7 @@ def _loop_rows(g):
 
 
 def seamgraph(groups: dict, options: SeamGraphOptions, extent_mm: float, patches: dict | None = None,
-              jobs: int = 1, forked=None) -> dict:
+              jobs: int = 1) -> dict:
     """Sew-artifact groups -> seamgraph-artifact groups (see the module docstring).
 
     ``extent_mm`` (the read stage's measure of the model) scales a relative ``max_error``.
@@ -436,14 +436,13 @@ def seamgraph(groups: dict, options: SeamGraphOptions, extent_mm: float, patches
     the cost of a removal includes the surface image of the new UV segments (the stage always
     passes it; without it the cost is the 3D distance alone). The parts that share no point and no
     patch are simplified each with a queue of its own, in up to ``jobs`` processes
-    (``seamgraph_spread``), with the same result whatever ``jobs`` is; ``forked()`` is called once
-    those processes run.
+    (``seamgraph_spread``), with the same result whatever ``jobs`` is.
     """
     options.validate()
     max_error = resolve_length(options.max_error, extent_mm, "seamgraph", "max_error")
     st = SimplifyState(groups, options.collapse_vertices, patches)
     heap = initial_queue(st)
-    steps = simplify_parts(st, heap, max_error, jobs, forked)
+    steps = simplify_parts(st, heap, max_error, jobs)
     return seamgraph_groups(groups, st, steps)
 
 
@@ -883,12 +882,10 @@ def summary(groups: dict, attrs: dict) -> dict:
 
 
 def run(inputs: dict, options: SeamGraphOptions, ctx=None) -> StageData:
-    """The multiresolution Seam Graph of the sew stage's result (surfaces from the read stage's).
-    At -j the driver's worker pool starts warming once the parts' processes run
-    (``RunContext.warm_workers``)."""
+    """The multiresolution Seam Graph of the sew stage's result (surfaces from the read stage's)."""
     sw = inputs["sew"]
     groups = seamgraph(sw.groups, options, sw.attrs["extent_mm"], inputs["read"].groups["patches"],
-                       jobs=getattr(ctx, "jobs", 1) or 1, forked=getattr(ctx, "warm_workers", None))
+                       jobs=getattr(ctx, "jobs", 1) or 1)
     err = groups["points"]["error"]
     fin = err[np.isfinite(err)]
     attrs = dict(source_file=sw.attrs.get("source_file", ""), bbox_mm=sw.attrs["bbox_mm"],

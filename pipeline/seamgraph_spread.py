@@ -36,9 +36,9 @@ on them. Only two things were global:
   - Models of one part are unchanged. On models of several, some point
     errors move where a requeue now happens at another step.
 
-Contributor notes: the forks are ``os.fork`` (the driver is single-threaded
-at this stage unless a worker pool is already warm: then the parts run in
-this process, with the same result), die with the driver
+Contributor notes: the forks are ``os.fork`` (where the driver has another
+thread, e.g. a library caller's, the parts run in this process, with the
+same result), die with the driver
 (``PR_SET_PDEATHSIG``), and send their journals pickled through unnamed
 temporary files (``forks``). A fork that does not come back has its parts
 run here.
@@ -78,17 +78,13 @@ def parts(st) -> tuple[np.ndarray, np.ndarray]:
     return label[:C], label[C:C + P]
 
 
-def simplify_parts(st, heap: list, max_error: float, jobs: int = 1, forked=None) -> int:
-    """Simplify every part of ``st`` with a queue of its own, in up to ``jobs`` processes (module notes).
-    ``forked()``, if given, is called once the forks run (or at once where there are none): a
-    thread it starts cannot then keep them from forking."""
+def simplify_parts(st, heap: list, max_error: float, jobs: int = 1) -> int:
+    """Simplify every part of ``st`` with a queue of its own, in up to ``jobs`` processes (module notes)."""
     from .seamgraph import _REMOVE, simplify
 
     chain_part, patch_part = parts(st)
     nparts = int(chain_part.max()) + 1 if len(chain_part) else 0
     if nparts < 2:
-        if forked is not None:
-            forked()
         return simplify(st, heap, max_error)
     kind = np.fromiter((e[1] for e in heap), np.int64, len(heap))
     ident = np.fromiter((e[2] for e in heap), np.int64, len(heap))
@@ -115,8 +111,6 @@ def simplify_parts(st, heap: list, max_error: float, jobs: int = 1, forked=None)
         forks = [forks_.start(_journal, st, heaps, mine[k], max_error) for k in range(1, runs)]
     finally:
         gc.unfreeze()
-    if forked is not None:
-        forked()
     journals = [_journal(st, heaps, mine[0], max_error)]
     for k, fork in enumerate(forks, start=1):
         j = forks_.result(fork)

@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import importlib
 import os
-import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -74,34 +73,6 @@ class RunContext:
     # None = the default limits, scaled by the model file's size.
     read_timeout_s: float | None = None
     read_memory_mb: float | None = None
-    _warming: object = field(default=None, repr=False, compare=False)
-    warm_wanted: bool = True  # the build: only for a first compile (no patch cache yet) or --force
-    warm_pids: list = field(default_factory=list, repr=False, compare=False)  # the warmed workers
-
-    def warm_workers(self) -> None:
-        """Start the local worker pool in the background, so that the first per-patch stage does
-        not pay the workers' start-up (about 1 s on the laptop case at -j 2). The seamgraph stage
-        calls it once its parts' forks run (a thread started earlier would keep them from
-        forking; the build calls it after a cached seamgraph). Only where the machine has more
-        cores than -j: with -j 2 on 2 cores, started after the read, the starting workers took
-        as much from the serial stages as they saved later (car body polyline 0.47 -> 1.35 s,
-        stretch 2.47 -> 1.56 s). Idempotent."""
-        if (self.jobs == 1 or self.scheduler or not self.warm_wanted or self._warming is not None
-                or spare_cores(self.jobs) <= 0):
-            return
-
-        def warm():
-            try:
-                from joblib import delayed
-
-                from .patchwork import warm_worker
-
-                self.warm_pids = self.parallel()([delayed(warm_worker)(os.getpid()) for _ in range(self.jobs)])
-            except Exception:  # the pool's own start, later, says what is wrong
-                pass
-
-        self._warming = threading.Thread(target=warm, name="nmcompile-warm-workers", daemon=True)
-        self._warming.start()
 
     def parallel(self):
         """A joblib.Parallel for per-patch work (None: run in process).
@@ -113,17 +84,7 @@ class RunContext:
             return None
         import joblib
 
-        if self._warming is not None and self._warming is not threading.current_thread():
-            self._warming.join()  # one pool: the warm-up's tasks are done before a stage's start
         return joblib.Parallel(n_jobs=-1 if self.scheduler else self.jobs, backend=None if self.scheduler else "loky")
-
-
-def spare_cores(jobs: int = 1) -> int:
-    """The cores this process may run on, less ``jobs``."""
-    try:
-        return len(os.sched_getaffinity(0)) - jobs
-    except (AttributeError, OSError):
-        return (os.cpu_count() or 1) - jobs
 
 
 def stage(name: str) -> Stage:

@@ -248,25 +248,3 @@ def test_make_pipeline_rebuilds_only_downstream_of_a_changed_option(tmp_path):
     after = mtimes()
     assert [s for s in after if after[s] != first[s]] == ["stretch", "texfit", "atlas", "pack"]
     assert run("check", f"{b}.nmpack").returncode == 0
-
-
-def test_the_warmed_pool_is_the_pool_the_stages_use(monkeypatch):
-    """``RunContext.warm_workers`` (a first compile at -j, on a machine with cores to spare) starts
-    the loky pool that the per-patch stages then use: their tasks run in the warmed workers. With
-    no core to spare it starts nothing."""
-    import os
-
-    from joblib import delayed
-
-    from nmcompile import stage as st
-
-    monkeypatch.setattr(st, "spare_cores", lambda jobs=1: 0)
-    idle = st.RunContext(jobs=2)
-    idle.warm_workers()
-    assert idle._warming is None
-    monkeypatch.setattr(st, "spare_cores", lambda jobs=1: 1)
-    ctx = st.RunContext(jobs=2)
-    ctx.warm_workers()
-    assert ctx._warming is not None
-    pids = set(ctx.parallel()([delayed(os.getpid)() for _ in range(8)]))  # joins the warm-up first
-    assert ctx.warm_pids and pids <= set(ctx.warm_pids) and os.getpid() not in pids

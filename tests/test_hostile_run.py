@@ -107,26 +107,24 @@ def test_an_output_that_cannot_be_created_fails_before_any_work(tmp_path):
         assert time.perf_counter() - t < 30
 
 
-def test_killing_the_driver_leaves_no_worker(built, tmp_path):
-    out, work = warm_copy(built, tmp_path, drop=("stretch", "texfit", "atlas", "pack"))
-    shutil.rmtree(work / "patch-cache")
-    proc = subprocess.Popen(NMCOMPILE + [str(MODEL), "-o", str(out), "-j", "2", "-q"],
+def test_killing_the_driver_leaves_no_worker(tmp_path):
+    """SIGKILL of a -j 2 compile of the car body once it has had two child processes (the read's
+    supervised child, then a fork of a per-patch stage): none of them outlives the driver."""
+    out = tmp_path / "car_body.nmpack"
+    proc = subprocess.Popen(NMCOMPILE + [str(SAMPLE_MODELS / "car_body.step"), "-o", str(out), "-j", "2", "-q"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     children: set[int] = set()
-    deadline = time.time() + 120
+    deadline = time.time() + 180
     try:
         while time.time() < deadline and len(children) < 2 and proc.poll() is None:
             children |= _children(proc.pid)
-            time.sleep(0.2)
-        assert len(children) >= 2, "the -j 2 compile started no workers"
-        time.sleep(1.0)
+            time.sleep(0.05)
+        assert len(children) >= 2, "the -j 2 compile started no second process"
         children |= _children(proc.pid)
     finally:
         proc.send_signal(signal.SIGKILL)
         proc.wait()
-    # 30 s: a worker still importing numpy on a loaded machine (the CI run of
-    # 0.3.0, with the browser tests beside it: 3 of 4 alive after 5 s) sees
-    # the dead driver only once it reaches its task loop
+    # 30 s: on a loaded machine a process may take a while to be scheduled and die
     deadline = time.time() + 30
     while time.time() < deadline and any(_alive(c) for c in children):
         time.sleep(0.1)
