@@ -83,6 +83,25 @@ class Patches(dict):
         return Surface(int(self["degree_u"][i]), int(self["degree_v"][i]), self._slice("knots_u", i),
                        self._slice("knots_v", i), pw, reversed=bool(self["reversed"][i]))
 
+    def kernel_arrays(self) -> dict:
+        """Every patch's geometry as the CSR kernels take it (``nurbs.csr_points``,
+        ``nurbs.csr_derivs_grids``, ``nurbs.csr_normals_grids``): degrees ``pu``, ``pv``, pole
+        counts ``nu``, ``nv``, knots ``ku``, ``kv`` with offsets ``kuo``, ``kvo``, homogeneous
+        poles ``Pw`` (rows of (x w, y w, z w, w), float64, with the bits ``surface(i)`` has)
+        with offsets ``po``, and ``reversed``."""
+        if "poles" in self:
+            Pw = np.asarray(self["poles"], np.float64)
+        else:
+            cp = np.asarray(self["control_points"]).astype(np.float64)
+            w = np.asarray(self["weights"]).astype(np.float64)[:, None]
+            Pw = np.concatenate([cp[:, :3] * w, w], axis=1)
+        i64 = lambda k: np.ascontiguousarray(self[k], np.int64)  # noqa: E731
+        return dict(pu=i64("degree_u"), pv=i64("degree_v"), nu=i64("n_poles_u"), nv=i64("n_poles_v"),
+                    ku=np.ascontiguousarray(self["knots_u"], np.float64), kuo=i64("knots_u_offsets"),
+                    kv=np.ascontiguousarray(self["knots_v"], np.float64), kvo=i64("knots_v_offsets"),
+                    Pw=np.ascontiguousarray(Pw), po=i64("poles_offsets"),
+                    reversed=np.asarray(self["reversed"], bool))
+
     def surface(self, i: int) -> Surface:
         """Patch ``i`` as a ``nurbs.Surface`` (x, y, z)."""
         return self._make(i, self._homogeneous(i, texture=False))

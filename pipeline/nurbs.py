@@ -534,3 +534,64 @@ def surface_normals_grids(s: Surface, grids) -> list[np.ndarray]:
     n = _normals(s, SKL[1, 0], SKL[0, 1], params_of)
     return [n[a:a + k].reshape(a_, b_, 3) for a, k, a_, b_ in zip(starts.tolist(), sizes.tolist(), nus.tolist(),
                                                                     nvs.tolist())]
+
+
+# --------------------------------------------------------------------------
+# many patches in one call (CSR)
+
+
+def _csr(k: dict) -> tuple:
+    return k["pu"], k["pv"], k["nu"], k["nv"], k["ku"], k["kuo"], k["kv"], k["kvo"], k["Pw"], k["po"]
+
+
+def knot_domains(k: dict, which) -> np.ndarray:
+    """(G, 4) ``Surface.domain`` of patches ``which`` (kernel arrays ``k``: ``model.Patches.kernel_arrays``)."""
+    which = np.asarray(which, np.int64)
+    ku, kuo, kv, kvo = k["ku"], k["kuo"], k["kv"], k["kvo"]
+    return np.column_stack([ku[kuo[which] + k["pu"][which]], ku[kuo[which] + k["nu"][which]],
+                            kv[kvo[which] + k["pv"][which]], kv[kvo[which] + k["nv"][which]]])
+
+
+def csr_derivs_grids(k: dict, which, u, uoff, v, voff, nder: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """``surface_derivs_grid(surface(which[g]), u[uoff[g]:uoff[g+1]], v[voff[g]:voff[g+1]], nder)`` of every
+    g in one compiled call, grid after grid (row-major), mixed derivatives NaN: SKL (nder+1, nder+1,
+    rows, 3) with the bits of the one-surface calls, and each patch's ``Surface.scale()``."""
+    return kernels.csr_surface_derivs_grids(*_csr(k), np.asarray(which, np.int64),
+                                            np.ascontiguousarray(u, np.float64), np.asarray(uoff, np.int64),
+                                            np.ascontiguousarray(v, np.float64), np.asarray(voff, np.int64),
+                                            int(nder))
+
+
+def csr_points(k: dict, which, u, v, off) -> np.ndarray:
+    """``surface_points(surface(which[g]), u[off[g]:off[g+1]], v[...])`` of every g in one compiled call
+    (rows, 3), the same bits."""
+    return kernels.csr_surface_points(*_csr(k), np.asarray(which, np.int64), np.ascontiguousarray(u, np.float64),
+                                      np.ascontiguousarray(v, np.float64), np.asarray(off, np.int64))
+
+
+def csr_normals_grids(k: dict, which, u, uoff, v, voff, surface_of) -> np.ndarray:
+    """``surface_normals_grid(surface_of(which[g]), u[uoff[g]:uoff[g+1]], v[voff[g]:voff[g+1]])`` of every g,
+    flat (rows, 3), grid after grid: the derivatives and the unit normals of all grids in two compiled
+    calls, with the bits of the one-surface calls. ``surface_of(i)`` (patch i's ``Surface``) is asked for
+    only where a grid has singular points, for their limit normals."""
+    which = np.asarray(which, np.int64)
+    dom = knot_domains(k, which)
+    nus, nvs = np.diff(uoff), np.diff(voff)
+    u = np.clip(np.asarray(u, np.float64), np.repeat(dom[:, 0], nus), np.repeat(dom[:, 1], nus))
+    v = np.clip(np.asarray(v, np.float64), np.repeat(dom[:, 2], nvs), np.repeat(dom[:, 3], nvs))
+    SKL, scale = csr_derivs_grids(k, which, u, uoff, v, voff, 1)
+    sizes = nus * nvs
+    off = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+    du, dv = dom[:, 1] - dom[:, 0], dom[:, 3] - dom[:, 2]
+    n, sing = kernels.unit_normals_segments(SKL[1, 0], SKL[0, 1], off, du * du, dv * dv, (du * dv) ** 2,
+                                            (scale * SINGULAR_TOL) ** 2)
+    if sing.any():
+        owner = np.repeat(np.arange(len(which)), sizes)
+        for g in np.unique(owner[sing]).tolist():
+            rows = np.flatnonzero(sing[off[g]:off[g + 1]])
+            uu = u[uoff[g]:uoff[g + 1]][rows // nvs[g]]
+            vv = v[voff[g]:voff[g + 1]][rows % nvs[g]]
+            n[off[g] + rows] = _limit_normals(surface_of(int(which[g])), uu, vv)
+    flip = np.repeat(k["reversed"][which], sizes)
+    n[flip] = -n[flip]
+    return n

@@ -28,6 +28,10 @@ algorithms point by point in compiled loops:
   read stage's tolerance check: every pcurve and edge curve of a model).
 * ``unit_normals``: Su x Sv, its singular test and its unit vector, with
   the bits of the numpy steps they replace (``nurbs.normals_from_derivs``).
+* ``csr_surface_derivs_grids`` / ``csr_surface_points``: grids and
+  scattered points on many CSR-stored patches in one call, each patch's
+  local nets made in the kernel (``local_nets``), with the bits of the
+  one-surface kernels (the pack stage's cones and UV grids of every patch).
 
 Contributor notes: ``cache=True`` keeps the compiled code in
 ``__pycache__`` so only the first process pays the compile (about 2 s per
@@ -50,7 +54,7 @@ import numpy as np
 from numba import njit
 
 __all__ = ["span_basis", "surface_derivs", "surface_derivs_grid", "surface_derivs_grids", "newton_texels",
-           "csr_curve_points", "unit_normals"]
+           "csr_curve_points", "unit_normals", "local_nets", "csr_surface_derivs_grids", "csr_surface_points", "unit_normals_segments"]
 
 
 @njit(cache=True, error_model="numpy", _nrt=False)
@@ -494,22 +498,155 @@ def unit_normals(Su, Sv, wu, wv, wn, ref):
     out = np.zeros((N, 3))
     sing = np.empty(N, np.bool_)
     for i in range(N):
-        a0, a1, a2 = Su[i, 0], Su[i, 1], Su[i, 2]
-        b0, b1, b2 = Sv[i, 0], Sv[i, 1], Sv[i, 2]
-        n0 = a1 * b2 - a2 * b1
-        n1 = a2 * b0 - a0 * b2
-        n2 = a0 * b1 - a1 * b0
-        la = _dot3(a0, a1, a2, a0, a1, a2) * wu
-        lb = _dot3(b0, b1, b2, b0, b1, b2) * wv
-        nn = _dot3(n0, n1, n2, n0, n1, n2)
-        nn2 = nn * wn
-        m = la if la >= lb else lb
-        if la != la or lb != lb:
-            m = np.nan
-        sing[i] = not (nn2 > ref * m) or not np.isfinite(nn2)
-        length = np.sqrt(nn)
-        if length > 0:
-            out[i, 0] = n0 / length
-            out[i, 1] = n1 / length
-            out[i, 2] = n2 / length
+        _unit_normal(Su, Sv, i, wu, wv, wn, ref, out, sing)
     return out, sing
+
+
+@njit(cache=True, error_model="numpy")
+def unit_normals_segments(Su, Sv, off, wu, wv, wn, ref):
+    """``unit_normals`` of rows ``off[g]:off[g+1]`` with the constants ``wu[g]``, ``wv[g]``,
+    ``wn[g]``, ``ref[g]`` of their patch: many patches' normals in one call, the same bits."""
+    N = Su.shape[0]
+    out = np.zeros((N, 3))
+    sing = np.empty(N, np.bool_)
+    for g in range(off.shape[0] - 1):
+        for i in range(off[g], off[g + 1]):
+            _unit_normal(Su, Sv, i, wu[g], wv[g], wn[g], ref[g], out, sing)
+    return out, sing
+
+
+@njit(cache=True, error_model="numpy", _nrt=False)
+def _unit_normal(Su, Sv, i, wu, wv, wn, ref, out, sing):
+    a0, a1, a2 = Su[i, 0], Su[i, 1], Su[i, 2]
+    b0, b1, b2 = Sv[i, 0], Sv[i, 1], Sv[i, 2]
+    n0 = a1 * b2 - a2 * b1
+    n1 = a2 * b0 - a0 * b2
+    n2 = a0 * b1 - a1 * b0
+    la = _dot3(a0, a1, a2, a0, a1, a2) * wu
+    lb = _dot3(b0, b1, b2, b0, b1, b2) * wv
+    nn = _dot3(n0, n1, n2, n0, n1, n2)
+    nn2 = nn * wn
+    m = la if la >= lb else lb
+    if la != la or lb != lb:
+        m = np.nan
+    sing[i] = not (nn2 > ref * m) or not np.isfinite(nn2)
+    length = np.sqrt(nn)
+    if length > 0:
+        out[i, 0] = n0 / length
+        out[i, 1] = n1 / length
+        out[i, 2] = n2 / length
+
+
+@njit(cache=True, error_model="numpy")
+def local_nets(Pw, pu, pv):
+    """(L, ref, rational, scale) of one surface with homogeneous poles Pw (nu, nv, 4):
+    ``Surface._local_nets``, ``Surface.rational`` and ``Surface.scale()`` with their bits (the
+    CSR kernels below make each patch's on the fly, where a ``Surface`` per patch would cost
+    more in numpy calls than its evaluation)."""
+    nu, nv = Pw.shape[0], Pw.shape[1]
+    na, nb = nu - pu, nv - pv
+    m = (pu + 1) * (pv + 1)
+    L = np.empty((na * nb, m, 4))
+    ref = np.empty((na * nb, 3))
+    for a0 in range(na):
+        for b0 in range(nb):
+            pair = a0 * nb + b0
+            w0 = Pw[a0, b0, 3]
+            r0 = Pw[a0, b0, 0] / w0
+            r1 = Pw[a0, b0, 1] / w0
+            r2 = Pw[a0, b0, 2] / w0
+            ref[pair, 0] = r0
+            ref[pair, 1] = r1
+            ref[pair, 2] = r2
+            for i in range(pu + 1):
+                for j in range(pv + 1):
+                    q = i * (pv + 1) + j
+                    w = Pw[a0 + i, b0 + j, 3]
+                    L[pair, q, 0] = Pw[a0 + i, b0 + j, 0] - w * r0
+                    L[pair, q, 1] = Pw[a0 + i, b0 + j, 1] - w * r1
+                    L[pair, q, 2] = Pw[a0 + i, b0 + j, 2] - w * r2
+                    L[pair, q, 3] = w - w * 0.0
+    rational = False
+    lo = np.full(3, np.inf)
+    hi = np.full(3, -np.inf)
+    for i in range(nu):
+        for j in range(nv):
+            w = Pw[i, j, 3]
+            if w != 1.0:
+                rational = True
+            for c in range(3):
+                x = Pw[i, j, c] / w
+                if x < lo[c]:
+                    lo[c] = x
+                if x > hi[c]:
+                    hi[c] = x
+    d0, d1, d2 = hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]
+    D = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+    if not D > 0:
+        D = 1.0
+    return L, ref, rational, D
+
+
+@njit(cache=True, error_model="numpy")
+def csr_surface_derivs_grids(pu, pv, nu, nv, ku, kuo, kv, kvo, Pw, po, patches, u, uoff, v, voff, nder):
+    """``surface_derivs_grid`` (3 coordinates, no mixed derivatives) of patch ``patches[g]`` on the
+    grid ``u[uoff[g]:uoff[g+1]] x v[voff[g]:voff[g+1]]``, grid after grid, each row-major: SKL
+    (nder+1, nder+1, sum of the grids' sizes, 3), and each patch's scale (``Surface.scale()``).
+
+    Patch i has degrees pu[i], pv[i], nu[i] x nv[i] homogeneous poles ``Pw[po[i]:po[i+1]]``
+    (row-major, (x w, y w, z w, w)) and knots ``ku[kuo[i]:kuo[i+1]]``, ``kv[kvo[i]:kvo[i+1]]``.
+    Each grid has the bits of one ``surface_derivs_grid`` call on that patch's ``Surface``."""
+    K = nder + 1
+    G = patches.shape[0]
+    total = 0
+    for g in range(G):
+        total += (uoff[g + 1] - uoff[g]) * (voff[g + 1] - voff[g])
+    out = _grid_out(K, total, 3, False)
+    scale = np.empty(G)
+    binom = _binomials(K)
+    Aw = np.empty((K, K, 4))
+    base = 0
+    for g in range(G):
+        i = patches[g]
+        a, b = pu[i], pv[i]
+        net = Pw[po[i]:po[i + 1]].reshape(nu[i], nv[i], 4)
+        L, ref, rational, scale[g] = local_nets(net, a, b)
+        spu, BU = span_basis(ku[kuo[i]:kuo[i + 1]], a, nu[i], u[uoff[g]:uoff[g + 1]], nder)
+        spv, BV = span_basis(kv[kvo[i]:kvo[i + 1]], b, nv[i], v[voff[g]:voff[g + 1]], nder)
+        T = np.empty((a + 1, K, 4))
+        Nv = spv.shape[0]
+        for iv in range(Nv):
+            _grid_line(L, ref, a, b, nv[i], K, rational, False, spu, spv[iv], BU, BV, iv, Nv, base, binom, T, Aw,
+                       out)
+        base += spu.shape[0] * Nv
+    return out, scale
+
+
+@njit(cache=True, error_model="numpy")
+def csr_surface_points(pu, pv, nu, nv, ku, kuo, kv, kvo, Pw, po, patches, u, v, off):
+    """Points (len(u), 3): rows ``off[g]:off[g+1]`` on patch ``patches[g]`` (CSR patches as in
+    ``csr_surface_derivs_grids``), with the bits of ``surface_derivs`` (nder 0) on its ``Surface``."""
+    out = np.empty((1, 1, u.shape[0], 3))
+    binom = _binomials(1)
+    Aw = np.empty((1, 1, 4))
+    for g in range(patches.shape[0]):
+        i = patches[g]
+        a, b = pu[i], pv[i]
+        L, ref, rational, _ = local_nets(Pw[po[i]:po[i + 1]].reshape(nu[i], nv[i], 4), a, b)
+        kn_u, kn_v = ku[kuo[i]:kuo[i + 1]], kv[kvo[i]:kvo[i + 1]]
+        bu = np.zeros((1, a + 1))
+        bv = np.zeros((1, b + 1))
+        pmax = max(a, b) + 1
+        ndu = np.empty((pmax, pmax))
+        w2 = np.empty((2, pmax))
+        left = np.empty(pmax)
+        right = np.empty(pmax)
+        T = np.empty((a + 1, 1, 4))
+        for r in range(off[g], off[g + 1]):
+            su, tu = _span(kn_u, a, nu[i], u[r])
+            sv, tv = _span(kn_v, b, nv[i], v[r])
+            _basis(kn_u, a, su, tu, 0, bu, ndu, w2, left, right)
+            _basis(kn_v, b, sv, tv, 0, bv, ndu, w2, left, right)
+            pair = (su - a) * (nv[i] - b) + (sv - b)
+            _contract(L, ref, pair, a, b, 1, bu, bv, rational, binom, T, Aw, out, r)
+    return out[0, 0]

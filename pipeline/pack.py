@@ -63,9 +63,9 @@ import numpy as np
 from .errors import BadInputError
 from .options import StageOptions, option
 from .stage import Stage, StageData
-from .model import PATCH_KEYS, Patches, patch_surface
-from .nurbs import Surface, surface_normals_grid
-from . import pack_codec
+from .model import PATCH_KEYS, Patches
+from .nurbs import csr_normals_grids, knot_domains
+from . import pack_codec, pack_kernels
 # consistency() lives with the numeric checks, which the previewer runs on load without
 # importing a stage module; it stays importable from here
 from .pack_numbers import consistency  # noqa: F401
@@ -104,23 +104,7 @@ def _restriction(U: np.ndarray, p: int, a: float, b: float, refine: int) -> np.n
     discrete B-splines of the refined knots (the Oslo algorithm), and the
     rows of the spans in [a, b] kept (span j lies in the hull of poles
     j - p .. j)."""
-    t = np.linspace(a, b, refine + 1)
-    t[0], t[-1] = a, b
-    want = np.ones(len(t), np.int64)
-    want[[0, -1]] = p
-    have = np.count_nonzero(U[None, :] == t[:, None], axis=1)
-    tau = np.sort(np.concatenate([U, np.repeat(t, np.maximum(want - have, 0))]))
-    ka = int(np.searchsorted(tau, a, side="right")) - 1
-    kb = int(np.searchsorted(tau, b, side="left")) - 1
-    m = len(tau) - p - 1
-    A = ((U[:-1] <= tau[:m, None]) & (tau[:m, None] < U[1:])).astype(np.float64)
-    for k in range(1, p + 1):  # alpha_{j,k}(i) from alpha_{j,k-1}(i), alpha_{j+1,k-1}(i)
-        x, j = tau[k:m + k, None], np.arange(A.shape[1] - 1)
-        d1, d2 = U[j + k] - U[j], U[j + k + 1] - U[j + 1]
-        w1 = np.where(d1 > 0, (x - U[j]) / np.where(d1 > 0, d1, 1.0), 0.0)
-        w2 = np.where(d2 > 0, (U[j + k + 1] - x) / np.where(d2 > 0, d2, 1.0), 0.0)
-        A = w1 * A[:, :-1] + w2 * A[:, 1:]
-    return A[ka - p:kb + 1]
+    return pack_kernels.restriction(np.ascontiguousarray(U, np.float64), int(p), float(a), float(b), int(refine))
 
 
 def bounding_spheres(patches: dict, seam: dict, refine: int = 32, margin: float = 0.01) -> np.ndarray:
@@ -149,32 +133,26 @@ def bounding_spheres(patches: dict, seam: dict, refine: int = 32, margin: float 
     xyz = seam["points"]["position"][lp["row_point"]]
     order = np.argsort(row_patch, kind="stable")
     bounds = np.searchsorted(row_patch[order], np.arange(P + 1))
-    cache = {}  # many patches share knots and box (Bezier patches over [0, 1]^2)
-
-    def restriction(U, q, a, b):
-        key = (U.tobytes(), q, float(a), float(b))
-        if key not in cache:
-            cache[key] = _restriction(U, q, a, b, refine)
-        return cache[key]
-
-    for i in range(P):
-        rows = order[bounds[i]:bounds[i + 1]]
-        s = patch_surface(patches, i)
-        if not len(rows) or np.any(s.Pw[..., 3] <= 0):
-            continue
-        d, k = patches["domain"][i], s.domain
-        lo = np.maximum(np.minimum(uv[rows].min(0), d[[0, 2]]), [k[0], k[2]])
-        hi = np.minimum(np.maximum(uv[rows].max(0), d[[1, 3]]), [k[1], k[3]])
-        if not np.all(hi > lo):
-            continue
-        Au = restriction(s.knots_u, s.degree_u, lo[0], hi[0])
-        Av = restriction(s.knots_v, s.degree_v, lo[1], hi[1])
-        net = np.tensordot(Av, np.tensordot(Au, s.Pw, axes=(1, 0)), axes=(1, 1)).reshape(-1, 4)
-        X = np.concatenate([net[:, :3] / net[:, 3:], xyz[rows]])
-        c = 0.5 * (X.min(0) + X.max(0))
-        r = float(np.linalg.norm(X - c, axis=1).max()) * (1 + margin)
-        if r < out[i, 3]:
-            out[i] = [*c, r]
+    k = Patches(patches).kernel_arrays()
+    has = np.flatnonzero(np.diff(bounds) > 0)
+    if len(has):
+        at = bounds[has]
+        uv_lo = np.minimum.reduceat(uv[order], at, axis=0)
+        uv_hi = np.maximum.reduceat(uv[order], at, axis=0)
+        d, kd = np.asarray(patches["domain"], np.float64)[has], knot_domains(k, has)
+        lo = np.maximum(np.minimum(uv_lo, d[:, [0, 2]]), kd[:, [0, 2]])
+        hi = np.minimum(np.maximum(uv_hi, d[:, [1, 3]]), kd[:, [1, 3]])
+        positive = np.minimum.reduceat(k["Pw"][:, 3], k["po"][:-1])[has] > 0
+        ok = positive & np.all(hi > lo, axis=1)
+        g = has[ok]
+        xoff = np.concatenate([[0], np.cumsum(np.diff(bounds)[g])]).astype(np.int64)
+        pts = xyz[order[np.isin(row_patch[order], g)]]  # the rows of patches g, patch after patch
+        sub = pack_kernels.sub_patch_spheres(k["pu"], k["pv"], k["nu"], k["nv"], k["ku"], k["kuo"], k["kv"],
+                                             k["kvo"], k["Pw"], k["po"], g, np.ascontiguousarray(lo[ok]),
+                                             np.ascontiguousarray(hi[ok]), np.ascontiguousarray(pts, np.float64),
+                                             xoff, int(refine), float(margin))
+        smaller = sub[:, 3] < out[g, 3]
+        out[g[smaller]] = sub[smaller]
     # a kept control-point sphere holds the surface, not always the loop points: they are sewn
     # (up to the gap off it) and quantized (up to sqrt(3)/2 grid steps, pack_codec)
     if len(row_patch):
@@ -185,21 +163,45 @@ def bounding_spheres(patches: dict, seam: dict, refine: int = 32, margin: float 
     return out
 
 
-def normal_cone(s: Surface, domain, n: int) -> np.ndarray:
-    """(4,) unit axis and half-angle (radians) containing the patch's normals."""
-    u = np.linspace(domain[0], domain[1], n)
-    v = np.linspace(domain[2], domain[3], n)
-    N = surface_normals_grid(s, u, v)  # (n, n, 3), oriented as the face
-    axis = N.reshape(-1, 3).sum(0)
-    norm = np.linalg.norm(axis)
-    if norm < 1e-9:  # normals spread over the sphere: no culling possible
-        return np.array([0.0, 0.0, 1.0, np.pi])
-    axis /= norm
-    ang = np.arccos(np.clip(N.reshape(-1, 3) @ axis, -1, 1)).max()
+def linspaces(start: np.ndarray, stop: np.ndarray, n: int) -> np.ndarray:
+    """(P, n): ``np.linspace(start[i], stop[i], n)`` for every i, with its bits (numpy's own array
+    form takes another path for every row as soon as one row has a zero step)."""
+    start, stop = np.asarray(start, np.float64), np.asarray(stop, np.float64)
+    div = n - 1
+    delta = stop - start
+    y = np.broadcast_to(np.arange(n, dtype=np.float64), (len(start), n))
+    if div <= 0:
+        return np.array(start[:, None] + 0.0 * y)
+    step = delta / div
+    zero = step == 0
+    out = np.where(zero[:, None], (y / div) * delta[:, None], y * step[:, None]) + start[:, None]
+    out[:, -1] = stop
+    return out
+
+
+def normal_cones(drawn: Patches, domain: np.ndarray, n: int) -> np.ndarray:
+    """(P, 4) unit axis and half-angle (radians) containing each patch's normals, from the n x n
+    normals over its ``domain`` (one compiled evaluation for every patch: ``nurbs.csr_normals_grids``)."""
+    P = drawn.n_patches
+    if not P:
+        return np.zeros((0, 4))
+    d = np.asarray(domain, np.float64)
+    off = np.arange(P + 1, dtype=np.int64) * n
+    N = csr_normals_grids(drawn.kernel_arrays(), np.arange(P), linspaces(d[:, 0], d[:, 1], n).ravel(), off,
+                          linspaces(d[:, 2], d[:, 3], n).ravel(), off, drawn.surface).reshape(P, n, n, 3)
+    flat = N.reshape(P, -1, 3)
+    axis = flat.sum(1)
+    norm = np.linalg.norm(axis, axis=1)
+    spread = norm < 1e-9  # normals spread over the sphere: no culling possible
+    axis /= np.where(spread, 1.0, norm)[:, None]
+    # matmul, not einsum: the per-patch ``N @ axis`` bits (einsum sums in another order)
+    ang = np.arccos(np.clip(np.matmul(flat, axis[:, :, None])[..., 0], -1, 1)).max(1)
     # the normal can turn between samples by up to the neighbour angle
-    du = np.arccos(np.clip(np.einsum("ijk,ijk->ij", N[1:], N[:-1]), -1, 1)).max()
-    dv = np.arccos(np.clip(np.einsum("ijk,ijk->ij", N[:, 1:], N[:, :-1]), -1, 1)).max()
-    return np.array([*axis, min(np.pi, ang + max(du, dv) + 1e-7)])
+    du = np.arccos(np.clip(np.einsum("pijk,pijk->pij", N[:, 1:], N[:, :-1]), -1, 1)).max((1, 2))
+    dv = np.arccos(np.clip(np.einsum("pijk,pijk->pij", N[:, :, 1:], N[:, :, :-1]), -1, 1)).max((1, 2))
+    out = np.column_stack([axis, np.minimum(np.pi, ang + np.maximum(du, dv) + 1e-7)])
+    out[spread] = [0.0, 0.0, 1.0, np.pi]
+    return out
 
 
 def orientation(seam: dict, geometry: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -261,9 +263,8 @@ def pack(seam: dict, atlas: dict, options: PackOptions, chord_tol_mm: float) -> 
     read, _ = pack_codec.decode(stored, attrs, pack_codec.VERSION)
     rp = read["patches"]
     drawn = Patches(rp)
-    stored["patches"]["normal_cone"] = pack_codec.round_up_cones(
-        np.array([normal_cone(drawn.surface(i), ap["domain"][i], options.cone_samples) for i in range(P)])
-        if P else np.zeros((0, 4)))
+    stored["patches"]["normal_cone"] = pack_codec.round_up_cones(normal_cones(drawn, ap["domain"],
+                                                                             options.cone_samples))
     w = np.asarray(rp["weights"], np.float64)[:, None]
     poles = np.concatenate([np.asarray(rp["control_points"], np.float64)[:, :3] * w, w], axis=1)
     stored["patches"]["bounding_sphere"] = pack_codec.round_up_spheres(

@@ -341,8 +341,10 @@ def _uv_grid(uv, corner, k, top):
 
 
 def uv_step_log2(uv, row_patch, incidence_of_row, domain, geometry, chord_tol) -> np.ndarray:
-    """(P, 2) int8: each patch's UV grid step exponents (see the module notes)."""
-    from .nurbs import surface_derivs_grid, surface_points
+    """(P, 2) int8: each patch's UV grid step exponents (see the module notes). ``geometry``: the
+    patches (``model.Patches``), evaluated all at once (``nurbs.csr_derivs_grids``, ``csr_points``)."""
+    from .nurbs import csr_derivs_grids, csr_points
+    from .pack import linspaces
 
     P = len(domain)
     budget = chord_tol * UV_MOVE_OF_TOL
@@ -359,42 +361,47 @@ def uv_step_log2(uv, row_patch, incidence_of_row, domain, geometry, chord_tol) -
     with np.errstate(divide="ignore"):
         k_low = np.ceil(np.log2(reach)) - Q_BITS
     k_low = np.clip(np.nan_to_num(k_low, nan=K_RANGE[0], neginf=K_RANGE[0]), *K_RANGE)
-    k = np.zeros((P, 2))
-    exact = {}
-    for i in range(P):
-        d = domain[i]
-        s = geometry.surface(i)
-        D = surface_derivs_grid(s, np.linspace(d[0], d[1], UV_SPEED_SAMPLES),
-                                np.linspace(d[2], d[3], UV_SPEED_SAMPLES), 1)
-        speed = np.array([np.linalg.norm(D[1, 0], axis=-1).max(), np.linalg.norm(D[0, 1], axis=-1).max()])
-        speed = np.nan_to_num(speed, nan=np.inf) * UV_SPEED_MARGIN
-        # half the budget per direction: the moves in u and in v add up
-        with np.errstate(divide="ignore", invalid="ignore"):
-            h = np.minimum(0.5 * budget / speed, width[i] * 2.0 ** -UV_MIN_STEPS_LOG2)
-            k[i] = np.floor(np.log2(h))
-        rows = order[bounds[i]:bounds[i + 1]]
-        if len(rows):
-            exact[i] = (s, rows, surface_points(s, uv[rows, 0], uv[rows, 1]))
+    if not P:
+        return np.zeros((0, 2), np.int8)
+    arrays = geometry.kernel_arrays()
+    n = UV_SPEED_SAMPLES
+    off = np.arange(P + 1, dtype=np.int64) * n
+    D, _ = csr_derivs_grids(arrays, np.arange(P), linspaces(domain[:, 0], domain[:, 1], n).ravel(), off,
+                            linspaces(domain[:, 2], domain[:, 3], n).ravel(), off, 1)
+    speed = np.column_stack([np.linalg.norm(D[1, 0].reshape(P, n * n, 3), axis=-1).max(1),
+                             np.linalg.norm(D[0, 1].reshape(P, n * n, 3), axis=-1).max(1)])
+    speed = np.nan_to_num(speed, nan=np.inf) * UV_SPEED_MARGIN
+    # half the budget per direction: the moves in u and in v add up
+    with np.errstate(divide="ignore", invalid="ignore"):
+        k = np.floor(np.log2(np.minimum(0.5 * budget / speed, width * 2.0 ** -UV_MIN_STEPS_LOG2)))
     k = np.maximum(np.clip(np.nan_to_num(k, nan=K_RANGE[0], neginf=K_RANGE[0], posinf=K_RANGE[1]), *K_RANGE),
                    k_low)
+    # each patch's rows (sorted by patch) and their exact points on the drawn surface
+    rows = order
+    owner = row_patch[rows]
+    has = np.flatnonzero(np.diff(bounds) > 0)
+    xyz = csr_points(arrays, has, uv[rows, 0], uv[rows, 1], bounds[np.append(has, has[-1] + 1)] if len(has) else
+                     np.zeros(1, np.int64))
     # refine where the measured move is over budget or neighbouring UV merge
     same_side = incidence_of_row[1:] == incidence_of_row[:-1]
     distinct = same_side & np.any(uv[1:] != uv[:-1], axis=1)
-    todo = list(exact)
+    todo = has
     for _ in range(UV_REFINE_ROUNDS + 1):
         _, back = _uv_grid(uv, corner[row_patch], k[row_patch], top[row_patch])
         bad = np.zeros(P, bool)
         merged = distinct & np.all(back[1:] == back[:-1], axis=1)
         bad[row_patch[1:][merged]] = True
-        for i in todo:
-            s, rows, xyz = exact[i]
-            moved = np.linalg.norm(surface_points(s, back[rows, 0], back[rows, 1]) - xyz, axis=1)
-            bad[i] |= not bool(np.all(moved <= budget))
+        sel = np.isin(owner, todo)  # the rows of the patches still to check, in patch order
+        if sel.any():
+            seg = np.searchsorted(owner[sel], todo)
+            moved = np.linalg.norm(csr_points(arrays, todo, back[rows[sel], 0], back[rows[sel], 1],
+                                              np.append(seg, sel.sum())) - xyz[sel], axis=1)
+            bad[owner[sel][~(moved <= budget)]] = True
         bad &= np.all(k > k_low, axis=1)
         if not bad.any():
             break
         k[bad] -= 1
-        todo = [i for i in np.nonzero(bad)[0] if i in exact]
+        todo = np.flatnonzero(bad & (np.diff(bounds) > 0))
     return k.astype(np.int8)
 
 

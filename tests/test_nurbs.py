@@ -1132,3 +1132,54 @@ def test_grids_in_one_call_are_the_grids_one_by_one(read_model):
                 assert mixed or np.isnan(SKL[1, 1]).all()
             checked += SKL.shape[2]
     assert checked > 100_000, checked
+
+
+def test_many_patches_in_one_call_are_the_patches_one_by_one(read_model):
+    """``csr_derivs_grids``, ``csr_points`` and ``csr_normals_grids`` (the pack stage's cones and
+    UV grids of every patch in one compiled call) give, patch by patch, the bits of the one-surface
+    calls, on every patch of the wheel rim (rational arcs and tori), the car body (bicubic) and the
+    filleted part (singular corners: their limit normals), reversed faces included, on grids of one point, lines,
+    the domain's edges and parameters outside it, and on patches given out of order or twice."""
+    from nmcompile.model import Patches
+
+    rng = np.random.default_rng(11)
+    singular = 0
+    for name in ("wheel_rim.step", "car_body.step", "filleted_part.step"):
+        geo = Patches.of(read_model(name).groups["patches"])
+        k = geo.kernel_arrays()
+        P = geo.n_patches
+        which = np.concatenate([rng.permutation(P), [0, 0, P - 1], np.arange(P)])  # then every patch's corners
+        us, vs, pts = [], [], []
+        for g, i in enumerate(which.tolist()):
+            u0, u1, v0, v1 = geo.surface(i).domain
+            n_u, n_v = (1, 1) if g % 7 == 0 else (int(rng.integers(1, 6)), int(rng.integers(1, 6)))
+            u = np.sort(rng.uniform(u0 - 0.1 * (u1 - u0), u1, n_u))
+            v = np.sort(rng.uniform(v0, v1 + 0.1 * (v1 - v0), n_v))
+            if g % 5 == 0 or g >= P + 3:
+                u, v = np.array([u0, u1]), np.array([v0, v1])  # the corners: poles, apexes
+            us.append(u)
+            vs.append(v)
+            pts.append(rng.uniform([u0, v0], [u1, v1], (int(rng.integers(0, 4)), 2)))
+        uoff = np.concatenate([[0], np.cumsum([len(u) for u in us])])
+        voff = np.concatenate([[0], np.cumsum([len(v) for v in vs])])
+        poff = np.concatenate([[0], np.cumsum([len(p) for p in pts])])
+        D, scale = nb.csr_derivs_grids(k, which, np.concatenate(us), uoff, np.concatenate(vs), voff, 1)
+        N = nb.csr_normals_grids(k, which, np.concatenate(us), uoff, np.concatenate(vs), voff, geo.surface)
+        flat = np.concatenate(pts)
+        X = nb.csr_points(k, which, flat[:, 0], flat[:, 1], poff)
+        at = 0
+        for g, i in enumerate(which.tolist()):
+            s = geo.surface(i)
+            rows = slice(at, at + len(us[g]) * len(vs[g]))
+            want = nb.surface_derivs_grid(s, us[g], vs[g], 1).reshape(2, 2, -1, 3)
+            for kl in ((0, 0), (1, 0), (0, 1)):
+                assert np.array_equal(D[kl][rows].view(np.uint64), want[kl].view(np.uint64)), (name, i, kl)
+            assert scale[g] == s.scale()
+            Ng = nb.surface_normals_grid(s, us[g], vs[g]).reshape(-1, 3)
+            assert np.array_equal(N[rows].view(np.uint64), Ng.view(np.uint64)), (name, i, "normals")
+            p = pts[g]
+            got = X[poff[g]:poff[g + 1]]
+            assert np.array_equal(got.view(np.uint64), nb.surface_points(s, p[:, 0], p[:, 1]).view(np.uint64))
+            singular += int(nb._singular_mask(s, want[1, 0], want[0, 1], np.cross(want[1, 0], want[0, 1])).sum())
+            at = rows.stop
+    assert singular > 0  # the limit-normal path was taken
