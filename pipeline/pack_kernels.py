@@ -9,12 +9,16 @@
   over patches cost about 0.3 ms of numpy calls each (laptop case: 0.6 s).
 
 Contributor notes: the recurrences are numpy's ``pack._restriction`` of
-earlier versions, operation for operation (no ``fastmath``: the same
-products and sums, unfused). The sub-patch net's sums run in index order;
-``np.tensordot``'s BLAS call summed in an order of its own, so the float64
-spheres can differ from the old ones in the last bits. The pack stores them
-rounded up to float32 (``pack_codec.round_up_spheres``), and the packs of
-the 15 development and sample models came out the same bytes.
+0.7.1, operation for operation (no ``fastmath``: the same products and
+sums, unfused). The sub-patch net's sums run in index order, where 0.7.1's
+``np.tensordot`` left the order to BLAS (whose kernels differ by CPU type):
+the float64 spheres moved in the last bits (wheel rim: 77 of 239 patches,
+at most 5.7e-14 mm), and after their rounding up to float32
+(``pack_codec.round_up_spheres``) the packs of the wheel rim, the tail
+section and the propeller changed by one byte each (0.7.2); the other 12
+development and sample models' packs are the same bytes. Tried first: the
+per-patch loop with its ``tensordot`` kept (bits kept, most of the time
+kept too).
 """
 
 from __future__ import annotations
