@@ -40,7 +40,7 @@ from nmcompile import __version__
 from . import forks as forks_
 from .cpu_profile import check_worker, signature
 from .files import atomic_write_bytes
-from .model import Patches
+from .model import CSR_KEYS, Patches
 
 log = logging.getLogger("nmcompile")
 
@@ -53,23 +53,65 @@ def take(patches: dict, idx: np.ndarray) -> Patches:
 
 
 def patch_keys(stage: str, patches: dict, extra: dict, opts_json: str) -> list[str]:
-    """sha256 per patch of its inputs (geometry + per-patch extras) and the options."""
+    """sha256 per patch of its inputs (geometry + per-patch extras) and the options: the bytes of
+    each array of the one-patch subset ``take(patches, [i])`` (its CSR rows and their offsets
+    [0, n] included), by name, then each extra's row; read straight from the arrays, without
+    making that subset (``_one_patch_key`` is that definition, kept for the tests)."""
     P = len(patches["degree_u"])
+    if not P:
+        return []
+    head = f"{stage}|{__version__}|{signature()}|{opts_json}".encode()  # another arithmetic: other bytes
+    parts = []  # (name, flat values, offsets (CSR) or None, is the CSR offsets themselves)
+    offsets_of = {CSR_KEYS[k] for k in patches if k in CSR_KEYS}
+    for k in sorted(take(patches, np.array([0]))):
+        if k in _NOT_GEOMETRY:
+            continue
+        v = patches[k]
+        if k in CSR_KEYS:
+            parts.append((k.encode(), np.ascontiguousarray(v), np.asarray(patches[CSR_KEYS[k]], np.int64), False))
+        elif k in offsets_of:
+            parts.append((k.encode(), None, np.asarray(patches[k], np.int64), True))
+        elif isinstance(v, list):
+            parts.append((k.encode(), v, None, False))
+        else:
+            parts.append((k.encode(), np.ascontiguousarray(v), None, False))
+    rows = [(k.encode(), np.ascontiguousarray(extra[k])) for k in sorted(extra)]
     keys = []
-    arith = signature()  # an entry computed with another arithmetic is not these bytes (cpu_profile)
-    for i in range(P):
-        h = hashlib.sha256(f"{stage}|{__version__}|{arith}|{opts_json}".encode())
-        one = take(patches, np.array([i]))
-        for k in sorted(one):
-            if k in ("face_id", "instance", "material"):  # not geometry: renumbering reuses
-                continue
-            h.update(k.encode())
-            h.update(np.ascontiguousarray(one[k]).tobytes())
-        for k in sorted(extra):
-            h.update(k.encode())
-            h.update(np.ascontiguousarray(extra[k][i]).tobytes())
+    for i in range(P):  # hashing is per patch; what it reads is slices, not a subset per patch
+        h = hashlib.sha256(head)
+        for name, v, off, is_off in parts:
+            h.update(name)
+            if is_off:
+                h.update(np.array([0, off[i + 1] - off[i]], np.int64).tobytes())
+            elif off is not None:
+                h.update(v[off[i]:off[i + 1]].tobytes())
+            elif isinstance(v, list):
+                h.update(np.ascontiguousarray([v[i]]).tobytes())
+            else:
+                h.update(v[i:i + 1].tobytes())
+        for name, v in rows:
+            h.update(name)
+            h.update(v[i].tobytes())
         keys.append(h.hexdigest())
     return keys
+
+
+_NOT_GEOMETRY = ("face_id", "instance", "material")  # renumbering a model reuses its entries
+
+
+def _one_patch_key(stage: str, patches: dict, extra: dict, opts_json: str, i: int) -> str:
+    """The definition of ``patch_keys``' key of patch ``i`` (slow: a subset per patch)."""
+    h = hashlib.sha256(f"{stage}|{__version__}|{signature()}|{opts_json}".encode())
+    one = take(patches, np.array([i]))
+    for k in sorted(one):
+        if k in _NOT_GEOMETRY:
+            continue
+        h.update(k.encode())
+        h.update(np.ascontiguousarray(one[k]).tobytes())
+    for k in sorted(extra):
+        h.update(k.encode())
+        h.update(np.ascontiguousarray(extra[k][i]).tobytes())
+    return h.hexdigest()
 
 
 def map_patches(stage: str, fn, patches: dict, extra: dict, opts, ctx, split, merge):

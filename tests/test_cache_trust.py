@@ -141,3 +141,22 @@ def test_damaged_edited_and_foreign_patch_cache_entries_are_recomputed(build_cop
     assert "stretch: 3 patch-cache entries damaged or not theirs; recomputed" in res.stderr
     assert "texfit: 2 patch-cache entries damaged or not theirs; recomputed" in res.stderr
     assert sha(out) == sha(ref)
+
+
+def test_patch_keys_are_their_definition(read_model):
+    """``patchwork.patch_keys`` reads each patch's slices straight from the arrays; its keys are
+    the sha256 of the one-patch subsets (``_one_patch_key``), on the wheel rim's patches with
+    per-patch extras, and change with the geometry, not with the face ids."""
+    from nmcompile.model import Patches
+    from nmcompile.patchwork import _one_patch_key, patch_keys
+
+    geo = Patches.of(read_model("wheel_rim.step").groups["patches"])
+    P = geo.n_patches
+    extra = {"grid": np.random.default_rng(3).random((P, 17, 17, 2)), "size": np.arange(2 * P).reshape(P, 2)}
+    keys = patch_keys("stretch", geo, extra, "{}")
+    assert keys == [_one_patch_key("stretch", geo, extra, "{}", i) for i in range(P)]
+    assert len(set(keys)) > P // 2  # patches differ
+    moved = Patches(geo, poles=geo["poles"].copy(), face_id=geo["face_id"] + 1000)
+    moved["poles"][geo["poles_offsets"][5]] += 1e-9
+    again = patch_keys("stretch", moved, extra, "{}")
+    assert [i for i in range(P) if again[i] != keys[i]] == [5]
