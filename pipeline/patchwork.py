@@ -144,8 +144,16 @@ def map_patches(stage: str, fn, patches: dict, extra: dict, opts, ctx, split, me
         chunks = [todo[j:j + CHUNK] for j in range(0, len(todo), CHUNK)]
         args = [(take(patches, c), {k: v[c] for k, v in extra.items()}) for c in chunks]
         jobs = int(getattr(ctx, "jobs", 1) or 1)
+
+        def store(n: int, r) -> None:  # chunk n's patch-cache entries
+            for i, d in zip(chunks[n], split(r, args[n][0])):
+                _store(cache / f"{keys[i]}{ENTRY_SUFFIX}", d)
+
+        stored = False
         if len(chunks) > 1 and jobs > 1 and not getattr(ctx, "scheduler", None) and _may_fork():
-            results = _in_forks(stage, fn, args, opts, jobs)
+            # each process writes the entries of the chunks it computed: the writes spread too
+            results = _in_forks(stage, fn, args, opts, jobs, store if cache else None)
+            stored = True
         elif parallel is not None and len(chunks) > 1:
             from joblib import delayed
 
@@ -157,7 +165,7 @@ def map_patches(stage: str, fn, patches: dict, extra: dict, opts, ctx, split, me
         for c, (psub, _), r in zip(chunks, args, results):
             for i, d in zip(c, split(r, psub)):
                 per_patch[i] = d
-                if cache:
+                if cache and not stored:
                     _store(cache / f"{keys[i]}{ENTRY_SUFFIX}", d)
     if cache is not None:
         log.debug("%s: %d of %d patches from the patch cache", stage, P - len(todo), P)
@@ -172,8 +180,9 @@ def _may_fork() -> bool:
     return hasattr(os, "fork") and threading.active_count() == 1
 
 
-def _in_forks(stage: str, fn, args: list, opts, jobs: int) -> list:
-    """``[fn(p, e, opts) for p, e in args]``, computed by the driver and ``jobs - 1`` forks of it.
+def _in_forks(stage: str, fn, args: list, opts, jobs: int, after=None) -> list:
+    """``[fn(p, e, opts) for p, e in args]``, computed by the driver and ``jobs - 1`` forks of it;
+    ``after(n, result)``, if given, runs in the process that computed chunk n, once it has.
 
     Each process takes the next chunk not yet taken (an index read from a shared pipe, one
     read per chunk: a pipe hands each byte to one reader), so that a slow chunk does not hold
@@ -182,17 +191,26 @@ def _in_forks(stage: str, fn, args: list, opts, jobs: int) -> list:
     itself, and raises what ``fn`` raises. Which process computed a chunk changes nothing:
     a fork is the driver's own image, its arithmetic included.
 
-    Contributor notes: measured against loky's pool at -j 2 on this 2-core machine, the car
-    body's stretch 2.2 s in loky (the workers' start: imports, numba's cache loads, each
-    worker once per stage's kernels) against about 1.2 s in forks, and the pcb board's three
-    per-patch stages, slower in loky than in one process (0.82x), now faster.
+    Contributor notes: measured against loky's pool at -j 2 on this 2-core machine (CLI,
+    bench_ab): the car body's stretch 3.65 s in loky (the workers' start: imports, numba's
+    cache loads, each worker once per stage's kernels), 1.57 s in forks, 2.0-2.2 s in one
+    process; the pcb board's stretch 1.20 s in loky, 0.52 s in forks, 0.48 s in one process
+    (its 1,476 planes are mostly the driver's patch keys and cache writes, which is why each
+    process writes its own chunks' entries).
     """
     results: list = [None] * len(args)
     got = [False] * len(args)
+
+    def one(n: int):
+        p, e = args[n]
+        r = fn(p, e, opts)
+        if after is not None:
+            after(n, r)
+        return r
+
     # the first chunk here, before forking: the forks inherit what it loaded (numba's cached
     # kernels, the stage's imports) instead of each loading it again
-    p, e = args[0]
-    results[0], got[0] = fn(p, e, opts), True
+    results[0], got[0] = one(0), True
     rest = list(range(1, len(args)))
     runs = min(jobs, len(rest))
     if len(rest) > _TICKETS_MAX:  # more tickets than a pipe holds: each process its fixed share
@@ -219,8 +237,7 @@ def _in_forks(stage: str, fn, args: list, opts, jobs: int) -> list:
                 if len(b) < 4:
                     return done
                 i = int.from_bytes(b, "little")
-            p, e = args[i]
-            done[i] = fn(p, e, opts)
+            done[i] = one(i)
 
     log.debug("%s: %d chunks in %d processes", stage, len(args), runs)
     children: list = []
@@ -246,8 +263,7 @@ def _in_forks(stage: str, fn, args: list, opts, jobs: int) -> list:
     if lost:
         log.debug("%s: %d of %d chunks did not come back from the forks; computed here", stage, len(lost), len(args))
     for i in lost:
-        p, e = args[i]
-        results[i] = fn(p, e, opts)
+        results[i] = one(i)
     return results
 
 

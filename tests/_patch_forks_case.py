@@ -54,6 +54,20 @@ def main(case: str, work: str) -> dict:
         except ChildProcessError:
             left = None
         return {"raised": raised, "children_left": left, "log": log}
+    if case == "cache":
+        import tempfile
+
+        st = stage("stretch")
+        inputs = {i: load_stage(next(Path(work).glob(f"*.{i}.*.h5")), i) for i in st.inputs}
+        opts = resolve_options({})["stretch"]
+        folder = Path(tempfile.mkdtemp())
+        runs = []
+        for j in (2, 1):  # the forks write their chunks' entries; one process then reads them all
+            ctx = RunContext(jobs=j)
+            ctx.work_dir = folder
+            runs.append((digest(run_stage("stretch", inputs, opts, ctx).groups), ctx.patch_reuse["stretch"]))
+        entries = len(list((folder / "patch-cache" / "stretch").glob("*.entry")))
+        return {"runs": runs, "entries": entries, "log": log}
     out: dict = {}
     opts = resolve_options({})
     for name in ("stretch", "texfit", "atlas"):

@@ -48,3 +48,9 @@ def test_a_fork_that_dies_has_its_chunks_computed_in_the_driver(compiled):
 def test_an_error_in_the_driver_leaves_no_fork_behind(compiled):
     r = _case("raise", _work(compiled))
     assert r["raised"] and r["children_left"] is None
+
+
+def test_the_forks_write_the_patch_cache_that_one_process_reads(compiled):
+    r = _case("cache", _work(compiled))
+    (first, reused_first), (second, reused_second) = r["runs"]
+    assert first == second and reused_first == 0 and reused_second == r["entries"] == 61
