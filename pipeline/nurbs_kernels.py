@@ -542,7 +542,9 @@ def local_nets(Pw, pu, pv):
     """(L, ref, rational, scale) of one surface with homogeneous poles Pw (nu, nv, 4):
     ``Surface._local_nets``, ``Surface.rational`` and ``Surface.scale()`` with their bits (the
     CSR kernels below make each patch's on the fly, where a ``Surface`` per patch would cost
-    more in numpy calls than its evaluation)."""
+    more in numpy calls than its evaluation). ``preview.tessellate_kernels.surface_nets`` is the
+    same code on purpose: numba's cache keys a function by its own file, so a kernel calling
+    into another file would keep stale machine code when that file changes."""
     nu, nv = Pw.shape[0], Pw.shape[1]
     na, nb = nu - pu, nv - pv
     m = (pu + 1) * (pv + 1)
