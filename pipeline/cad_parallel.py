@@ -29,7 +29,15 @@ number of faces here (it copies the pages it writes to), and its 3 MB
 journal costs about 0.4 s to pickle and load (``forks``). The guarded read
 as a whole: 5.03 -> 4.84 s, best of 6. No face of the 15 development and sample models
 is converted again (``-vv`` logs the count). A fork costs a few ms; runs of
-fewer than ``MIN_FACES`` faces are not worth one. The forks die with this
+fewer than ``MIN_FACES`` faces are not worth one.
+
+Nor are faces that convert fast. Measured in one process, alternating, 3 rounds (0.7.2):
+``convert_faces`` of the pcb board's 1,476 planes 0.98-1.00 s sequentially, 1.43-1.56 s in
+2 processes; the car body's 1,008 B-spline faces 0.65-0.89 s against 0.56-0.96 s; the laptop
+case 2.86-3.53 s against 2.70-3.47 s. So the first ``SAMPLE_FACES`` faces are converted here
+and timed before anything forks, and the read stays in one process below ``MIN_FACE_S`` per
+face (pcb board 0.68 ms, car body 0.65 ms, laptop case 1.6 ms). The choice depends on the
+clock; the result does not (the merge's guarantee). The forks die with this
 process (PR_SET_PDEATHSIG), so the read's supervisor kills them with it.
 """
 
@@ -39,6 +47,7 @@ import gc
 import logging
 import os
 import threading
+import time
 from collections.abc import Callable
 
 import numpy as np
@@ -50,6 +59,8 @@ __all__ = ["MIN_FACES", "convert_faces"]
 log = logging.getLogger("nmcompile.read")
 
 MIN_FACES = 64  # per fork: below this the merge and the fork cost more than they save
+SAMPLE_FACES = 64  # converted here first, timed: the model's cost per face
+MIN_FACE_S = 1.2e-3  # per face: below this a fork's run costs more (its journal, its copied pages) than it saves
 
 
 def convert_faces(faces: list, topo, convert: Callable, jobs: int) -> list:
@@ -59,6 +70,15 @@ def convert_faces(faces: list, topo, convert: Callable, jobs: int) -> list:
     if runs < 2 or not hasattr(os, "fork") or threading.active_count() > 1:
         return [convert(f, topo) for f in faces]
     bounds = np.linspace(0, n, runs + 1).round().astype(np.int64)
+    # the first faces here, timed: where a face converts faster than its journal travels, forks lose
+    k0 = min(SAMPLE_FACES, int(bounds[1]))
+    t = time.perf_counter()
+    out = [convert(f, topo) for f in faces[:k0]]
+    per_face = (time.perf_counter() - t) / max(k0, 1)
+    if per_face < MIN_FACE_S:
+        log.debug("face conversion in 1 process: %.2f ms per face (forks pay from %.2f ms)", 1e3 * per_face,
+                  1e3 * MIN_FACE_S)
+        return out + [convert(f, topo) for f in faces[k0:]]
     keys = _Keys(faces)
     gc.freeze()  # the forks' collector then leaves the inherited objects (and their pages) alone
     try:
@@ -66,7 +86,7 @@ def convert_faces(faces: list, topo, convert: Callable, jobs: int) -> list:
                  for k in range(1, runs)]
     finally:
         gc.unfreeze()
-    out = [convert(f, topo) for f in faces[:bounds[1]]]
+    out += [convert(f, topo) for f in faces[k0:bounds[1]]]
     merge = _Merge(topo, keys, convert)
     for k, fork in enumerate(forks, start=1):
         journal = forks_.result(fork)

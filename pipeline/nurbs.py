@@ -540,6 +540,22 @@ def surface_normals_grids(s: Surface, grids) -> list[np.ndarray]:
 # many patches in one call (CSR)
 
 
+def linspaces(start: np.ndarray, stop: np.ndarray, n: int) -> np.ndarray:
+    """(P, n): ``np.linspace(start[i], stop[i], n)`` for every i, with its bits (numpy's own array
+    form takes another path for every row as soon as one row has a zero step)."""
+    start, stop = np.asarray(start, np.float64), np.asarray(stop, np.float64)
+    div = n - 1
+    delta = stop - start
+    y = np.broadcast_to(np.arange(n, dtype=np.float64), (len(start), n))
+    if div <= 0:
+        return np.array(start[:, None] + 0.0 * y)
+    step = delta / div
+    zero = step == 0
+    out = np.where(zero[:, None], (y / div) * delta[:, None], y * step[:, None]) + start[:, None]
+    out[:, -1] = stop
+    return out
+
+
 def _csr(k: dict) -> tuple:
     return k["pu"], k["pv"], k["nu"], k["nv"], k["ku"], k["kuo"], k["kv"], k["kvo"], k["Pw"], k["po"]
 

@@ -54,7 +54,8 @@ import numpy as np
 from numba import njit
 
 __all__ = ["span_basis", "surface_derivs", "surface_derivs_grid", "surface_derivs_grids", "newton_texels",
-           "csr_curve_points", "unit_normals", "local_nets", "csr_surface_derivs_grids", "csr_surface_points", "unit_normals_segments"]
+           "csr_curve_points", "unit_normals", "local_nets", "csr_surface_derivs_grids", "csr_surface_points",
+           "unit_normals_segments"]
 
 
 @njit(cache=True, error_model="numpy", _nrt=False)

@@ -64,7 +64,7 @@ from .errors import BadInputError
 from .options import StageOptions, option
 from .stage import Stage, StageData
 from .model import PATCH_KEYS, Patches
-from .nurbs import csr_normals_grids, knot_domains
+from .nurbs import csr_normals_grids, knot_domains, linspaces
 from . import pack_codec, pack_kernels
 # consistency() lives with the numeric checks, which the previewer runs on load without
 # importing a stage module; it stays importable from here
@@ -160,22 +160,6 @@ def bounding_spheres(patches: dict, seam: dict, refine: int = 32, margin: float 
         np.maximum.at(reach, row_patch, np.linalg.norm(xyz - out[row_patch, :3], axis=1))
         out[:, 3] = np.maximum(out[:, 3], reach * (1 + 1e-9))
     out[:, 3] += 2.0 ** -22 * (np.linalg.norm(out[:, :3], axis=1) + out[:, 3])
-    return out
-
-
-def linspaces(start: np.ndarray, stop: np.ndarray, n: int) -> np.ndarray:
-    """(P, n): ``np.linspace(start[i], stop[i], n)`` for every i, with its bits (numpy's own array
-    form takes another path for every row as soon as one row has a zero step)."""
-    start, stop = np.asarray(start, np.float64), np.asarray(stop, np.float64)
-    div = n - 1
-    delta = stop - start
-    y = np.broadcast_to(np.arange(n, dtype=np.float64), (len(start), n))
-    if div <= 0:
-        return np.array(start[:, None] + 0.0 * y)
-    step = delta / div
-    zero = step == 0
-    out = np.where(zero[:, None], (y / div) * delta[:, None], y * step[:, None]) + start[:, None]
-    out[:, -1] = stop
     return out
 
 

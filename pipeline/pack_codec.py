@@ -343,8 +343,7 @@ def _uv_grid(uv, corner, k, top):
 def uv_step_log2(uv, row_patch, incidence_of_row, domain, geometry, chord_tol) -> np.ndarray:
     """(P, 2) int8: each patch's UV grid step exponents (see the module notes). ``geometry``: the
     patches (``model.Patches``), evaluated all at once (``nurbs.csr_derivs_grids``, ``csr_points``)."""
-    from .nurbs import csr_derivs_grids, csr_points
-    from .pack import linspaces
+    from .nurbs import csr_derivs_grids, csr_points, linspaces
 
     P = len(domain)
     budget = chord_tol * UV_MOVE_OF_TOL

@@ -213,14 +213,9 @@ def _in_forks(stage: str, fn, args: list, opts, jobs: int, after=None) -> list:
     results[0], got[0] = one(0), True
     rest = list(range(1, len(args)))
     runs = min(jobs, len(rest))
-    if len(rest) > _TICKETS_MAX:  # more tickets than a pipe holds: each process its fixed share
-        shares, tickets = [rest[k::runs] for k in range(runs)], None
-    else:
-        rd, wr = os.pipe()
-        os.write(wr, np.array(rest, dtype="<i4").tobytes())
-        os.close(wr)
-        os.set_blocking(rd, False)
-        shares, tickets = [None] * runs, rd
+    tickets = _tickets(rest)
+    # where the pipe cannot hold every ticket, each process has its fixed share
+    shares = [None] * runs if tickets is not None else [rest[k::runs] for k in range(runs)]
 
     def work(share):
         done = {}
@@ -261,13 +256,31 @@ def _in_forks(stage: str, fn, args: list, opts, jobs: int, after=None) -> list:
             results[i], got[i] = r, True
     lost = [i for i in range(len(args)) if not got[i]]
     if lost:
-        log.debug("%s: %d of %d chunks did not come back from the forks; computed here", stage, len(lost), len(args))
+        log.debug("%s: %d of %d chunks did not come back from the forks; computed here", stage, len(lost),
+                  len(args))
     for i in lost:
         results[i] = one(i)
     return results
 
 
-_TICKETS_MAX = 65536 // 4  # a pipe's default capacity, in chunk indices
+def _tickets(chunks: list) -> int | None:
+    """The read end of a pipe holding the chunk indices (4 bytes each, non-blocking), or None where
+    the pipe cannot take them all at once (a pipe holds 64 KiB, or one page when the user's pipes
+    are over the system's soft limit): writing more would block with no reader yet."""
+    rd, wr = os.pipe()
+    data = np.array(chunks, dtype="<i4").tobytes()
+    os.set_blocking(wr, False)
+    try:
+        n = os.write(wr, data)
+    except BlockingIOError:
+        n = 0
+    os.close(wr)
+    if n != len(data):
+        os.close(rd)
+        return None
+    os.set_blocking(rd, False)
+    return rd
+
 
 _watchdog: threading.Thread | None = None
 

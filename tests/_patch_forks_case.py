@@ -68,6 +68,8 @@ def main(case: str, work: str) -> dict:
             runs.append((digest(run_stage("stretch", inputs, opts, ctx).groups), ctx.patch_reuse["stretch"]))
         entries = len(list((folder / "patch-cache" / "stretch").glob("*.entry")))
         return {"runs": runs, "entries": entries, "log": log}
+    if case == "shares":  # a pipe too small for the tickets: each process its fixed share
+        patchwork._tickets = lambda chunks: None
     out: dict = {}
     opts = resolve_options({})
     for name in ("stretch", "texfit", "atlas"):

@@ -27,6 +27,11 @@ def main(case: str, path: str) -> dict:
     from nmcompile.read_guard import guarded_read
 
     log = kept_log("nmcompile.read")
+    if case == "fast":  # faces that convert faster than the threshold (1 s each: every face is)
+        cad_parallel.MIN_FACE_S = 1.0
+        one = digest(read(path))
+        return dict(one=one, parallel=[digest(read(path, jobs=2))], log=log)
+    cad_parallel.MIN_FACE_S = 0.0  # the other cases: forks whatever a face costs
     if case == "nurbsconvert":  # cylinders and cones through NurbsConvert, in the sequential read too
         real = cad_faces.convert_face
 

@@ -1183,3 +1183,15 @@ def test_many_patches_in_one_call_are_the_patches_one_by_one(read_model):
             singular += int(nb._singular_mask(s, want[1, 0], want[0, 1], np.cross(want[1, 0], want[0, 1])).sum())
             at = rows.stop
     assert singular > 0  # the limit-normal path was taken
+
+
+def test_linspaces_are_numpys_linspace_row_by_row():
+    """``nurbs.linspaces`` has the bits of ``np.linspace`` on every row, also beside a row of zero
+    width (numpy's own array form then takes its zero-step path for every row)."""
+    rng = np.random.default_rng(5)
+    a = np.concatenate([rng.uniform(-10, 10, 50), [0.0, 1e-300, 3.0]])
+    b = np.concatenate([a[:50] + rng.uniform(0, 5, 50) * 10.0 ** rng.integers(-12, 3, 50), [0.0, 2e-300, 3.0]])
+    for n in (1, 2, 3, 17, 33):
+        got = nb.linspaces(a, b, n)
+        want = np.array([np.linspace(x, y, n) for x, y in zip(a, b)])
+        assert np.array_equal(got.view(np.uint64), want.view(np.uint64)), n

@@ -38,6 +38,14 @@ def test_the_stages_in_forks_give_the_bytes_of_one_process(compiled):
     assert _spread(r["log"]) == [(s, k) for s in ("stretch", "texfit", "atlas-bake") for k in (2, 3)]
 
 
+def test_fixed_shares_give_the_same_bytes(compiled):
+    """Where the ticket pipe cannot hold every chunk index, each process computes a fixed share."""
+    r = _case("shares", _work(compiled))
+    for name in ("stretch", "texfit", "atlas"):
+        assert r[name][0] == r[name][1] == r[name][2], name
+    assert len(_spread(r["log"])) == 6
+
+
 def test_a_fork_that_dies_has_its_chunks_computed_in_the_driver(compiled):
     r = _case("dead", _work(compiled))
     assert r["stretch"][0] == r["stretch"][1] == r["stretch"][2]

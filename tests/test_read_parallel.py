@@ -35,6 +35,15 @@ def test_parallel_read_is_the_sequential_read():
     assert sum("face conversion in 2 processes" in m for m in r["log"]) == 2  # the child's, relayed
 
 
+def test_faces_that_convert_fast_stay_in_one_process():
+    """Where the first ``SAMPLE_FACES`` faces convert in less than ``MIN_FACE_S`` each (here set to
+    1 s, so that the clock cannot decide), the read at -j 2 stays in one process, the same read."""
+    r = _case("fast", "car_body.step")
+    assert r["parallel"] == [r["one"]]
+    assert any("face conversion in 1 process" in m for m in r["log"]), r["log"]
+    assert not any("face conversion in 2 processes" in m for m in r["log"])
+
+
 def test_faces_converted_again_keep_the_sequential_read():
     """Every third fork face refused by the merge (converted again in the parent, between faces taken
     over): wheel rim in 5 processes, the same read."""
