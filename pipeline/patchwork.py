@@ -194,7 +194,7 @@ def _in_forks(stage: str, fn, args: list, opts, jobs: int, after=None) -> list:
     Contributor notes: measured against loky's pool at -j 2 on this 2-core machine (CLI,
     bench_ab): the car body's stretch 3.65 s in loky (the workers' start: imports, numba's
     cache loads, each worker once per stage's kernels), 1.57 s in forks, 2.0-2.2 s in one
-    process; the pcb board's stretch 1.20 s in loky, 0.52 s in forks, 0.48 s in one process
+    process; the pcb board's stretch 1.20 s in loky, 0.52 s in forks, 0.40-0.54 s in one process
     (its 1,476 planes are mostly the driver's patch keys and cache writes, which is why each
     process writes its own chunks' entries).
     """
