@@ -213,6 +213,10 @@ def _in_forks(stage: str, fn, args: list, opts, jobs: int, after=None) -> list:
     results[0], got[0] = one(0), True
     rest = list(range(1, len(args)))
     runs = min(jobs, len(rest))
+    if runs < 2:  # one chunk left: a fork would only wait for it
+        for i in rest:
+            results[i] = one(i)
+        return results
     tickets = _tickets(rest)
     # where the pipe cannot hold every ticket, each process has its fixed share
     shares = [None] * runs if tickets is not None else [rest[k::runs] for k in range(runs)]
