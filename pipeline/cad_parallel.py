@@ -43,10 +43,7 @@ process (PR_SET_PDEATHSIG), so the read's supervisor kills them with it.
 
 from __future__ import annotations
 
-import gc
 import logging
-import os
-import threading
 import time
 from collections.abc import Callable
 
@@ -67,7 +64,7 @@ def convert_faces(faces: list, topo, convert: Callable, jobs: int) -> list:
     """``[convert(face, topo) for face in faces]``, spread over ``jobs`` processes (see the module notes)."""
     n = len(faces)
     runs = min(int(jobs), n // MIN_FACES)
-    if runs < 2 or not hasattr(os, "fork") or threading.active_count() > 1:
+    if runs < 2 or not forks_.possible():
         return [convert(f, topo) for f in faces]
     bounds = np.linspace(0, n, runs + 1).round().astype(np.int64)
     # the first faces here, timed: where a face converts faster than its journal travels, forks lose
@@ -80,12 +77,7 @@ def convert_faces(faces: list, topo, convert: Callable, jobs: int) -> list:
                   1e3 * MIN_FACE_S)
         return out + [convert(f, topo) for f in faces[k0:]]
     keys = _Keys(faces)
-    gc.freeze()  # the forks' collector then leaves the inherited objects (and their pages) alone
-    try:
-        forks = [forks_.start(_convert_run, faces[bounds[k]:bounds[k + 1]], convert, keys)
-                 for k in range(1, runs)]
-    finally:
-        gc.unfreeze()
+    forks = forks_.start_each(_convert_run, [(faces[bounds[k]:bounds[k + 1]], convert, keys) for k in range(1, runs)])
     out += [convert(f, topo) for f in faces[k0:bounds[1]]]
     merge = _Merge(topo, keys, convert)
     for k, fork in enumerate(forks, start=1):

@@ -1,26 +1,44 @@
-"""Forks of this process that compute one thing each and send it back (the read's face conversion
-and the Seam Graph's parts at -j).
+"""Forks of this process that compute one thing each and send it back (the read's face conversion,
+the Seam Graph's parts and the per-patch stages at -j).
 
-``start(fn, *args)`` forks; the child runs ``fn(*args)`` and pickles the result into an unnamed
-temporary file, then exits without unwinding (no atexit handlers, no buffered output written
-twice). ``result(fork)`` waits for it and gives the result, or None when the child did not come
-back whole (killed, crashed, raised): the caller then computes that share itself. A child dies
+``possible()`` says whether this process may fork; ``start_each(fn, argss)`` forks one child per
+argument tuple, the collector frozen meanwhile; ``start(fn, *args)`` forks one. The child runs
+``fn(*args)`` and pickles the result into an unnamed temporary file, then exits without unwinding
+(no atexit handlers, no buffered output written twice). ``result(fork)`` waits for it and gives
+the result, or None when the child did not come back whole (killed, crashed, raised): the caller
+then computes that share itself; ``stop(fork)`` kills and reaps it. A child dies
 with its parent (PR_SET_PDEATHSIG), so killing a compile kills its forks.
 
 A fork copies only the calling thread (and another thread's locks with it): callers fork only
-where ``threading.active_count() == 1`` and freeze the collector around it (``gc.freeze``), so
-that the children do not touch, and copy, the pages of every inherited object.
+where ``possible()`` (no other thread), and ``start_each`` freezes the collector around the forks
+(``gc.freeze``), so that the children do not touch, and copy, the pages of every inherited object.
 """
 
 from __future__ import annotations
 
+import gc
 import os
 import pickle
 import signal
 import sys
 import tempfile
+import threading
 
-__all__ = ["result", "start", "stop"]
+__all__ = ["possible", "result", "start", "start_each", "stop"]
+
+
+def possible() -> bool:
+    """Whether this process may fork: it can, and it has no other thread."""
+    return hasattr(os, "fork") and threading.active_count() == 1
+
+
+def start_each(fn, argss) -> list:
+    """``start(fn, *args)`` for each ``args`` of ``argss``, the collector frozen meanwhile."""
+    gc.freeze()  # the children's collector then leaves the inherited objects (and their pages) alone
+    try:
+        return [start(fn, *args) for args in argss]
+    finally:
+        gc.unfreeze()
 
 
 def start(fn, *args):

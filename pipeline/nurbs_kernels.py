@@ -598,7 +598,7 @@ def csr_surface_derivs_grids(pu, pv, nu, nv, ku, kuo, kv, kvo, Pw, po, patches, 
 
     Patch i has degrees pu[i], pv[i], nu[i] x nv[i] homogeneous poles ``Pw[po[i]:po[i+1]]``
     (row-major, (x w, y w, z w, w)) and knots ``ku[kuo[i]:kuo[i+1]]``, ``kv[kvo[i]:kvo[i+1]]``.
-    Each grid has the bits of one ``surface_derivs_grid`` call on that patch's ``Surface``."""
+    Each grid is that one-surface kernel's call on the patch's local nets (its bits)."""
     K = nder + 1
     G = patches.shape[0]
     total = 0
@@ -606,50 +606,27 @@ def csr_surface_derivs_grids(pu, pv, nu, nv, ku, kuo, kv, kvo, Pw, po, patches, 
         total += (uoff[g + 1] - uoff[g]) * (voff[g + 1] - voff[g])
     out = _grid_out(K, total, 3, False)
     scale = np.empty(G)
-    binom = _binomials(K)
-    Aw = np.empty((K, K, 4))
     base = 0
     for g in range(G):
         i = patches[g]
-        a, b = pu[i], pv[i]
-        net = Pw[po[i]:po[i + 1]].reshape(nu[i], nv[i], 4)
-        L, ref, rational, scale[g] = local_nets(net, a, b)
-        spu, BU = span_basis(ku[kuo[i]:kuo[i + 1]], a, nu[i], u[uoff[g]:uoff[g + 1]], nder)
-        spv, BV = span_basis(kv[kvo[i]:kvo[i + 1]], b, nv[i], v[voff[g]:voff[g + 1]], nder)
-        T = np.empty((a + 1, K, 4))
-        Nv = spv.shape[0]
-        for iv in range(Nv):
-            _grid_line(L, ref, a, b, nv[i], K, rational, False, spu, spv[iv], BU, BV, iv, Nv, base, binom, T, Aw,
-                       out)
-        base += spu.shape[0] * Nv
+        L, ref, rational, scale[g] = local_nets(Pw[po[i]:po[i + 1]].reshape(nu[i], nv[i], 4), pu[i], pv[i])
+        SKL = surface_derivs_grid(ku[kuo[i]:kuo[i + 1]], kv[kvo[i]:kvo[i + 1]], pu[i], pv[i], nu[i], nv[i], L, ref,
+                                  rational, u[uoff[g]:uoff[g + 1]], v[voff[g]:voff[g + 1]], nder, 3, False)
+        n = SKL.shape[2]
+        out[:, :, base:base + n] = SKL
+        base += n
     return out, scale
 
 
 @njit(cache=True, error_model="numpy")
 def csr_surface_points(pu, pv, nu, nv, ku, kuo, kv, kvo, Pw, po, patches, u, v, off):
     """Points (len(u), 3): rows ``off[g]:off[g+1]`` on patch ``patches[g]`` (CSR patches as in
-    ``csr_surface_derivs_grids``), with the bits of ``surface_derivs`` (nder 0) on its ``Surface``."""
-    out = np.empty((1, 1, u.shape[0], 3))
-    binom = _binomials(1)
-    Aw = np.empty((1, 1, 4))
+    ``csr_surface_derivs_grids``): ``surface_derivs`` (nder 0) on the patch's local nets."""
+    out = np.empty((u.shape[0], 3))
     for g in range(patches.shape[0]):
         i = patches[g]
-        a, b = pu[i], pv[i]
-        L, ref, rational, _ = local_nets(Pw[po[i]:po[i + 1]].reshape(nu[i], nv[i], 4), a, b)
-        kn_u, kn_v = ku[kuo[i]:kuo[i + 1]], kv[kvo[i]:kvo[i + 1]]
-        bu = np.zeros((1, a + 1))
-        bv = np.zeros((1, b + 1))
-        pmax = max(a, b) + 1
-        ndu = np.empty((pmax, pmax))
-        w2 = np.empty((2, pmax))
-        left = np.empty(pmax)
-        right = np.empty(pmax)
-        T = np.empty((a + 1, 1, 4))
-        for r in range(off[g], off[g + 1]):
-            su, tu = _span(kn_u, a, nu[i], u[r])
-            sv, tv = _span(kn_v, b, nv[i], v[r])
-            _basis(kn_u, a, su, tu, 0, bu, ndu, w2, left, right)
-            _basis(kn_v, b, sv, tv, 0, bv, ndu, w2, left, right)
-            pair = (su - a) * (nv[i] - b) + (sv - b)
-            _contract(L, ref, pair, a, b, 1, bu, bv, rational, binom, T, Aw, out, r)
-    return out[0, 0]
+        L, ref, rational, _ = local_nets(Pw[po[i]:po[i + 1]].reshape(nu[i], nv[i], 4), pu[i], pv[i])
+        a, b = off[g], off[g + 1]
+        out[a:b] = surface_derivs(ku[kuo[i]:kuo[i + 1]], kv[kvo[i]:kvo[i + 1]], pu[i], pv[i], nu[i], nv[i], L, ref,
+                                  rational, u[a:b], v[a:b], 0)[0, 0]
+    return out

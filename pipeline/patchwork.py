@@ -22,7 +22,6 @@ Tests check that all of this gives byte-identical artifacts.
 
 from __future__ import annotations
 
-import gc
 import hashlib
 import json
 import logging
@@ -150,7 +149,7 @@ def map_patches(stage: str, fn, patches: dict, extra: dict, opts, ctx, split, me
                 _store(cache / f"{keys[i]}{ENTRY_SUFFIX}", d)
 
         stored = False
-        if len(chunks) > 1 and jobs > 1 and not getattr(ctx, "scheduler", None) and _may_fork():
+        if len(chunks) > 1 and jobs > 1 and not getattr(ctx, "scheduler", None) and forks_.possible():
             # each process writes the entries of the chunks it computed: the writes spread too
             results = _in_forks(stage, fn, args, opts, jobs, store if cache else None)
             stored = True
@@ -172,12 +171,6 @@ def map_patches(stage: str, fn, patches: dict, extra: dict, opts, ctx, split, me
     if ctx is not None:
         ctx.patch_reuse[stage] = int(P - len(todo))
     return merge(per_patch)
-
-
-def _may_fork() -> bool:
-    """Forks copy only the calling thread (and another thread's locks with it): only from a
-    driver with no other thread (the CLI's always; a library caller's may have some)."""
-    return hasattr(os, "fork") and threading.active_count() == 1
 
 
 def _in_forks(stage: str, fn, args: list, opts, jobs: int, after=None) -> list:
@@ -241,11 +234,7 @@ def _in_forks(stage: str, fn, args: list, opts, jobs: int, after=None) -> list:
     log.debug("%s: %d chunks in %d processes", stage, len(args), runs)
     children: list = []
     try:
-        gc.freeze()
-        try:
-            children = [forks_.start(work, shares[k]) for k in range(1, runs)]
-        finally:
-            gc.unfreeze()
+        children = forks_.start_each(work, [(shares[k],) for k in range(1, runs)])
         for i, r in work(shares[0]).items():
             results[i], got[i] = r, True
     except BaseException:  # the driver's own chunk raised: no fork outlives the stage

@@ -43,13 +43,12 @@ import signal
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
 import numpy as np
 
-from . import errors
+from . import errors, forks
 from .errors import BadInputError
 
 __all__ = ["default_limits", "guarded_read"]
@@ -93,7 +92,7 @@ def guarded_read(path, options, timeout_s: float | None = None, memory_mb: float
                    levels={n: logging.getLogger(n).getEffectiveLevel() for n in ("nmcompile", "nmcompile.read")})
     with tempfile.TemporaryFile() as box:  # unnamed: nothing to clean up, whatever is killed
         request["fd"] = box.fileno()
-        proc = _fork_child(request) if threading.active_count() == 1 else _spawn_child(request)
+        proc = _fork_child(request) if forks.possible() else _spawn_child(request)
         try:
             over, tail = _supervise(proc, timeout_s, memory_mb)
         finally:

@@ -46,11 +46,8 @@ run here.
 
 from __future__ import annotations
 
-import gc
 import heapq
 import logging
-import os
-import threading
 
 import numpy as np
 
@@ -99,18 +96,14 @@ def simplify_parts(st, heap: list, max_error: float, jobs: int = 1) -> int:
     # parts to processes by slot count, largest first onto the lightest (deterministic)
     weight = np.bincount(chain_part, weights=np.diff(st.coff), minlength=nparts)
     runs = min(int(jobs), int(weight.sum()) // MIN_SLOTS, nparts)
-    if runs < 2 or not hasattr(os, "fork") or threading.active_count() > 1:
+    if runs < 2 or not forks_.possible():
         runs = 1
     load, where = np.zeros(runs), np.zeros(nparts, np.int64)
     for p in np.argsort(-weight, kind="stable"):
         where[p] = int(np.argmin(load))
         load[where[p]] += weight[p]
     mine = [np.flatnonzero(where == k) for k in range(runs)]
-    gc.freeze()
-    try:
-        forks = [forks_.start(_journal, st, heaps, mine[k], max_error) for k in range(1, runs)]
-    finally:
-        gc.unfreeze()
+    forks = forks_.start_each(_journal, [(st, heaps, mine[k], max_error) for k in range(1, runs)])
     journals = [_journal(st, heaps, mine[0], max_error)]
     for k, fork in enumerate(forks, start=1):
         j = forks_.result(fork)
