@@ -78,7 +78,8 @@ def convert_faces(faces: list, topo, convert: Callable, jobs: int) -> list:
         return out + [convert(f, topo) for f in faces[k0:]]
     keys = _Keys(faces)
     forks = forks_.start_each(_convert_run, [(faces[bounds[k]:bounds[k + 1]], convert, keys) for k in range(1, runs)])
-    out += [convert(f, topo) for f in faces[k0:bounds[1]]]
+    with forks_.stopped_on_error(forks):
+        out += [convert(f, topo) for f in faces[k0:bounds[1]]]
     merge = _Merge(topo, keys, convert)
     for k, fork in enumerate(forks, start=1):
         journal = forks_.result(fork)

@@ -6,7 +6,8 @@ argument tuple, the collector frozen meanwhile; ``start(fn, *args)`` forks one. 
 ``fn(*args)`` and pickles the result into an unnamed temporary file, then exits without unwinding
 (no atexit handlers, no buffered output written twice). ``result(fork)`` waits for it and gives
 the result, or None when the child did not come back whole (killed, crashed, raised): the caller
-then computes that share itself; ``stop(fork)`` kills and reaps it. A child dies
+then computes that share itself; ``stop(fork)`` kills and reaps it, and ``stopped_on_error(forks)``
+does that to all of them when the parent's own share raises. A child dies
 with its parent (PR_SET_PDEATHSIG), so killing a compile kills its forks.
 
 A fork copies only the calling thread (and another thread's locks with it): callers fork only
@@ -23,8 +24,9 @@ import signal
 import sys
 import tempfile
 import threading
+from contextlib import contextmanager
 
-__all__ = ["possible", "result", "start", "start_each", "stop"]
+__all__ = ["possible", "result", "start", "start_each", "stop", "stopped_on_error"]
 
 
 def possible() -> bool:
@@ -96,3 +98,15 @@ def stop(fork) -> None:
     except ProcessLookupError:
         pass
     result(fork)
+
+
+@contextmanager
+def stopped_on_error(forks: list):
+    """The parent's own share of the work: if it raises, ``forks`` are killed and reaped first, so
+    that none outlives the error (a library caller's process goes on)."""
+    try:
+        yield
+    except BaseException:
+        for fork in forks:
+            stop(fork)
+        raise

@@ -232,15 +232,11 @@ def _in_forks(stage: str, fn, args: list, opts, jobs: int, after=None) -> list:
             done[i] = one(i)
 
     log.debug("%s: %d chunks in %d processes", stage, len(args), runs)
-    children: list = []
     try:
         children = forks_.start_each(work, [(shares[k],) for k in range(1, runs)])
-        for i, r in work(shares[0]).items():
-            results[i], got[i] = r, True
-    except BaseException:  # the driver's own chunk raised: no fork outlives the stage
-        for child in children:
-            forks_.stop(child)
-        raise
+        with forks_.stopped_on_error(children):
+            for i, r in work(shares[0]).items():
+                results[i], got[i] = r, True
     finally:
         if tickets is not None:
             os.close(tickets)

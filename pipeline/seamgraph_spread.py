@@ -104,7 +104,8 @@ def simplify_parts(st, heap: list, max_error: float, jobs: int = 1) -> int:
         load[where[p]] += weight[p]
     mine = [np.flatnonzero(where == k) for k in range(runs)]
     forks = forks_.start_each(_journal, [(st, heaps, mine[k], max_error) for k in range(1, runs)])
-    journals = [_journal(st, heaps, mine[0], max_error)]
+    with forks_.stopped_on_error(forks):
+        journals = [_journal(st, heaps, mine[0], max_error)]
     for k, fork in enumerate(forks, start=1):
         j = forks_.result(fork)
         if j is None:  # run its parts here
