@@ -19,10 +19,11 @@ The shading modes are drawn with ``samples``-fold multisampling (4; 0 turns
 it off); the measurement buffers never are.
 
 The normal map is read at texture coordinates corrected per triangle
-(``lookup="p2-parallax"``, the default; ``preview/shading_data.py``): one
-parallax step moves the lookup to where the view ray meets the triangle's
-Phong tessellation (corner positions and normals, shape factor 1/2) instead
-of the flat triangle, and st is interpolated quadratically (P2) from the
+(``lookup="p2-parallax"``, the default; ``preview/shading_data.py``): Newton
+steps move the lookup to where the view ray meets the triangle's P2
+surface (its corners and the surface points closest to its edges'
+midpoints) instead of the flat triangle (until 0.7.2: one step onto the
+tangent plane of its Phong tessellation), and st is interpolated quadratically (P2) from the
 corners' st and, per edge, t at the surface point closest to the edge's
 midpoint (computed once per mesh, Newton), instead of linearly while t(u, v)
 is not linear.  The triangles are then drawn un-indexed, each with its
@@ -147,31 +148,46 @@ float stripes(float x, float w) {
     float s0 = exp2(-l0);
     return mix(stripe_box(x * s0, w * s0), stripe_box(x * s0 * 0.5, w * s0 * 0.5), lod - l0);
 }
-// The p2-parallax lookup (preview/shading_data.py): one parallax step onto
-// the triangle's Phong tessellation, then st interpolated quadratically (P2).
+// The p2-parallax lookup (preview/shading_data.py): Newton steps onto the
+// triangle's P2 surface along the view ray, then st interpolated there (P2).
+vec3 g0_, g1_, pn_, pd_; float pdn_;
+vec2 along_ray(vec3 x) {  // x projected onto the triangle's plane along the ray, as a step of (b0, b1)
+    vec3 y = x - dot(x, pn_) / pdn_ * pd_;
+    return vec2(dot(g0_, y), dot(g1_, y));
+}
 vec2 p2_parallax_tex(out vec3 shift) {
-    vec3 g0 = v_t[0].xyz, g1 = vec3(v_t[0].w, v_t[1].xy);
-    vec3 js = vec3(v_t[1].zw, v_t[2].x), jt = v_t[2].yzw;
-    vec3 w01 = v_t[3].xyz, w12 = vec3(v_t[3].w, v_t[4].xy), w20 = vec3(v_t[4].zw, v_t[5].x);
+    g0_ = v_t[0].xyz; g1_ = vec3(v_t[0].w, v_t[1].xy);
+    vec2 ds0 = v_t[1].zw, ds1 = v_t[2].xy;
+    vec3 c01 = v_t[3].xyz, c12 = vec3(v_t[3].w, v_t[4].xy), c20 = vec3(v_t[4].zw, v_t[5].x);
     vec2 d01 = v_t[5].yz, d12 = vec2(v_t[5].w, v_t[6].x), d20 = v_t[6].yz;
-    vec3 b = v_bary;
-    vec3 d = normalize(-v_view);
-    vec3 nb = normalize(v_normal);
-    vec3 off = b.x * b.y * w01 + b.y * b.z * w12 + b.z * b.x * w20;
-    float den = dot(d, nb);
-    float lam = abs(den) > 1e-6 ? dot(off, nb) / den : 0.0;
-    vec3 D = lam * d;
-    vec3 db = vec3(dot(g0, D), dot(g1, D), 0.0);
-    db.z = -db.x - db.y;
-    // the shift stops at the triangle's edge: beyond it (grazing rays) the
-    // Phong and P2 extrapolations are no surface (flipped lookups)
-    vec3 room = mix(vec3(1e30), b / max(-db, vec3(1e-30)), lessThan(db, vec3(0.0)));
-    float k = clamp(min(room.x, min(room.y, room.z)), 0.0, 1.0);
-    D *= k;
-    vec3 c = max(b + k * db, vec3(0.0));
-    shift = c - b;
-    vec2 st = v_texel + vec2(dot(js, D), dot(jt, D))
-              + 4.0 * (c.x * c.y * d01 + c.y * c.z * d12 + c.z * c.x * d20);
+    vec3 B = v_bary;
+    pd_ = normalize(-v_view);
+    vec3 nc = cross(g0_, g1_);
+    pn_ = dot(nc, nc) > 0.0 ? normalize(nc) : vec3(0.0, 0.0, 1.0);
+    pdn_ = dot(pd_, pn_);
+    if (abs(pdn_) < 1e-6) pdn_ = pdn_ < 0.0 ? -1e-6 : 1e-6;
+    vec3 b = B;
+    for (int it = 0; it < NEWTON_STEPS; ++it) {
+        vec3 o = 4.0 * (b.x * b.y * c01 + b.y * b.z * c12 + b.z * b.x * c20);
+        vec3 o0 = 4.0 * (b.y * c01 - b.y * c12 + (b.z - b.x) * c20);  // d/db0, with b2 = 1 - b0 - b1
+        vec3 o1 = 4.0 * (b.x * c01 + (b.z - b.y) * c12 - b.x * c20);
+        vec2 f = b.xy - B.xy + along_ray(o);
+        vec2 h0 = along_ray(o0), h1 = along_ray(o1);
+        float m00 = 1.0 + h0.x, m01 = h1.x, m10 = h0.y, m11 = 1.0 + h1.y;
+        float det = m00 * m11 - m01 * m10;
+        if (abs(det) < 1e-12) det = 1e-12;
+        vec2 sx = -vec2(m11 * f.x - m01 * f.y, m00 * f.y - m10 * f.x) / det;
+        vec3 db = vec3(sx, -sx.x - sx.y);
+        // each step stops at the triangle's edge: beyond it (grazing rays)
+        // the P2 extrapolation is no surface (flipped lookups)
+        vec3 room = mix(vec3(1e30), b / max(-db, vec3(1e-30)), lessThan(db, vec3(0.0)));
+        float k = clamp(min(room.x, min(room.y, room.z)), 0.0, 1.0);
+        b = max(b + k * db, vec3(0.0));
+        b /= b.x + b.y + b.z;
+    }
+    shift = b - B;
+    vec2 st = v_texel + ds0 * shift.x + ds1 * shift.y
+              + 4.0 * (b.x * b.y * d01 + b.y * b.z * d12 + b.z * b.x * d20);
     st = clamp(st, v_t[7].xy, v_t[7].zw);  // never into the gutter or a neighbour
     return (st + 0.5) / u_atlas;
 }
@@ -329,7 +345,10 @@ class Renderer:
         self.samples = 0 if samples <= 1 else min(samples, max(int(ctx.max_samples), 0))
         if self.samples <= 1:
             self.samples = 0
-        self.prog = ctx.program(vertex_shader=_VS, fragment_shader=_FS)
+        from .shading_data import NEWTON_STEPS
+
+        fs = _FS.replace("#version 330\n", f"#version 330\n#define NEWTON_STEPS {NEWTON_STEPS}\n", 1)
+        self.prog = ctx.program(vertex_shader=_VS, fragment_shader=fs)
         AH, AW = scene.atlas_normals.shape[:2]
         self.atlas_size = (float(max(AW, 1)), float(max(AH, 1)))
         N = np.ascontiguousarray(scene.atlas_normals if AH else np.zeros((1, 1, 3), np.float16))
@@ -423,7 +442,7 @@ class Renderer:
         s = self.scene
         uvm = shading_data.edge_midpoint_uv(s.geometry[i], m)
         const = shading_data.triangle_constants(m, shading_data.edge_midpoint_st(s.geometry[i], s.texture[i], m, uvm),
-                                                self._rect[i])
+                                                shading_data.edge_midpoint_xyz(s.geometry[i], m, uvm), self._rect[i])
         const[:, 27] = shading_data.vertex_normals_suffice(s.geometry[i], m, float(s.patches["sae_deg"][i]), uvm)
         out = np.empty((3 * T, 13 + shading_data.N_CONST), np.float32)
         out[:, :13] = attrs[tri.ravel()]

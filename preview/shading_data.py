@@ -1,36 +1,50 @@
 """Per-triangle data of the renderer's ``p2-parallax`` normal-map lookup.
 
-The fragment shader reads the normal map at texture coordinates that are
-(1) interpolated quadratically (P2) over the triangle, from its corners' st
-and, per edge, the st of the surface point closest to the edge's midpoint,
-and (2) shifted by one parallax step to where the view ray meets the
-triangle's Phong tessellation (shape factor ``PHONG_ALPHA``) instead of
-the flat triangle.  Both need per-triangle constants, computed here once per
-mesh in float64 (translation invariant, so independent of the eye) and sent
-as flat vertex attributes (``triangle_constants``).
+The fragment shader reads the normal map where the view ray meets the
+triangle's P2 surface, the quadratic triangle through its corners and, per
+edge, the surface point closest to the edge's midpoint, with texture
+coordinates interpolated quadratically (P2) over the triangle, from its
+corners' st and those midpoints' st.  Both need per-triangle constants,
+computed here once per mesh in float64 (translation invariant, so
+independent of the eye) and sent as flat vertex attributes
+(``triangle_constants``).
 
-With barycentrics ``b`` of the pixel on the flat triangle, ``p0`` its point
-and ``d`` the unit view ray:
+With barycentrics ``B`` of the pixel on the flat triangle and ``d`` the unit
+view ray:
 
-- Phong offset ``o(b) = sum_{i<j} b_i b_j w_ij`` (the Phong point minus
-  the flat point), ``w_ij = -alpha ((V_j - V_i).N_i N_i + (V_i - V_j).N_j N_j)``;
-- ``lam = (o . n) / (d . n)`` with ``n`` the interpolated normal: the ray
-  meets the Phong point's tangent plane at ``p0 + lam d``;
-- the barycentric shift ``db_k = g_k . (lam d)`` (``g_k`` the in-plane
-  gradients of the barycentrics, ``g_2 = -g_0 - g_1``);
-- the shift stops at the triangle's edge (``k = min(1, min over db_k < 0 of
-  b_k / -db_k)``, then ``lam d`` and ``db`` scaled by k): beyond it, which
-  grazing rays reach, the Phong and P2 extrapolations are no surface, and
-  unclamped such rays read flipped texels (2-3 % of the pixels of two
-  wheel_rim fillets at 4 px were more than 90 deg off);
+- the P2 surface over barycentrics ``b`` is the flat point plus
+  ``O(b) = 4 sum_{i<j} b_i b_j c_ij``, ``c_ij`` the closest surface point
+  minus the edge's midpoint;
+- the ray meets it where ``F(b) = b - B + h(O(b)) = 0``, ``h(x)`` being the
+  barycentric step of ``x`` projected onto the triangle's plane along the
+  ray (``x - (x.N / d.N) d``, through the in-plane gradients ``g_0, g_1``
+  of ``b_0, b_1``);
+- ``NEWTON_STEPS`` Newton steps on ``F`` (a 2x2 system: ``I + dh/db``)
+  from ``B``; each step stops at the triangle's edge (``k = min(1, min over
+  db_k < 0 of b_k / -db_k)``): beyond it, which grazing rays reach, the P2
+  extrapolation is no surface, and unclamped such rays read flipped texels
+  (2-3 % of the pixels of two wheel_rim fillets at 4 px were more than
+  90 deg off);
 - texture coordinates there, in atlas texels:
-  ``st = st_lin(p0) + J (lam d) + 4 sum_{i<j} b1_i b1_j delta_ij``,
-  ``J`` the gradient of the linear st, ``delta_ij = st_ij - (st_i + st_j) / 2``
-  and ``b1 = b + db``; this is ``sum_i st_i b_i (2 b_i - 1) + sum_{i<j} 4 b_i b_j st_ij``.
+  ``st = st_lin(B) + dst_0 (b_0 - B_0) + dst_1 (b_1 - B_1) + 4 sum_{i<j}
+  b_i b_j delta_ij``, ``dst_k = st_k - st_2`` and ``delta_ij = st_ij -
+  (st_i + st_j) / 2``; this is ``sum_i st_i b_i (2 b_i - 1) + sum_{i<j} 4
+  b_i b_j st_ij``.
+
+Until 0.7.2 the shader took one step onto the tangent plane of the
+triangle's Phong tessellation (shape factor 1/2) instead.  The ray meets a
+curved triangle far from where that plane says when it is not nearly
+perpendicular to it, and neither the height (the P2 surface's instead of
+Phong's, emulated) nor more such steps changed that.  Emulated on the same
+triangles by ``bench/bench_compare.py --emulate`` (4 px, normal map on
+every triangle; normal-map over per-vertex error): headphone 0.457 -> 0.251,
+propeller 0.477 -> 0.334, as1 0.488 -> 0.388 with 3 Newton steps (one step:
+0.324, 0.376, 0.506; six: the same as three); the sunglasses lens
+unchanged (0.49: its error is the P2 st's, 0.15 texel from the exact hit's).
 
 Triangles whose vertex normals are good enough (``vertex_normals_suffice``)
 are shaded with them instead, interpolated at the shifted barycentrics
-``b1`` (the shader takes the normal's change from the screen derivatives of
+``b`` (the shader takes the normal's change from the screen derivatives of
 the barycentrics and of the interpolated normal, both linear in the
 point): ``nmpreview --compare`` NM/V, 4 px and 0.67 px, before -> after
 (0.4.2 packs, before stretch's ``bend_deg``):
@@ -39,7 +53,7 @@ wheel_rim 0.41 -> 0.37 and 0.53 -> 0.30; sunglasses_lens 0.67 -> 0.62 and
 and car_body unchanged.
 
 The lookup follows ``bench/bench_compare.py``'s ``triangle_emulation``
-(``phong_parallax+p2_st``) exactly.
+(``p2_newton+p2_st``) and ``lookup`` here exactly.
 """
 
 from __future__ import annotations
@@ -47,9 +61,9 @@ from __future__ import annotations
 import numpy as np
 from nmcompile.nurbs import surface_derivs, surface_normals, surface_points
 
-PHONG_ALPHA = 0.5  # Phong tessellation's shape factor: 1/2 is exact to second order on a circle
 EDGES = ((0, 1), (1, 2), (2, 0))
 N_CONST = 32  # floats per triangle (8 vec4)
+NEWTON_STEPS = 3  # onto the P2 surface; measured 1 / 2 / 3 / 6 (module doc): 3 is where it stops gaining
 # a triangle is shaded with its vertex normals (at the parallax-shifted point)
 # where their interpolation misses the surface's normal by at most this share
 # of the patch's normal-map error (its SAE), on patches whose SAE is at least
@@ -128,14 +142,25 @@ def edge_midpoint_st(geometry, texture, m, uv=None) -> np.ndarray:
     return surface_points(texture, uv[:, 0], uv[:, 1])[:, :2].reshape(-1, 3, 2)
 
 
-def triangle_constants(m, mid_st: np.ndarray, rect) -> np.ndarray:
+def edge_midpoint_xyz(geometry, m, uv=None) -> np.ndarray:
+    """(T, 3, 3) the surface points at ``edge_midpoint_uv`` (or at ``uv``, its
+    result): the P2 surface's midpoints."""
+    uv = (edge_midpoint_uv(geometry, m) if uv is None else uv).reshape(-1, 2)
+    if not len(uv):
+        return np.zeros((0, 3, 3))
+    return surface_points(geometry, uv[:, 0], uv[:, 1]).reshape(-1, 3, 3)
+
+
+def triangle_constants(m, mid_st: np.ndarray, mid_xyz: np.ndarray, rect) -> np.ndarray:
     """(T, N_CONST) float64 per-triangle constants of the lookup (module doc):
-    g_0, g_1, J_s, J_t (texels per length), w_01, w_12, w_20, delta_01,
-    delta_12, delta_20 (texels), 0 (``render`` sets it to
-    ``vertex_normals_suffice``), and the texel-centre box of the
-    patch's atlas rectangle (x0, y0, x0 + W - 1, y0 + H - 1), which the
-    shifted lookup is clamped to.  ``rect``: the patch's atlas
-    rectangle (x0, y0, W, H); texel coordinates are ``x0 + s (W - 1)``."""
+    g_0, g_1 (per length), dst_0, dst_1 (texels), 0, 0, c_01, c_12, c_20
+    (lengths), delta_01, delta_12, delta_20 (texels), 0 (``render`` sets it
+    to ``vertex_normals_suffice``), and the texel-centre box of the patch's
+    atlas rectangle (x0, y0, x0 + W - 1, y0 + H - 1), which the shifted
+    lookup is clamped to.  ``mid_st`` / ``mid_xyz``: st in [0, 1] and the
+    points of the surface points closest to the edges' midpoints (T, 3, 2 /
+    3); ``rect``: the patch's atlas rectangle (x0, y0, W, H); texel
+    coordinates are ``x0 + s (W - 1)``."""
     tri = np.asarray(m.triangles, dtype=np.int64)
     T = len(tri)
     out = np.zeros((T, N_CONST))
@@ -145,22 +170,17 @@ def triangle_constants(m, mid_st: np.ndarray, rect) -> np.ndarray:
     sc = np.array([W - 1, H - 1], dtype=np.float64)
     org = np.array([x0, y0], dtype=np.float64)
     V = np.asarray(m.xyz, dtype=np.float64)[tri]
-    N = np.asarray(m.normal, dtype=np.float64)[tri]
     ST = org + np.asarray(m.st, dtype=np.float64)[tri] * sc
     MID = org + mid_st * sc
     e1, e2 = V[:, 0] - V[:, 2], V[:, 1] - V[:, 2]
     a11, a12, a22 = (np.einsum("nd,nd->n", p, q) for p, q in ((e1, e1), (e1, e2), (e2, e2)))
     det = a11 * a22 - a12 * a12
     det = np.where(np.abs(det) > 1e-300, det, np.inf)  # degenerate: no shift
-    g0 = (a22[:, None] * e1 - a12[:, None] * e2) / det[:, None]
-    g1 = (a11[:, None] * e2 - a12[:, None] * e1) / det[:, None]
-    J = (ST[:, 0, :, None] - ST[:, 2, :, None]) * g0[:, None] + (ST[:, 1, :, None] - ST[:, 2, :, None]) * g1[:, None]
-    out[:, 0:3], out[:, 3:6] = g0, g1
-    out[:, 6:9], out[:, 9:12] = J[:, 0], J[:, 1]
+    out[:, 0:3] = (a22[:, None] * e1 - a12[:, None] * e2) / det[:, None]
+    out[:, 3:6] = (a11[:, None] * e2 - a12[:, None] * e1) / det[:, None]
+    out[:, 6:8], out[:, 8:10] = ST[:, 0] - ST[:, 2], ST[:, 1] - ST[:, 2]
     for k, (i, j) in enumerate(EDGES):
-        ci = np.einsum("nd,nd->n", V[:, j] - V[:, i], N[:, i])
-        cj = np.einsum("nd,nd->n", V[:, i] - V[:, j], N[:, j])
-        out[:, 12 + 3 * k:15 + 3 * k] = -PHONG_ALPHA * (ci[:, None] * N[:, i] + cj[:, None] * N[:, j])
+        out[:, 12 + 3 * k:15 + 3 * k] = np.asarray(mid_xyz, dtype=np.float64)[:, k] - 0.5 * (V[:, i] + V[:, j])
         out[:, 21 + 2 * k:23 + 2 * k] = MID[:, k] - 0.5 * (ST[:, i] + ST[:, j])
     out[:, 28:32] = (x0, y0, x0 + W - 1, y0 + H - 1)
     return np.nan_to_num(out, nan=0.0, posinf=0.0, neginf=0.0)
@@ -239,22 +259,47 @@ def shift_share(b: np.ndarray, db: np.ndarray) -> np.ndarray:
     return np.clip(room.min(axis=1), 0.0, 1.0)
 
 
-def lookup_st(const: np.ndarray, st_texel: np.ndarray, b: np.ndarray, d: np.ndarray, n: np.ndarray) -> np.ndarray:
-    """The shader's lookup in numpy (for tests): per pixel the triangle's
-    constants (K, N_CONST), the linearly interpolated st in texels (K, 2),
-    barycentrics b (K, 3), unit view ray d (K, 3), interpolated normal n (K, 3)."""
-    w = [const[:, 12 + 3 * k:15 + 3 * k] for k in range(3)]
+def lookup(const: np.ndarray, st_texel: np.ndarray, b: np.ndarray, d: np.ndarray,
+           steps: int = NEWTON_STEPS) -> tuple[np.ndarray, np.ndarray]:
+    """The shader's lookup in numpy: per pixel the triangle's constants
+    (K, N_CONST), the linearly interpolated st in texels (K, 2), the
+    barycentrics B on the flat triangle (K, 3) and the unit view ray d (K, 3);
+    (st in texels, barycentrics where the ray meets the P2 surface), both (K, ·)."""
+    g0, g1 = const[:, 0:3], const[:, 3:6]
+    c = [const[:, 12 + 3 * k:15 + 3 * k] for k in range(3)]
     dl = [const[:, 21 + 2 * k:23 + 2 * k] for k in range(3)]
-    nb = n / np.linalg.norm(n, axis=1, keepdims=True)
-    off = sum((b[:, i] * b[:, j])[:, None] * w[k] for k, (i, j) in enumerate(EDGES))
-    den = np.einsum("nd,nd->n", d, nb)
-    lam = np.where(np.abs(den) > 1e-6, np.einsum("nd,nd->n", off, nb) / np.where(den == 0, 1, den), 0.0)
-    D = lam[:, None] * d
-    db0, db1 = np.einsum("nd,nd->n", const[:, 0:3], D), np.einsum("nd,nd->n", const[:, 3:6], D)
-    db = np.column_stack([db0, db1, -db0 - db1])
-    k = shift_share(b, db)
-    D = k[:, None] * D
-    b1 = np.maximum(b + k[:, None] * db, 0.0)
-    st = st_texel + np.column_stack([np.einsum("nd,nd->n", const[:, 6:9], D), np.einsum("nd,nd->n", const[:, 9:12], D)])
-    st = st + 4 * sum((b1[:, i] * b1[:, j])[:, None] * dl[k] for k, (i, j) in enumerate(EDGES))
-    return np.clip(st, const[:, 28:30], const[:, 30:32])
+    N = np.cross(g0, g1)
+    N /= np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-300)
+    dn = np.einsum("nd,nd->n", d, N)
+    dn = np.where(np.abs(dn) > 1e-6, dn, np.where(dn < 0, -1e-6, 1e-6))
+
+    def h(x):  # x projected onto the triangle's plane along the ray, as a step of (b_0, b_1)
+        y = x - (np.einsum("nd,nd->n", x, N) / dn)[:, None] * d
+        return np.einsum("nd,nd->n", g0, y), np.einsum("nd,nd->n", g1, y)
+
+    B = np.asarray(b, dtype=np.float64)
+    x = B.copy()
+    for _ in range(steps):
+        b0, b1, b2 = x[:, 0:1], x[:, 1:2], x[:, 2:3]
+        O = 4 * (b0 * b1 * c[0] + b1 * b2 * c[1] + b2 * b0 * c[2])
+        O0 = 4 * (b1 * c[0] - b1 * c[1] + (b2 - b0) * c[2])  # dO/db_0 with b_2 = 1 - b_0 - b_1
+        O1 = 4 * (b0 * c[0] + (b2 - b1) * c[1] - b0 * c[2])
+        f0, f1 = h(O)
+        f0, f1 = x[:, 0] - B[:, 0] + f0, x[:, 1] - B[:, 1] + f1
+        (p0, q0), (p1, q1) = h(O0), h(O1)
+        m00, m01, m10, m11 = 1 + p0, p1, q0, 1 + q1
+        det = m00 * m11 - m01 * m10
+        det = np.where(np.abs(det) > 1e-12, det, 1e-12)
+        s0 = -(m11 * f0 - m01 * f1) / det
+        s1 = -(m00 * f1 - m10 * f0) / det
+        db = np.column_stack([s0, s1, -s0 - s1])
+        x = np.maximum(x + shift_share(x, db)[:, None] * db, 0.0)
+        x /= x.sum(axis=1, keepdims=True)
+    st = st_texel + const[:, 6:8] * (x[:, 0:1] - B[:, 0:1]) + const[:, 8:10] * (x[:, 1:2] - B[:, 1:2])
+    st = st + 4 * sum((x[:, i] * x[:, j])[:, None] * dl[k] for k, (i, j) in enumerate(EDGES))
+    return np.clip(st, const[:, 28:30], const[:, 30:32]), x
+
+
+def lookup_st(const: np.ndarray, st_texel: np.ndarray, b: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """``lookup``'s texture coordinates alone (texels)."""
+    return lookup(const, st_texel, b, d)[0]

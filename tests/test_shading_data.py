@@ -100,10 +100,16 @@ def test_other_modes_do_not_change(setup):
         assert np.isfinite(a.astype(np.float64)).all(), mode
 
 
+def _mid_xyz(m, lift):
+    """The triangles' edge midpoints of m, raised by ``lift`` (3 offsets)."""
+    X = m.xyz[m.triangles]
+    return np.stack([0.5 * (X[:, a] + X[:, b]) for a, b in ((0, 1), (1, 2), (2, 0))], 1) + np.asarray(lift)
+
+
 def test_numpy_lookup_on_a_plane_is_the_linear_one():
-    """On a flat triangle with the plane's normal at its corners there is
-    neither a Phong height nor (with st linear) a P2 term: the lookup is the
-    linear one, whatever the view ray."""
+    """On a flat triangle whose edge midpoints lie on it there is neither a
+    height nor (with st linear) a P2 term: the lookup is the linear one,
+    whatever the view ray."""
     from types import SimpleNamespace
 
     from nmcompile.preview import shading_data as S
@@ -111,12 +117,63 @@ def test_numpy_lookup_on_a_plane_is_the_linear_one():
     m = SimpleNamespace(xyz=np.array([[0.0, 0, 0], [2, 0, 0], [0, 1, 0]]), normal=np.tile([0.0, 0, 1], (3, 1)),
                         st=np.array([[0.0, 0], [1, 0], [0, 1]]), triangles=np.array([[0, 1, 2]]))
     mid = np.array([[[0.5, 0.0], [0.5, 0.5], [0.0, 0.5]]])
-    c = S.triangle_constants(m, mid, (10, 20, 9, 5))
+    c = S.triangle_constants(m, mid, _mid_xyz(m, np.zeros((3, 3))), (10, 20, 9, 5))
     b = np.array([[0.2, 0.3, 0.5]])
     st_lin = np.array([[10 + 0.3 * 8, 20 + 0.5 * 4]])
     d = np.array([[0.3, -0.2, -0.9]]) / np.linalg.norm([0.3, -0.2, -0.9])
-    out = S.lookup_st(np.repeat(c, 1, 0), st_lin, b, d, np.array([[0.0, 0, 1]]))
-    assert np.allclose(out, st_lin)
+    st, b1 = S.lookup(np.repeat(c, 1, 0), st_lin, b, d)
+    assert np.allclose(st, st_lin) and np.allclose(b1, b)
+
+
+def test_lookup_finds_where_the_ray_meets_the_p2_surface():
+    """A triangle whose P2 surface bulges (edge midpoints raised 0.15-0.3 on
+    a triangle of size 2, tilted), seen along rays 15-80 degrees above its
+    plane: where the hit is inside the triangle, the P2 point at the
+    lookup's barycentrics lies on the pixel's ray (Newton converged), and st
+    is the P2 st there; the shader's ``NEWTON_STEPS`` come close, one step
+    does not."""
+    from types import SimpleNamespace
+
+    from nmcompile.preview import shading_data as S
+
+    m = SimpleNamespace(xyz=np.array([[0.0, 0, 0], [2, 0, 0.2], [0.8, 1.6, -0.1]]), normal=np.tile([0.0, 0, 1], (3, 1)),
+                        st=np.array([[0.1, 0.2], [0.8, 0.3], [0.4, 0.9]]), triangles=np.array([[0, 1, 2]]))
+    lift = np.array([[0.0, 0.0, 0.3], [0.05, 0.0, 0.15], [0.0, -0.05, 0.25]])
+    MX = _mid_xyz(m, lift)
+    mid = np.array([[[0.5, 0.2], [0.6, 0.65], [0.2, 0.5]]])
+    c = S.triangle_constants(m, mid, MX, (0, 0, 2, 2))  # st in texels = st
+    c[:, 28:32] = (-1e9, -1e9, 1e9, 1e9)
+    rng = np.random.default_rng(11)
+    K = 4000
+    B = rng.dirichlet([2, 2, 2], K)
+    p0 = B @ m.xyz
+    az = rng.uniform(0, 2 * np.pi, K)
+    el = np.radians(rng.uniform(15, 80, K))
+    d = -np.column_stack([np.cos(az) * np.cos(el), np.sin(az) * np.cos(el), np.sin(el)])
+    st_lin = B @ m.st
+
+    def p2(b, corners, mids):
+        q = np.einsum("nk,kd->nd", b * (2 * b - 1), corners)
+        for e, (i, j) in enumerate(S.EDGES):
+            q += 4 * (b[:, i] * b[:, j])[:, None] * mids[e]
+        return q
+
+    def off_ray(steps):
+        st, b = S.lookup(np.repeat(c, K, 0), st_lin, B, d, steps=steps)
+        r = p2(b, m.xyz, MX[0]) - p0
+        assert np.allclose(st, p2(b, m.st, mid[0]), atol=1e-12)
+        return np.linalg.norm(r - np.einsum("nd,nd->n", r, d)[:, None] * d, axis=1), (b > 1e-6).all(axis=1), st
+
+    off, inside, st = off_ray(6)
+    assert inside.sum() > 0.8 * K
+    assert off[inside].max() < 1e-9, off[inside].max()
+    # the shader's steps (measured: 95 % within 5e-5, all within 7e-3 of this triangle's size 2,
+    # whose bulge is far taller than a 4 px mesh's)
+    off3, inside3, _ = off_ray(S.NEWTON_STEPS)
+    assert np.percentile(off3[inside3], 95) < 1e-4 and off3[inside3].max() < 2e-2
+    # one step is measurably off on the same rays
+    one, _, st1 = off_ray(1)
+    assert np.percentile(one[inside], 95) > 1e-2 and np.abs(st1 - st)[inside].max() > 1e-2
 
 
 def test_bad_lookup_is_an_options_error(setup):
@@ -129,7 +186,7 @@ def test_bad_lookup_is_an_options_error(setup):
 
 
 def test_grazing_rays_stay_on_the_triangle():
-    """A bent triangle (corner normals 40 deg apart: a tall Phong height) seen
+    """A bent triangle (40 deg between its corner normals: a tall P2 height) seen
     at grazing angles: the parallax shift stops at the triangle's edge, so
     the lookup stays in the triangle's texture (before the clamp, such rays
     read texels far outside it: 2-3 % of one wheel_rim fillet's pixels were
@@ -143,7 +200,9 @@ def test_grazing_rays_stay_on_the_triangle():
     m = SimpleNamespace(xyz=np.array([[0.0, 0, 0], [2, 0, 0], [1, 1.5, 0]]), normal=n,
                         st=np.array([[0.4, 0.4], [0.6, 0.4], [0.5, 0.6]]), triangles=np.array([[0, 1, 2]]))
     mid = np.array([[[0.5, 0.4], [0.55, 0.5], [0.45, 0.5]]])
-    c = S.triangle_constants(m, mid, (10, 20, 9, 5))  # the triangle covers a part of its patch's texels
+    # the midpoints of a 40-degree bend: raised by the circle's sagitta over each edge
+    lift = np.array([[0, 0, 2 / 2 * np.tan(t / 2)], [0, 0, 0.9 / 2 * np.tan(t / 2)], [0, 0, 0.9 / 2 * np.tan(t / 2)]])
+    c = S.triangle_constants(m, mid, _mid_xyz(m, lift), (10, 20, 9, 5))  # the triangle covers a part of its patch's texels
     rng = np.random.default_rng(3)
     K = 2000
     b = rng.dirichlet([1, 1, 1], K)
@@ -154,8 +213,7 @@ def test_grazing_rays_stay_on_the_triangle():
     az = rng.uniform(0, 2 * np.pi, K)
     el = np.radians(rng.uniform(1, 10, K))
     d = -np.column_stack([np.cos(az) * np.cos(el), np.sin(az) * np.cos(el), np.sin(el)])
-    nn = b @ n
-    out = S.lookup_st(np.repeat(c, K, 0), st_lin, b, d, nn)
+    out = S.lookup_st(np.repeat(c, K, 0), st_lin, b, d)
     corners = 10 + m.st * [8, 4] + [0, 10]
     mids = 10 + mid[0] * [8, 4] + [0, 10]
     hull = np.concatenate([corners, mids])
