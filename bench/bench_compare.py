@@ -42,7 +42,8 @@ from nmcompile.preview import compare as C
 from nmcompile.preview.lod import Lod, LodOptions
 from nmcompile.preview.render import Renderer
 from nmcompile.preview.scene import load_scene
-from nmcompile.preview.shading_data import lookup as p2_lookup, shift_share, triangle_constants
+from nmcompile.preview.shading_data import (edge_midpoints, lookup as p2_lookup, shift_share, st_table,
+                                             table_is_closer, triangle_constants)
 
 PHONG_ALPHA = 0.5  # the Phong tessellation of the lookup until 0.7.2 (``phong_parallax``)
 from nmcompile.preview.view import auto_camera
@@ -130,10 +131,13 @@ def triangle_emulation(scene, r, cam, meshes: dict, t: dict) -> dict:
       corners' positions and normals: the view ray meets the estimated
       surface at x; st at x's barycentrics (linear); ``+p2``: P2 st there
       (the renderer's lookup until 0.7.2);
-    - ``p2_newton+p2_st`` (the renderer's lookup, ``shading_data.lookup``):
-      Newton steps onto the P2 surface through the corners and the surface
-      points closest to the edge midpoints, P2 st there; ``p2_newton1``: one
-      step.
+    - ``p2_newton+p2_st``: Newton steps onto the P2 surface through the
+      corners and the surface points closest to the edge midpoints, P2 st
+      there; ``p2_newton1+p2_st``: one step;
+    - ``p2_newton+table``: the same hit, st = t at the P2-interpolated
+      (u, v), from the st table; ``p2_newton+choice`` (the renderer's
+      lookup, ``shading_data.lookup``): per triangle the closer of the two
+      (``shading_data.table_is_closer``).
     Returns {name: (N, 3) normal-map normals} for the same-patch pixels of ``t``."""
     import dataclasses
 
@@ -159,28 +163,26 @@ def triangle_emulation(scene, r, cam, meshes: dict, t: dict) -> dict:
     b0, b1 = img_b[..., 1][mask].astype(np.float64), img_b[..., 2][mask].astype(np.float64)
     B = np.column_stack([b0, b1, 1 - b0 - b1])
     lt = np.rint(img_t[..., 1][mask]).astype(np.int64)
-    # per triangle: corners and the st of the surface points under the edge midpoints
-    Vs, Ns, STs, MIDs, CPs = [], [], [], [], []
+    # per triangle: corners, the st of the surface points closest to the edge midpoints, and the lookup's constants
+    Vs, Ns, STs, MIDs, CONSTs, TABs = [], [], [], [], [], []
+    table = st_table(scene.patches, scene.patches["atlas_rect"])
     for i in keys:
         m = meshes[i]
         if not len(m.triangles):
             continue
         tri = m.triangles.astype(np.int64)
-        V, UV = m.xyz[tri], m.uv[tri]
-        mids, cps = [], []
-        for a, b in ((0, 1), (1, 2), (2, 0)):
-            uq, vq = C.closest_points(scene.geometry[i], 0.5 * (UV[:, a, 0] + UV[:, b, 0]),
-                                      0.5 * (UV[:, a, 1] + UV[:, b, 1]), 0.5 * (V[:, a] + V[:, b]))
-            mids.append(surface_points(scene.texture[i], uq, vq)[:, :2])
-            cps.append(surface_points(scene.geometry[i], uq, vq))
-        Vs.append(V)
+        mids = edge_midpoints(scene.geometry[i], scene.texture[i], m)
+        rect = scene.patches["atlas_rect"][i]
+        use = table_is_closer(scene.geometry[i], scene.texture[i], m, mids, table, i, rect)
+        Vs.append(m.xyz[tri])
         Ns.append(m.normal[tri])
         STs.append(m.st[tri])
-        MIDs.append(np.stack(mids, 1))
-        CPs.append(np.stack(cps, 1))
-    V, N, ST, MID, CP = (np.concatenate(x) for x in (Vs, Ns, STs, MIDs, CPs))
+        MIDs.append(mids.st)
+        CONSTs.append(triangle_constants(m, mids, table, i, rect, use))
+        TABs.append(triangle_constants(m, mids, table, i, rect, np.ones(len(use), bool)))
+    V, N, ST, MID, CONST, TAB = (np.concatenate(x) for x in (Vs, Ns, STs, MIDs, CONSTs, TABs))
     g = np.array([base[int(i)] for i in pid], dtype=np.int64) + lt
-    V, N, ST, MID, CP = V[g], N[g], ST[g], MID[g], CP[g]
+    V, N, ST, MID, CONST, TAB = V[g], N[g], ST[g], MID[g], CONST[g], TAB[g]
 
     def st_lin(b):
         return np.einsum("nk,nkd->nd", b, ST)
@@ -214,17 +216,16 @@ def triangle_emulation(scene, r, cam, meshes: dict, t: dict) -> dict:
 
     B1 = phong_step(B)
     B3 = phong_step(phong_step(B1))
-    # the renderer's lookup: its constants in [0, 1] st (a unit atlas rectangle), so st_p2 reads them as is
-    class _Tri:
-        xyz, st, triangles = V.reshape(-1, 3), ST.reshape(-1, 2), np.arange(3 * len(V)).reshape(-1, 3)
-    const = triangle_constants(_Tri, MID, CP, (0, 0, 2, 2))
-    const[:, 28:32] = (-np.inf, -np.inf, np.inf, np.inf)
-    _, N1 = p2_lookup(const, st_lin(B), B, d, steps=1)
-    _, N3 = p2_lookup(const, st_lin(B), B, d)
+    _, N1 = p2_lookup(CONST, table, B, d, steps=1)
+    rect = scene.patches["atlas_rect"].astype(np.float64)[pid]
+    unit = lambda x: (x - rect[:, :2]) / np.maximum(rect[:, 2:4] - 1, 1e-300)  # noqa: E731  texels -> [0, 1], as _bilinear reads
+    st3, N3 = p2_lookup(CONST, table, B, d)
+    st_tab, _ = p2_lookup(TAB, table, B, d)
     look = lambda q: C._bilinear(scene.atlas_normals, scene, pid, q[:, 0], q[:, 1])
     return {"check_linear": look(st_lin(B)), "p2_st": look(st_p2(B)), "phong_parallax": look(st_lin(B1)),
             "phong_parallax+p2_st": look(st_p2(B1)), "phong_parallax3+p2_st": look(st_p2(B3)),
-            "p2_newton1+p2_st": look(st_p2(N1)), "p2_newton+p2_st": look(st_p2(N3))}
+            "p2_newton1+p2_st": look(st_p2(N1)), "p2_newton+p2_st": look(st_p2(N3)),
+            "p2_newton+table": look(unit(st_tab)), "p2_newton+choice": look(unit(st3))}
 
 
 def emulate(scene, t: dict, exact: np.ndarray, eye=None, tri: dict | None = None) -> dict:
@@ -244,7 +245,7 @@ def emulate(scene, t: dict, exact: np.ndarray, eye=None, tri: dict | None = None
     if tri is not None:
         cand.update(tri)
         cand["select+phong_parallax+p2_st"] = np.where(sel[:, None], t["vertex"], tri["phong_parallax+p2_st"])
-        cand["select+p2_newton+p2_st"] = np.where(sel[:, None], t["vertex"], tri["p2_newton+p2_st"])
+        cand["select+p2_newton+choice"] = np.where(sel[:, None], t["vertex"], tri["p2_newton+choice"])
     return {k: float(C._angle(v, t["n_ref"], two).mean()) if len(two) else 0.0 for k, v in cand.items()}
 
 

@@ -47,8 +47,10 @@ def orbit(scene, frames, size):
 
 
 def table2(scene, renderer, cams, shading):
-    """The orbit's frames: LOD and vertex data (CPU, outside rasterization)
-    apart from the draw (llvmpipe's rasterization, MSAA resolve, read-back)."""
+    """The orbit's frames: LOD and vertex data, with the normal-map lookup's
+    per-triangle constants (CPU, outside rasterization; until 0.7.2 the bench
+    timed those constants inside the draw), apart from the draw (llvmpipe's
+    rasterization, MSAA resolve, read-back)."""
     from nmcompile.preview.lod import Lod, LodOptions
 
     lod = Lod(scene, LodOptions(pixel_error=0.67, normal_mapped=shading != "vertex",
@@ -58,6 +60,8 @@ def table2(scene, renderer, cams, shading):
         t, c = time.perf_counter(), time.process_time()
         meshes, st = lod.frame(cam)
         renderer.vertex_arrays(meshes, cam.eye)
+        if shading != "vertex" and renderer.lookup == "p2-parallax":
+            renderer.triangle_arrays(meshes, cam.eye)  # the lookup's per-triangle constants: CPU, not the draw
         cpu.append((time.process_time() - c) * 1e3)
         t1 = time.perf_counter()
         renderer.render(meshes, cam, shading)

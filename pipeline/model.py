@@ -83,18 +83,24 @@ class Patches(dict):
         return Surface(int(self["degree_u"][i]), int(self["degree_v"][i]), self._slice("knots_u", i),
                        self._slice("knots_v", i), pw, reversed=bool(self["reversed"][i]))
 
-    def kernel_arrays(self) -> dict:
+    def kernel_arrays(self, texture: bool = False) -> dict:
         """Every patch's geometry as the CSR kernels take it (``nurbs.csr_points``,
         ``nurbs.csr_derivs_grids``, ``nurbs.csr_normals_grids``): degrees ``pu``, ``pv``, pole
         counts ``nu``, ``nv``, knots ``ku``, ``kv`` with offsets ``kuo``, ``kvo``, homogeneous
         poles ``Pw`` (rows of (x w, y w, z w, w), float64, with the bits ``surface(i)`` has)
-        with offsets ``po``, and ``reversed``."""
+        with offsets ``po``, and ``reversed``; with ``texture``, the texture NURBS' instead
+        (rows of (s w, t w, 0, w): ``texture_surface(i)``'s)."""
         if "poles" in self:
             Pw = np.asarray(self["poles"], np.float64)
+            if texture:
+                w = Pw[:, 3:]
+                st = np.asarray(self["tex_poles"]).astype(np.float64)
+                Pw = np.concatenate([st * w, np.zeros_like(w), w], axis=1)
         else:
             cp = np.asarray(self["control_points"]).astype(np.float64)
             w = np.asarray(self["weights"]).astype(np.float64)[:, None]
-            Pw = np.concatenate([cp[:, :3] * w, w], axis=1)
+            xyz = np.column_stack([cp[:, 3:5], np.zeros(len(cp))]) if texture else cp[:, :3]
+            Pw = np.concatenate([xyz * w, w], axis=1)
         i64 = lambda k: np.ascontiguousarray(self[k], np.int64)  # noqa: E731
         return dict(pu=i64("degree_u"), pv=i64("degree_v"), nu=i64("n_poles_u"), nv=i64("n_poles_v"),
                     ku=np.ascontiguousarray(self["knots_u"], np.float64), kuo=i64("knots_u_offsets"),

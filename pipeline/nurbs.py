@@ -585,6 +585,46 @@ def csr_points(k: dict, which, u, v, off) -> np.ndarray:
                                       np.ascontiguousarray(v, np.float64), np.asarray(off, np.int64))
 
 
+def csr_derivs(k: dict, which, u, v, off, nder: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """``surface_derivs(surface(which[g]), u[off[g]:off[g+1]], v[...], nder)`` of every g in one compiled
+    call: SKL (nder+1, nder+1, rows, 3) with the same bits, and each patch's ``Surface.scale()``."""
+    return kernels.csr_surface_derivs(*_csr(k), np.asarray(which, np.int64), np.ascontiguousarray(u, np.float64),
+                                      np.ascontiguousarray(v, np.float64), np.asarray(off, np.int64), int(nder))
+
+
+def csr_normals(k: dict, which, u, v, off, surface_of) -> np.ndarray:
+    """``surface_normals(surface_of(which[g]), u[off[g]:off[g+1]], v[...])`` of every g (rows, 3): the
+    derivatives and the unit normals in two compiled calls, with the bits of the one-surface calls;
+    ``surface_of(i)`` is asked for only where a patch has singular points, for their limit normals."""
+    which = np.asarray(which, np.int64)
+    off = np.asarray(off, np.int64)
+    dom = knot_domains(k, which)
+    sizes = np.diff(off)
+    u = np.clip(np.asarray(u, np.float64), np.repeat(dom[:, 0], sizes), np.repeat(dom[:, 1], sizes))
+    v = np.clip(np.asarray(v, np.float64), np.repeat(dom[:, 2], sizes), np.repeat(dom[:, 3], sizes))
+    SKL, scale = csr_derivs(k, which, u, v, off, 1)
+    return _csr_unit_normals(k, which, dom, scale, SKL, off, surface_of,
+                             lambda g, rows: (u[off[g] + rows], v[off[g] + rows]))
+
+
+def _csr_unit_normals(k: dict, which, dom, scale, SKL, off, surface_of, params_of) -> np.ndarray:
+    """The unit normals of CSR rows (patch ``which[g]``: rows ``off[g]:off[g+1]``) from their first
+    derivatives ``SKL``, oriented; ``params_of(g, rows)``: the (u, v) of group g's singular rows
+    (offsets within the group), for their limit normals."""
+    du, dv = dom[:, 1] - dom[:, 0], dom[:, 3] - dom[:, 2]
+    n, sing = kernels.unit_normals_segments(SKL[1, 0], SKL[0, 1], off, du * du, dv * dv, (du * dv) ** 2,
+                                            (scale * SINGULAR_TOL) ** 2)
+    sizes = np.diff(off)
+    if sing.any():
+        owner = np.repeat(np.arange(len(which)), sizes)
+        for g in np.unique(owner[sing]).tolist():
+            rows = np.flatnonzero(sing[off[g]:off[g + 1]])
+            n[off[g] + rows] = _limit_normals(surface_of(int(which[g])), *params_of(g, rows))
+    flip = np.repeat(k["reversed"][which], sizes)
+    n[flip] = -n[flip]
+    return n
+
+
 def csr_normals_grids(k: dict, which, u, uoff, v, voff, surface_of) -> np.ndarray:
     """``surface_normals_grid(surface_of(which[g]), u[uoff[g]:uoff[g+1]], v[voff[g]:voff[g+1]])`` of every g,
     flat (rows, 3), grid after grid: the derivatives and the unit normals of all grids in two compiled
@@ -596,18 +636,7 @@ def csr_normals_grids(k: dict, which, u, uoff, v, voff, surface_of) -> np.ndarra
     u = np.clip(np.asarray(u, np.float64), np.repeat(dom[:, 0], nus), np.repeat(dom[:, 1], nus))
     v = np.clip(np.asarray(v, np.float64), np.repeat(dom[:, 2], nvs), np.repeat(dom[:, 3], nvs))
     SKL, scale = csr_derivs_grids(k, which, u, uoff, v, voff, 1)
-    sizes = nus * nvs
-    off = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
-    du, dv = dom[:, 1] - dom[:, 0], dom[:, 3] - dom[:, 2]
-    n, sing = kernels.unit_normals_segments(SKL[1, 0], SKL[0, 1], off, du * du, dv * dv, (du * dv) ** 2,
-                                            (scale * SINGULAR_TOL) ** 2)
-    if sing.any():
-        owner = np.repeat(np.arange(len(which)), sizes)
-        for g in np.unique(owner[sing]).tolist():
-            rows = np.flatnonzero(sing[off[g]:off[g + 1]])
-            uu = u[uoff[g]:uoff[g + 1]][rows // nvs[g]]
-            vv = v[voff[g]:voff[g + 1]][rows % nvs[g]]
-            n[off[g] + rows] = _limit_normals(surface_of(int(which[g])), uu, vv)
-    flip = np.repeat(k["reversed"][which], sizes)
-    n[flip] = -n[flip]
-    return n
+    off = np.concatenate([[0], np.cumsum(nus * nvs)]).astype(np.int64)
+    return _csr_unit_normals(k, which, dom, scale, SKL, off, surface_of,
+                             lambda g, rows: (u[uoff[g]:uoff[g + 1]][rows // nvs[g]],
+                                              v[voff[g]:voff[g + 1]][rows % nvs[g]]))

@@ -28,10 +28,12 @@ algorithms point by point in compiled loops:
   read stage's tolerance check: every pcurve and edge curve of a model).
 * ``unit_normals``: Su x Sv, its singular test and its unit vector, with
   the bits of the numpy steps they replace (``nurbs.normals_from_derivs``).
-* ``csr_surface_derivs_grids`` / ``csr_surface_points``: grids and
-  scattered points on many CSR-stored patches in one call, each patch's
-  local nets made in the kernel (``local_nets``), with the bits of the
-  one-surface kernels (the pack stage's cones and UV grids of every patch).
+* ``csr_surface_derivs_grids`` / ``csr_surface_points`` /
+  ``csr_surface_derivs``: grids, scattered points and their derivatives on
+  many CSR-stored patches in one call, each patch's local nets made in the
+  kernel (``local_nets``), with the bits of the one-surface kernels (the
+  pack stage's cones and UV grids of every patch; the previewer's
+  per-triangle lookup constants of every new mesh of a frame).
 
 Contributor notes: ``cache=True`` keeps the compiled code in
 ``__pycache__`` so only the first process pays the compile (about 2 s per
@@ -55,7 +57,7 @@ from numba import njit
 
 __all__ = ["span_basis", "surface_derivs", "surface_derivs_grid", "surface_derivs_grids", "newton_texels",
            "csr_curve_points", "unit_normals", "local_nets", "csr_surface_derivs_grids", "csr_surface_points",
-           "unit_normals_segments"]
+           "csr_surface_derivs", "unit_normals_segments"]
 
 
 @njit(cache=True, error_model="numpy", _nrt=False)
@@ -630,3 +632,20 @@ def csr_surface_points(pu, pv, nu, nv, ku, kuo, kv, kvo, Pw, po, patches, u, v, 
         out[a:b] = surface_derivs(ku[kuo[i]:kuo[i + 1]], kv[kvo[i]:kvo[i + 1]], pu[i], pv[i], nu[i], nv[i], L, ref,
                                   rational, u[a:b], v[a:b], 0)[0, 0]
     return out
+
+
+@njit(cache=True, error_model="numpy")
+def csr_surface_derivs(pu, pv, nu, nv, ku, kuo, kv, kvo, Pw, po, patches, u, v, off, nder):
+    """SKL (nder+1, nder+1, len(u), 3): rows ``off[g]:off[g+1]`` on patch ``patches[g]`` (CSR patches
+    as in ``csr_surface_derivs_grids``): ``surface_derivs`` on the patch's local nets; and each
+    patch's scale (``Surface.scale()``)."""
+    K = nder + 1
+    out = np.empty((K, K, u.shape[0], 3))
+    scale = np.empty(patches.shape[0])
+    for g in range(patches.shape[0]):
+        i = patches[g]
+        L, ref, rational, scale[g] = local_nets(Pw[po[i]:po[i + 1]].reshape(nu[i], nv[i], 4), pu[i], pv[i])
+        a, b = off[g], off[g + 1]
+        out[:, :, a:b] = surface_derivs(ku[kuo[i]:kuo[i + 1]], kv[kvo[i]:kvo[i + 1]], pu[i], pv[i], nu[i], nv[i], L,
+                                        ref, rational, u[a:b], v[a:b], nder)
+    return out, scale

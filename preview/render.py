@@ -19,32 +19,32 @@ The shading modes are drawn with ``samples``-fold multisampling (4; 0 turns
 it off); the measurement buffers never are.
 
 The normal map is read at texture coordinates corrected per triangle
-(``lookup="p2-parallax"``, the default; ``preview/shading_data.py``): Newton
-steps move the lookup to where the view ray meets the triangle's P2
+(``lookup="p2-parallax"``, the default; ``preview/shading_data.py``):
+Newton steps move the lookup to where the view ray meets the triangle's P2
 surface (its corners and the surface points closest to its edges'
-midpoints) instead of the flat triangle (until 0.7.2: one step onto the
-tangent plane of its Phong tessellation), and st is interpolated quadratically (P2) from the
-corners' st and, per edge, t at the surface point closest to the edge's
-midpoint (computed once per mesh, Newton), instead of linearly while t(u, v)
-is not linear.  The triangles are then drawn un-indexed, each with its
-constants as flat attributes.  Measured with ``nmpreview --compare`` (1024x768,
-auto camera; mean normal error of normal-map over per-vertex shading on the
-same triangles, linear -> p2-parallax): filleted_part 0.76 -> 0.27 at 4 px,
-0.77 -> 0.37 at 0.67 px; car_body 0.87 -> 0.31, 0.85 -> 0.36; wheel_rim
-0.81 -> 0.49, 1.34 -> 0.84; race_car_nose 0.62 -> 0.32, 1.21 -> 0.94.  The
-parallax shift stops at the triangle's edge (grazing rays read flipped
-texels otherwise): wheel_rim 0.45 -> 0.41 at 4 px, 0.57 -> 0.53 at 0.67 px;
-car_body 0.31 -> 0.30, 0.33 -> 0.32; tail_section 0.36 -> 0.36, 0.41 -> 0.35
-(bench/bench_compare.py, ray-hit reference).  Triangles whose vertex
-normals are exact to half their patch's normal-map error (at least 0.25 deg)
-are shaded with the vertex normals at the shifted point
-(``shading_data.vertex_normals_suffice``): wheel_rim 0.41 -> 0.37 at 4 px,
-0.53 -> 0.30 at 0.67 px; sunglasses_lens 2.81 -> 1.59 at 0.67 px.  A
-cached frame draws in the same time (llvmpipe); a new mesh costs the
-midpoint projection (about 1 ms a patch).  ``lookup="linear"`` keeps the old
-lookup (interpolated st, indexed triangles), for comparison and for
-``compare.decompose_frame``, which describes it.  ``vertex``, ``lut`` and the
-``normals-vertex`` / ``surface-id`` / ``facing`` buffers do not change.
+midpoints) instead of the flat triangle, and st there is interpolated
+quadratically (P2) over the triangle, either st itself or (u, v) mapped
+through a table of t(u, v), whichever is the closer for that triangle.
+The triangles are then drawn un-indexed, each with its constants as flat
+attributes.  ``nmpreview --compare`` (1024x768, auto camera; mean normal
+error of normal-map over per-vertex shading on the same triangles), at 4
+px, 0.7.2's lookup (one step onto the tangent plane of the Phong
+tessellation, P2 st) -> this one: filleted_part 0.247 -> 0.099, car_body
+0.196 -> 0.120, wheel_rim 0.304 -> 0.188, headphone 0.462 -> 0.251,
+propeller 0.478 -> 0.287, sunglasses lens 0.488 -> 0.251 (the module doc of
+``shading_data`` has the steps).  Earlier: linear -> p2-parallax (Phong, P2 st)
+filleted_part 0.76 -> 0.27, car_body 0.87 -> 0.31 at 4 px; the shift
+stopping at the triangle's edge, wheel_rim 0.45 -> 0.41 (grazing rays read
+flipped texels otherwise).  Triangles whose vertex normals are exact to
+half their patch's normal-map error (at least 0.25 deg) are shaded with the
+vertex normals at the shifted point (``shading_data.vertex_normals_suffice``):
+wheel_rim 0.41 -> 0.37 at 4 px, 0.53 -> 0.30 at 0.67 px; sunglasses_lens
+2.81 -> 1.59 at 0.67 px (0.4.2 packs).  A cached frame draws in the same
+time (llvmpipe); a new mesh costs the midpoint projections and the choice
+of st (three more projections per triangle).  ``lookup="linear"`` keeps
+the old lookup (interpolated st, indexed triangles), for comparison and for
+``compare.decompose_frame``, which describes it.  ``vertex``, ``lut`` and
+the ``normals-vertex`` / ``surface-id`` / ``facing`` buffers do not change.
 
 Internal modes ``normals-vertex`` / ``normals-map`` write the unit normal
 and ``surface-id`` the patch id and (u, v) into a float framebuffer, for
@@ -115,7 +115,7 @@ _FS = """
 in vec3 v_normal; in vec3 v_view; in vec2 v_tex; in vec4 v_color; in vec4 v_info; in vec3 v_lit;
 in vec2 v_texel; in vec3 v_bary; flat in vec4 v_t[8];
 uniform int u_mode; uniform int u_lookup; uniform vec3 u_light; uniform vec3 u_lines; uniform vec3 u_lines_up;
-uniform sampler2D u_normals; uniform usampler2D u_index; uniform sampler2D u_table;
+uniform sampler2D u_normals; uniform usampler2D u_index; uniform sampler2D u_table; uniform sampler2D u_st;
 uniform sampler2D u_env_diffuse; uniform sampler2D u_env_specular; uniform vec2 u_atlas;
 out vec4 f_color;
 const float PI = 3.14159265358979;
@@ -155,10 +155,13 @@ vec2 along_ray(vec3 x) {  // x projected onto the triangle's plane along the ray
     vec3 y = x - dot(x, pn_) / pdn_ * pd_;
     return vec2(dot(g0_, y), dot(g1_, y));
 }
+vec2 st_at(int k) {  // sample k of the st table (shading_data.st_table)
+    return texelFetch(u_st, ivec2(k % ST_TABLE_WIDTH, k / ST_TABLE_WIDTH), 0).xy;
+}
 vec2 p2_parallax_tex(out vec3 shift) {
     g0_ = v_t[0].xyz; g1_ = vec3(v_t[0].w, v_t[1].xy);
-    vec2 ds0 = v_t[1].zw, ds1 = v_t[2].xy;
-    vec3 c01 = v_t[3].xyz, c12 = vec3(v_t[3].w, v_t[4].xy), c20 = vec3(v_t[4].zw, v_t[5].x);
+    vec3 c01 = vec3(v_t[1].zw, v_t[2].x), c12 = v_t[2].yzw, c20 = v_t[3].xyz;
+    vec2 q2 = vec2(v_t[3].w, v_t[4].x), dq0 = v_t[4].yz, dq1 = vec2(v_t[4].w, v_t[5].x);
     vec2 d01 = v_t[5].yz, d12 = vec2(v_t[5].w, v_t[6].x), d20 = v_t[6].yz;
     vec3 B = v_bary;
     pd_ = normalize(-v_view);
@@ -167,7 +170,9 @@ vec2 p2_parallax_tex(out vec3 shift) {
     pdn_ = dot(pd_, pn_);
     if (abs(pdn_) < 1e-6) pdn_ = pdn_ < 0.0 ? -1e-6 : 1e-6;
     vec3 b = B;
-    for (int it = 0; it < NEWTON_STEPS; ++it) {
+    // a flat triangle (planes: no midpoint offsets) is its own P2 surface
+    int steps = dot(c01, c01) + dot(c12, c12) + dot(c20, c20) > 0.0 ? NEWTON_STEPS : 0;
+    for (int it = 0; it < steps; ++it) {
         vec3 o = 4.0 * (b.x * b.y * c01 + b.y * b.z * c12 + b.z * b.x * c20);
         vec3 o0 = 4.0 * (b.y * c01 - b.y * c12 + (b.z - b.x) * c20);  // d/db0, with b2 = 1 - b0 - b1
         vec3 o1 = 4.0 * (b.x * c01 + (b.z - b.y) * c12 - b.x * c20);
@@ -184,12 +189,23 @@ vec2 p2_parallax_tex(out vec3 shift) {
         float k = clamp(min(room.x, min(room.y, room.z)), 0.0, 1.0);
         b = max(b + k * db, vec3(0.0));
         b /= b.x + b.y + b.z;
+        if (max(abs(db.x), max(abs(db.y), abs(db.z))) * k < NEWTON_DONE) break;  // converged
     }
     shift = b - B;
-    vec2 st = v_texel + ds0 * shift.x + ds1 * shift.y
-              + 4.0 * (b.x * b.y * d01 + b.y * b.z * d12 + b.z * b.x * d20);
-    st = clamp(st, v_t[7].xy, v_t[7].zw);  // never into the gutter or a neighbour
-    return (st + 0.5) / u_atlas;
+    // what the triangle interpolates there (P2): atlas texels, or (kind 2)
+    // (u, v) in the cells of its patch's st table, read bilinearly
+    vec2 q = q2 + dq0 * b.x + dq1 * b.y + 4.0 * (b.x * b.y * d01 + b.y * b.z * d12 + b.z * b.x * d20);
+    vec2 st;
+    if (v_t[6].w > 1.5) {
+        int nv = int(v_t[7].z);
+        vec2 hi = vec2(v_t[7].y - 1.0, v_t[7].z - 1.0);
+        q = clamp(q, vec2(0.0), hi);
+        vec2 a = min(floor(q), hi - 1.0);
+        vec2 fr = q - a;
+        int k0 = int(v_t[7].x) + int(a.x) * nv + int(a.y);
+        st = mix(mix(st_at(k0), st_at(k0 + 1), fr.y), mix(st_at(k0 + nv), st_at(k0 + nv + 1), fr.y), fr.x);
+    } else st = clamp(q, v_t[7].xy, v_t[7].zw);
+    return (st + 0.5) / u_atlas;  // either way in the patch's texel-centre box: never the gutter or a neighbour
 }
 void main() {
     vec3 v = normalize(v_view);
@@ -208,7 +224,7 @@ void main() {
         vec3 bx = dFdx(v_bary), by = dFdy(v_bary), nx = dFdx(v_normal), ny = dFdy(v_normal);
         vec3 shift;
         vec2 tex = p2_parallax_tex(shift);
-        if (v_t[6].w > 0.5) {
+        if (v_t[6].w > 0.5 && v_t[6].w < 1.5) {
             // the vertex normals interpolated at the shifted point: the normal
             // is linear in the barycentrics, its change from their screen derivatives
             float det = bx.x * by.y - by.x * bx.y;
@@ -345,9 +361,10 @@ class Renderer:
         self.samples = 0 if samples <= 1 else min(samples, max(int(ctx.max_samples), 0))
         if self.samples <= 1:
             self.samples = 0
-        from .shading_data import NEWTON_STEPS
+        from .shading_data import NEWTON_DONE, NEWTON_STEPS, TABLE_WIDTH
 
-        fs = _FS.replace("#version 330\n", f"#version 330\n#define NEWTON_STEPS {NEWTON_STEPS}\n", 1)
+        fs = _FS.replace("#version 330\n", f"#version 330\n#define NEWTON_STEPS {NEWTON_STEPS}\n"
+                         f"#define NEWTON_DONE {NEWTON_DONE!r}\n#define ST_TABLE_WIDTH {TABLE_WIDTH}\n", 1)
         self.prog = ctx.program(vertex_shader=_VS, fragment_shader=fs)
         AH, AW = scene.atlas_normals.shape[:2]
         self.atlas_size = (float(max(AW, 1)), float(max(AH, 1)))
@@ -373,7 +390,15 @@ class Renderer:
         self._fbo = {}
         self._blocks = {}  # patch -> (mesh, positions, attributes): see vertex_arrays
         self._tri_blocks = {}  # patch -> (mesh, corner positions, attributes): see triangle_arrays
+        self._kernels = None  # the patches as the CSR kernels take them (geometry, texture), when first needed
         self._rect = scene.patches["atlas_rect"].astype(np.float64)
+        from .shading_data import st_table
+
+        # t(u, v) of every patch, for the p2-parallax lookup only (laptop case: 4.5 MB, 0.16 s)
+        self._st_table = st_table(scene.patches, self._rect if lookup == "p2-parallax" else self._rect[:0])
+        S = np.ascontiguousarray(self._st_table.values)
+        self.t_st = ctx.texture((S.shape[1], S.shape[0]), 2, S.tobytes(), dtype="f4")
+        self.t_st.filter = (moderngl.NEAREST, moderngl.NEAREST)
 
     def _target(self, w, h, float_out, samples=0):
         key = (w, h, float_out, samples)
@@ -426,29 +451,30 @@ class Renderer:
         idx = np.concatenate([meshes[i].triangles.astype(np.int64) + b for i, b in zip(keep, base)])
         return out, idx.astype(np.int32)
 
-    def _tri_block(self, i, m):
-        """Patch i's un-indexed block for the p2-parallax lookup: each
+    def _tri_blocks_of(self, meshes: dict, ids: list) -> None:
+        """Patches ``ids``' un-indexed blocks for the p2-parallax lookup: each
         triangle's 3 corners (float64 positions) with the 13 attributes of
         ``_block`` and the triangle's ``shading_data.N_CONST`` constants
-        (float32); kept while the patch keeps that mesh."""
-        hit = self._tri_blocks.get(i)
-        if hit is not None and hit[0] is m:
-            return hit[1], hit[2]
-        from . import shading_data
+        (float32), the constants of all these meshes computed together
+        (``shading_data.batch``); kept while the patch keeps that mesh."""
+        from . import shading_data as S
 
-        pos, attrs = self._block(i, m)
-        tri = np.asarray(m.triangles, dtype=np.int64)
-        T = len(tri)
         s = self.scene
-        uvm = shading_data.edge_midpoint_uv(s.geometry[i], m)
-        const = shading_data.triangle_constants(m, shading_data.edge_midpoint_st(s.geometry[i], s.texture[i], m, uvm),
-                                                shading_data.edge_midpoint_xyz(s.geometry[i], m, uvm), self._rect[i])
-        const[:, 27] = shading_data.vertex_normals_suffice(s.geometry[i], m, float(s.patches["sae_deg"][i]), uvm)
-        out = np.empty((3 * T, 13 + shading_data.N_CONST), np.float32)
-        out[:, :13] = attrs[tri.ravel()]
-        out[:, 13:] = np.repeat(const, 3, axis=0)
-        self._tri_blocks[i] = (m, pos[tri.ravel()], out)
-        return self._tri_blocks[i][1], out
+        if self._kernels is None:
+            self._kernels = (s.patches.kernel_arrays(), s.patches.kernel_arrays(texture=True))
+        b, toff = S.batch(*self._kernels, [(i, i, meshes[i]) for i in ids], s.patches.surface)
+        mids = S.midpoints(b)
+        const = S.constants(b, mids, self._st_table, self._rect, S.closer_by_table(b, mids, self._st_table, self._rect))
+        vertex = S.vertex_normals_good(b, mids.uv, np.asarray(s.patches["sae_deg"], np.float64)[b.scene_patch])
+        const[:, 27] = np.where(vertex, 1.0, const[:, 27])
+        for g, i in enumerate(ids):
+            m = meshes[i]
+            pos, attrs = self._block(i, m)
+            tri = np.asarray(m.triangles, dtype=np.int64).ravel()
+            out = np.empty((len(tri), 13 + S.N_CONST), np.float32)
+            out[:, :13] = attrs[tri]
+            out[:, 13:] = np.repeat(const[toff[g]:toff[g + 1]], 3, axis=0)
+            self._tri_blocks[i] = (m, pos[tri], out)
 
     def triangle_arrays(self, meshes: dict, eye) -> np.ndarray:
         """Un-indexed float32 vertex data of the meshes (eye-relative), three
@@ -460,7 +486,10 @@ class Renderer:
         keep = [i for i in sorted(meshes) if len(meshes[i].triangles)]
         if not keep:
             return np.zeros((0, 16 + N_CONST), np.float32)
-        blocks = [self._tri_block(i, meshes[i]) for i in keep]
+        stale = [i for i in keep if self._tri_blocks.get(i, (None,))[0] is not meshes[i]]
+        if stale:
+            self._tri_blocks_of(meshes, stale)
+        blocks = [self._tri_blocks[i][1:] for i in keep]
         out = np.empty((sum(len(b[0]) for b in blocks), 16 + N_CONST), np.float32)
         out[:, :3] = np.concatenate([b[0] for b in blocks]) - np.asarray(eye, float)
         out[:, 3:] = np.concatenate([b[1] for b in blocks])
@@ -531,7 +560,7 @@ class Renderer:
             _set(p, "u_lines_up", tuple(U))
             for unit, (name, tex) in enumerate((("u_normals", self.t_normals), ("u_index", self.t_index),
                                                 ("u_table", self.t_table), ("u_env_diffuse", self.t_env[0]),
-                                                ("u_env_specular", self.t_env[1]))):
+                                                ("u_env_specular", self.t_env[1]), ("u_st", self.t_st))):
                 tex.use(unit)
                 _set(p, name, unit)
             vbo = ctx.buffer(verts.tobytes())

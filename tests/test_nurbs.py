@@ -1135,15 +1135,15 @@ def test_grids_in_one_call_are_the_grids_one_by_one(read_model):
 
 
 def test_many_patches_in_one_call_are_the_patches_one_by_one(read_model):
-    """``csr_derivs_grids``, ``csr_points`` and ``csr_normals_grids`` (the pack stage's cones and
-    UV grids of every patch in one compiled call) give, patch by patch, the bits of the one-surface
-    calls, on every patch of the wheel rim (rational arcs and tori), the car body (bicubic) and the
+    """``csr_derivs_grids``, ``csr_points``, ``csr_derivs``, ``csr_normals`` and ``csr_normals_grids``
+    (the pack stage's cones and UV grids of every patch, the previewer's lookup constants, in one
+    compiled call) give, patch by patch, the bits of the one-surface calls, on every patch of the wheel rim (rational arcs and tori), the car body (bicubic) and the
     filleted part (singular corners: their limit normals), reversed faces included, on grids of one point, lines,
     the domain's edges and parameters outside it, and on patches given out of order or twice."""
     from nmcompile.model import Patches
 
     rng = np.random.default_rng(11)
-    singular = 0
+    singular = scattered_singular = 0
     for name in ("wheel_rim.step", "car_body.step", "filleted_part.step"):
         geo = Patches.of(read_model(name).groups["patches"])
         k = geo.kernel_arrays()
@@ -1159,7 +1159,10 @@ def test_many_patches_in_one_call_are_the_patches_one_by_one(read_model):
                 u, v = np.array([u0, u1]), np.array([v0, v1])  # the corners: poles, apexes
             us.append(u)
             vs.append(v)
-            pts.append(rng.uniform([u0, v0], [u1, v1], (int(rng.integers(0, 4)), 2)))
+            if g >= P + 3:  # the corners again, scattered: the limit normals of csr_normals
+                pts.append(np.array([[u0, v0], [u1, v0], [u0, v1], [u1, v1]]))
+            else:
+                pts.append(rng.uniform([u0, v0], [u1, v1], (int(rng.integers(0, 4)), 2)))
         uoff = np.concatenate([[0], np.cumsum([len(u) for u in us])])
         voff = np.concatenate([[0], np.cumsum([len(v) for v in vs])])
         poff = np.concatenate([[0], np.cumsum([len(p) for p in pts])])
@@ -1167,6 +1170,8 @@ def test_many_patches_in_one_call_are_the_patches_one_by_one(read_model):
         N = nb.csr_normals_grids(k, which, np.concatenate(us), uoff, np.concatenate(vs), voff, geo.surface)
         flat = np.concatenate(pts)
         X = nb.csr_points(k, which, flat[:, 0], flat[:, 1], poff)
+        DX, sc = nb.csr_derivs(k, which, flat[:, 0], flat[:, 1], poff, 2)
+        NX = nb.csr_normals(k, which, flat[:, 0], flat[:, 1], poff, geo.surface)
         at = 0
         for g, i in enumerate(which.tolist()):
             s = geo.surface(i)
@@ -1180,9 +1185,15 @@ def test_many_patches_in_one_call_are_the_patches_one_by_one(read_model):
             p = pts[g]
             got = X[poff[g]:poff[g + 1]]
             assert np.array_equal(got.view(np.uint64), nb.surface_points(s, p[:, 0], p[:, 1]).view(np.uint64))
+            one = one_d = nb.surface_derivs(s, p[:, 0], p[:, 1], 2)
+            assert np.array_equal(DX[:, :, poff[g]:poff[g + 1]].view(np.uint64), one.view(np.uint64)), (name, i)
+            assert sc[g] == s.scale()
+            one = nb.surface_normals(s, p[:, 0], p[:, 1])
+            assert np.array_equal(NX[poff[g]:poff[g + 1]].view(np.uint64), one.view(np.uint64)), (name, i)
             singular += int(nb._singular_mask(s, want[1, 0], want[0, 1], np.cross(want[1, 0], want[0, 1])).sum())
+            scattered_singular += int(nb._singular_mask(s, one_d[1, 0], one_d[0, 1], np.cross(one_d[1, 0], one_d[0, 1])).sum())
             at = rows.stop
-    assert singular > 0  # the limit-normal path was taken
+    assert singular > 0 and scattered_singular > 0  # the limit-normal paths were taken
 
 
 def test_linspaces_are_numpys_linspace_row_by_row():

@@ -28,31 +28,28 @@ def setup(compiled):
     r.release()
 
 
-def test_midpoint_st_is_the_texture_of_the_closest_point(setup):
+def test_midpoints_are_the_closest_surface_points(setup):
     from nmcompile.nurbs import surface_derivs, surface_points
     from nmcompile.preview import shading_data as S
     from nmcompile.preview.compare import closest_points
 
     scene, _, _, _, meshes = setup
     checked = interior = 0
-    worst_gap, worst_cos, worst_texel = 0.0, 0.0, 0.0
+    worst_gap, worst_cos, worst_xyz = 0.0, 0.0, 0.0
     for i, m in meshes.items():
         if not len(m.triangles):
             continue
-        s, t = scene.geometry[i], scene.texture[i]
+        s = scene.geometry[i]
         uv = S.edge_midpoint_uv(s, m)
-        mid = S.edge_midpoint_st(s, t, m)
+        xyz = S.edge_midpoints(s, scene.texture[i], m).xyz
         tri = m.triangles.astype(np.int64)
-        assert mid.shape == uv.shape == (len(tri), 3, 2)
+        assert uv.shape == (len(tri), 3, 2) and xyz.shape == (len(tri), 3, 3)
         X, UV = m.xyz[tri], m.uv[tri]
-        W, H = scene.patches["atlas_rect"][i, 2:4]
         lo_u, hi_u, lo_v, hi_v = s.domain
         for e, (a, b) in enumerate(S.EDGES):
             P = 0.5 * (X[:, a] + X[:, b])
             u, v = uv[:, e, 0], uv[:, e, 1]
-            # st is the texture there
-            st = surface_points(t, u, v)[:, :2]
-            worst_texel = max(worst_texel, float((np.abs(st - mid[:, e]) * [W - 1, H - 1]).max()))
+            worst_xyz = max(worst_xyz, float(np.abs(surface_points(s, u, v) - xyz[:, e]).max()))
             # no farther than a long independent Gauss-Newton projection's point
             uo, vo = closest_points(s, 0.5 * (UV[:, a, 0] + UV[:, b, 0]), 0.5 * (UV[:, a, 1] + UV[:, b, 1]), P, iters=40)
             d = np.linalg.norm(P - surface_points(s, u, v), axis=1)
@@ -69,9 +66,143 @@ def test_midpoint_st_is_the_texture_of_the_closest_point(setup):
             checked += len(P)
             interior += int(ok.sum())
     assert checked > 300 and interior > 100
-    assert worst_texel < 1e-9
+    assert worst_xyz < 1e-9
     assert worst_gap < 1e-6, worst_gap
     assert worst_cos < 1e-6, worst_cos
+
+
+@pytest.mark.parametrize("model", ["wheel_rim.step", "sunglasses_lens_pythonocc.igs"])
+def test_texture_kernel_arrays_are_the_texture_surfaces(compiled, model):
+    """``Patches.kernel_arrays(texture=True)`` (what ``st_table`` evaluates) holds,
+    patch by patch, the bits of ``texture_surface(i)``'s poles: the wheel rim's
+    are rational (210 of its 239 patches), the lens's bicubic."""
+    from nmcompile.preview.scene import load_scene
+
+    scene = load_scene(compiled(model))
+    k = scene.patches.kernel_arrays(texture=True)
+    for i in range(scene.n_patches):
+        t = scene.texture[i]
+        got = k["Pw"][k["po"][i]:k["po"][i + 1]]
+        assert np.array_equal(got.view(np.uint64), t.Pw.reshape(-1, 4).view(np.uint64)), i
+        assert (k["pu"][i], k["pv"][i]) == (t.degree_u, t.degree_v)
+
+
+def test_st_table_is_the_texture(compiled):
+    """``st_table`` on the sunglasses lens (16 x 16 bicubic texture maps over
+    big triangles): its samples are t(u, v) of each patch's texture NURBS in
+    atlas texels, inside the patch's texel-centre box, and its bilinear read
+    at random (u, v) is within 0.05 texel of t there (measured 0.004 mean,
+    0.03 max)."""
+    from nmcompile.nurbs import surface_points
+    from nmcompile.preview import shading_data as S
+    from nmcompile.preview.scene import load_scene
+
+    scene = load_scene(compiled("sunglasses_lens_pythonocc.igs"))
+    rect = scene.patches["atlas_rect"].astype(np.float64)
+    table = S.st_table(scene.patches, rect)
+    flat = table.values.reshape(-1, 2)
+    rng = np.random.default_rng(2)
+    worst = []
+    for i in range(scene.n_patches):
+        t = scene.texture[i]
+        x0, y0, W, H = rect[i]
+        nu, nv = table.size[i]
+        assert (nu, nv) == (S.TABLE_SAMPLES * W + 1, S.TABLE_SAMPLES * H + 1)
+        u0, u1, v0, v1 = t.domain
+        U, V = np.meshgrid(np.linspace(u0, u1, nu), np.linspace(v0, v1, nv), indexing="ij")
+        st = surface_points(t, U.ravel(), V.ravel())[:, :2]
+        want = np.column_stack([np.clip(x0 + st[:, 0] * (W - 1), x0, x0 + W - 1),
+                                np.clip(y0 + st[:, 1] * (H - 1), y0, y0 + H - 1)])
+        got = flat[table.offset[i]:table.offset[i] + nu * nv]
+        assert np.allclose(got, want, atol=1e-4, rtol=0)  # float32 texel coordinates
+        uv = np.column_stack([rng.uniform(u0, u1, 500), rng.uniform(v0, v1, 500)])
+        n = len(uv)
+        read = table.read(np.full(n, table.offset[i]), np.tile(table.size[i], (n, 1)), table.cells(i, uv))
+        st = surface_points(t, uv[:, 0], uv[:, 1])[:, :2]
+        exact = np.column_stack([x0 + st[:, 0] * (W - 1), y0 + st[:, 1] * (H - 1)])
+        worst.append(np.abs(read - exact).max())
+    assert max(worst) < 0.05, worst
+
+
+@pytest.mark.parametrize("model", ["filleted_part.step", "sunglasses_lens_pythonocc.igs"])
+def test_each_triangle_takes_the_closer_st(compiled, model):
+    """``table_is_closer`` decides per triangle from three interior points; at
+    other, random interior points of the same 4 px meshes, the st each
+    triangle then gets misses t at the surface point closest to the P2
+    surface's point by less, on average, than P2 st everywhere or the table
+    everywhere would.  Measured (texels, chosen / P2 st / table): filleted
+    part 0.080 / 0.110 / 0.127, lens 0.048 / 0.215 / 0.051."""
+    from nmcompile.nurbs import surface_points
+    from nmcompile.preview import shading_data as S
+    from nmcompile.preview.lod import Lod, LodOptions
+    from nmcompile.preview.scene import load_scene
+    from nmcompile.preview.view import auto_camera
+
+    scene = load_scene(compiled(model))
+    cam = auto_camera(scene.bounds, SIZE, 35)
+    meshes, _ = Lod(scene, LodOptions(pixel_error=4.0, normal_mapped=False)).frame(cam)
+    rect = scene.patches["atlas_rect"].astype(np.float64)
+    table = S.st_table(scene.patches, rect)
+    rng = np.random.default_rng(7)
+    miss = {"chosen": [], "p2_st": [], "table": []}
+    for i, m in meshes.items():
+        if not len(m.triangles):
+            continue
+        g, t = scene.geometry[i], scene.texture[i]
+        mids = S.edge_midpoints(g, t, m)
+        use = S.table_is_closer(g, t, m, mids, table, i, rect[i])
+        tri = m.triangles.astype(np.int64)
+        T = len(tri)
+        b = rng.dirichlet([3, 3, 3], T)
+        V, UV, ST = m.xyz[tri], m.uv[tri], m.st[tri]
+
+        def p2(c, mid):
+            q = np.einsum("tk,tkd->td", b * (2 * b - 1), c)
+            for e, (x, y) in enumerate(S.EDGES):
+                q += 4 * (b[:, x] * b[:, y])[:, None] * mid[:, e]
+            return q
+
+        uvq = p2(UV, mids.uv)
+        u, v = S.closest_points(g, uvq[:, 0], uvq[:, 1], p2(V, mids.xyz))
+        x0, y0, W, H = rect[i]
+        exact = surface_points(t, u, v)[:, :2] * [W - 1, H - 1] + [x0, y0]
+        by_st = p2(ST, mids.st) * [W - 1, H - 1] + [x0, y0]
+        by_table = table.read(np.full(T, table.offset[i]), np.tile(table.size[i], (T, 1)), table.cells(i, uvq))
+        e_st, e_tab = (np.linalg.norm(x - exact, axis=1) for x in (by_st, by_table))
+        miss["p2_st"].append(e_st)
+        miss["table"].append(e_tab)
+        miss["chosen"].append(np.where(use, e_tab, e_st))
+    mean = {k: float(np.concatenate(v).mean()) for k, v in miss.items()}
+    assert mean["chosen"] < min(mean["p2_st"], mean["table"]), mean
+    assert mean["chosen"] < 0.75 * max(mean["p2_st"], mean["table"]), mean
+
+
+def test_a_frames_constants_together_are_each_meshs_alone(setup):
+    """The renderer computes the lookup constants of all of a frame's new
+    meshes in one batch (``shading_data.batch``, CSR kernels over the
+    scene's patches); they are, bit for bit, each mesh's own
+    (``triangle_constants`` and ``vertex_normals_suffice`` on its
+    ``nurbs.Surface``)."""
+    from nmcompile.preview import shading_data as S
+
+    scene, _, r, _, meshes = setup
+    ids = [i for i in sorted(meshes) if len(meshes[i].triangles)]
+    r._tri_blocks.clear()
+    r._tri_blocks_of(meshes, ids)
+    rect = scene.patches["atlas_rect"].astype(np.float64)
+    kinds = set()
+    for i in ids:
+        m = meshes[i]
+        g, t = scene.geometry[i], scene.texture[i]
+        mids = S.edge_midpoints(g, t, m)
+        use = S.table_is_closer(g, t, m, mids, r._st_table, i, rect[i])
+        want = S.triangle_constants(m, mids, r._st_table, i, rect[i], use)
+        vertex = S.vertex_normals_suffice(g, m, float(scene.patches["sae_deg"][i]), mids.uv)
+        want[:, 27] = np.where(vertex > 0.5, 1.0, want[:, 27])
+        got = r._tri_blocks[i][2][::3, 13:]
+        assert np.array_equal(got, want.astype(np.float32)), i
+        kinds |= set(np.unique(want[:, 27]).tolist())
+    assert kinds == {0.0, 1.0, 2.0}  # all three kinds occur on the filleted part
 
 
 def test_p2_parallax_lowers_the_normal_error(setup):
@@ -106,23 +237,44 @@ def _mid_xyz(m, lift):
     return np.stack([0.5 * (X[:, a] + X[:, b]) for a, b in ((0, 1), (1, 2), (2, 0))], 1) + np.asarray(lift)
 
 
+def _affine_table(nu=17, nv=9):
+    """An st table of one patch on [0, 1]^2 whose t is affine: (10 + 8 u, 20 + 4 v) texels."""
+    from nmcompile.preview import shading_data as S
+
+    U, V = np.meshgrid(np.linspace(0, 1, nu), np.linspace(0, 1, nv), indexing="ij")
+    vals = np.zeros((1, S.TABLE_WIDTH, 2), np.float32)
+    vals[0, :nu * nv] = np.column_stack([10 + 8 * U.ravel(), 20 + 4 * V.ravel()])
+    return S.StTable(vals, np.array([0]), np.array([[nu, nv]]), np.array([[0.0, 1, 0, 1]]))
+
+
+def _affine(uv):
+    return np.column_stack([10 + 8 * uv[:, 0], 20 + 4 * uv[:, 1]])
+
+
 def test_numpy_lookup_on_a_plane_is_the_linear_one():
-    """On a flat triangle whose edge midpoints lie on it there is neither a
-    height nor (with st linear) a P2 term: the lookup is the linear one,
-    whatever the view ray."""
+    """On a flat triangle whose edge midpoints lie on it, with (u, v) linear
+    over it, there is neither a height nor a P2 term: the lookup reads t at
+    the linearly interpolated (u, v), whatever the view ray."""
     from types import SimpleNamespace
 
     from nmcompile.preview import shading_data as S
 
     m = SimpleNamespace(xyz=np.array([[0.0, 0, 0], [2, 0, 0], [0, 1, 0]]), normal=np.tile([0.0, 0, 1], (3, 1)),
-                        st=np.array([[0.0, 0], [1, 0], [0, 1]]), triangles=np.array([[0, 1, 2]]))
-    mid = np.array([[[0.5, 0.0], [0.5, 0.5], [0.0, 0.5]]])
-    c = S.triangle_constants(m, mid, _mid_xyz(m, np.zeros((3, 3))), (10, 20, 9, 5))
+                        uv=np.array([[0.1, 0.1], [0.9, 0.2], [0.3, 0.8]]), st=np.array([[0.0, 0], [1, 0], [0, 1]]),
+                        triangles=np.array([[0, 1, 2]]))
+    UV, ST = m.uv[m.triangles], m.st[m.triangles]
+    mids = S.Midpoints(np.stack([0.5 * (UV[:, a] + UV[:, b]) for a, b in S.EDGES], 1), _mid_xyz(m, np.zeros((3, 3))),
+                       np.stack([0.5 * (ST[:, a] + ST[:, b]) for a, b in S.EDGES], 1))
+    table = _affine_table()
     b = np.array([[0.2, 0.3, 0.5]])
-    st_lin = np.array([[10 + 0.3 * 8, 20 + 0.5 * 4]])
     d = np.array([[0.3, -0.2, -0.9]]) / np.linalg.norm([0.3, -0.2, -0.9])
-    st, b1 = S.lookup(np.repeat(c, 1, 0), st_lin, b, d)
-    assert np.allclose(st, st_lin) and np.allclose(b1, b)
+    rect = (10, 20, 9, 5)
+    for use in (True, False):  # t from the table at the (u, v) there, or the st there
+        c = S.triangle_constants(m, mids, table, 0, rect, np.array([use]))
+        st, b1 = S.lookup(c, table, b, d)
+        assert np.allclose(b1, b)
+        want = _affine(b @ m.uv) if use else 10 + (b @ m.st) * [8, 4] + [0, 10]
+        assert np.allclose(st, want, atol=1e-5), use  # float32 table
 
 
 def test_lookup_finds_where_the_ray_meets_the_p2_surface():
@@ -130,19 +282,20 @@ def test_lookup_finds_where_the_ray_meets_the_p2_surface():
     a triangle of size 2, tilted), seen along rays 15-80 degrees above its
     plane: where the hit is inside the triangle, the P2 point at the
     lookup's barycentrics lies on the pixel's ray (Newton converged), and st
-    is the P2 st there; the shader's ``NEWTON_STEPS`` come close, one step
-    does not."""
+    is t at the P2 (u, v) there; the shader's ``NEWTON_STEPS`` come close,
+    one step does not."""
     from types import SimpleNamespace
 
     from nmcompile.preview import shading_data as S
 
     m = SimpleNamespace(xyz=np.array([[0.0, 0, 0], [2, 0, 0.2], [0.8, 1.6, -0.1]]), normal=np.tile([0.0, 0, 1], (3, 1)),
-                        st=np.array([[0.1, 0.2], [0.8, 0.3], [0.4, 0.9]]), triangles=np.array([[0, 1, 2]]))
+                        uv=np.array([[0.1, 0.2], [0.8, 0.3], [0.4, 0.9]]), st=np.zeros((3, 2)),
+                        triangles=np.array([[0, 1, 2]]))
     lift = np.array([[0.0, 0.0, 0.3], [0.05, 0.0, 0.15], [0.0, -0.05, 0.25]])
     MX = _mid_xyz(m, lift)
-    mid = np.array([[[0.5, 0.2], [0.6, 0.65], [0.2, 0.5]]])
-    c = S.triangle_constants(m, mid, MX, (0, 0, 2, 2))  # st in texels = st
-    c[:, 28:32] = (-1e9, -1e9, 1e9, 1e9)
+    mid_uv = np.array([[[0.5, 0.2], [0.6, 0.65], [0.2, 0.5]]])
+    table = _affine_table()
+    c = S.triangle_constants(m, S.Midpoints(mid_uv, MX, np.zeros((1, 3, 2))), table, 0, (10, 20, 9, 5), np.array([True]))
     rng = np.random.default_rng(11)
     K = 4000
     B = rng.dirichlet([2, 2, 2], K)
@@ -150,7 +303,6 @@ def test_lookup_finds_where_the_ray_meets_the_p2_surface():
     az = rng.uniform(0, 2 * np.pi, K)
     el = np.radians(rng.uniform(15, 80, K))
     d = -np.column_stack([np.cos(az) * np.cos(el), np.sin(az) * np.cos(el), np.sin(el)])
-    st_lin = B @ m.st
 
     def p2(b, corners, mids):
         q = np.einsum("nk,kd->nd", b * (2 * b - 1), corners)
@@ -159,9 +311,9 @@ def test_lookup_finds_where_the_ray_meets_the_p2_surface():
         return q
 
     def off_ray(steps):
-        st, b = S.lookup(np.repeat(c, K, 0), st_lin, B, d, steps=steps)
+        st, b = S.lookup(np.repeat(c, K, 0), table, B, d, steps=steps)
         r = p2(b, m.xyz, MX[0]) - p0
-        assert np.allclose(st, p2(b, m.st, mid[0]), atol=1e-12)
+        assert np.allclose(st, _affine(np.clip(p2(b, m.uv, mid_uv[0]), 0, 1)), atol=1e-4)
         return np.linalg.norm(r - np.einsum("nd,nd->n", r, d)[:, None] * d, axis=1), (b > 1e-6).all(axis=1), st
 
     off, inside, st = off_ray(6)
@@ -186,11 +338,11 @@ def test_bad_lookup_is_an_options_error(setup):
 
 
 def test_grazing_rays_stay_on_the_triangle():
-    """A bent triangle (40 deg between its corner normals: a tall P2 height) seen
-    at grazing angles: the parallax shift stops at the triangle's edge, so
-    the lookup stays in the triangle's texture (before the clamp, such rays
-    read texels far outside it: 2-3 % of one wheel_rim fillet's pixels were
-    flipped, > 90 deg off)."""
+    """A bent triangle (40 deg between its corner normals: a tall P2 height)
+    seen at grazing angles: each Newton step stops at the triangle's edge,
+    so the lookup stays in the triangle's part of the texture (before the
+    clamp, such rays read texels far outside it: 2-3 % of one wheel_rim
+    fillet's pixels were flipped, > 90 deg off)."""
     from types import SimpleNamespace
 
     from nmcompile.preview import shading_data as S
@@ -198,27 +350,27 @@ def test_grazing_rays_stay_on_the_triangle():
     t = np.radians(20.0)
     n = np.array([[-np.sin(t), 0, np.cos(t)], [np.sin(t), 0, np.cos(t)], [0.0, 0, 1]])
     m = SimpleNamespace(xyz=np.array([[0.0, 0, 0], [2, 0, 0], [1, 1.5, 0]]), normal=n,
-                        st=np.array([[0.4, 0.4], [0.6, 0.4], [0.5, 0.6]]), triangles=np.array([[0, 1, 2]]))
-    mid = np.array([[[0.5, 0.4], [0.55, 0.5], [0.45, 0.5]]])
+                        uv=np.array([[0.4, 0.4], [0.6, 0.4], [0.5, 0.6]]), st=np.array([[0.4, 0.4], [0.6, 0.4], [0.5, 0.6]]),
+                        triangles=np.array([[0, 1, 2]]))
+    mid_uv = np.array([[[0.5, 0.4], [0.55, 0.5], [0.45, 0.5]]])
     # the midpoints of a 40-degree bend: raised by the circle's sagitta over each edge
     lift = np.array([[0, 0, 2 / 2 * np.tan(t / 2)], [0, 0, 0.9 / 2 * np.tan(t / 2)], [0, 0, 0.9 / 2 * np.tan(t / 2)]])
-    c = S.triangle_constants(m, mid, _mid_xyz(m, lift), (10, 20, 9, 5))  # the triangle covers a part of its patch's texels
+    table = _affine_table()  # the triangle covers a part of its patch's texels
+    mids = S.Midpoints(mid_uv, _mid_xyz(m, lift), mid_uv)  # st = (u, v) here: the table's t is affine in them
     rng = np.random.default_rng(3)
     K = 2000
     b = rng.dirichlet([1, 1, 1], K)
-    p0 = b @ m.xyz
-    st_lin = 10 + (b @ m.st) * [8, 4]
-    st_lin[:, 1] += 10
     # rays from eyes 1-10 degrees above the plane, all around
     az = rng.uniform(0, 2 * np.pi, K)
     el = np.radians(rng.uniform(1, 10, K))
     d = -np.column_stack([np.cos(az) * np.cos(el), np.sin(az) * np.cos(el), np.sin(el)])
-    out = S.lookup_st(np.repeat(c, K, 0), st_lin, b, d)
-    corners = 10 + m.st * [8, 4] + [0, 10]
-    mids = 10 + mid[0] * [8, 4] + [0, 10]
-    hull = np.concatenate([corners, mids])
-    lo, hi = hull.min(0) - 0.6, hull.max(0) + 0.6  # the P2 term bulges at most 1/2 of its midpoint offset
-    assert ((out >= lo) & (out <= hi)).all()
+    hull = np.concatenate([m.uv, mid_uv[0]])
+    for use, texels in ((True, _affine(hull)), (False, 10 + hull * [8, 4] + [0, 10])):
+        c = S.triangle_constants(m, mids, table, 0, (10, 20, 9, 5), np.array([use]))
+        out, b1 = S.lookup(np.repeat(c, K, 0), table, b, d)
+        assert (b1 >= 0).all() and np.allclose(b1.sum(axis=1), 1)
+        lo, hi = texels.min(0) - 0.6, texels.max(0) + 0.6  # the P2 term bulges at most 1/2 of its midpoint offset
+        assert ((out >= lo) & (out <= hi)).all(), use
 
 
 def test_vertex_normals_are_chosen_only_where_they_are_exact(compiled):
