@@ -10,7 +10,8 @@ once). Later processes load the compiled code from the cache in well under a
 second. The patch tessellated here is a made-up one: a rational bicubic dome
 trimmed by a square, tessellated through both entry points with the argument
 types the previewer passes (float64 / int64, C-contiguous), so that no later
-call needs a new specialization. The compiler's kernels are warmed by
+call needs a new specialization, and its normal-map lookup constants made
+(the CSR kernels for scattered points, ``shading_data``). The compiler's kernels are warmed by
 compiling the sample filleted part, which calls each with the types every
 compile passes (the read stage's in its own child process, as always).
 """
@@ -26,6 +27,7 @@ import numpy as np
 
 from nmcompile.build import build
 from nmcompile.nurbs import Surface, surface_points
+from nmcompile.preview.shading_data import edge_midpoints, vertex_normal_deviation
 from nmcompile.preview.tessellate import tessellate, tessellate_many
 from nmcompile.stage import RunContext
 
@@ -57,6 +59,8 @@ def main() -> None:
     m = tessellate(geo, tex, uv, off, xyz, ids, 0.01)
     many = tessellate_many([geo, geo], [tex, tex], uv, off, np.array([[0, 1], [0, 1]]), xyz, ids, np.array([0.05, 0.01]))
     assert len(m.triangles) and all(len(x.triangles) for x in many)
+    edge_midpoints(geo, tex, m)  # the normal-map lookup's constants: scattered derivatives and normals
+    vertex_normal_deviation(geo, m)
     print(f"tessellation kernels compiled or loaded in {time.perf_counter() - t:.1f} s")
     t = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
