@@ -202,7 +202,7 @@ vec2 p2_parallax_tex(out vec3 shift) {
         q = clamp(q, vec2(0.0), hi);
         vec2 a = min(floor(q), hi - 1.0);
         vec2 fr = q - a;
-        int k0 = int(v_t[7].x) + int(a.x) * nv + int(a.y);
+        int k0 = int(v_t[7].x) * ST_TABLE_WIDTH + int(v_t[7].w) + int(a.x) * nv + int(a.y);
         st = mix(mix(st_at(k0), st_at(k0 + 1), fr.y), mix(st_at(k0 + nv), st_at(k0 + nv + 1), fr.y), fr.x);
     } else st = clamp(q, v_t[7].xy, v_t[7].zw);
     return (st + 0.5) / u_atlas;  // either way in the patch's texel-centre box: never the gutter or a neighbour
@@ -392,10 +392,12 @@ class Renderer:
         self._tri_blocks = {}  # patch -> (mesh, corner positions, attributes): see triangle_arrays
         self._kernels = None  # the patches as the CSR kernels take them (geometry, texture), when first needed
         self._rect = scene.patches["atlas_rect"].astype(np.float64)
-        from .shading_data import st_table
+        from .shading_data import fitting_st_table
 
         # t(u, v) of every patch, for the p2-parallax lookup only (laptop case: 4.5 MB, 0.16 s)
-        self._st_table = st_table(scene.patches, self._rect if lookup == "p2-parallax" else self._rect[:0])
+        self._st_table = fitting_st_table(scene.patches, self._rect if lookup == "p2-parallax" else self._rect[:0],
+                                          int(ctx.info.get("GL_MAX_TEXTURE_SIZE", 16384)))
+        self._st_table_whole = len(self._st_table.offset) == len(self._rect)
         S = np.ascontiguousarray(self._st_table.values)
         self.t_st = ctx.texture((S.shape[1], S.shape[0]), 2, S.tobytes(), dtype="f4")
         self.t_st.filter = (moderngl.NEAREST, moderngl.NEAREST)
@@ -464,7 +466,9 @@ class Renderer:
             self._kernels = (s.patches.kernel_arrays(), s.patches.kernel_arrays(texture=True))
         b, toff = S.batch(*self._kernels, [(i, i, meshes[i]) for i in ids], s.patches.surface)
         mids = S.midpoints(b)
-        const = S.constants(b, mids, self._st_table, self._rect, S.closer_by_table(b, mids, self._st_table, self._rect))
+        use = (S.closer_by_table(b, mids, self._st_table, self._rect) if self._st_table_whole
+               else np.zeros(b.T, bool))
+        const = S.constants(b, mids, self._st_table, self._rect, use)
         vertex = S.vertex_normals_good(b, mids.uv, np.asarray(s.patches["sae_deg"], np.float64)[b.scene_patch])
         const[:, 27] = np.where(vertex, 1.0, const[:, 27])
         for g, i in enumerate(ids):

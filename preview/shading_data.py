@@ -322,13 +322,22 @@ def st_table(patches, rects, samples: int = TABLE_SAMPLES) -> StTable:
     tex = np.column_stack([np.clip(x0 + st[:, 0] * (W - 1), x0, x0 + np.maximum(W - 1, 0)),
                            np.clip(y0 + st[:, 1] * (H - 1), y0, y0 + np.maximum(H - 1, 0))])
     total = int(n.sum())
-    if total >= 1 << 24:  # the shader's offsets are float32
-        raise ValueError(f"preview: the st table has {total} samples, more than float32 offsets can address")
     rows = -(-total // TABLE_WIDTH)
     values = np.zeros((rows * TABLE_WIDTH, 2), np.float32)
     values[:total] = tex
     offset = np.concatenate([[0], np.cumsum(n)[:-1]]).astype(np.int64)
     return StTable(values.reshape(rows, TABLE_WIDTH, 2), offset, size, dom)
+
+
+def fitting_st_table(patches, rects, max_rows: int) -> StTable:
+    """``st_table`` with ``TABLE_SAMPLES``, or 2 or 1 samples where that would be
+    more than ``max_rows`` rows (the texture's height limit), or for no patch
+    at all (the lookup then takes P2 st on every triangle)."""
+    for samples in dict.fromkeys((TABLE_SAMPLES, 2, 1)):
+        table = st_table(patches, rects, samples)
+        if table.values.shape[0] <= max_rows:
+            return table
+    return st_table(patches, np.asarray(rects)[:0])
 
 
 def _ragged_linspaces(lo: np.ndarray, hi: np.ndarray, n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -400,8 +409,8 @@ def constants(b: Batch, mids: Midpoints, table: StTable, rects, use_table: np.nd
     triangle, q_2, dq_0, dq_1, delta_01, delta_12, delta_20 of the quantity it
     interpolates: table cells where ``use_table``, else atlas texels; the
     triangle's kind (2: the table, 0: P2 st; ``render`` sets 1 where
-    ``vertex_normals_suffice``); and its patch's table offset and grid size
-    (kind 2) or the texel-centre box of its atlas rectangle (x0, y0, x0 + W -
+    ``vertex_normals_suffice``); and its patch's table row, grid size and
+    column of its first sample (kind 2) or the texel-centre box of its atlas rectangle (x0, y0, x0 + W -
     1, y0 + H - 1) that P2 st is clamped to.  ``rects``: the atlas
     rectangles (x0, y0, W, H), indexed by ``b.scene_patch``; texel
     coordinates are ``x0 + s (W - 1)``."""
@@ -430,9 +439,9 @@ def constants(b: Batch, mids: Midpoints, table: StTable, rects, use_table: np.nd
     out = np.nan_to_num(out, nan=0.0, posinf=0.0, neginf=0.0)
     out[:, 27] = np.where(use, 2.0, 0.0)
     out[:, 28:30], out[:, 30:32] = org, org + np.maximum(sc, 0)
-    out[use, 28] = table.offset[sp[use]]
+    # the first sample's row and column: each exact in float32 (a flat offset would not be past 2^24)
+    out[use, 28], out[use, 31] = np.divmod(table.offset[sp[use]], TABLE_WIDTH)
     out[use, 29:31] = table.size[sp[use]]
-    out[use, 31] = 0.0
     return out
 
 
@@ -575,5 +584,6 @@ def lookup(const: np.ndarray, table: StTable, b: np.ndarray, d: np.ndarray,
     st = np.clip(q, const[:, 28:30], const[:, 30:32])
     tab = const[:, 27] > 1.5
     if tab.any():
-        st[tab] = table.read(const[tab, 28].astype(np.int64), const[tab, 29:31].astype(np.int64), q[tab])
+        offset = const[tab, 28].astype(np.int64) * TABLE_WIDTH + const[tab, 31].astype(np.int64)
+        st[tab] = table.read(offset, const[tab, 29:31].astype(np.int64), q[tab])
     return st, x

@@ -87,6 +87,22 @@ def test_texture_kernel_arrays_are_the_texture_surfaces(compiled, model):
         assert (k["pu"][i], k["pv"][i]) == (t.degree_u, t.degree_v)
 
 
+def test_a_table_too_tall_for_a_texture_takes_fewer_samples(compiled):
+    """``fitting_st_table``: the lens's table is 4 rows at ``TABLE_SAMPLES``; a
+    limit of 1 row gives it 2 samples per texel (1 row), a limit of 0 no table
+    (the renderer then takes P2 st on every triangle)."""
+    from nmcompile.preview import shading_data as S
+    from nmcompile.preview.scene import load_scene
+
+    scene = load_scene(compiled("sunglasses_lens_pythonocc.igs"))
+    rect = scene.patches["atlas_rect"].astype(np.float64)
+    full = S.fitting_st_table(scene.patches, rect, 16384)
+    assert full.values.shape[0] == 4 and (full.size[:, 0] == S.TABLE_SAMPLES * rect[:, 2] + 1).all()
+    two = S.fitting_st_table(scene.patches, rect, 1)
+    assert two.values.shape[0] == 1 and (two.size[:, 0] == 2 * rect[:, 2] + 1).all()
+    assert len(S.fitting_st_table(scene.patches, rect, 0).offset) == 0
+
+
 def test_st_table_is_the_texture(compiled):
     """``st_table`` on the sunglasses lens (16 x 16 bicubic texture maps over
     big triangles): its samples are t(u, v) of each patch's texture NURBS in
