@@ -44,9 +44,9 @@ from nmcompile.preview.render import Renderer
 from nmcompile.preview.scene import load_scene
 from nmcompile.preview.shading_data import (edge_midpoints, lookup as p2_lookup, shift_share, st_table,
                                              table_is_closer, triangle_constants)
+from nmcompile.preview.view import auto_camera
 
 PHONG_ALPHA = 0.5  # the Phong tessellation of the lookup until 0.7.2 (``phong_parallax``)
-from nmcompile.preview.view import auto_camera
 
 
 def atlas_bytes(scene) -> dict:

@@ -39,9 +39,10 @@ flipped texels otherwise).  Triangles whose vertex normals are exact to
 half their patch's normal-map error (at least 0.25 deg) are shaded with the
 vertex normals at the shifted point (``shading_data.vertex_normals_suffice``):
 wheel_rim 0.41 -> 0.37 at 4 px, 0.53 -> 0.30 at 0.67 px; sunglasses_lens
-2.81 -> 1.59 at 0.67 px (0.4.2 packs).  A cached frame draws in the same
-time (llvmpipe); a new mesh costs the midpoint projections and the choice
-of st (three more projections per triangle).  ``lookup="linear"`` keeps
+2.81 -> 1.59 at 0.67 px (0.4.2 packs).  The car body's orbit draws a
+frame about 15-20 ms slower than with 0.7.2's lookup on llvmpipe (Newton
+steps and four table fetches per fragment); the constants of a frame's new
+meshes are computed together (``shading_data.batch``).  ``lookup="linear"`` keeps
 the old lookup (interpolated st, indexed triangles), for comparison and for
 ``compare.decompose_frame``, which describes it.  ``vertex``, ``lut`` and
 the ``normals-vertex`` / ``surface-id`` / ``facing`` buffers do not change.
