@@ -10,7 +10,9 @@ those midpoints (kind 0), or of (u, v), from the corners' and the
 midpoints' (u, v), then t of that (u, v), read bilinearly from a table of
 t over the patch's domain (``st_table``; kind 2).  All of it is computed
 here once per mesh in float64 (translation invariant, so independent of
-the eye) and sent as flat vertex attributes (``triangle_constants``).
+the eye), for all of a frame's new meshes at once (``batch``: one compiled
+call per Newton step of every projection), and sent as flat vertex
+attributes (``constants``; ``triangle_constants`` for one mesh).
 
 With barycentrics ``B`` of the pixel on the flat triangle and ``d`` the unit
 view ray:
