@@ -463,8 +463,8 @@ def vertex_normals_suffice(geometry, m, sae_deg: float, uvm=None) -> np.ndarray:
     """(T,) 1.0 where triangle t of patch mesh ``m`` is shaded with its vertex
     normals instead of the normal map: ``vertex_normals_good`` with the patch's SAE."""
     b = one(geometry, None, m)
-    mids = midpoints(b) if uvm is None else Midpoints(np.asarray(uvm), None, None)
-    return vertex_normals_good(b, mids.uv, np.full(b.T, float(sae_deg))).astype(np.float64)
+    mid_uv = midpoints(b).uv if uvm is None else np.asarray(uvm, dtype=np.float64)
+    return vertex_normals_good(b, mid_uv, np.full(b.T, float(sae_deg))).astype(np.float64)
 
 
 def vertex_normals_good(b: Batch, mid_uv: np.ndarray, sae_deg: np.ndarray) -> np.ndarray:
