@@ -23,8 +23,10 @@
    (``_plane_uv``).
 3. A check pass samples every triangle (centroid, three inner points, the
    midpoints of inner edges) against the surface at the same barycentric
-   parameters; triangles still above the error get their worst sample as a
-   new vertex, and the CDT is redone (``refine_passes`` times at most).
+   parameters (where that gap is mostly tangential, against the surface
+   point one foot step away: ``_projected_deviation``); triangles still
+   above the error get their worst sample as a new vertex, and the CDT is
+   redone (``refine_passes`` times at most).
    The measured error is the largest sampled distance of the final mesh.
 
 Boundary vertices take their 3D position from the Seam Graph (``seam_xyz``),
@@ -75,6 +77,27 @@ Contributor notes:
   8 knot-aligned cells to 2 x 2 at the same time (the lens's untrimmed
   B-splines had 128 triangles each at any error: 924 at 1e-2x against
   BRepMesh's 120; now 78-126).
+* Foot step (check pass only, ``_projected_deviation``). Where the 0.3
+  share decides, the gap is mostly the parametrization sliding along the
+  surface; one Gauss-Newton step from (u, v) towards the mesh point's foot
+  gives a surface point whose distance (x ``FOOT_MARGIN`` 1.05, for the
+  triangle between samples) replaces the share when smaller. On the car
+  body at 1e-4x, 188 of 1,008 small patches beside trim chords whose
+  surface image strays up to 18e from the 3D chord kept failing at 1.1-4e
+  by the share while the oracle measured them within e; they ran all 16
+  passes. Uniform cuts over the 15 development and sample models, old ->
+  new triangles, the oracle's maximum over the trimmed faces unchanged
+  within 0.003e where the test bounds it: car body 1e-4x 20,566 -> 11,242
+  (0.309 -> 0.134 s), race car nose 1e-4x 25,755 -> 24,913 (0.77 ->
+  0.36 s), sunglasses lens 1e-4x 7,138 -> 6,932, nist_ctc_02 1e-4x 33,448
+  -> 32,192; 1e-2x and 1e-3x within 2 %. Without the margin the race
+  car's interior maximum went from 0.998e to 1.006e. Seven samples do not
+  see a triangle's largest distance exactly in either estimate: 200
+  samples per triangle find 1.036e on one surface soup triangle (its
+  seven samples at most 0.98e, the normal component deciding, before
+  and after) and 1.001e / 1.008e on race car nose patch 9.
+  The same step in the kd-tree's estimate (numpy reference): car body
+  1e-4x 11,242 -> 11,262, lens 1e-4x 6,932 -> 6,858 triangles; not kept.
 * Triangles facing away from the face, uniform cuts at 1e-2x / 1e-3x over
   the 15 development and sample models. Corner gaps: headband 1e-3x 78 ->
   16, nist_ctc_02 15 -> 0, repatch 9 -> 0, race car 9 -> 4, with 0-2.6 %
@@ -249,6 +272,53 @@ def _deviation(gap, Su, Sv):
     ok = ln > 1e-12 * np.linalg.norm(Su, axis=-1) * np.linalg.norm(Sv, axis=-1)
     normal = np.abs(np.einsum("...d,...d->...", gap, n)) / np.where(ok, ln, 1.0)
     return np.where(ok, np.maximum(normal, _TANGENTIAL_SHARE * full), full)
+
+
+def _projected_deviation(s: Surface, suv, S, Su, Sv, mesh_point, gap=None):
+    """``_deviation`` of the samples at parameters ``suv`` (surface points S,
+    Su, Sv) from ``mesh_point`` (``gap``: S - mesh_point as the caller
+    computed it), except where its share of the whole gap decides: there
+    the gap is mostly the parametrization sliding along the surface, and
+    one Gauss-Newton step from (u, v) towards the mesh point's foot gives a
+    surface point whose distance p bounds the distance to the surface; the
+    estimate is then the share, but no more than p, and at least the normal
+    component. The same arithmetic as the kernels' ``_gap_parts``,
+    ``_foot_step`` and ``_projected``."""
+    gap = S - mesh_point if gap is None else gap
+    n = np.cross(Su, Sv)
+    ln = np.linalg.norm(n, axis=-1)
+    full = np.linalg.norm(gap, axis=-1)
+    ok = ln > 1e-12 * np.linalg.norm(Su, axis=-1) * np.linalg.norm(Sv, axis=-1)
+    normal = np.where(ok, np.abs(np.einsum("...d,...d->...", gap, n)) / np.where(ok, ln, 1.0), full)
+    shared = _TANGENTIAL_SHARE * full
+    out = np.maximum(normal, shared)
+    step = shared > normal
+    if not step.any():
+        return out
+    g, a_, b_ = gap[step], Su[step], Sv[step]
+    a = (a_[:, 0] * a_[:, 0] + a_[:, 1] * a_[:, 1]) + a_[:, 2] * a_[:, 2]
+    b = (a_[:, 0] * b_[:, 0] + a_[:, 1] * b_[:, 1]) + a_[:, 2] * b_[:, 2]
+    c = (b_[:, 0] * b_[:, 0] + b_[:, 1] * b_[:, 1]) + b_[:, 2] * b_[:, 2]
+    r0 = -((a_[:, 0] * g[:, 0] + a_[:, 1] * g[:, 1]) + a_[:, 2] * g[:, 2])
+    r1 = -((b_[:, 0] * g[:, 0] + b_[:, 1] * g[:, 1]) + b_[:, 2] * g[:, 2])
+    det = a * c - b * b
+    solved = det > 1e-12 * a * c
+    with np.errstate(divide="ignore", invalid="ignore"):
+        du = (c * r0 - b * r1) / det
+        dv = (a * r1 - b * r0) / det
+    u0, u1, v0, v1 = s.domain
+    uv = suv[step]
+    u = np.minimum(np.maximum(uv[:, 0] + du, u0), u1)[solved]
+    v = np.minimum(np.maximum(uv[:, 1] + dv, v0), v1)[solved]
+    foot = surface_derivs(s, u, v, 1)[0, 0] if len(u) else np.zeros((0, 3))
+    p = np.linalg.norm(foot - mesh_point[step][solved], axis=-1)
+    p = np.where(p != p, p, _k.FOOT_MARGIN * p)
+    sh, nm = shared[step][solved], normal[step][solved]
+    q = np.where(sh <= p, sh, p)
+    at = np.nonzero(step)
+    at = tuple(x[solved] for x in at)
+    out[at] = np.where(p != p, p, np.where(nm >= q, nm, q))
+    return out
 
 
 def _inside(pts, seg_a, seg_b):
@@ -1072,8 +1142,9 @@ def _triangle_errors(s: Surface, uv, xyz, tri, boundary_edges, offset):
     SKL = surface_derivs(s, suv[..., 0].ravel(), suv[..., 1].ravel(), 1)
     S = SKL[0, 0].reshape(m, len(W), 3)
     Su, Sv = SKL[1, 0].reshape(S.shape), SKL[0, 1].reshape(S.shape)
-    d = _deviation(S - lin, Su, Sv)
-    fix = _deviation(S - lin + np.einsum("kj,mjd->mkd", W, offset[tri]), Su, Sv)
+    ow = np.einsum("kj,mjd->mkd", W, offset[tri])
+    d = _projected_deviation(s, suv, S, Su, Sv, lin)
+    fix = _projected_deviation(s, suv, S, Su, Sv, lin - ow, S - lin + ow)
     d[:, len(bary):] = np.where(inner_edge, d[:, len(bary):], 0.0)
     fix[:, len(bary):] = np.where(inner_edge, fix[:, len(bary):], 0.0)
     w = fix.argmax(1)

@@ -1494,12 +1494,64 @@ _W = np.array([[1 / 3, 1 / 3, 1 / 3], [0.6, 0.2, 0.2], [0.2, 0.6, 0.2], [0.2, 0.
                [0.5, 0.5, 0.0], [0.0, 0.5, 0.5], [0.5, 0.0, 0.5]])
 
 
+@njit(cache=True, error_model="numpy", _nrt=False)
+def _gap_parts(g0, g1, g2, su0, su1, su2, sv0, sv1, sv2):
+    """(normal component, whole gap) of one gap with its Su, Sv; the normal
+    component is NaN where the normal is undefined (a pole: the whole gap
+    counts, as in ``_deviation``)."""
+    n0 = su1 * sv2 - su2 * sv1
+    n1 = su2 * sv0 - su0 * sv2
+    n2 = su0 * sv1 - su1 * sv0
+    ln = _norm3(n0, n1, n2)
+    full = _norm3(g0, g1, g2)
+    ok = ln > 1e-12 * _norm3(su0, su1, su2) * _norm3(sv0, sv1, sv2)
+    if not ok:
+        return full, full
+    return np.abs((g0 * n0 + g2 * n2) + g1 * n1) / ln, full
+
+
+@njit(cache=True, error_model="numpy", _nrt=False)
+def _foot_step(g0, g1, g2, su0, su1, su2, sv0, sv1, sv2, u, v, u0, u1, v0, v1):
+    """One Gauss-Newton step from (u, v) towards the foot of the mesh point
+    S(u, v) - g: (solved, u', v') within the knot domain."""
+    a = (su0 * su0 + su1 * su1) + su2 * su2
+    b = (su0 * sv0 + su1 * sv1) + su2 * sv2
+    c = (sv0 * sv0 + sv1 * sv1) + sv2 * sv2
+    r0 = -((su0 * g0 + su1 * g1) + su2 * g2)
+    r1 = -((sv0 * g0 + sv1 * g1) + sv2 * g2)
+    det = a * c - b * b
+    if not (det > 1e-12 * a * c):
+        return False, u, v
+    du = (c * r0 - b * r1) / det
+    dv = (a * r1 - b * r0) / det
+    return True, min(max(u + du, u0), u1), min(max(v + dv, v0), v1)
+
+
+# the foot step's distance counts this much more: it bounds the distance at
+# the sample, and the estimate also covers the triangle between samples
+FOOT_MARGIN = 1.05
+
+
+@njit(cache=True, error_model="numpy", _nrt=False)
+def _projected(normal, shared, p):
+    """``_deviation`` where its share decided: the share, but no more than
+    the distance p to the surface point one foot step away (a real surface
+    point: p bounds the distance to the surface), and at least the normal
+    component."""
+    if p != p:
+        return p
+    p = FOOT_MARGIN * p
+    q = shared if shared <= p else p
+    return normal if normal >= q else q
+
+
 @njit(cache=True, error_model="numpy")
 def triangle_errors(ku, kv, pu, pv, nu, nv, L, ref, rational, uv, xyz, tri, boundary_edges, offset, share, W):
     """``tessellate._triangle_errors``: per triangle the largest sampled
     distance, its fixable part, the (u, v) of the worst fixable sample, and
     which sides are inner (not trim segments).  The samples are evaluated in
-    one batch (``_eval_many``); an inner side's midpoint once for both its
+    one batch (``_eval_many``), their foot steps (``tessellate._projected_deviation``)
+    in a second; an inner side's midpoint once for both its
     triangles: its (u, v), chord point and offset are (x + y) + 0 in the one
     and (y + x) + 0 or (0 + y) + x in the other, the same numbers."""
     m = tri.shape[0]
@@ -1558,36 +1610,95 @@ def triangle_errors(ku, kv, pu, pv, nu, nv, L, ref, rational, uv, xyz, tri, boun
             ns += 1
     OUT = np.empty((ns, 3, 3))
     _eval_many(ku, kv, pu, pv, nu, nv, L, ref, rational, su[:ns], sv[:ns], W, OUT, L, ref, rational, _NO[0], W[16])
+    # each sample's gap to the mesh point (g) and to the point on the
+    # vertices' surface points (h, where a vertex is off the surface): the
+    # normal component and the whole gap (``_gap_parts``)
+    gn = np.empty(ns)
+    gf = np.empty(ns)
+    hn = np.empty(ns)
+    hf = np.empty(ns)
+    mesh_pt = np.empty((ns, 2, 3))  # the mesh point, and the point on the vertices' surface points
+    gaps = np.empty((ns, 2, 3))  # g and h
+    has_h = np.zeros(ns, np.bool_)
+    done = np.zeros(ns, np.bool_)
+    for i in range(m):
+        t0, t1, t2 = tri[i, 0], tri[i, 1], tri[i, 2]
+        off_t = nz[t0] or nz[t1] or nz[t2]
+        for q in range(7):
+            k = sid[i, q]
+            if k < 0 or done[k]:
+                continue
+            w0, w1, w2 = _W[q, 0], _W[q, 1], _W[q, 2]
+            out = OUT[k]
+            for c in range(3):
+                lin = (w0 * xyz[t0, c] + w1 * xyz[t1, c]) + w2 * xyz[t2, c]
+                ow = (w0 * offset[t0, c] + w1 * offset[t1, c]) + w2 * offset[t2, c]
+                g[c] = out[0, c] - lin
+                h[c] = g[c] + ow
+                mesh_pt[k, 0, c] = lin
+                mesh_pt[k, 1, c] = lin - ow
+                gaps[k, 0, c] = g[c]
+                gaps[k, 1, c] = h[c]
+            gn[k], gf[k] = _gap_parts(g[0], g[1], g[2], out[1, 0], out[1, 1], out[1, 2], out[2, 0], out[2, 1],
+                                      out[2, 2])
+            has_h[k] = off_t  # no vertex off the surface: the offset term is 0 and fx is d
+            if off_t:
+                hn[k], hf[k] = _gap_parts(h[0], h[1], h[2], out[1, 0], out[1, 1], out[1, 2], out[2, 0], out[2, 1],
+                                          out[2, 2])
+            done[k] = True
+    # where the share of the whole gap decides, the gap is mostly the
+    # parametrization sliding along the surface: one Gauss-Newton step
+    # towards the mesh point's foot gives a surface point whose distance is
+    # a truer bound (``_projected_gap``)
+    pu_ = np.empty(2 * ns)
+    pv_ = np.empty(2 * ns)
+    req = np.empty(2 * ns, np.int64)
+    nr = 0
+    for k in range(ns):
+        for w in range(2):
+            if w == 1 and not has_h[k]:
+                continue
+            nrm, full = (gn[k], gf[k]) if w == 0 else (hn[k], hf[k])
+            if not (share * full > nrm):
+                continue
+            out = OUT[k]
+            ok, uu, vv = _foot_step(gaps[k, w, 0], gaps[k, w, 1], gaps[k, w, 2], out[1, 0], out[1, 1], out[1, 2], out[2, 0], out[2, 1],
+                                    out[2, 2], su[k], sv[k], ku[pu], ku[nu], kv[pv], kv[nv])
+            if ok:
+                pu_[nr] = uu
+                pv_[nr] = vv
+                req[nr] = 2 * k + w
+                nr += 1
+    P2 = np.empty((nr, 3, 3))
+    if nr:
+        _eval_many(ku, kv, pu, pv, nu, nv, L, ref, rational, pu_[:nr], pv_[:nr], W, P2, L, ref, rational, _NO[0],
+                   W[16])
     sd = np.empty(ns)
     sf = np.empty(ns)
-    done = np.zeros(ns, np.bool_)
+    for k in range(ns):
+        if done[k]:
+            sd[k] = gn[k] if gn[k] >= share * gf[k] or gn[k] != gn[k] else share * gf[k]
+            sf[k] = (hn[k] if hn[k] >= share * hf[k] or hn[k] != hn[k] else share * hf[k]) if has_h[k] else sd[k]
+    for r in range(nr):
+        k, w = req[r] // 2, req[r] % 2
+        p = _norm3(P2[r, 0, 0] - mesh_pt[k, w, 0], P2[r, 0, 1] - mesh_pt[k, w, 1], P2[r, 0, 2] - mesh_pt[k, w, 2])
+        if w == 0:
+            sd[k] = _projected(gn[k], share * gf[k], p)
+            if not has_h[k]:
+                sf[k] = sd[k]
+        else:
+            sf[k] = _projected(hn[k], share * hf[k], p)
     for i in range(m):
         t0, t1, t2 = tri[i, 0], tri[i, 1], tri[i, 2]
         dmax = -np.inf
         fbest = 0.0
         wbest = 0
-        off_t = nz[t0] or nz[t1] or nz[t2]
         for q in range(7):
             k = sid[i, q]
             if k < 0:  # 0 at a trim segment's midpoint
                 d = 0.0
                 fx = 0.0
             else:
-                if not done[k]:
-                    w0, w1, w2 = _W[q, 0], _W[q, 1], _W[q, 2]
-                    out = OUT[k]
-                    for c in range(3):
-                        lin = (w0 * xyz[t0, c] + w1 * xyz[t1, c]) + w2 * xyz[t2, c]
-                        ow = (w0 * offset[t0, c] + w1 * offset[t1, c]) + w2 * offset[t2, c]
-                        g[c] = out[0, c] - lin
-                        h[c] = g[c] + ow
-                    dd = _deviation(g[0], g[1], g[2], out[1, 0], out[1, 1], out[1, 2], out[2, 0], out[2, 1],
-                                    out[2, 2], share)
-                    # no vertex off the surface: the offset term is 0 and fx is d
-                    sd[k] = dd
-                    sf[k] = _deviation(h[0], h[1], h[2], out[1, 0], out[1, 1], out[1, 2], out[2, 0], out[2, 1],
-                                       out[2, 2], share) if off_t else dd
-                    done[k] = True
                 d = sd[k]
                 fx = sf[k]
             dmax = _nanmax(dmax, d)
