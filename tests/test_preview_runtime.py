@@ -227,3 +227,40 @@ def test_tessellate_a_flat_square_exactly():
     assert np.all(np.cross(T[:, 1] - T[:, 0], T[:, 2] - T[:, 0])[:, 2] > 0)
     assert np.isclose(0.5 * np.abs(np.cross(T[:, 1] - T[:, 0], T[:, 2] - T[:, 0])[:, 2]).sum(), 36.0)
     assert np.allclose(m.st, m.uv) and np.allclose(m.normal, [0, 0, 1])
+
+
+def test_foot_step_bounds_a_gap_that_slides_along_the_surface():
+    """A flat B-spline patch in z = 0 with an uneven parametrization (x = 10
+    u^2): points at height h above it, at the surface point of other
+    parameters (the gap then slides along the plane). The share of the whole
+    gap (``_deviation``) counts the slide; the foot step's estimate stays
+    between h (the true distance) and FOOT_MARGIN times the distance to
+    the surface point one step away; where nothing slides, both estimates
+    are the normal component, bit for bit."""
+    from nmcompile.nurbs import Surface, surface_derivs
+    from nmcompile.preview.tessellate import _deviation, _projected_deviation
+    from nmcompile.preview.tessellate_kernels import FOOT_MARGIN
+
+    x = np.array([0.0, 0.0, 10.0])  # x(u) = 10 u^2
+    y = np.array([0.0, 10.0])
+    X, Y = np.meshgrid(x, y, indexing="ij")
+    s = Surface(2, 1, [0, 0, 0, 1, 1, 1], [0, 0, 1, 1], np.stack([X, Y, 0 * X, 1 + 0 * X], axis=-1))
+    rng = np.random.default_rng(3)
+    u, v = rng.uniform(0.3, 0.7, 50), rng.uniform(0.1, 0.9, 50)
+    h = rng.uniform(1e-3, 1e-2, 50)
+    slide = 0.02 * rng.choice([-1.0, 1.0], 50)  # in u: 0.12-0.28 mm along x
+    SKL = surface_derivs(s, u, v, 1)
+    S, Su, Sv = SKL[0, 0], SKL[1, 0], SKL[0, 1]
+    P = surface_derivs(s, u + slide, v, 0)[0, 0] + h[:, None] * [0.0, 0.0, 1.0]
+    old = _deviation(S - P, Su, Sv)
+    new = _projected_deviation(s, np.column_stack([u, v]), S, Su, Sv, P)
+    assert np.all(old > 3 * h)  # the slide, counted as error
+    # the step in closed form: Su = (20 u, 0, 0), the gap's other parts are normal to it
+    xp = 10 * (u + slide) ** 2
+    u1 = u - (10 * u**2 - xp) / (20 * u)
+    foot = np.hypot(10 * u1**2 - xp, h)  # from the mesh point to the surface point one step away
+    assert np.all(new >= h) and np.all(new < 0.5 * old)
+    assert np.allclose(new, np.maximum(h, np.minimum(old, FOOT_MARGIN * foot)), rtol=1e-9, atol=0)
+    flat = surface_derivs(s, u, v, 0)[0, 0] + h[:, None] * [0.0, 0.0, 1.0]
+    a, b = _deviation(S - flat, Su, Sv), _projected_deviation(s, np.column_stack([u, v]), S, Su, Sv, flat)
+    assert a.tobytes() == b.tobytes() and np.allclose(a, h)

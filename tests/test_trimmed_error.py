@@ -124,6 +124,32 @@ def test_triangles_within_bound_of_trimmed_face(compiled, name, rel, per_triangl
     assert r["over_bound"] <= 1.0 + 1e-9, r["worst"]
 
 
+def test_check_pass_reaches_its_target_where_the_parametrization_slides(compiled):
+    """Car body at 1e-4x: 188 of its 1,008 patches, small ones beside trim
+    chords whose surface image strays up to 18e from the 3D chord, ran all
+    16 check passes and ended 1.1-4e above target by the check pass's own
+    estimate (0.3 of the whole parametric gap), while the oracle measured
+    them within e. The foot step (``tessellate._projected_deviation``)
+    estimates those samples' distance: at most 2 % of the patches may end
+    short of target, none by more than 1.15x (16 at 1.008-1.113x, measured),
+    and every sample is within its bound of the trimmed face."""
+    from nmcompile.preview.scene import load_scene
+
+    name = "car_body.step"
+    scene = load_scene(compiled(name))
+    errors = uniform_errors(scene, 1e-4)
+    meshes = tessellate_cut(scene, errors)[0]
+    short = {i: m.error / m.target for i, m in meshes.items() if m.short_of_target}
+    print(f"\n{name} at 1e-4x: {sum(len(m.triangles) for m in meshes.values())} triangles, "
+          f"{len(short)} of {len(meshes)} patches short of target, worst {max(short.values(), default=0):.3f}x")
+    assert len(short) <= 0.02 * scene.n_patches, sorted(short.items(), key=lambda x: -x[1])[:10]
+    assert max(short.values(), default=0) <= 1.15
+    r = measure(scene, faces_of(name), errors, 1)
+    print(f"max {r['max']:.3f}e (interior {r['max_interior']:.3f}e, seam triangles {r['max_seam']:.3f}e), "
+          f"worst / bound {r['over_bound']:.3f}; {r['worst']}")
+    assert r["over_bound"] <= 1.0 + 1e-9, r["worst"]
+
+
 @pytest.mark.slow
 def test_self_crossing_trim_loops_stay_on_the_face(compiled):
     """The headband's planes 243 and 260 are trimmed by a loop whose edges
