@@ -77,27 +77,31 @@ Contributor notes:
   8 knot-aligned cells to 2 x 2 at the same time (the lens's untrimmed
   B-splines had 128 triangles each at any error: 924 at 1e-2x against
   BRepMesh's 120; now 78-126).
-* Foot step (check pass only, ``_projected_deviation``). Where the 0.3
+* Foot steps (check pass only, ``_projected_deviation``). Where the 0.3
   share decides, the gap is mostly the parametrization sliding along the
-  surface; one Gauss-Newton step from (u, v) towards the mesh point's foot
-  gives a surface point whose distance (x ``FOOT_MARGIN`` 1.05, for the
-  triangle between samples) replaces the share when smaller. On the car
-  body at 1e-4x, 188 of 1,008 small patches beside trim chords whose
-  surface image strays up to 18e from the 3D chord kept failing at 1.1-4e
-  by the share while the oracle measured them within e; they ran all 16
-  passes. Uniform cuts over the 15 development and sample models, old ->
-  new triangles, the oracle's maximum over the trimmed faces unchanged
-  within 0.003e where the test bounds it: car body 1e-4x 20,566 -> 11,242
-  (0.309 -> 0.134 s), race car nose 1e-4x 25,755 -> 24,913 (0.77 ->
-  0.36 s), sunglasses lens 1e-4x 7,138 -> 6,932, nist_ctc_02 1e-4x 33,448
-  -> 32,192; 1e-2x and 1e-3x within 2 %. Without the margin the race
-  car's interior maximum went from 0.998e to 1.006e. Seven samples do not
-  see a triangle's largest distance exactly in either estimate: 200
-  samples per triangle find 1.036e on one surface soup triangle (its
-  seven samples at most 0.98e, the normal component deciding, before
-  and after) and 1.001e / 1.008e on race car nose patch 9.
-  The same step in the kd-tree's estimate (numpy reference): car body
-  1e-4x 11,242 -> 11,262, lens 1e-4x 6,932 -> 6,858 triangles; not kept.
+  surface; two Gauss-Newton steps from (u, v) towards the mesh point's
+  foot give surface points whose nearest distance (x ``FOOT_MARGIN`` 1.05,
+  for the triangle between samples) replaces the share when smaller. On
+  the car body at 1e-4x, 188 of 1,008 small patches beside trim chords
+  whose surface image strays up to 18e from the 3D chord kept failing at
+  1.1-4e by the share while the oracle measured them within e; they ran
+  all 16 passes. Uniform cuts over the 15 development and sample models,
+  old -> new triangles (time, min of 5, old and new alternating), the
+  oracle's maximum over the trimmed faces unchanged within 0.003e where
+  the test bounds it: car body 1e-4x 20,566 -> 10,580 (0.33 -> 0.09 s),
+  race car nose 1e-4x 25,755 -> 24,911 (0.75 -> 0.32 s), sunglasses lens
+  1e-4x 7,138 -> 6,932 (0.16 -> 0.08 s), nist_ctc_02 1e-4x 33,448 ->
+  31,344; 1e-2x and 1e-3x within 2 %. Patches short of target by the
+  check pass's own estimate (other than "offset"), over all 15 models at
+  1e-2x, 1e-3x and 1e-4x: 215 -> 1 (on the bearing). One step left 16 on
+  the car body (1.01-1.11x); without the margin the race car's interior
+  maximum went from 0.998e to 1.006e. Seven samples do not see a
+  triangle's largest distance exactly in either estimate: 200 samples per
+  triangle find 1.036e on one surface soup triangle (its seven samples at
+  most 0.98e, the normal component deciding, before and after) and 1.001e
+  / 1.008e on race car nose patch 9. The same step in the kd-tree's
+  estimate (numpy reference, one step): car body 1e-4x 11,242 -> 11,262,
+  lens 1e-4x 6,932 -> 6,858 triangles; not kept.
 * Triangles facing away from the face, uniform cuts at 1e-2x / 1e-3x over
   the 15 development and sample models. Corner gaps: headband 1e-3x 78 ->
   16, nist_ctc_02 15 -> 0, repatch 9 -> 0, race car 9 -> 4, with 0-2.6 %
@@ -279,11 +283,11 @@ def _projected_deviation(s: Surface, suv, S, Su, Sv, mesh_point, gap=None):
     Su, Sv) from ``mesh_point`` (``gap``: S - mesh_point as the caller
     computed it), except where its share of the whole gap decides: there
     the gap is mostly the parametrization sliding along the surface, and
-    one Gauss-Newton step from (u, v) towards the mesh point's foot gives a
-    surface point whose distance p bounds the distance to the surface; the
-    estimate is then the share, but no more than p, and at least the normal
-    component. The same arithmetic as the kernels' ``_gap_parts``,
-    ``_foot_step`` and ``_projected``."""
+    ``FOOT_STEPS`` Gauss-Newton steps from (u, v) towards the mesh point's
+    foot give surface points whose nearest distance p (x ``FOOT_MARGIN``)
+    bounds the distance to the surface; the estimate is then the share, but
+    no more than p, and at least the normal component. The same arithmetic
+    as the kernels' ``_gap_parts``, ``_foot_step`` and ``_projected``."""
     gap = S - mesh_point if gap is None else gap
     n = np.cross(Su, Sv)
     ln = np.linalg.norm(n, axis=-1)
@@ -295,23 +299,17 @@ def _projected_deviation(s: Surface, suv, S, Su, Sv, mesh_point, gap=None):
     step = shared > normal
     if not step.any():
         return out
-    g, a_, b_ = gap[step], Su[step], Sv[step]
-    a = (a_[:, 0] * a_[:, 0] + a_[:, 1] * a_[:, 1]) + a_[:, 2] * a_[:, 2]
-    b = (a_[:, 0] * b_[:, 0] + a_[:, 1] * b_[:, 1]) + a_[:, 2] * b_[:, 2]
-    c = (b_[:, 0] * b_[:, 0] + b_[:, 1] * b_[:, 1]) + b_[:, 2] * b_[:, 2]
-    r0 = -((a_[:, 0] * g[:, 0] + a_[:, 1] * g[:, 1]) + a_[:, 2] * g[:, 2])
-    r1 = -((b_[:, 0] * g[:, 0] + b_[:, 1] * g[:, 1]) + b_[:, 2] * g[:, 2])
-    det = a * c - b * b
-    solved = det > 1e-12 * a * c
-    with np.errstate(divide="ignore", invalid="ignore"):
-        du = (c * r0 - b * r1) / det
-        dv = (a * r1 - b * r0) / det
     u0, u1, v0, v1 = s.domain
-    uv = suv[step]
-    u = np.minimum(np.maximum(uv[:, 0] + du, u0), u1)[solved]
-    v = np.minimum(np.maximum(uv[:, 1] + dv, v0), v1)[solved]
-    foot = surface_derivs(s, u, v, 1)[0, 0] if len(u) else np.zeros((0, 3))
-    p = np.linalg.norm(foot - mesh_point[step][solved], axis=-1)
+    uv, mp = suv[step], mesh_point[step]
+    solved, u, v = _foot_steps(gap[step], Su[step], Sv[step], uv[:, 0], uv[:, 1], u0, u1, v0, v1)
+    u, v, mp = u[solved], v[solved], mp[solved]
+    p = None
+    for it in range(_k.FOOT_STEPS):
+        if it:
+            _, u, v = _foot_steps(foot[0, 0] - mp, foot[1, 0], foot[0, 1], u, v, u0, u1, v0, v1)
+        foot = surface_derivs(s, u, v, 1) if len(u) else np.zeros((2, 2, 0, 3))
+        q = np.linalg.norm(foot[0, 0] - mp, axis=-1)
+        p = q if p is None else np.where((q < p) | (q != q), q, p)
     p = np.where(p != p, p, _k.FOOT_MARGIN * p)
     sh, nm = shared[step][solved], normal[step][solved]
     q = np.where(sh <= p, sh, p)
@@ -319,6 +317,23 @@ def _projected_deviation(s: Surface, suv, S, Su, Sv, mesh_point, gap=None):
     at = tuple(x[solved] for x in at)
     out[at] = np.where(p != p, p, np.where(nm >= q, nm, q))
     return out
+
+
+def _foot_steps(g, Su, Sv, u, v, u0, u1, v0, v1):
+    """The kernels' ``_foot_step`` on arrays: (solved, u', v'), unsolved
+    points where they were."""
+    a = (Su[:, 0] * Su[:, 0] + Su[:, 1] * Su[:, 1]) + Su[:, 2] * Su[:, 2]
+    b = (Su[:, 0] * Sv[:, 0] + Su[:, 1] * Sv[:, 1]) + Su[:, 2] * Sv[:, 2]
+    c = (Sv[:, 0] * Sv[:, 0] + Sv[:, 1] * Sv[:, 1]) + Sv[:, 2] * Sv[:, 2]
+    r0 = -((Su[:, 0] * g[:, 0] + Su[:, 1] * g[:, 1]) + Su[:, 2] * g[:, 2])
+    r1 = -((Sv[:, 0] * g[:, 0] + Sv[:, 1] * g[:, 1]) + Sv[:, 2] * g[:, 2])
+    det = a * c - b * b
+    solved = det > 1e-12 * a * c
+    with np.errstate(divide="ignore", invalid="ignore"):
+        du = (c * r0 - b * r1) / det
+        dv = (a * r1 - b * r0) / det
+    return (solved, np.where(solved, np.minimum(np.maximum(u + du, u0), u1), u),
+            np.where(solved, np.minimum(np.maximum(v + dv, v0), v1), v))
 
 
 def _inside(pts, seg_a, seg_b):

@@ -1527,17 +1527,20 @@ def _foot_step(g0, g1, g2, su0, su1, su2, sv0, sv1, sv2, u, v, u0, u1, v0, v1):
     return True, min(max(u + du, u0), u1), min(max(v + dv, v0), v1)
 
 
-# the foot step's distance counts this much more: it bounds the distance at
+# the foot steps' distance counts this much more: it bounds the distance at
 # the sample, and the estimate also covers the triangle between samples
 FOOT_MARGIN = 1.05
+# Gauss-Newton steps towards the foot (one left 16 car body patches at
+# 1e-4x short of target, at 1.01-1.11x; two leave none)
+FOOT_STEPS = 2
 
 
 @njit(cache=True, error_model="numpy", _nrt=False)
 def _projected(normal, shared, p):
     """``_deviation`` where its share decided: the share, but no more than
-    the distance p to the surface point one foot step away (a real surface
-    point: p bounds the distance to the surface), and at least the normal
-    component."""
+    FOOT_MARGIN x the distance p to the nearest surface point the foot steps
+    reached (a real surface point: p bounds the distance to the surface),
+    and at least the normal component."""
     if p != p:
         return p
     p = FOOT_MARGIN * p
@@ -1647,9 +1650,9 @@ def triangle_errors(ku, kv, pu, pv, nu, nv, L, ref, rational, uv, xyz, tri, boun
                                           out[2, 2])
             done[k] = True
     # where the share of the whole gap decides, the gap is mostly the
-    # parametrization sliding along the surface: one Gauss-Newton step
-    # towards the mesh point's foot gives a surface point whose distance is
-    # a truer bound (``_projected_gap``)
+    # parametrization sliding along the surface: Gauss-Newton steps towards
+    # the mesh point's foot give surface points whose distance is a truer
+    # bound (``tessellate._projected_deviation``)
     pu_ = np.empty(2 * ns)
     pv_ = np.empty(2 * ns)
     req = np.empty(2 * ns, np.int64)
@@ -1670,9 +1673,25 @@ def triangle_errors(ku, kv, pu, pv, nu, nv, L, ref, rational, uv, xyz, tri, boun
                 req[nr] = 2 * k + w
                 nr += 1
     P2 = np.empty((nr, 3, 3))
-    if nr:
+    best = np.full(nr, np.inf)
+    for it in range(FOOT_STEPS):
+        if not nr:
+            break
+        if it:
+            for r in range(nr):
+                k, w = req[r] // 2, req[r] % 2
+                ok, uu, vv = _foot_step(P2[r, 0, 0] - mesh_pt[k, w, 0], P2[r, 0, 1] - mesh_pt[k, w, 1],
+                                        P2[r, 0, 2] - mesh_pt[k, w, 2], P2[r, 1, 0], P2[r, 1, 1], P2[r, 1, 2],
+                                        P2[r, 2, 0], P2[r, 2, 1], P2[r, 2, 2], pu_[r], pv_[r], ku[pu], ku[nu],
+                                        kv[pv], kv[nv])
+                pu_[r], pv_[r] = uu, vv
         _eval_many(ku, kv, pu, pv, nu, nv, L, ref, rational, pu_[:nr], pv_[:nr], W, P2, L, ref, rational, _NO[0],
                    W[16])
+        for r in range(nr):
+            k, w = req[r] // 2, req[r] % 2
+            p = _norm3(P2[r, 0, 0] - mesh_pt[k, w, 0], P2[r, 0, 1] - mesh_pt[k, w, 1], P2[r, 0, 2] - mesh_pt[k, w, 2])
+            if p < best[r] or p != p:
+                best[r] = p
     sd = np.empty(ns)
     sf = np.empty(ns)
     for k in range(ns):
@@ -1681,7 +1700,7 @@ def triangle_errors(ku, kv, pu, pv, nu, nv, L, ref, rational, uv, xyz, tri, boun
             sf[k] = (hn[k] if hn[k] >= share * hf[k] or hn[k] != hn[k] else share * hf[k]) if has_h[k] else sd[k]
     for r in range(nr):
         k, w = req[r] // 2, req[r] % 2
-        p = _norm3(P2[r, 0, 0] - mesh_pt[k, w, 0], P2[r, 0, 1] - mesh_pt[k, w, 1], P2[r, 0, 2] - mesh_pt[k, w, 2])
+        p = best[r]
         if w == 0:
             sd[k] = _projected(gn[k], share * gf[k], p)
             if not has_h[k]:

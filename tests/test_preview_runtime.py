@@ -233,13 +233,13 @@ def test_foot_step_bounds_a_gap_that_slides_along_the_surface():
     """A flat B-spline patch in z = 0 with an uneven parametrization (x = 10
     u^2): points at height h above it, at the surface point of other
     parameters (the gap then slides along the plane). The share of the whole
-    gap (``_deviation``) counts the slide; the foot step's estimate stays
+    gap (``_deviation``) counts the slide; the foot steps' estimate stays
     between h (the true distance) and FOOT_MARGIN times the distance to
-    the surface point one step away; where nothing slides, both estimates
-    are the normal component, bit for bit."""
+    the nearest surface point the steps reach; where nothing slides, both
+    estimates are the normal component, bit for bit."""
     from nmcompile.nurbs import Surface, surface_derivs
     from nmcompile.preview.tessellate import _deviation, _projected_deviation
-    from nmcompile.preview.tessellate_kernels import FOOT_MARGIN
+    from nmcompile.preview.tessellate_kernels import FOOT_MARGIN, FOOT_STEPS
 
     x = np.array([0.0, 0.0, 10.0])  # x(u) = 10 u^2
     y = np.array([0.0, 10.0])
@@ -255,10 +255,12 @@ def test_foot_step_bounds_a_gap_that_slides_along_the_surface():
     old = _deviation(S - P, Su, Sv)
     new = _projected_deviation(s, np.column_stack([u, v]), S, Su, Sv, P)
     assert np.all(old > 3 * h)  # the slide, counted as error
-    # the step in closed form: Su = (20 u, 0, 0), the gap's other parts are normal to it
+    # the steps in closed form: Su = (20 u, 0, 0), the gap's other parts are normal to it
     xp = 10 * (u + slide) ** 2
-    u1 = u - (10 * u**2 - xp) / (20 * u)
-    foot = np.hypot(10 * u1**2 - xp, h)  # from the mesh point to the surface point one step away
+    t, foot = u, np.inf
+    for _ in range(FOOT_STEPS):
+        t = t - (10 * t**2 - xp) / (20 * t)
+        foot = np.minimum(foot, np.hypot(10 * t**2 - xp, h))  # the mesh point to the surface point reached
     assert np.all(new >= h) and np.all(new < 0.5 * old)
     assert np.allclose(new, np.maximum(h, np.minimum(old, FOOT_MARGIN * foot)), rtol=1e-9, atol=0)
     flat = surface_derivs(s, u, v, 0)[0, 0] + h[:, None] * [0.0, 0.0, 1.0]

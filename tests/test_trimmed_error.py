@@ -129,10 +129,11 @@ def test_check_pass_reaches_its_target_where_the_parametrization_slides(compiled
     chords whose surface image strays up to 18e from the 3D chord, ran all
     16 check passes and ended 1.1-4e above target by the check pass's own
     estimate (0.3 of the whole parametric gap), while the oracle measured
-    them within e. The foot step (``tessellate._projected_deviation``)
-    estimates those samples' distance: at most 2 % of the patches may end
-    short of target, none by more than 1.15x (16 at 1.008-1.113x, measured),
-    and every sample is within its bound of the trimmed face."""
+    them within e. The foot steps (``tessellate._projected_deviation``)
+    estimate those samples' distance: at most 1 % of the patches may end
+    short of target (none, measured; one step left 16 at 1.01-1.11x), none
+    by more than 1.15x, and every sample is within its bound of the trimmed
+    face."""
     from nmcompile.preview.scene import load_scene
 
     name = "car_body.step"
@@ -142,7 +143,7 @@ def test_check_pass_reaches_its_target_where_the_parametrization_slides(compiled
     short = {i: m.error / m.target for i, m in meshes.items() if m.short_of_target}
     print(f"\n{name} at 1e-4x: {sum(len(m.triangles) for m in meshes.values())} triangles, "
           f"{len(short)} of {len(meshes)} patches short of target, worst {max(short.values(), default=0):.3f}x")
-    assert len(short) <= 0.02 * scene.n_patches, sorted(short.items(), key=lambda x: -x[1])[:10]
+    assert len(short) <= 0.01 * scene.n_patches, sorted(short.items(), key=lambda x: -x[1])[:10]
     assert max(short.values(), default=0) <= 1.15
     r = measure(scene, faces_of(name), errors, 1)
     print(f"max {r['max']:.3f}e (interior {r['max_interior']:.3f}e, seam triangles {r['max_seam']:.3f}e), "
