@@ -1496,9 +1496,9 @@ _W = np.array([[1 / 3, 1 / 3, 1 / 3], [0.6, 0.2, 0.2], [0.2, 0.6, 0.2], [0.2, 0.
 
 @njit(cache=True, error_model="numpy", _nrt=False)
 def _gap_parts(g0, g1, g2, su0, su1, su2, sv0, sv1, sv2):
-    """(normal component, whole gap) of one gap with its Su, Sv; the normal
-    component is NaN where the normal is undefined (a pole: the whole gap
-    counts, as in ``_deviation``)."""
+    """(normal component, whole gap) of one gap with its Su, Sv; where the
+    normal is undefined (a pole) the whole gap twice, as ``_deviation``
+    counts it there."""
     n0 = su1 * sv2 - su2 * sv1
     n1 = su2 * sv0 - su0 * sv2
     n2 = su0 * sv1 - su1 * sv0
@@ -1665,8 +1665,8 @@ def triangle_errors(ku, kv, pu, pv, nu, nv, L, ref, rational, uv, xyz, tri, boun
             if not (share * full > nrm):
                 continue
             out = OUT[k]
-            ok, uu, vv = _foot_step(gaps[k, w, 0], gaps[k, w, 1], gaps[k, w, 2], out[1, 0], out[1, 1], out[1, 2], out[2, 0], out[2, 1],
-                                    out[2, 2], su[k], sv[k], ku[pu], ku[nu], kv[pv], kv[nv])
+            ok, uu, vv = _foot_step(gaps[k, w, 0], gaps[k, w, 1], gaps[k, w, 2], out[1, 0], out[1, 1], out[1, 2],
+                                    out[2, 0], out[2, 1], out[2, 2], su[k], sv[k], ku[pu], ku[nu], kv[pv], kv[nv])
             if ok:
                 pu_[nr] = uu
                 pv_[nr] = vv
