@@ -21,7 +21,8 @@
    On a plane whose loop points the Seam Graph moved, the loops are taken
    where the points are in 3D when that turns fewer triangles over
    (``_plane_uv``).
-3. A check pass samples every triangle (centroid, three inner points, the
+3. A check pass samples every triangle (centroid, three inner points,
+   three points a tenth of the way in from the sides' midpoints, the
    midpoints of inner edges) against the surface at the same barycentric
    parameters (where that gap is mostly tangential, against the surface
    point one foot step away: ``_projected_deviation``); triangles still
@@ -102,6 +103,16 @@ Contributor notes:
   / 1.008e on race car nose patch 9. The same step in the kd-tree's
   estimate (numpy reference, one step): car body 1e-4x 11,242 -> 11,262,
   lens 1e-4x 6,932 -> 6,858 triangles; not kept.
+* Samples a tenth of the way in from each side's midpoint (``_BARY``'s
+  last three). With only the centroid, three inner points and the
+  midpoints of inner sides, the strip along a trim segment went unseen:
+  a surface soup triangle there measured 1.04e against the trimmed face
+  at 1e-2x (24 oracle samples per triangle; the check pass measured that
+  patch at 0.993e).
+  Over the 15 models at 1e-2x, 1e-3x and 1e-4x they cost at most 0.3 %
+  more triangles, but 4.2 % on the propeller at 1e-3x (955 -> 995) and
+  1.7 % on the soup at 1e-2x (119 -> 121); the soup's worst / bound went
+  1.023 -> 0.908 at 1e-2x and 1.019 -> 0.996 at 1e-4x.
 * Triangles facing away from the face, uniform cuts at 1e-2x / 1e-3x over
   the 15 development and sample models. Corner gaps: headband 1e-3x 78 ->
   16, nist_ctc_02 15 -> 0, repatch 9 -> 0, race car 9 -> 4, with 0-2.6 %
@@ -131,7 +142,8 @@ from . import tessellate_kernels as _k
 # the least share of the parametric gap counted as error (see ``_deviation``)
 _TANGENTIAL_SHARE = 0.3
 # barycentric sample points of the check pass: centroid and three inner points
-_BARY = np.array([[1 / 3, 1 / 3, 1 / 3], [0.6, 0.2, 0.2], [0.2, 0.6, 0.2], [0.2, 0.2, 0.6]])
+_BARY = np.array([[1 / 3, 1 / 3, 1 / 3], [0.6, 0.2, 0.2], [0.2, 0.6, 0.2], [0.2, 0.2, 0.6],
+                  [0.45, 0.45, 0.1], [0.1, 0.45, 0.45], [0.45, 0.1, 0.45]])
 
 
 @dataclass(frozen=True)

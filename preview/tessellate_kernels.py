@@ -1489,9 +1489,12 @@ def inside_regions(tri, vx, vy, trim, seg_a, seg_b):
 # --------------------------------------------------------------------------
 
 
-# the check pass's samples (``tessellate._BARY`` and the edge midpoints)
+# the check pass's samples (``tessellate._BARY``, then the edge midpoints)
 _W = np.array([[1 / 3, 1 / 3, 1 / 3], [0.6, 0.2, 0.2], [0.2, 0.6, 0.2], [0.2, 0.2, 0.6],
+               [0.45, 0.45, 0.1], [0.1, 0.45, 0.45], [0.45, 0.1, 0.45],
                [0.5, 0.5, 0.0], [0.0, 0.5, 0.5], [0.5, 0.0, 0.5]])
+_NIN = 7  # samples inside; the last three are the midpoints of sides 0-1, 1-2, 2-0
+_NSAMP = 10
 
 
 @njit(cache=True, error_model="numpy", _nrt=False)
@@ -1589,19 +1592,19 @@ def triangle_errors(ku, kv, pu, pv, nu, nv, L, ref, rational, uv, xyz, tri, boun
             last = c
         sides[order[r]] = n_edges - 1
     # the samples: sid[i, q] its index (-1: a trim segment's midpoint, not sampled)
-    sid = np.empty((m, 7), np.int64)
+    sid = np.empty((m, _NSAMP), np.int64)
     edge_sample = np.full(n_edges, -1, np.int64)
-    su = np.empty(7 * m)
-    sv = np.empty(7 * m)
+    su = np.empty(_NSAMP * m)
+    sv = np.empty(_NSAMP * m)
     ns = 0
     for i in range(m):
         t0, t1, t2 = tri[i, 0], tri[i, 1], tri[i, 2]
-        for q in range(7):
-            if q >= 4:
-                if not inner[i, q - 4]:
+        for q in range(_NSAMP):
+            if q >= _NIN:
+                if not inner[i, q - _NIN]:
                     sid[i, q] = -1
                     continue
-                ed = sides[3 * i + q - 4]
+                ed = sides[3 * i + q - _NIN]
                 if edge_sample[ed] >= 0:
                     sid[i, q] = edge_sample[ed]
                     continue
@@ -1627,7 +1630,7 @@ def triangle_errors(ku, kv, pu, pv, nu, nv, L, ref, rational, uv, xyz, tri, boun
     for i in range(m):
         t0, t1, t2 = tri[i, 0], tri[i, 1], tri[i, 2]
         off_t = nz[t0] or nz[t1] or nz[t2]
-        for q in range(7):
+        for q in range(_NSAMP):
             k = sid[i, q]
             if k < 0 or done[k]:
                 continue
@@ -1712,7 +1715,7 @@ def triangle_errors(ku, kv, pu, pv, nu, nv, L, ref, rational, uv, xyz, tri, boun
         dmax = -np.inf
         fbest = 0.0
         wbest = 0
-        for q in range(7):
+        for q in range(_NSAMP):
             k = sid[i, q]
             if k < 0:  # 0 at a trim segment's midpoint
                 d = 0.0

@@ -90,9 +90,18 @@ class TrimmedFaces:
                                     BRepTopAdaptor_FClass2d(f, BRep_Tool.Tolerance_s(f)))
         return self._tools[face_id]
 
-    def distances(self, face_id: int, points, uv_hint=None, instance: int | None = None):
+    def distances(self, face_id: int, points, uv_hint=None, instance: int | None = None,
+                  recheck_above: float | None = 0.0):
         """Distance (mm) of each point (n, 3) to the trimmed face, and the
-        counts of the projections classified IN, ON and OUT."""
+        counts of the projections classified IN, ON and OUT.
+
+        With ``uv_hint``, a point whose hinted projection (``NextValueOfUV``)
+        ends farther than ``recheck_above`` (mm; None: never) is projected
+        again without the hint (``ValueOfUV``) and keeps the nearer of the
+        two surface points: each is a real point of the surface, so the
+        nearer bounds the distance better. The hinted one alone can stall:
+        on race car nose face 8 at 1e-2x it gave 1.40e where the global
+        projection (and scipy) find 0.41e."""
         from OCP.BRepBuilderAPI import BRepBuilderAPI_MakeVertex
         from OCP.BRepExtrema import BRepExtrema_DistShapeShape
         from OCP.gp import gp_Pnt, gp_Pnt2d
@@ -116,6 +125,11 @@ class TrimmedFaces:
                 q = sas.NextValueOfUV(gp_Pnt2d(*h), gp_Pnt(*p), prec, -1.0)
                 uv[j] = q.X(), q.Y()
                 d[j] = sas.Gap()
+                if recheck_above is not None and d[j] > recheck_above:
+                    q = sas.ValueOfUV(gp_Pnt(*p), prec)
+                    if sas.Gap() < d[j]:
+                        uv[j] = q.X(), q.Y()
+                        d[j] = sas.Gap()
         state = np.array([int(cls.Perform(gp_Pnt2d(*q))) for q in uv.tolist()], np.int64)
         out = np.nonzero(state == int(TopAbs_OUT))[0]
         for j in out.tolist():

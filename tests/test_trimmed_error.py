@@ -99,10 +99,14 @@ def measure(scene, faces: TrimmedFaces, errors: np.ndarray, per_triangle: int, s
 
 CASES = [
     pytest.param("wheel_rim.step", 1e-3, 2, 1.0, id="wheel_rim-1e-3"),
+    # 1.023 of the seam bound at 24 samples per triangle before the check pass sampled near the sides
+    pytest.param("surface_soup.iges", 1e-2, 24, 1.0, id="surface_soup-1e-2-dense"),
     pytest.param("wheel_rim.step", 1e-4, 2, 0.12, id="wheel_rim-1e-4-subset"),
     pytest.param("wheel_rim.step", 1e-4, 1, 1.0, id="wheel_rim-1e-4", marks=pytest.mark.slow),
     # was 3.26e (patch 6) before the polyline and seamgraph bounded the surface image of UV chords
     pytest.param("race_car_nose_ansys.stp", 1e-3, 1, 1.0, id="race_car_nose-1e-3", marks=pytest.mark.slow),
+    # 1.096 of the seam bound until the oracle re-projected stalled hinted projections (patch 8: 1.40e, truly 0.41e)
+    pytest.param("race_car_nose_ansys.stp", 1e-2, 2, 1.0, id="race_car_nose-1e-2", marks=pytest.mark.slow),
     # issue 11 measured 12.3e (patch 6); 1.117e on seam triangles (bound 2e), 0.998e inside, at 151d38b
     pytest.param("race_car_nose_ansys.stp", 1e-4, 1, 1.0, id="race_car_nose-1e-4", marks=pytest.mark.slow),
     # issue 11 measured 2.4e and 10.2e; at 151d38b 1e-4x is 1.038e on seam triangles, 0.991e inside
