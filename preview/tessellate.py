@@ -94,9 +94,10 @@ Contributor notes:
   1e-4x 7,138 -> 6,932 (0.16 -> 0.08 s), nist_ctc_02 1e-4x 33,448 ->
   31,344; 1e-2x and 1e-3x within 2 %. Patches short of target by the
   check pass's own estimate (other than "offset"), over all 15 models at
-  1e-2x, 1e-3x and 1e-4x: 215 -> 1 (on the bearing). One step left 16 on
-  the car body (1.01-1.11x); without the margin the race car's interior
-  maximum went from 0.998e to 1.006e. Seven samples do not see a
+  1e-2x, 1e-3x and 1e-4x: 215 -> 1, on the bearing (2 with the samples
+  near the sides below). One step left 16 on the car body (1.01-1.11x);
+  without the margin the race car's interior maximum went from 0.998e to
+  1.006e. Seven samples do not see a
   triangle's largest distance exactly in either estimate: 200 samples per
   triangle find 1.036e on one surface soup triangle (its seven samples at
   most 0.98e, the normal component deciding, before and after) and 1.001e
