@@ -283,12 +283,18 @@ def _deviation(gap, Su, Sv):
     missed the error on strongly bent triangles: race car nose, 1.25e
     measured against the trimmed face). The whole gap where the normal is
     undefined (a pole)."""
+    normal, full = _gap_parts(gap, Su, Sv)
+    return np.maximum(normal, _TANGENTIAL_SHARE * full)
+
+
+def _gap_parts(gap, Su, Sv):
+    """(normal component, whole gap) of each gap; the whole gap twice
+    where the normal is undefined (a pole)."""
     n = np.cross(Su, Sv)
     ln = np.linalg.norm(n, axis=-1)
     full = np.linalg.norm(gap, axis=-1)
     ok = ln > 1e-12 * np.linalg.norm(Su, axis=-1) * np.linalg.norm(Sv, axis=-1)
-    normal = np.abs(np.einsum("...d,...d->...", gap, n)) / np.where(ok, ln, 1.0)
-    return np.where(ok, np.maximum(normal, _TANGENTIAL_SHARE * full), full)
+    return np.where(ok, np.abs(np.einsum("...d,...d->...", gap, n)) / np.where(ok, ln, 1.0), full), full
 
 
 def _projected_deviation(s: Surface, suv, S, Su, Sv, mesh_point, gap=None):
@@ -302,11 +308,7 @@ def _projected_deviation(s: Surface, suv, S, Su, Sv, mesh_point, gap=None):
     no more than p, and at least the normal component. The same arithmetic
     as the kernels' ``_gap_parts``, ``_foot_step`` and ``_projected``."""
     gap = S - mesh_point if gap is None else gap
-    n = np.cross(Su, Sv)
-    ln = np.linalg.norm(n, axis=-1)
-    full = np.linalg.norm(gap, axis=-1)
-    ok = ln > 1e-12 * np.linalg.norm(Su, axis=-1) * np.linalg.norm(Sv, axis=-1)
-    normal = np.where(ok, np.abs(np.einsum("...d,...d->...", gap, n)) / np.where(ok, ln, 1.0), full)
+    normal, full = _gap_parts(gap, Su, Sv)
     shared = _TANGENTIAL_SHARE * full
     out = np.maximum(normal, shared)
     step = shared > normal

@@ -662,8 +662,10 @@ def _nanmax(a, b):
 
 
 @njit(cache=True, error_model="numpy", _nrt=False)
-def _deviation(g0, g1, g2, su0, su1, su2, sv0, sv1, sv2, share):
-    """``tessellate._deviation`` of one gap with its Su, Sv."""
+def _gap_parts(g0, g1, g2, su0, su1, su2, sv0, sv1, sv2):
+    """(normal component, whole gap) of one gap with its Su, Sv; where the
+    normal is undefined (a pole) the whole gap twice, as ``_deviation``
+    counts it there."""
     n0 = su1 * sv2 - su2 * sv1
     n1 = su2 * sv0 - su0 * sv2
     n2 = su0 * sv1 - su1 * sv0
@@ -671,8 +673,14 @@ def _deviation(g0, g1, g2, su0, su1, su2, sv0, sv1, sv2, share):
     full = _norm3(g0, g1, g2)
     ok = ln > 1e-12 * _norm3(su0, su1, su2) * _norm3(sv0, sv1, sv2)
     if not ok:
-        return full
-    normal = np.abs((g0 * n0 + g2 * n2) + g1 * n1) / ln
+        return full, full
+    return np.abs((g0 * n0 + g2 * n2) + g1 * n1) / ln, full
+
+
+@njit(cache=True, error_model="numpy", _nrt=False)
+def _deviation(g0, g1, g2, su0, su1, su2, sv0, sv1, sv2, share):
+    """``tessellate._deviation`` of one gap with its Su, Sv."""
+    normal, full = _gap_parts(g0, g1, g2, su0, su1, su2, sv0, sv1, sv2)
     return _nanmax(normal, share * full)
 
 
@@ -1498,22 +1506,6 @@ _NSAMP = 10
 
 
 @njit(cache=True, error_model="numpy", _nrt=False)
-def _gap_parts(g0, g1, g2, su0, su1, su2, sv0, sv1, sv2):
-    """(normal component, whole gap) of one gap with its Su, Sv; where the
-    normal is undefined (a pole) the whole gap twice, as ``_deviation``
-    counts it there."""
-    n0 = su1 * sv2 - su2 * sv1
-    n1 = su2 * sv0 - su0 * sv2
-    n2 = su0 * sv1 - su1 * sv0
-    ln = _norm3(n0, n1, n2)
-    full = _norm3(g0, g1, g2)
-    ok = ln > 1e-12 * _norm3(su0, su1, su2) * _norm3(sv0, sv1, sv2)
-    if not ok:
-        return full, full
-    return np.abs((g0 * n0 + g2 * n2) + g1 * n1) / ln, full
-
-
-@njit(cache=True, error_model="numpy", _nrt=False)
 def _foot_step(g0, g1, g2, su0, su1, su2, sv0, sv1, sv2, u, v, u0, u1, v0, v1):
     """One Gauss-Newton step from (u, v) towards the foot of the mesh point
     S(u, v) - g: (solved, u', v') within the knot domain."""
@@ -1699,8 +1691,8 @@ def triangle_errors(ku, kv, pu, pv, nu, nv, L, ref, rational, uv, xyz, tri, boun
     sf = np.empty(ns)
     for k in range(ns):
         if done[k]:
-            sd[k] = gn[k] if gn[k] >= share * gf[k] or gn[k] != gn[k] else share * gf[k]
-            sf[k] = (hn[k] if hn[k] >= share * hf[k] or hn[k] != hn[k] else share * hf[k]) if has_h[k] else sd[k]
+            sd[k] = _nanmax(gn[k], share * gf[k])
+            sf[k] = _nanmax(hn[k], share * hf[k]) if has_h[k] else sd[k]
     for r in range(nr):
         k, w = req[r] // 2, req[r] % 2
         p = best[r]
